@@ -1,0 +1,3 @@
+from genls_cli.app import main
+
+main()

@@ -1,0 +1,68 @@
+"""The ``genls`` command: a typer root app with one module per subcommand.
+
+Command modules import only typer at module level; torch, open_clip and cv2 are imported inside
+the command functions so that ``genls --help`` and shell completion stay fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import typer
+
+from genls_cli import __version__
+from genls_cli.errors import GenlsError
+
+# (command name, module under genls_cli.commands, function name). A command is listed here only
+# once it works end to end.
+COMMANDS: list[tuple[str, str, str]] = [
+]
+
+app = typer.Typer(
+    name="genls",
+    help="Build and query open-vocabulary 3D language fields with Gaussian Splatting (Gen-LangSplat).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"genls {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    """Build and query open-vocabulary 3D language fields with Gaussian Splatting (Gen-LangSplat)."""
+
+
+for _name, _module, _func in COMMANDS:
+    _mod = importlib.import_module(f"genls_cli.commands.{_module}")
+    app.command(_name)(getattr(_mod, _func))
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and a non-zero exit."""
+    try:
+        app()
+    except GenlsError as e:
+        _fail(str(e), e.exit_code)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        _fail(f"{where}{e.strerror or e}", 2)
+    except KeyboardInterrupt:
+        _fail("interrupted", 130)
+
+
+def _fail(message: str, code: int) -> None:
+    message = " ".join(message.split())
+    sys.stderr.write(f"genls: error: {message}\n")
+    sys.exit(code)

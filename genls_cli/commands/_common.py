@@ -1,0 +1,64 @@
+"""What every command shares: stderr console, JSON on stdout, progress bars, common options."""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any
+
+import typer
+from typing import Annotated
+
+# Options with the same name and meaning on every command.
+DeviceOpt = Annotated[str, typer.Option("--device", help="auto (cuda when available), cpu or cuda.")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, same output on the same backend.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document with the results on stdout.")]
+
+
+def console():
+    """A rich console on stderr: progress, logs and tables never pollute stdout."""
+    from rich.console import Console
+
+    global _CONSOLE
+    if _CONSOLE is None:
+        _CONSOLE = Console(stderr=True, highlight=False)
+    return _CONSOLE
+
+
+_CONSOLE = None
+
+
+def log(message: str) -> None:
+    console().print(message, markup=False)
+
+
+def emit_json(doc: Any) -> None:
+    sys.stdout.write(json.dumps(doc, indent=2, default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o: Any):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def progress(transient: bool = False):
+    """A rich progress bar on stderr with a description, bar, counts, rate and time left."""
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console(),
+        transient=transient,
+    )

@@ -1,0 +1,255 @@
+"""Gaussian PLY files, laid out as 3D Gaussian Splatting writes them (DESIGN.md §4).
+
+One ``vertex`` element, float32 properties in 3DGS order::
+
+    x y z nx ny nz f_dc_0..2 f_rest_0..(3*((d+1)^2-1)-1) opacity scale_0..2 rot_0..3
+
+``f_rest`` is channel-major (all red coefficients, then green, then blue), opacity is stored as a
+logit, scales as logs, rotations as wxyz quaternions. Language latents follow as
+``lang_<level>_<i>`` (level s, m or l; i in 0..k-1). Metadata lives in ``comment genls key=value``
+header lines, written only when the file carries latents: a plain 3DGS scene is written with no
+comments at all, since some viewers (SIBR) reject header comments.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from genls_cli.errors import GenlsError, require_file
+from genls_cli.formats.atomic import atomic_path
+
+LEVELS = ("s", "m", "l")
+SH_C0 = 0.28209479177387814
+F_REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
+MAX_HEADER_BYTES = 10_000  # the antimatter15 viewer reads only the first 10 KB
+_LANG_RE = re.compile(r"^lang_([a-z]+)_(\d+)$")
+_META_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclass
+class GaussianCloud:
+    """Gaussians with stored (pre-activation) parameters, as numpy float32 arrays."""
+
+    means: np.ndarray  # (N, 3)
+    sh: np.ndarray  # (N, K, 3), K = (degree+1)^2, coefficient 0 is the DC term
+    opacity_logits: np.ndarray  # (N,)
+    log_scales: np.ndarray  # (N, 3)
+    quats: np.ndarray  # (N, 4) wxyz, not necessarily normalised
+    lang: dict[str, np.ndarray] = field(default_factory=dict)  # level -> (N, k)
+    meta: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = self.means.shape[0]
+        shapes = {
+            "means": (self.means, (n, 3)),
+            "opacity_logits": (self.opacity_logits, (n,)),
+            "log_scales": (self.log_scales, (n, 3)),
+            "quats": (self.quats, (n, 4)),
+        }
+        for name, (arr, shape) in shapes.items():
+            if arr.shape != shape:
+                raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+        if self.sh.ndim != 3 or self.sh.shape[0] != n or self.sh.shape[2] != 3:
+            raise ValueError(f"sh has shape {self.sh.shape}, expected ({n}, K, 3)")
+        if self.sh.shape[1] not in (1, 4, 9, 16):
+            raise ValueError(f"sh has {self.sh.shape[1]} coefficients; expected 1, 4, 9 or 16")
+        dims = {v.shape[1] for v in self.lang.values()}
+        for level, v in self.lang.items():
+            if level not in LEVELS:
+                raise ValueError(f"unknown language level {level!r}; expected one of {LEVELS}")
+            if v.ndim != 2 or v.shape[0] != n:
+                raise ValueError(f"lang[{level!r}] has shape {v.shape}, expected ({n}, k)")
+        if len(dims) > 1:
+            raise ValueError(f"language levels have different latent sizes {sorted(dims)}")
+
+    @property
+    def num(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def sh_degree(self) -> int:
+        return int(round(self.sh.shape[1] ** 0.5)) - 1
+
+    @property
+    def lang_dim(self) -> int:
+        return next(iter(self.lang.values())).shape[1] if self.lang else 0
+
+    @property
+    def levels(self) -> tuple[str, ...]:
+        return tuple(level for level in LEVELS if level in self.lang)
+
+    def opacities(self) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-self.opacity_logits))
+
+    def scales(self) -> np.ndarray:
+        return np.exp(self.log_scales)
+
+    def colors(self) -> np.ndarray:
+        """The view-independent colour of the DC term, clipped to [0, 1]."""
+        return np.clip(self.sh[:, 0, :] * SH_C0 + 0.5, 0.0, 1.0)
+
+    def subset(self, index: np.ndarray) -> "GaussianCloud":
+        return GaussianCloud(
+            means=self.means[index],
+            sh=self.sh[index],
+            opacity_logits=self.opacity_logits[index],
+            log_scales=self.log_scales[index],
+            quats=self.quats[index],
+            lang={k: v[index] for k, v in self.lang.items()},
+            meta=dict(self.meta),
+        )
+
+
+def rgb_to_sh_dc(rgb: np.ndarray) -> np.ndarray:
+    return (rgb - 0.5) / SH_C0
+
+
+def property_names(sh_degree: int, levels: tuple[str, ...] = (), lang_dim: int = 0) -> list[str]:
+    """The vertex property names genls writes, in order."""
+    n_rest = 3 * ((sh_degree + 1) ** 2 - 1)
+    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    names += [f"f_rest_{i}" for i in range(n_rest)]
+    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    for level in levels:
+        names += [f"lang_{level}_{i}" for i in range(lang_dim)]
+    return names
+
+
+def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
+    """Write ``cloud`` atomically as a binary little-endian Gaussian PLY."""
+    n = cloud.num
+    names = property_names(cloud.sh_degree, cloud.levels, cloud.lang_dim)
+    columns = [cloud.means, np.zeros((n, 3), np.float32), cloud.sh[:, 0, :]]
+    columns.append(cloud.sh[:, 1:, :].transpose(0, 2, 1).reshape(n, -1))
+    columns += [cloud.opacity_logits[:, None], cloud.log_scales, cloud.quats]
+    columns += [cloud.lang[level] for level in cloud.levels]
+    data = np.ascontiguousarray(np.concatenate([np.asarray(c, np.float32) for c in columns], 1))
+    assert data.shape[1] == len(names)
+
+    lines = ["ply", "format binary_little_endian 1.0"]
+    if cloud.lang:
+        meta = dict(cloud.meta)
+        meta["lang_dim"] = str(cloud.lang_dim)
+        meta["levels"] = ",".join(cloud.levels)
+        for key, value in meta.items():
+            value = str(value)
+            if not _META_KEY_RE.match(key) or "\n" in value or "\r" in value:
+                raise ValueError(f"metadata {key!r}={value!r} cannot be stored in a PLY comment")
+            lines.append(f"comment genls {key}={value}")
+    lines.append(f"element vertex {n}")
+    lines += [f"property float {name}" for name in names]
+    lines.append("end_header")
+    header = ("\n".join(lines) + "\n").encode("ascii")
+    if len(header) > MAX_HEADER_BYTES:
+        raise ValueError(f"PLY header would be {len(header)} bytes (> {MAX_HEADER_BYTES})")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header)
+            f.write(data.astype("<f4", copy=False).tobytes())
+
+
+def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
+    """Read a Gaussian PLY written by genls, 3DGS or a compatible tool.
+
+    Every problem with the file raises GenlsError naming the file and what is wrong.
+    """
+    from plyfile import PlyData
+
+    p = require_file(path, "PLY file")
+    try:
+        ply = PlyData.read(str(p))
+        vertex = ply["vertex"]
+        data = vertex.data
+    except KeyError:
+        raise GenlsError(f"{p}: PLY has no 'vertex' element") from None
+    except Exception as e:  # plyfile raises many types for malformed files
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise GenlsError(f"{p}: not a valid PLY file ({msg})") from None
+    if len(data) != vertex.count:
+        raise GenlsError(f"{p}: truncated PLY ({len(data)} of {vertex.count} vertices)")
+
+    names = list(data.dtype.names or ())
+    props = {prop.name: prop for prop in vertex.properties}
+    for name in names:
+        if data.dtype[name].kind != "f" or data.dtype[name].shape != ():
+            raise GenlsError(
+                f"{p}: property {name!r} has type {props[name].val_dtype if name in props else data.dtype[name]}"
+                ", expected float"
+            )
+    required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+    required += ["scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    missing = [r for r in required if r not in names]
+    if missing:
+        raise GenlsError(f"{p}: not a Gaussian PLY, missing properties {', '.join(missing)}")
+    n_rest = sum(1 for name in names if name.startswith("f_rest_"))
+    if n_rest not in F_REST_COUNTS:
+        raise GenlsError(f"{p}: {n_rest} f_rest properties; expected 0, 9, 24 or 45 (SH degree 0-3)")
+    rest_names = [f"f_rest_{i}" for i in range(n_rest)]
+    if any(r not in names for r in rest_names):
+        raise GenlsError(f"{p}: f_rest properties are not numbered 0..{n_rest - 1}")
+
+    n = len(data)
+    if n == 0 and not allow_empty:
+        raise GenlsError(f"{p}: the PLY contains no Gaussians")
+
+    def cols(keys: list[str]) -> np.ndarray:
+        if not keys:
+            return np.zeros((n, 0), np.float32)
+        return np.stack([np.asarray(data[k], np.float32) for k in keys], axis=1)
+
+    degree = F_REST_COUNTS[n_rest]
+    k = (degree + 1) ** 2
+    sh = np.empty((n, k, 3), np.float32)
+    sh[:, 0, :] = cols(["f_dc_0", "f_dc_1", "f_dc_2"])
+    sh[:, 1:, :] = cols(rest_names).reshape(n, 3, k - 1).transpose(0, 2, 1)
+
+    lang_idx: dict[str, list[int]] = {}
+    for name in names:
+        m = _LANG_RE.match(name)
+        if m:
+            level, i = m.group(1), int(m.group(2))
+            if level not in LEVELS:
+                raise GenlsError(f"{p}: property {name!r} names unknown level {level!r} (expected s, m, l)")
+            lang_idx.setdefault(level, []).append(i)
+    lang: dict[str, np.ndarray] = {}
+    for level in LEVELS:
+        if level not in lang_idx:
+            continue
+        idx = sorted(lang_idx[level])
+        if idx != list(range(len(idx))):
+            raise GenlsError(f"{p}: lang_{level}_* properties are not numbered 0..{len(idx) - 1}")
+        lang[level] = cols([f"lang_{level}_{i}" for i in idx])
+    dims = {v.shape[1] for v in lang.values()}
+    if len(dims) > 1:
+        raise GenlsError(f"{p}: language levels have different latent sizes {sorted(dims)}")
+
+    meta: dict[str, str] = {}
+    for comment in ply.comments:
+        parts = comment.split(None, 1)
+        if len(parts) == 2 and parts[0] == "genls" and "=" in parts[1]:
+            key, value = parts[1].split("=", 1)
+            meta[key.strip()] = value.strip()
+    if lang and "lang_dim" in meta and meta["lang_dim"] != str(next(iter(dims))):
+        raise GenlsError(
+            f"{p}: header says lang_dim={meta['lang_dim']} but the file has {next(iter(dims))} latent channels"
+        )
+
+    cloud = GaussianCloud(
+        means=cols(["x", "y", "z"]),
+        sh=sh,
+        opacity_logits=np.asarray(data["opacity"], np.float32).copy(),
+        log_scales=cols(["scale_0", "scale_1", "scale_2"]),
+        quats=cols(["rot_0", "rot_1", "rot_2", "rot_3"]),
+        lang=lang,
+        meta=meta,
+    )
+    for name, arr in [("x/y/z", cloud.means), ("opacity", cloud.opacity_logits),
+                      ("scale", cloud.log_scales), ("rot", cloud.quats), ("f_dc/f_rest", cloud.sh),
+                      *[(f"lang_{lv}", v) for lv, v in lang.items()]]:
+        if not np.isfinite(arr).all():
+            raise GenlsError(f"{p}: non-finite values (NaN or inf) in {name}")
+    return cloud

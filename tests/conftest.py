@@ -1,0 +1,42 @@
+"""Shared test helpers: run the CLI as a user would, against this working tree."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_genls(*args: str, input: str | None = None, timeout: float = 600, env: dict | None = None,
+              cwd: str | Path | None = None) -> subprocess.CompletedProcess:
+    """Run ``python -m genls_cli ARGS`` in a subprocess; returns the CompletedProcess (text)."""
+    full_env = dict(os.environ)
+    full_env["PYTHONPATH"] = str(ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
+    full_env.setdefault("COLUMNS", "200")
+    if env:
+        full_env.update(env)
+    return subprocess.run([sys.executable, "-m", "genls_cli", *map(str, args)], capture_output=True,
+                          text=True, input=input, timeout=timeout, env=full_env, cwd=cwd)
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    """A user error: non-zero exit, no traceback, one 'genls: error:' line naming the problem."""
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("genls: error:")]
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+@pytest.fixture(scope="session")
+def garden_path() -> Path:
+    p = ROOT / "tests" / "data" / "test_garden.npz"
+    if not p.exists():
+        pytest.skip("test_garden.npz not available")
+    return p
