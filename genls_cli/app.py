@@ -52,7 +52,7 @@ for _name, _module, _func in COMMANDS:
 def main() -> None:
     """Console entry point: user errors become one line on stderr and a non-zero exit."""
     try:
-        app()
+        app(prog_name="genls")
     except GenlsError as e:
         _fail(str(e), e.exit_code)
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
