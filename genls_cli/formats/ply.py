@@ -124,7 +124,7 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
     n = cloud.num
     names = property_names(cloud.sh_degree, cloud.levels, cloud.lang_dim)
     columns = [cloud.means, np.zeros((n, 3), np.float32), cloud.sh[:, 0, :]]
-    columns.append(cloud.sh[:, 1:, :].transpose(0, 2, 1).reshape(n, -1))
+    columns.append(cloud.sh[:, 1:, :].transpose(0, 2, 1).reshape(n, 3 * (cloud.sh.shape[1] - 1)))
     columns += [cloud.opacity_logits[:, None], cloud.log_scales, cloud.quats]
     columns += [cloud.lang[level] for level in cloud.levels]
     data = np.ascontiguousarray(np.concatenate([np.asarray(c, np.float32) for c in columns], 1))

@@ -181,7 +181,7 @@ def load_colmap(root: Path, sparse: Path, resolution: int | None, images: str = 
         viewmat[:3, :] = np.asarray(cfw.matrix())
         (K, dist), size = intr[im.camera_id]
         cameras.append(make_camera(im.name, image_dir / im.name, viewmat, K, size, dist, resolution))
-    pts = [(p.xyz, p.color) for p in rec.points3D.values()]
+    pts = [(p.xyz, p.color) for _, p in sorted(rec.points3D.items())]
     if pts:
         xyz = np.array([p[0] for p in pts], np.float32)
         rgb = np.array([p[1] for p in pts], np.float32) / 255.0

@@ -1,0 +1,80 @@
+"""The root CLI: fast help without torch, version, up-to-date completions, one-line errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from conftest import ROOT, assert_one_line_error, run_genls
+
+from genls_cli import __version__
+from genls_cli.app import COMMANDS
+
+
+def test_version():
+    proc = run_genls("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"genls {__version__}"
+
+
+def test_help_lists_every_registered_command():
+    proc = run_genls("--help")
+    assert proc.returncode == 0
+    for name, _, _ in COMMANDS:
+        assert name in proc.stdout
+
+
+def test_help_is_fast_and_does_not_import_torch():
+    code = ("import sys, time; t = time.perf_counter(); sys.argv = ['genls', '--help']\n"
+            "from genls_cli.app import main\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n"
+            "heavy = [m for m in ('torch', 'cv2', 'open_clip', 'segment_anything', 'matplotlib') if m in sys.modules]\n"
+            "sys.stderr.write(f'HEAVY={heavy} T={time.perf_counter() - t}\\n')")
+    best = None
+    for _ in range(5):
+        start = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+        wall = time.perf_counter() - start
+        assert "HEAVY=[]" in proc.stderr, proc.stderr
+        best = wall if best is None else min(best, wall)
+    assert best < 0.5, best  # the whole process, interpreter start included (best of 5 on a shared box)
+
+
+def test_each_command_help_mentions_an_example():
+    for name, _, _ in COMMANDS:
+        proc = run_genls(name, "--help")
+        assert proc.returncode == 0, proc.stderr
+        assert "Example" in proc.stdout or "example" in proc.stdout, name
+
+
+def test_completions_are_up_to_date():
+    from genls_cli.completions import render_all
+
+    for name, text in render_all().items():
+        path = ROOT / "completions" / name
+        assert path.exists(), f"run `python -m genls_cli.completions` ({name} missing)"
+        assert path.read_text() == text, f"completions/{name} is stale: run `python -m genls_cli.completions`"
+
+
+def test_bash_completion_script_is_valid_bash():
+    proc = subprocess.run(["bash", "-n", str(ROOT / "completions" / "genls.bash")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_unknown_command_and_flag_fail_cleanly():
+    proc = run_genls("no-such-command")
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    proc = run_genls("--no-such-flag")
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+
+
+def test_library_errors_are_one_line(tmp_path):
+    # the main() wrapper turns GenlsError into one line; exercise it through a tiny entry script
+    code = ("import sys; from genls_cli import app\n"
+            "from genls_cli.errors import GenlsError\n"
+            "@app.app.command('boom')\n"
+            "def boom():\n    raise GenlsError('scene.ply: the PLY contains\\nno Gaussians')\n"
+            "sys.argv = ['genls', 'boom']; app.main()")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert_one_line_error(proc, "scene.ply: the PLY contains no Gaussians")
+    assert proc.returncode == 2
