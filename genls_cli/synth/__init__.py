@@ -1,0 +1,1 @@
+"""Procedural synthetic scenes rendered by an analytic ray caster (``genls synth``)."""
