@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 import zlib
 from pathlib import Path
@@ -28,6 +29,7 @@ from genls_cli.synth.planted import plant_features
 from genls_cli.synth.primitives import Box, Frustum, Ground, Sphere
 from genls_cli.synth.raycast import Part, SceneObject, SynthScene, View
 from genls_cli.synth.textures import Texture
+from conftest import ROOT, assert_one_line_error, run_genls
 
 
 # ---------------------------------------------------------------------------- fixtures
@@ -506,3 +508,38 @@ def test_plant_features_for_chosen_views(tiny):
         plant_features(out, lambda names: np.eye(len(names)), views=["frame_00099"])
     with pytest.raises(GenlsError, match="embed returned shape"):
         plant_features(out, lambda names: np.ones((1, 4)))
+
+
+# ---------------------------------------------------------------------------- CLI
+
+def test_cli_json_summary_and_overwrite(tmp_path):
+    out = tmp_path / "scene"
+    proc = run_genls("synth", out, "--preset", "tiny", "--seed", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    manifest = json.loads((out / "scene.json").read_text())
+    assert doc["out_dir"] == str(out) and doc["views"] == PRESETS["tiny"].views
+    assert doc["levels"] == manifest["levels"] and doc["objects"] == PRESETS["tiny"].objects
+    assert doc["seconds"] > 0
+
+    proc = run_genls("synth", out, "--preset", "tiny")
+    assert_one_line_error(proc, str(out), "--overwrite")
+    (out / "marker").write_text("old")
+    proc = run_genls("synth", out, "--preset", "tiny", "--seed", "4", "--overwrite")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    assert not (out / "marker").exists() and json.loads((out / "scene.json").read_text())["seed"] == 4
+
+
+def test_cli_unknown_preset(tmp_path):
+    proc = run_genls("synth", tmp_path / "x", "--preset", "huge")
+    assert_one_line_error(proc, "huge", "tiny", "demo")
+    assert not (tmp_path / "x").exists()
+
+
+def test_command_module_imports_no_numpy():
+    code = "import sys, genls_cli.app; print('numpy' in sys.modules, 'torch' in sys.modules)"
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert proc.stdout.split() == ["False", "False"], proc.stderr
