@@ -6,11 +6,14 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W " --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "synth --help --version" -- "$cur"))
         return
     fi
     local opts=""
     case "$cmd" in
+        synth)
+            opts="--help -h"
+            ;;
     esac
     if [[ "$cur" == -* ]]; then
         COMPREPLY=($(compgen -W "$opts" -- "$cur"))

@@ -2,3 +2,5 @@
 # Install: copy to ~/.config/fish/completions/genls.fish
 complete -c genls -f -n '__fish_use_subcommand' -l help -s h -d 'Show help'
 complete -c genls -f -n '__fish_use_subcommand' -l version -d 'Print the version'
+complete -c genls -f -n '__fish_use_subcommand' -a synth -d 'Generate a synthetic scene, rendered by an analytic ray caster.'
+complete -c genls -n '__fish_seen_subcommand_from synth' -l help -s h -d 'Show help and exit.'
