@@ -1,0 +1,167 @@
+"""The shared op layer: a differentiable Gaussian rasterizer with three backends.
+
+``rasterize(means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
+backend="auto")`` renders (N, C) features, any C >= 1, in one pass:
+
+* ``torch``: pure PyTorch, autograd, the readable specification (DESIGN.md §5);
+* ``cpu``: C++/OpenMP kernels with explicit backward (built once with ninja, cached);
+* ``cuda``: CUDA kernels with the same constants header.
+
+``auto`` picks cuda for CUDA tensors, the CPU kernel for CPU float32 tensors, and the torch
+backend otherwise (with one warning when a kernel was wanted but could not be built).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+
+from genls_cli.ops import kernels, torch_backend
+from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels
+from genls_cli.ops.sh import eval_sh
+
+__all__ = ["RasterOutput", "rasterize", "rasterize_batch", "eval_sh", "available_backends", "BACKENDS"]
+
+BACKENDS = ("auto", "torch", "cpu", "cuda")
+
+
+@dataclass
+class RasterOutput:
+    image: torch.Tensor  # (H, W, C)
+    alpha: torch.Tensor  # (H, W, 1)
+    radii: torch.Tensor  # (N, 2) int32, 0 where culled
+    means2d: torch.Tensor  # (N, 2); call .retain_grad() before backward to read its gradient
+    depths: torch.Tensor  # (N,)
+    conics: torch.Tensor  # (N, 3)
+    opacities: torch.Tensor  # (N,) as composited (antialiasing applied)
+    backend: str = "torch"
+
+
+_warned: set[str] = set()
+
+
+def _warn_once(key: str, message: str) -> None:
+    if key not in _warned:
+        _warned.add(key)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def available_backends() -> list[str]:
+    out = ["torch"]
+    if load_cpu_kernels() is not None:
+        out.append("cpu")
+    if torch.cuda.is_available() and load_cuda_kernels() is not None:
+        out.append("cuda")
+    return out
+
+
+def _check_inputs(means, quats, scales, opacities, features, viewmat, K, width, height, background):
+    tensors = {"means": means, "quats": quats, "scales": scales, "opacities": opacities,
+               "features": features, "viewmat": viewmat, "K": K}
+    for name, t in tensors.items():
+        if not isinstance(t, torch.Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if means.ndim != 2 or means.shape[1] != 3:
+        raise ValueError(f"means must have shape (N, 3), got {tuple(means.shape)}")
+    n = means.shape[0]
+    expected = {"quats": (n, 4), "scales": (n, 3), "opacities": (n,)}
+    for name, shape in expected.items():
+        if tuple(tensors[name].shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(tensors[name].shape)}")
+    if features.ndim != 2 or features.shape[0] != n:
+        raise ValueError(f"features must have shape (N={n}, C), got {tuple(features.shape)}")
+    if features.shape[1] < 1:
+        raise ValueError("features must have at least one channel (C >= 1), got C = 0")
+    if tuple(viewmat.shape) != (4, 4):
+        raise ValueError(f"viewmat must have shape (4, 4), got {tuple(viewmat.shape)}")
+    if tuple(K.shape) != (3, 3):
+        raise ValueError(f"K must have shape (3, 3), got {tuple(K.shape)}")
+    if not (isinstance(width, int) and isinstance(height, int)) or width < 1 or height < 1:
+        raise ValueError(f"width and height must be positive integers, got width={width}, height={height}")
+    if background is not None:
+        if not isinstance(background, torch.Tensor) or tuple(background.shape) != (features.shape[1],):
+            shape = tuple(background.shape) if isinstance(background, torch.Tensor) else type(background).__name__
+            raise ValueError(f"background must have shape (C={features.shape[1]},), got {shape}")
+        tensors["background"] = background
+    dev = means.device
+    dtype = means.dtype
+    if not dtype.is_floating_point:
+        raise ValueError(f"means must be floating point, got {dtype}")
+    for name, t in tensors.items():
+        if t.device != dev:
+            raise ValueError(f"{name} is on {t.device} but means is on {dev}")
+        if name not in ("viewmat", "K") and t.dtype != dtype:
+            raise ValueError(f"{name} has dtype {t.dtype} but means has {dtype}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name} contains NaN or inf")
+    if float(K[0, 0]) <= 0 or float(K[1, 1]) <= 0:
+        raise ValueError("K must have positive focal lengths")
+    if n and bool((quats.norm(dim=1) == 0).any()):
+        raise ValueError("quats contains a zero quaternion")
+
+
+def _choose_backend(backend: str, device: torch.device, dtype: torch.dtype):
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return "torch", None
+    if backend == "cuda" or (backend == "auto" and device.type == "cuda"):
+        if device.type != "cuda":
+            raise ValueError("backend 'cuda' needs CUDA tensors")
+        if dtype != torch.float32:
+            if backend == "cuda":
+                raise ValueError(f"backend 'cuda' supports float32 only, got {dtype}")
+            return "torch", None
+        mod = load_cuda_kernels(required=backend == "cuda")
+        if mod is None:
+            _warn_once("cuda", "genls: the CUDA kernel is unavailable; using the slower torch backend")
+            return "torch", None
+        return "cuda", mod
+    # cpu, or auto on CPU tensors
+    if device.type != "cpu":
+        raise ValueError(f"backend 'cpu' needs CPU tensors, got {device}")
+    if dtype != torch.float32:
+        if backend == "cpu":
+            raise ValueError(f"backend 'cpu' supports float32 only, got {dtype}")
+        return "torch", None
+    mod = load_cpu_kernels(required=backend == "cpu")
+    if mod is None:
+        return "torch", None
+    return "cpu", mod
+
+
+def rasterize(means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
+              backend: str = "auto", antialias: bool = False) -> RasterOutput:
+    """Render (N, C) ``features`` of N Gaussians into an (H, W, C) image.
+
+    means (N, 3); quats (N, 4) wxyz, normalised inside; scales (N, 3) linear; opacities (N,) in
+    [0, 1]; viewmat (4, 4) world-to-camera (OpenCV axes); K (3, 3) pixels; background None or (C,).
+    Differentiable in means, quats, scales, opacities, features and background.
+    """
+    _check_inputs(means, quats, scales, opacities, features, viewmat, K, width, height, background)
+    name, mod = _choose_backend(backend, means.device, means.dtype)
+    if name == "torch":
+        proj = torch_backend.project(means, quats, scales, opacities, viewmat.to(means.dtype), K.to(means.dtype),
+                                     width, height, antialias)
+        image, alpha = torch_backend.rasterize_pixels(proj.means2d, proj.conics, proj.opacities, features,
+                                                      background, proj.radii, proj.depths, width, height)
+        return RasterOutput(image, alpha, proj.radii, proj.means2d, proj.depths, proj.conics, proj.opacities, name)
+    c = lambda t: t.contiguous()  # noqa: E731
+    vm, k = viewmat.detach().to(torch.float32), K.detach().to(torch.float32)
+    means2d, conics, depths, radii, opac = kernels.project(mod, c(means), c(quats), c(scales), c(opacities),
+                                                          vm, k, width, height, antialias)
+    bg = c(background) if background is not None else None
+    image, alpha = kernels.rasterize_pixels(mod, means2d, conics, opac, c(features), bg, radii, depths,
+                                            width, height)
+    return RasterOutput(image, alpha, radii, means2d, depths, conics, opac, name)
+
+
+def rasterize_batch(means, quats, scales, opacities, features, viewmats, Ks, width, height, background=None,
+                    backend: str = "auto", antialias: bool = False) -> list[RasterOutput]:
+    """``rasterize`` for each of B cameras (viewmats (B, 4, 4), Ks (B, 3, 3))."""
+    if viewmats.ndim != 3 or Ks.ndim != 3 or viewmats.shape[0] != Ks.shape[0]:
+        raise ValueError(f"viewmats (B, 4, 4) and Ks (B, 3, 3) expected, got {tuple(viewmats.shape)}, {tuple(Ks.shape)}")
+    return [rasterize(means, quats, scales, opacities, features, viewmats[b], Ks[b], width, height,
+                      background, backend, antialias) for b in range(viewmats.shape[0])]

@@ -1,0 +1,106 @@
+"""Build (once, cached) and load the C++ and CUDA kernels with torch.utils.cpp_extension + ninja.
+
+The build directory is ``$GENLS_CACHE/kernels`` (default ``~/.cache/genls/kernels``), one
+folder per kernel, torch version and source hash, so a changed source or a new torch rebuilds
+and an unchanged one loads in milliseconds. When no compiler is found the loaders return None and
+the op layer falls back to the torch backend.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import warnings
+from functools import lru_cache
+from pathlib import Path
+
+CSRC = Path(__file__).with_name("csrc")
+HEADERS = ("genls_constants.h", "genls_math.h")
+
+
+class KernelBuildError(RuntimeError):
+    pass
+
+
+def cache_root() -> Path:
+    base = os.environ.get("GENLS_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "genls")
+    return Path(base) / "kernels"
+
+
+def _source_hash(sources: list[Path], extra: str) -> str:
+    h = hashlib.sha256(extra.encode())
+    for p in sorted(sources + [CSRC / name for name in HEADERS]):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _build(name: str, sources: list[Path], cuda: bool, verbose: bool = False):
+    import torch
+    from torch.utils import cpp_extension
+
+    cflags = ["-O3", "-ffp-contract=off", "-fopenmp", "-Wno-psabi"]
+    ldflags = ["-fopenmp"]
+    cuda_flags = ["-O3"] if cuda else None
+    tag = _source_hash(sources, f"{torch.__version__}|{cflags}|{cuda_flags}")
+    build_dir = cache_root() / f"{name}_{tag}"
+    build_dir.mkdir(parents=True, exist_ok=True)
+    kwargs = dict(
+        name=name,
+        sources=[str(s) for s in sources],
+        extra_cflags=cflags,
+        extra_ldflags=ldflags,
+        extra_include_paths=[str(CSRC)],
+        build_directory=str(build_dir),
+        verbose=verbose,
+    )
+    if cuda:
+        kwargs["extra_cuda_cflags"] = cuda_flags
+    return cpp_extension.load(**kwargs)
+
+
+def compiler_available() -> bool:
+    return shutil.which(os.environ.get("CXX", "c++")) is not None or shutil.which("g++") is not None
+
+
+@lru_cache(maxsize=None)
+def load_cpu_kernels(required: bool = False):
+    """The compiled CPU module, or None (with one warning) when it cannot be built."""
+    try:
+        if not compiler_available():
+            raise KernelBuildError("no C++ compiler found (install g++ or set CXX)")
+        return _build("genls_cpu", [CSRC / "cpu_raster.cpp"], cuda=False)
+    except Exception as e:  # compiler errors surface as RuntimeError/subprocess errors
+        if required:
+            raise KernelBuildError(f"building the CPU kernel failed: {e}") from e
+        warnings.warn(f"genls: the C++ CPU kernel is unavailable ({str(e).splitlines()[0]}); "
+                      "using the slower torch backend", RuntimeWarning, stacklevel=3)
+        return None
+
+
+def nvcc_available() -> bool:
+    from torch.utils import cpp_extension
+
+    home = cpp_extension.CUDA_HOME
+    return bool(home) and (Path(home) / "bin" / "nvcc").exists()
+
+
+@lru_cache(maxsize=None)
+def load_cuda_kernels(required: bool = False):
+    """The compiled CUDA module, or None when nvcc or a CUDA build of torch is missing."""
+    import torch
+
+    try:
+        if torch.version.cuda is None:
+            raise KernelBuildError("this torch build has no CUDA support")
+        if not nvcc_available():
+            raise KernelBuildError("nvcc not found (set CUDA_HOME)")
+        if "TORCH_CUDA_ARCH_LIST" not in os.environ and not torch.cuda.is_available():
+            # no GPU to detect: compile for Ampere with PTX that newer GPUs JIT-compile
+            os.environ["TORCH_CUDA_ARCH_LIST"] = "8.0+PTX"
+        return _build("genls_cuda", [CSRC / "cuda_raster.cpp", CSRC / "cuda_raster.cu"], cuda=True)
+    except Exception as e:
+        if required:
+            raise KernelBuildError(f"building the CUDA kernel failed: {e}") from e
+        return None

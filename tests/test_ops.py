@@ -1,0 +1,324 @@
+"""The op layer: the C++ kernel against the torch reference, the reference against finite
+differences and hand-computed cases, bad inputs, and the CUDA build."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from genls_cli.ops import kernels, rasterize, torch_backend
+from genls_cli.ops.build import load_cpu_kernels
+from genls_cli.ops import constants as C
+
+CPU = load_cpu_kernels()
+needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")
+
+
+def camera(width, height, f=None):
+    f = f or 0.9 * max(width, height)
+    K = torch.tensor([[f, 0.0, width / 2 + 0.3], [0.0, f * 1.05, height / 2 - 0.2], [0.0, 0.0, 1.0]])
+    a = 0.1
+    R = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    viewmat = torch.eye(4)
+    viewmat[:3, :3] = R
+    viewmat[:3, 3] = torch.tensor([0.1, -0.05, 0.2])
+    return viewmat, K
+
+
+def random_scene(n=200, channels=3, seed=0, dtype=torch.float32, mix=True):
+    """Gaussians in front of the camera, plus (with ``mix``) some behind it, huge, tiny and off-screen."""
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * torch.tensor([1.0, 0.7, 0.8]) + torch.tensor([0.0, 0.0, 4.0])
+    scales = torch.rand(n, 3, generator=g) * 0.25 + 0.02
+    if mix:
+        k = n // 10
+        means[:k, 2] = -torch.rand(k, generator=g) * 3 - 0.5  # behind the camera
+        scales[k:2 * k] = torch.rand(k, 3, generator=g) * 3 + 2  # huge
+        scales[2 * k:3 * k] = torch.rand(k, 3, generator=g) * 1e-3 + 1e-5  # tiny
+        means[3 * k:4 * k, 0] += 40.0  # far off-screen to the right
+    quats = torch.randn(n, 4, generator=g)
+    opac = torch.rand(n, generator=g) * 0.95 + 0.04
+    feats = torch.randn(n, channels, generator=g)
+    return [t.to(dtype) for t in (means, quats, scales, opac, feats)]
+
+
+def grads_of(backend, scene, viewmat, K, width, height, background=None, antialias=False, seed=1):
+    ins = [t.clone().requires_grad_(True) for t in scene]
+    bg = background.clone().requires_grad_(True) if background is not None else None
+    out = rasterize(*ins, viewmat, K, width, height, background=bg, backend=backend, antialias=antialias)
+    g = torch.Generator().manual_seed(seed)
+    w_img = torch.randn(out.image.shape, generator=g, dtype=out.image.dtype)
+    w_alpha = torch.randn(out.alpha.shape, generator=g, dtype=out.alpha.dtype)
+    w_depth = torch.randn(out.depths.shape, generator=g, dtype=out.depths.dtype) * 0.01
+    out.means2d.retain_grad()
+    loss = (out.image * w_img).sum() + (out.alpha * w_alpha).sum()
+    visible = out.radii[:, 0] > 0
+    loss = loss + (out.depths * w_depth * visible).sum()
+    loss.backward()
+    grads = [t.grad for t in ins] + ([bg.grad] if bg is not None else [])
+    return out, grads
+
+
+def assert_grad_close(a, b, name, rtol=1e-3):
+    """Normwise relative error, and every element within rtol of the largest."""
+    scale = a.abs().max().item()
+    if scale == 0:
+        assert b.abs().max().item() == 0, name
+        return
+    assert ((a - b).norm() / a.norm()).item() < rtol, f"{name}: rel L2 {((a - b).norm() / a.norm()).item():.2e}"
+    assert (a - b).abs().max().item() <= rtol * scale, f"{name}: max abs {(a - b).abs().max().item():.2e} vs {scale:.2e}"
+
+
+# ---------------------------------------------------------------------------- cpu vs torch
+
+@needs_cpu
+@pytest.mark.parametrize("channels", [1, 3, 16, 19, 48])
+@pytest.mark.parametrize("size", [(67, 45), (17, 9)])
+def test_cpu_matches_torch_random(channels, size):
+    width, height = size
+    viewmat, K = camera(width, height)
+    scene = random_scene(n=160, channels=channels, seed=channels)
+    bg = torch.linspace(0.1, 0.9, channels)
+    ref, g_ref = grads_of("torch", scene, viewmat, K, width, height, background=bg)
+    out, g_cpu = grads_of("cpu", scene, viewmat, K, width, height, background=bg)
+    assert out.backend == "cpu" and ref.backend == "torch"
+    assert torch.equal(ref.radii, out.radii)
+    vis = ref.radii[:, 0] > 0
+    assert 0 < int(vis.sum()) < len(vis)  # the mix really culls some Gaussians
+    torch.testing.assert_close(out.means2d[vis], ref.means2d[vis], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(out.depths, ref.depths, rtol=1e-5, atol=1e-5)
+    assert (out.image - ref.image).abs().max().item() < 1e-5
+    assert (out.alpha - ref.alpha).abs().max().item() < 1e-5
+    for name, a, b in zip(["means", "quats", "scales", "opacities", "features", "background"], g_ref, g_cpu):
+        assert torch.isfinite(b).all(), name
+        assert_grad_close(a, b, name)
+
+
+@needs_cpu
+@pytest.mark.parametrize("antialias", [False, True])
+def test_cpu_matches_torch_antialiased_no_background(antialias):
+    viewmat, K = camera(48, 40)
+    scene = random_scene(n=120, channels=4, seed=7)
+    ref, g_ref = grads_of("torch", scene, viewmat, K, 48, 40, antialias=antialias)
+    out, g_cpu = grads_of("cpu", scene, viewmat, K, 48, 40, antialias=antialias)
+    assert (out.image - ref.image).abs().max().item() < 1e-5
+    torch.testing.assert_close(out.opacities[ref.radii[:, 0] > 0], ref.opacities[ref.radii[:, 0] > 0])
+    for name, a, b in zip(["means", "quats", "scales", "opacities", "features"], g_ref, g_cpu):
+        assert_grad_close(a, b, name)
+
+
+def garden_scene(path, scale=0.25, channels=3):
+    """gsplat's profiling setup: the garden points cropped to [-2, 2]^3, seeded attributes."""
+    d = np.load(path)
+    means = torch.from_numpy(d["means3d"]).float()
+    means = means[(means.abs() <= 2).all(1)]
+    n = means.shape[0]
+    g = torch.Generator().manual_seed(0)
+    scales = torch.rand(n, 3, generator=g) * (0.02 - 1e-4) + 1e-4
+    quats = torch.randn(n, 4, generator=g)
+    quats = quats / quats.norm(dim=1, keepdim=True)
+    opac = torch.rand(n, generator=g)
+    feats = torch.rand(n, channels, generator=g)
+    viewmat = torch.from_numpy(d["viewmats"][0]).float()
+    K = torch.from_numpy(d["Ks"][0]).float().clone()
+    K[:2] *= scale
+    width, height = int(int(d["width"]) * scale), int(int(d["height"]) * scale)
+    return (means, quats, scales, opac, feats), viewmat, K, width, height
+
+
+@needs_cpu
+def test_garden_stagewise_exact_and_end_to_end(garden_path):
+    scene, viewmat, K, width, height = garden_scene(garden_path)
+    assert scene[0].shape[0] == 111_785
+    means, quats, scales, opac, feats = scene
+    # Stage 1, projection: both backends from the same inputs.
+    ref = torch_backend.project(means, quats, scales, opac, viewmat, K, width, height)
+    m2d, con, dep, rad, op = CPU.project_forward(means, quats, scales, opac, viewmat, K, width, height, False)
+    vis = ref.radii[:, 0] > 0
+    assert (rad == ref.radii).all(1).float().mean() > 0.9999
+    torch.testing.assert_close(m2d[vis], ref.means2d[vis], rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(con[vis], ref.conics[vis], rtol=1e-4, atol=1e-6)
+    # Stage 2, compositing: identical projected inputs give identical skip/stop decisions, so the
+    # images agree to rounding everywhere.
+    inputs = [t.detach().clone() for t in (ref.means2d, ref.conics, ref.opacities, feats)]
+    a = [t.clone().requires_grad_(True) for t in inputs]
+    b = [t.clone().requires_grad_(True) for t in inputs]
+    img_t, alpha_t = torch_backend.rasterize_pixels(*a, None, ref.radii, ref.depths.detach(), width, height)
+    img_c, alpha_c = kernels.rasterize_pixels(CPU, *b, None, ref.radii, ref.depths.detach().contiguous(),
+                                              width, height)
+    assert (img_t - img_c).abs().max().item() < 1e-5
+    assert (alpha_t - alpha_c).abs().max().item() < 1e-5
+    w = torch.rand(img_t.shape, generator=torch.Generator().manual_seed(3))
+    (img_t * w).sum().backward()
+    (img_c * w).sum().backward()
+    for name, x, y in zip(["means2d", "conics", "opacities", "features"], a, b):
+        assert_grad_close(x.grad, y.grad, name)
+    # End to end: projection rounding differs (ulps), which can flip a skip decision at a pixel
+    # whose alpha sits on the 1/255 threshold; all but a handful of pixels agree to 1e-5.
+    g_ref = grads_of("torch", scene, viewmat, K, width, height)
+    g_cpu = grads_of("cpu", scene, viewmat, K, width, height)
+    diff = (g_ref[0].image - g_cpu[0].image).abs()
+    assert (diff < 1e-5).float().mean() > 0.999
+    assert diff.max().item() < 0.05
+    for name, x, y in zip(["means", "quats", "scales", "opacities", "features"], g_ref[1], g_cpu[1]):
+        assert ((x - y).norm() / x.norm()).item() < 1e-3, name
+
+
+# ---------------------------------------------------------------------------- the reference itself
+
+def test_torch_backend_matches_finite_differences():
+    torch.manual_seed(0)
+    width = height = 8
+    viewmat, K = camera(width, height, f=9.0)
+    viewmat, K = viewmat.double(), K.double()
+    means = torch.tensor([[0.05, -0.02, 2.0], [-0.12, 0.1, 2.6], [0.15, 0.12, 3.1]], dtype=torch.float64)
+    quats = torch.randn(3, 4, dtype=torch.float64)
+    scales = torch.tensor([[0.12, 0.2, 0.1], [0.25, 0.15, 0.2], [0.2, 0.3, 0.1]], dtype=torch.float64)
+    opac = torch.tensor([0.7, 0.5, 0.8], dtype=torch.float64)
+    feats = torch.randn(3, 2, dtype=torch.float64)
+    bg = torch.tensor([0.3, -0.2], dtype=torch.float64)
+    for antialias in (False, True):
+        def f(m, q, s, o, c, b):
+            out = rasterize(m, q, s, o, c, viewmat, K, width, height, background=b, backend="torch",
+                            antialias=antialias)
+            return out.image, out.alpha
+
+        assert torch.autograd.gradcheck(f, [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, feats, bg)],
+                                        eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def composite_by_hand(alphas, colors, background):
+    """One pixel, front to back, written from the rule in DESIGN.md §5."""
+    T, out = 1.0, np.zeros(len(background))  # alpha in float32, transmittance in float64
+    for a, c in zip(alphas, colors):
+        a = min(np.float32(C.ALPHA_MAX), np.float32(a))
+        if a < np.float32(C.ALPHA_MIN):
+            continue
+        one_minus = float(np.float32(1) - a)
+        if T * one_minus <= C.T_MIN:
+            break
+        out += np.asarray(c) * float(a) * T
+        T *= one_minus
+    return out + T * np.asarray(background), 1 - T
+
+
+def stacked_at_pixel_centre(opacities, colors, dtype=torch.float32):
+    """Gaussians centred on the centre of pixel (1, 1) of a 3x3 image, at increasing depths, so
+    that each one's alpha at that pixel is exactly its opacity (capped at 0.99)."""
+    n = len(opacities)
+    K = torch.tensor([[10.0, 0, 1.5], [0, 10.0, 1.5], [0, 0, 1]], dtype=dtype)
+    viewmat = torch.eye(4, dtype=dtype)
+    depth = torch.arange(1, n + 1, dtype=dtype) * 2.0
+    means = torch.stack([torch.zeros(n, dtype=dtype), torch.zeros(n, dtype=dtype), depth], 1)
+    quats = torch.tensor([[1.0, 0, 0, 0]] * n, dtype=dtype)
+    scales = torch.full((n, 3), 0.05, dtype=dtype) * depth[:, None]
+    return (means, quats, scales, torch.tensor(opacities, dtype=dtype), torch.tensor(colors, dtype=dtype)), viewmat, K
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_cpu)])
+@pytest.mark.parametrize("case", ["clamp", "stop", "skip"])
+def test_hand_computed_pixel(backend, case):
+    if case == "clamp":  # opacity 1 is clamped to alpha 0.99: 1% of the background shows through
+        opac, cols = [1.0], [[1.0, 0.0]]
+    elif case == "stop":  # 0.99 then 0.99: T (1 - alpha) = 1e-4 ends the pixel, the 2nd is excluded
+        opac, cols = [0.99, 0.99, 0.5], [[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]
+    else:  # alpha below 1/255 is skipped without touching T; the next Gaussian still counts
+        opac, cols = [0.6, 0.0038, 0.5], [[0.2, 0.4], [50.0, 50.0], [1.0, 0.0]]
+    scene, viewmat, K = stacked_at_pixel_centre(opac, cols)
+    bg = torch.tensor([0.25, 0.75])
+    out = rasterize(*scene, viewmat, K, 3, 3, background=bg, backend=backend)
+    expected, alpha = composite_by_hand([min(o, 1.0) for o in opac], cols, bg.numpy())
+    np.testing.assert_allclose(out.image[1, 1].numpy(), expected, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(out.alpha[1, 1, 0].item(), alpha, rtol=1e-6, atol=1e-7)
+    if case == "stop":
+        np.testing.assert_allclose(out.image[1, 1].numpy(), [0.99, 0.0] + 0.01 * bg.numpy(), atol=1e-6)
+    if case == "clamp":
+        np.testing.assert_allclose(out.image[1, 1].numpy(), [0.99 + 0.01 * 0.25, 0.01 * 0.75], atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_cpu)])
+def test_empty_view_renders_background_with_zero_gradients(backend):
+    viewmat, K = camera(20, 12)
+    scene = random_scene(n=30, channels=3, mix=False)
+    scene[0][:, 2] = -5.0  # everything behind the camera
+    ins = [t.clone().requires_grad_(True) for t in scene]
+    bg = torch.tensor([0.1, 0.2, 0.3], requires_grad=True)
+    out = rasterize(*ins, viewmat, K, 20, 12, background=bg, backend=backend)
+    assert (out.radii == 0).all()
+    torch.testing.assert_close(out.image, bg.detach().expand(12, 20, 3))
+    assert (out.alpha == 0).all()
+    (out.image.sum() + out.alpha.sum()).backward()
+    for t in ins:
+        assert t.grad is None or (t.grad == 0).all()  # autograd reports an unused input as None
+    torch.testing.assert_close(bg.grad, torch.full((3,), 240.0))
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_cpu)])
+def test_zero_gaussians(backend):
+    viewmat, K = camera(10, 10)
+    empty = [torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0), torch.zeros(0, 2)]
+    out = rasterize(*empty, viewmat, K, 10, 10, backend=backend)
+    assert out.image.shape == (10, 10, 2) and (out.image == 0).all() and (out.alpha == 0).all()
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_cpu)])
+def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
+    viewmat, K = camera(10, 10)
+    means, quats, scales, opac, feats = random_scene(n=5, channels=3, mix=False)
+    good = dict(means=means, quats=quats, scales=scales, opacities=opac, features=feats, viewmat=viewmat, K=K,
+                width=10, height=10)
+    cases = [
+        (dict(quats=quats[:4]), "quats"),
+        (dict(scales=scales[:, :2]), "scales"),
+        (dict(features=feats[:, :0]), "C = 0"),
+        (dict(features=feats[:3]), "features"),
+        (dict(width=0), "width"),
+        (dict(height=0), "height"),
+        (dict(viewmat=viewmat[:3]), "viewmat"),
+        (dict(means=means.clone().index_fill_(0, torch.tensor([1]), float("nan"))), "means"),
+        (dict(opacities=opac.clone().fill_(float("inf"))), "opacities"),
+        (dict(quats=torch.zeros_like(quats)), "zero quaternion"),
+        (dict(background=torch.zeros(2)), "background"),
+    ]
+    for change, needle in cases:
+        args = {**good, **change}
+        with pytest.raises(ValueError, match=needle):
+            rasterize(args["means"], args["quats"], args["scales"], args["opacities"], args["features"],
+                      args["viewmat"], args["K"], args["width"], args["height"],
+                      background=args.get("background"), backend=backend)
+    with pytest.raises(ValueError, match="backend"):
+        rasterize(means, quats, scales, opac, feats, viewmat, K, 10, 10, backend="metal")
+
+
+def test_auto_backend_choice():
+    viewmat, K = camera(10, 10)
+    scene = random_scene(n=5, channels=3, mix=False)
+    out = rasterize(*scene, viewmat, K, 10, 10)
+    assert out.backend == ("cpu" if CPU is not None else "torch")
+    out64 = rasterize(*[t.double() for t in scene], viewmat, K, 10, 10)
+    assert out64.backend == "torch" and out64.image.dtype == torch.float64
+    with pytest.raises(ValueError, match="float32"):
+        rasterize(*[t.double() for t in scene], viewmat, K, 10, 10, backend="cpu")
+
+
+def test_constants_are_read_from_the_shared_header():
+    text = C.HEADER.read_text()
+    assert "#define GENLS_ALPHA_MAX 0.99f" in text and C.ALPHA_MAX == pytest.approx(0.99)
+    assert C.ALPHA_MIN == pytest.approx(1 / 255) and C.T_MIN == 1e-4 and C.TILE_SIZE == 16
+    assert C.EPS2D == pytest.approx(0.3) and C.EXTENT_MAX == pytest.approx(3.33)
+    kernels_src = [p for p in C.HEADER.parent.iterdir() if p.suffix in (".cpp", ".cu") and "raster" in p.name]
+    assert kernels_src
+    for src in kernels_src:
+        text = src.read_text()
+        assert '#include "genls_constants.h"' in text or '#include "genls_math.h"' in text, src.name
+
+
+def test_genls_exp_is_accurate():
+    x = torch.linspace(-87, 0, 200_001)
+    y = torch_backend._exp(x).double()
+    ref = torch.exp(x.double())
+    assert (((y - ref) / ref).abs().max() < 2 ** -23).item()
+    assert torch_backend._exp(torch.zeros(1)).item() == 1.0
