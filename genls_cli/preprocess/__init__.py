@@ -1,0 +1,1 @@
+"""Preprocessing: SAM hierarchical masks, LangSplat's mask filter, CLIP features per mask."""
