@@ -17,6 +17,7 @@ from genls_cli.errors import GenlsError
 # (command name, module under genls_cli.commands, function name). A command is listed here only
 # once it works end to end.
 COMMANDS: list[tuple[str, str, str]] = [
+    ("preprocess", "preprocess", "preprocess"),
 ]
 
 app = typer.Typer(

@@ -1,0 +1,62 @@
+"""Whole-folder conversion between genls feature files and LangSplat's ``_f.npy``/``_s.npy`` pairs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from genls_cli.errors import GenlsError, require_dir
+from genls_cli.formats.features import (export_langsplat, feature_path, import_langsplat, is_valid_feature_file,
+                                        langsplat_stems, list_feature_files, read_features, write_features)
+
+
+def export_scene(scene_dir: str | Path, out_dir: str | Path, stems: list[str] | None = None) -> list[str]:
+    """Write ``<stem>_f.npy``/``<stem>_s.npy`` for each feature file of the scene (or ``stems``)."""
+    root = require_dir(scene_dir, "scene directory")
+    files = list_feature_files(root) if (root / "language_features").is_dir() else []
+    if stems is not None:
+        wanted = set(stems)
+        files = [f for f in files if f.stem in wanted]
+    if not files:
+        raise GenlsError(f"{root}: no language_features/*.npz to export (run genls preprocess first)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    done = []
+    for f in files:
+        export_langsplat(read_features(f), out, f.stem)
+        done.append(f.stem)
+    return done
+
+
+def import_scene(scene_dir: str | Path, src_dir: str | Path, sizes: dict[str, tuple[int, int]] | None = None,
+                 overwrite: bool = False, stems: list[str] | None = None) -> tuple[list[str], list[str]]:
+    """Read LangSplat pairs from ``src_dir`` into ``scene_dir/language_features``.
+
+    ``sizes`` maps a stem to its camera's (width, height): maps of another size are an error,
+    since they would not line up with the images genls renders. Returns (imported, skipped).
+    """
+    src = require_dir(src_dir, "LangSplat feature directory")
+    all_stems = langsplat_stems(src)
+    if stems is not None:
+        wanted = set(stems)
+        all_stems = [s for s in all_stems if s in wanted]
+    if not all_stems:
+        raise GenlsError(f"{src}: no LangSplat feature pairs (<stem>_f.npy with <stem>_s.npy)")
+    imported, skipped = [], []
+    for stem in all_stems:
+        target = feature_path(scene_dir, stem)
+        if not overwrite and target.exists() and is_valid_feature_file(target):
+            skipped.append(stem)
+            continue
+        feats = import_langsplat(src / f"{stem}_f.npy", src / f"{stem}_s.npy")
+        if sizes is not None:
+            if stem not in sizes:
+                raise GenlsError(f"{src / (stem + '_f.npy')}: no image of the scene has the stem {stem!r}")
+            w, h = sizes[stem]
+            if feats.size != (h, w):
+                raise GenlsError(
+                    f"{src / (stem + '_s.npy')}: segmentation maps are {feats.size[1]}x{feats.size[0]} but the "
+                    f"image is used at {w}x{h}; preprocess at the same --resolution"
+                )
+        write_features(target, feats)
+        imported.append(stem)
+    return imported, skipped
