@@ -409,3 +409,73 @@ def test_preprocessor_keeps_what_mask_filter_keeps(tiny_models):
         masks = levels[level].masks()
         keep = mask_filter(torch.from_numpy(masks), torch.from_numpy(levels[level].scores()))
         assert np.array_equal(res.kept_masks[level], masks[keep.numpy()])
+
+
+def test_interrupt_while_writing_leaves_no_partial_file(tiny_models, tmp_path, monkeypatch):
+    from genls_cli.preprocess.batch import run_images
+    from genls_cli.preprocess.pipeline import Preprocessor
+    from genls_cli.preprocess.sam_levels import GeneratorSettings
+    from genls_cli.scenes import load_scene
+
+    scene = make_scene(tmp_path / "scene", n=2)
+    sam, clip = tiny_models
+    pre = Preprocessor(sam, clip, GeneratorSettings(points_per_side=2, crop_n_layers=0))
+    cams = load_scene(scene).cameras
+
+    def interrupted_write(path, **arrays):
+        Path(path).write_bytes(b"PK\x03\x04 half an archive")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez_compressed", interrupted_write)
+    with pytest.raises(KeyboardInterrupt):
+        list(run_images(scene, cams, pre))
+    assert list((scene / "language_features").iterdir()) == []
+
+
+def test_generator_iou_and_stability_thresholds(tiny_models):
+    """Each level keeps exactly its masks with predicted IoU > t1 and stability >= t2."""
+    from genls_cli.preprocess.sam_levels import GeneratorSettings, HierarchicalMaskGenerator
+
+    sam, _ = tiny_models
+    img = scene_image()
+    base = dict(points_per_side=4, crop_n_layers=0, box_nms_thresh=1.0, min_mask_region_area=0,
+                stability_score_offset=0.01)  # random logits are ~0.1: a small offset spreads the random model's stability scores
+    everything = HierarchicalMaskGenerator(sam, GeneratorSettings(**base, pred_iou_thresh=0,
+                                                                  stability_score_thresh=0)).generate(img)
+    pool = everything["default"]
+    t1 = float(np.median(pool.predicted_iou))
+    t2 = float(np.median(pool.stability_score))
+    assert 0 < t2 < 1
+    filtered = HierarchicalMaskGenerator(sam, GeneratorSettings(**base, pred_iou_thresh=t1,
+                                                                stability_score_thresh=t2)).generate(img)
+    for level in LEVELS:
+        allm = everything[level]
+        sel = (allm.predicted_iou > t1) & (allm.stability_score >= t2)
+        want = sorted(m.tobytes() for m, k in zip(allm.masks(), sel) if k)
+        got = sorted(m.tobytes() for m in filtered[level].masks())
+        assert got == want, level
+    assert 0 < len(filtered["default"]) < len(pool)
+
+
+@pytest.mark.parametrize("min_area", [0, 30])
+def test_default_level_is_the_official_generator_output(tiny_models, min_area):
+    """Level 'default' equals SamAutomaticMaskGenerator's masks, in the same order."""
+    from segment_anything import SamAutomaticMaskGenerator
+
+    from genls_cli.preprocess.sam_levels import GeneratorSettings, HierarchicalMaskGenerator
+
+    sam, _ = tiny_models
+    img = scene_image()
+    kw = dict(points_per_side=6, points_per_batch=16, pred_iou_thresh=0.0, stability_score_thresh=0.1,
+              stability_score_offset=0.01, box_nms_thresh=1.0, crop_n_layers=1, crop_nms_thresh=1.0,
+              min_mask_region_area=min_area)
+    ours = HierarchicalMaskGenerator(sam, GeneratorSettings(**kw)).generate(img)["default"]
+    official = SamAutomaticMaskGenerator(sam, **kw).generate(img)
+    assert len(official) > 3
+    assert len(ours) == len(official)
+    for mask, box, iou, stab, ref in zip(ours.masks(), ours.boxes, ours.predicted_iou, ours.stability_score,
+                                         official):
+        assert np.array_equal(mask, ref["segmentation"])
+        assert [box[0], box[1], box[2] - box[0], box[3] - box[1]] == ref["bbox"]
+        assert iou == pytest.approx(ref["predicted_iou"], abs=1e-6)
+        assert stab == pytest.approx(ref["stability_score"], abs=1e-6)

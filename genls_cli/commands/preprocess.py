@@ -87,8 +87,8 @@ def preprocess(
     """Compute SAM masks (levels default, s, m, l) and a 512-d CLIP feature per mask for each image.
 
     Writes SCENE_DIR/language_features/<stem>.npz, skipping images already done (resumable).
-    For tests, --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same pipeline
-    with tiny random-weight models and no downloads.
+
+    For tests only: --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same pipeline with tiny random-weight models, no downloads.
     """
     from genls_cli.errors import GenlsError, require_dir
     from genls_cli.formats.features import FEATURE_DIR
