@@ -175,18 +175,18 @@ def _export(root: Path, out: Path, images: str | None, json_out: bool) -> None:
 
 def _import(root: Path, src: Path, resolution: int | None, images: str | None, overwrite: bool,
             json_out: bool) -> None:
-    from genls_cli.errors import GenlsError
     from genls_cli.formats.features import langsplat_stems
     from genls_cli.preprocess.langsplat_io import import_scene
     from genls_cli.scenes import load_scene
+    from genls_cli.scenes.scene import find_colmap_model
+
+    transforms_files = ("transforms.json", "transforms_train.json")
 
     sizes = None
-    try:
+    if find_colmap_model(root) is not None or any((root / f).is_file() for f in transforms_files):
         scene = load_scene(root, resolution)
         sizes = {c.stem: (c.width, c.height) for c in scene.cameras}
-    except GenlsError as e:
-        if "not a scene" not in str(e):
-            raise
+    else:
         log(f"{root} has no cameras: importing without checking map sizes")
     stems = None
     if images:
