@@ -189,13 +189,13 @@ class HierarchicalMaskGenerator:
         iou = iou.flatten(0, 1)
         level = torch.arange(n_out, device=logits.device).repeat(len(points))
 
-        keep = torch.ones(len(iou), dtype=torch.bool, device=logits.device)
-        if s.pred_iou_thresh > 0.0:
-            keep &= iou > s.pred_iou_thresh
+        if s.pred_iou_thresh > 0.0:  # first, so that the stability score runs on fewer masks
+            keep = iou > s.pred_iou_thresh
+            logits, iou, level = logits[keep], iou[keep], level[keep]
         stab = calculate_stability_score(logits, pred.model.mask_threshold, s.stability_score_offset)
         if s.stability_score_thresh > 0.0:
-            keep &= stab >= s.stability_score_thresh
-        logits, iou, stab, level = logits[keep], iou[keep], stab[keep], level[keep]
+            keep = stab >= s.stability_score_thresh
+            logits, iou, stab, level = logits[keep], iou[keep], stab[keep], level[keep]
         masks = logits > pred.model.mask_threshold
         boxes = batched_mask_to_box(masks)
         inner = ~is_box_near_crop_edge(boxes, crop_box, [0, 0, orig_w, orig_h])
