@@ -7,7 +7,7 @@ Both run on the same random masks (discs, ellipses and boxes, some nested, some 
 like SAM's output) at 738x994; the kept sets must agree. Prints a table and the speed-up measured
 in this run, and writes JSON.
 
-    python benchmarks/bench_mask_filter.py                # 100 and 300 masks, ~80 s (the loop)
+    python benchmarks/bench_mask_filter.py                # 100 and 300 masks; the loop takes minutes
     python benchmarks/bench_mask_filter.py --sizes 20 --height 120 --width 160   # smoke run
 """
 
@@ -86,13 +86,14 @@ def loop_mask_nms(masks: torch.Tensor, scores: torch.Tensor, iou_thr=IOU_THR, sc
     return torch.sort(idx[keep]).values
 
 
-def best_of(fn, repeats: int) -> tuple[float, object]:
-    best, out = float("inf"), None
+def median_of(fn, repeats: int) -> tuple[float, object]:
+    """Median wall time of ``repeats`` runs (this machine is shared: the median resists outliers)."""
+    times, out = [], None
     for _ in range(repeats):
         t = time.perf_counter()
         out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), out
 
 
 def main() -> None:
@@ -101,7 +102,7 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=738)
     ap.add_argument("--width", type=int, default=994)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--repeats", type=int, default=5, help="runs of the vectorised filter (best is kept)")
+    ap.add_argument("--repeats", type=int, default=5, help="runs of the vectorised filter (the median is reported)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_mask_filter.json"))
     args = ap.parse_args()
 
@@ -109,9 +110,9 @@ def main() -> None:
     for n in (int(s) for s in args.sizes.split(",")):
         masks, scores = random_masks(n, args.height, args.width, args.seed + n)
         mask_filter(masks[:4], scores[:4])  # warm-up: oneDNN kernel selection
-        t_loop, ref = best_of(lambda: loop_mask_nms(masks, scores), 1)
-        t_vec, got = best_of(lambda: mask_filter(masks, scores), args.repeats)
-        t_float, got_f = best_of(lambda: mask_filter(masks, scores, method="float"), max(1, args.repeats // 2))
+        t_loop, ref = median_of(lambda: loop_mask_nms(masks, scores), 1)
+        t_vec, got = median_of(lambda: mask_filter(masks, scores), args.repeats)
+        t_float, got_f = median_of(lambda: mask_filter(masks, scores, method="float"), max(1, args.repeats // 2))
         same = torch.equal(ref, got) and torch.equal(ref, got_f)
         rows.append({"masks": n, "height": args.height, "width": args.width, "kept": int(len(ref)),
                      "loop_s": t_loop, "vectorised_s": t_vec, "vectorised_float_s": t_float,
