@@ -18,6 +18,7 @@ from genls_cli.errors import GenlsError
 # once it works end to end.
 COMMANDS: list[tuple[str, str, str]] = [
     ("synth", "synth", "synth"),
+    ("preprocess", "preprocess", "preprocess"),
 ]
 
 app = typer.Typer(
