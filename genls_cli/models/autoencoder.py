@@ -1,0 +1,338 @@
+"""The generalized language autoencoder: 512-d CLIP features <-> k-d latents (Gen-LangSplat).
+
+Architecture (LangSplat's layer style, configurable widths)::
+
+    encoder  in_dim -> 256 -> 128 -> 64 -> 32 -> k       Linear, then norm + ReLU between layers
+    decoder  k -> 32 -> 64 -> 128 -> 256 -> 256 -> in_dim  Linear, then ReLU between layers
+
+The latent and the output are L2-normalised, as in LangSplat. ``norm`` is the layer put between
+encoder layers: LangSplat uses BatchNorm; genls defaults to **LayerNorm** because one autoencoder
+is shared by every later scene and process: a LayerNorm model gives the same latent for a feature
+whatever batch it is encoded in, has no train/eval difference, and needs no statistics
+synchronised across data-parallel ranks (SyncBatchNorm does not run on CPU/gloo). ``norm="batch"``
+gives LangSplat's layout; its running mean/variance (the eval-mode statistics) are buffers of the
+state dict and are saved with the weights. ``norm="none"`` leaves plain Linear + ReLU.
+
+Checkpoint (DESIGN.md section 4): a safetensors file whose tensors are the state dict (float32;
+BatchNorm's counters int64) and whose header metadata holds ``format = genls-autoencoder``,
+``format_version`` and ``genls`` = a JSON document (architecture, normalisation, loss, training
+data, held-out metrics, genls version, weights sha256). Nothing is ever unpickled.
+
+Weights digest (:func:`weights_sha256`): sha256 over the tensors in sorted name order; for each
+one the UTF-8 name, NUL, the dtype name (``float32``), NUL, the shape as comma-separated
+integers, NUL, then the raw little-endian bytes of the C-contiguous tensor. It depends only on
+the weights, not on metadata or file layout, so it identifies the latent space: fit-lang writes it
+into a scene PLY and query refuses a different autoencoder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from genls_cli import __version__
+from genls_cli.errors import GenlsError, require_file
+
+FORMAT = "genls-autoencoder"
+FORMAT_VERSION = 1
+IN_DIM = 512
+DEFAULT_LATENT_DIM = 16
+DEFAULT_ENCODER_DIMS = (256, 128, 64, 32)
+DEFAULT_DECODER_DIMS = (32, 64, 128, 256, 256)
+NORMS = ("layer", "batch", "none")
+_EPS = 1e-6
+
+
+class LanguageAutoencoder(nn.Module):
+    """MLP autoencoder with L2-normalised latent and output.
+
+    ``encoder_dims`` and ``decoder_dims`` are the hidden widths only: the input/output width
+    (``in_dim``) and the latent width (``latent_dim``) are added at the ends.
+    """
+
+    def __init__(self, in_dim: int = IN_DIM, latent_dim: int = DEFAULT_LATENT_DIM,
+                 encoder_dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
+                 decoder_dims: Sequence[int] = DEFAULT_DECODER_DIMS, norm: str = "layer") -> None:
+        super().__init__()
+        dims = [in_dim, latent_dim, *encoder_dims, *decoder_dims]
+        if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or d < 1 for d in dims):
+            raise GenlsError(f"autoencoder widths must be positive integers, got in {in_dim}, latent "
+                             f"{latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}")
+        if norm not in NORMS:
+            raise GenlsError(f"autoencoder norm {norm!r}: expected one of {', '.join(NORMS)}")
+        self.in_dim = int(in_dim)
+        self.latent_dim = int(latent_dim)
+        self.encoder_dims = tuple(int(d) for d in encoder_dims)
+        self.decoder_dims = tuple(int(d) for d in decoder_dims)
+        self.norm = norm
+        self.encoder = _mlp([self.in_dim, *self.encoder_dims, self.latent_dim], norm)
+        self.decoder = _mlp([self.latent_dim, *self.decoder_dims, self.in_dim], "none")
+
+    def config(self) -> dict[str, Any]:
+        """The architecture, enough to rebuild the module (stored in the checkpoint)."""
+        return {"in_dim": self.in_dim, "latent_dim": self.latent_dim,
+                "encoder_dims": list(self.encoder_dims), "decoder_dims": list(self.decoder_dims),
+                "norm": self.norm, "activation": "relu"}
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.encoder(x), dim=-1, eps=_EPS)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.decoder(z), dim=-1, eps=_EPS)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (reconstruction, latent)."""
+        z = self.encode(x)
+        return self.decode(z), z
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def _mlp(widths: list[int], norm: str) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(widths) - 1):
+        layers.append(nn.Linear(widths[i], widths[i + 1]))
+        if i < len(widths) - 2:
+            if norm == "batch":
+                layers.append(nn.BatchNorm1d(widths[i + 1]))
+            elif norm == "layer":
+                layers.append(nn.LayerNorm(widths[i + 1]))
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+def build_autoencoder(config: Mapping[str, Any]) -> LanguageAutoencoder:
+    """Rebuild the module from :meth:`LanguageAutoencoder.config` output."""
+    try:
+        return LanguageAutoencoder(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
+                                   encoder_dims=[int(d) for d in config["encoder_dims"]],
+                                   decoder_dims=[int(d) for d in config["decoder_dims"]],
+                                   norm=str(config.get("norm", "layer")))
+    except (KeyError, TypeError, ValueError) as e:
+        raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None
+
+
+# --------------------------------------------------------------------------- weights digest
+
+def weights_sha256(state: Mapping[str, torch.Tensor]) -> str:
+    """sha256 of a state dict, defined in the module docstring (independent of metadata)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name].detach().to("cpu").contiguous()
+        h.update(name.encode("utf-8") + b"\0")
+        h.update(str(t.dtype).removeprefix("torch.").encode() + b"\0")
+        h.update(",".join(str(s) for s in t.shape).encode() + b"\0")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+
+
+# --------------------------------------------------------------------------- save / load
+
+def save_autoencoder(path: str | Path, model: LanguageAutoencoder, meta: Mapping[str, Any] | None = None) -> str:
+    """Write ``model`` and ``meta`` atomically as a genls autoencoder; returns the weights sha256.
+
+    The architecture, normalisation, genls version and digest are filled in from the model and
+    override keys of the same name in ``meta``; everything else in ``meta`` (loss, training
+    scenes and their feature counts, held-out metrics, ...) is stored as given (JSON).
+    """
+    from safetensors.torch import save_file
+
+    from genls_cli.formats.atomic import atomic_path
+
+    model = _unwrap(model)
+    tensors = _state_tensors(model)
+    sha = weights_sha256(tensors)
+    doc = dict(meta or {})
+    doc.update({"architecture": model.config(),
+                "normalisation": {"latent": "l2", "output": "l2"},
+                "genls_version": __version__,
+                "weights_sha256": sha})
+    try:
+        text = json.dumps(doc, sort_keys=True, allow_nan=False, default=_json_default)
+    except ValueError as e:
+        raise GenlsError(f"autoencoder metadata is not valid JSON ({e})") from None
+    header = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "genls": text}
+    with atomic_path(path, suffix=".safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata=header)
+    return sha
+
+
+def _json_default(o: Any):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, (Path, np.ndarray)):
+        return str(o) if isinstance(o, Path) else o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def _unwrap(model: nn.Module) -> LanguageAutoencoder:
+    inner = getattr(model, "module", model)  # DistributedDataParallel
+    if not isinstance(inner, LanguageAutoencoder):
+        raise TypeError(f"expected a LanguageAutoencoder, got {type(model).__name__}")
+    return inner
+
+
+def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read tensors and metadata of a genls autoencoder file without building the model.
+
+    Every way the file can fail to be a genls autoencoder raises a one-line GenlsError.
+    """
+    from safetensors import safe_open
+
+    p = require_file(path, "autoencoder")
+    try:
+        with safe_open(str(p), framework="pt", device="cpu") as f:
+            header = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises its own error type for any malformed file
+        raise GenlsError(f"{p}: {_what_is_it(p)}, not a genls autoencoder (.safetensors): "
+                         f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    if header.get("format") != FORMAT or "genls" not in header:
+        raise GenlsError(f"{p}: a safetensors file but not a genls autoencoder (no '{FORMAT}' metadata)")
+    try:
+        version = int(header.get("format_version", "0"))
+    except ValueError:
+        version = -1
+    if not 1 <= version <= FORMAT_VERSION:
+        raise GenlsError(f"{p}: genls autoencoder format version {header.get('format_version')!r} "
+                         f"is not supported by genls {__version__} (reads 1..{FORMAT_VERSION})")
+    try:
+        meta = json.loads(header["genls"])
+    except json.JSONDecodeError as e:
+        raise GenlsError(f"{p}: genls autoencoder metadata is not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("architecture"), dict):
+        raise GenlsError(f"{p}: genls autoencoder metadata has no architecture")
+    return tensors, meta
+
+
+def _what_is_it(p: Path) -> str:
+    with open(p, "rb") as f:
+        head = f.read(8)
+    if head[:2] == b"PK":
+        return "a zip archive (a PyTorch .pt/.pth checkpoint?); genls never unpickles"
+    if head[:1] == b"\x80" and len(head) > 1 and 2 <= head[1] <= 5:
+        return "a Python pickle; genls never unpickles"
+    if not head:
+        return "an empty file"
+    return "not a safetensors file"
+
+
+def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tuple[LanguageAutoencoder, dict[str, Any]]:
+    """Load a genls autoencoder: returns (model in eval mode on ``device``, metadata).
+
+    Rejects, with a one-line GenlsError, anything that is not a genls autoencoder, weights that
+    do not fit the recorded architecture, and weights whose digest differs from the recorded one.
+    """
+    p = Path(path)
+    tensors, meta = read_checkpoint(p)
+    model = build_autoencoder(meta["architecture"])
+    expected = model.state_dict()
+    if set(tensors) != set(expected):
+        missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+        raise GenlsError(f"{p}: weights do not fit the recorded architecture "
+                         f"(missing {missing[:3]}, unexpected {extra[:3]})")
+    for name, t in expected.items():
+        if tensors[name].shape != t.shape or tensors[name].dtype != t.dtype:
+            raise GenlsError(f"{p}: tensor {name} is {tuple(tensors[name].shape)} {tensors[name].dtype}, "
+                             f"the architecture needs {tuple(t.shape)} {t.dtype}")
+    sha = weights_sha256(tensors)
+    if meta.get("weights_sha256") != sha:
+        raise GenlsError(f"{p}: weights sha256 {sha[:12]}… does not match the recorded "
+                         f"{str(meta.get('weights_sha256'))[:12]}… (file modified or corrupt)")
+    model.load_state_dict(tensors, strict=True)
+    model.eval()
+    return model.to(device), meta
+
+
+def autoencoder_sha256(path: str | Path, verify: bool = True) -> str:
+    """The weights sha256 of a checkpoint: recorded in its metadata and, with ``verify``,
+    recomputed from the weights (a mismatch is an error). fit-lang writes it into the scene
+    PLY; query compares it against the autoencoder it is given."""
+    tensors, meta = read_checkpoint(path)
+    recorded = meta.get("weights_sha256")
+    if not verify:
+        if not isinstance(recorded, str):
+            raise GenlsError(f"{path}: genls autoencoder metadata records no weights sha256")
+        return recorded
+    sha = weights_sha256(tensors)
+    if recorded != sha:
+        raise GenlsError(f"{path}: weights sha256 does not match the recorded one (file modified or corrupt)")
+    return sha
+
+
+# --------------------------------------------------------------------------- encode / decode API
+
+def encode(model: LanguageAutoencoder, features: np.ndarray | torch.Tensor, batch_size: int = 65536,
+           device: str | torch.device | None = None, half: bool | None = None) -> np.ndarray | torch.Tensor:
+    """Features (..., in_dim) -> L2-normalised latents (..., k), float32, without gradients.
+
+    Runs in batches of ``batch_size`` rows on ``device`` (default: where the model is; the model
+    is moved there if needed), in eval mode, under fp16 autocast when ``half`` (default: on CUDA).
+    A numpy input gives a numpy array; a tensor input gives a tensor on the compute device.
+    """
+    model = _unwrap(model)
+    return _apply(model, model.encode, features, model.in_dim, model.latent_dim, batch_size, device, half,
+                  "features")
+
+
+def decode(model: LanguageAutoencoder, latents: np.ndarray | torch.Tensor, batch_size: int = 65536,
+           device: str | torch.device | None = None, half: bool | None = None) -> np.ndarray | torch.Tensor:
+    """Latents (..., k) -> L2-normalised features (..., in_dim), float32, without gradients.
+
+    Latents are used as given (rendered latents are blends, not unit vectors, as in LangSplat).
+    Batching, device, fp16 and return type as in :func:`encode`.
+    """
+    model = _unwrap(model)
+    return _apply(model, model.decode, latents, model.latent_dim, model.in_dim, batch_size, device, half,
+                  "latents")
+
+
+@torch.no_grad()
+def _apply(model: LanguageAutoencoder, fn, x, in_dim: int, out_dim: int, batch_size: int, device, half,
+           what: str):
+    if batch_size < 1:
+        raise GenlsError(f"batch size must be >= 1, got {batch_size}")
+    as_numpy = not isinstance(x, torch.Tensor)
+    if as_numpy:
+        arr = np.asarray(x)
+        if arr.dtype.kind not in "fiu":
+            raise GenlsError(f"{what} have dtype {arr.dtype}, expected numbers")
+        x = torch.from_numpy(np.ascontiguousarray(arr))
+    if x.ndim < 1 or x.shape[-1] != in_dim:
+        raise GenlsError(f"{what} have shape {tuple(x.shape)}: the autoencoder expects width {in_dim}")
+    lead = x.shape[:-1]
+    flat = x.reshape(-1, in_dim)
+    dev = torch.device(device) if device is not None else next(model.parameters()).device
+    if next(model.parameters()).device != dev:
+        model.to(dev)
+    if half is None:
+        half = dev.type == "cuda"
+    out_dev = torch.device("cpu") if as_numpy else dev
+    out = torch.empty((flat.shape[0], out_dim), dtype=torch.float32, device=out_dev)
+    was_training = model.training
+    model.eval()
+    try:
+        for start in range(0, flat.shape[0], batch_size):
+            chunk = flat[start:start + batch_size].to(dev, dtype=torch.float32, non_blocking=True)
+            if not torch.isfinite(chunk).all():
+                bad = start + int((~torch.isfinite(chunk)).any(dim=1).nonzero()[0, 0])
+                raise GenlsError(f"{what} row {bad} contains NaN or inf")
+            with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=bool(half)):
+                y = fn(chunk)
+            out[start:start + batch_size] = y.float().to(out_dev)
+    finally:
+        model.train(was_training)
+    out = out.reshape(*lead, out_dim)
+    return out.numpy() if as_numpy else out
