@@ -17,6 +17,10 @@ from genls_cli.errors import GenlsError
 # (command name, module under genls_cli.commands, function name). A command is listed here only
 # once it works end to end.
 COMMANDS: list[tuple[str, str, str]] = [
+    ("ae-pretrain", "ae_pretrain", "ae_pretrain"),
+    ("ae-ablate", "ae_ablate", "ae_ablate"),
+    ("ae-eval", "ae_info", "ae_eval"),
+    ("ae-info", "ae_info", "ae_info"),
 ]
 
 app = typer.Typer(

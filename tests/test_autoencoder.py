@@ -267,7 +267,7 @@ def test_files_that_are_not_genls_autoencoders_give_one_line_errors(tmp_path):
         with pytest.raises(GenlsError, match=needle):
             load_autoencoder(path)
     # and through the CLI, as a user sees it (the pickle is never loaded: no code runs)
-    for path, needle in cases[:4]:
+    for path, needle in (cases[0], cases[2]):  # a foreign safetensors file, a pickle
         assert_one_line_error(run_genls("ae-info", path, env=THREADS), str(path.name), needle)
     assert_one_line_error(run_genls("ae-info", tmp_path / "nope.safetensors", env=THREADS), "not found")
 

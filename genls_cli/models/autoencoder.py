@@ -39,14 +39,11 @@ from torch import nn
 
 from genls_cli import __version__
 from genls_cli.errors import GenlsError, require_file
+from genls_cli.models.autoencoder_spec import (DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM,
+                                              NORMS)
 
 FORMAT = "genls-autoencoder"
 FORMAT_VERSION = 1
-IN_DIM = 512
-DEFAULT_LATENT_DIM = 16
-DEFAULT_ENCODER_DIMS = (256, 128, 64, 32)
-DEFAULT_DECODER_DIMS = (32, 64, 128, 256, 256)
-NORMS = ("layer", "batch", "none")
 _EPS = 1e-6
 
 

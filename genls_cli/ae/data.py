@@ -1,0 +1,241 @@
+"""Feature rows of many scenes, streamed for autoencoder training.
+
+A scene is a directory of per-image feature files: genls ``<stem>.npz`` (``features`` (M, D)
+float16) or LangSplat ``<stem>_f.npy`` (M, D) float32, given as the scene root or its
+``language_features/`` folder. Scanning reads only the array headers; rows are read file by file
+when needed, so any number of scenes can be used without holding them in memory.
+
+Every row is used as stored: nothing is de-duplicated (LangSplat's ``default`` level repeats the
+masks of s/m/l, and it trains on all four levels, as genls does). Rows are re-normalised to unit
+length on reading (they are unit vectors already up to float16 rounding). A NaN/inf row, an
+all-zero row, a width other than the expected one, an unreadable file or a scene without feature
+files is an error naming the file, never skipped.
+
+Memory bound of :func:`shuffled_batches`: the shuffle pool holds at most ``buffer_rows`` rows plus
+one file (float16, so 1 KiB per 512-d row) and a shuffled copy of it while it is being drawn from.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from genls_cli.errors import GenlsError, require_dir
+from genls_cli.formats.features import FEATURE_DIR
+
+
+@dataclass(frozen=True)
+class FeatureFile:
+    path: Path
+    kind: str  # "npz" (genls) or "langsplat" (<stem>_f.npy)
+    rows: int
+    width: int
+
+
+@dataclass
+class Scene:
+    name: str
+    path: Path
+    files: list[FeatureFile] = field(default_factory=list)
+
+    @property
+    def rows(self) -> int:
+        return sum(f.rows for f in self.files)
+
+    def summary(self) -> dict:
+        kinds = sorted({f.kind for f in self.files})
+        return {"name": self.name, "path": str(self.path), "files": len(self.files),
+                "features": self.rows, "format": kinds[0] if len(kinds) == 1 else kinds}
+
+
+def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
+    """Index one scene's feature files from their headers; checks width and readability."""
+    root = require_dir(path, "feature directory")
+    d = root / FEATURE_DIR if (root / FEATURE_DIR).is_dir() else root
+    name = d.parent.name if d.name == FEATURE_DIR else d.name
+    npz = sorted(d.glob("*.npz"))
+    npy = sorted(d.glob("*_f.npy"))
+    if npz and npy:
+        raise GenlsError(f"{d}: holds both genls .npz and LangSplat _f.npy feature files; "
+                         "keep one kind per scene (nothing is de-duplicated)")
+    if not npz and not npy:
+        raise GenlsError(f"{d}: no feature files (expected genls <stem>.npz or LangSplat <stem>_f.npy)")
+    files = [_scan_npz(p) for p in npz] if npz else [_scan_npy(p) for p in npy]
+    for f in files:
+        if f.width != feature_dim:
+            raise GenlsError(f"{f.path}: features have width {f.width}, expected {feature_dim} "
+                             "(CLIP ViT-B/16; see --feature-dim)")
+    scene = Scene(name=name or str(d), path=d, files=[f for f in files if f.rows > 0])
+    if scene.rows == 0:
+        raise GenlsError(f"{d}: feature files hold no feature rows")
+    return scene
+
+
+def _header(fh) -> tuple[tuple[int, ...], np.dtype]:
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+    else:
+        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+    return shape, dtype
+
+
+def _scan_npz(p: Path) -> FeatureFile:
+    try:
+        with zipfile.ZipFile(p) as zf:
+            names = set(zf.namelist())
+            if "features.npy" not in names or "seg_maps.npy" not in names:
+                raise GenlsError(f"{p}: not a genls feature file (needs 'features' and 'seg_maps')")
+            with zf.open("features.npy") as fh:
+                shape, dtype = _header(fh)
+    except GenlsError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+        raise GenlsError(f"{p}: unreadable feature file ({e})") from None
+    return _file(p, "npz", shape, dtype)
+
+
+def _scan_npy(p: Path) -> FeatureFile:
+    try:
+        with open(p, "rb") as fh:
+            shape, dtype = _header(fh)
+    except (OSError, ValueError, EOFError) as e:
+        raise GenlsError(f"{p}: unreadable LangSplat feature file ({e})") from None
+    return _file(p, "langsplat", shape, dtype)
+
+
+def _file(p: Path, kind: str, shape, dtype) -> FeatureFile:
+    if len(shape) != 2:
+        raise GenlsError(f"{p}: features have shape {tuple(shape)}, expected (M, D)")
+    if np.dtype(dtype).kind != "f":
+        raise GenlsError(f"{p}: features have dtype {np.dtype(dtype)}, expected floats")
+    return FeatureFile(p, kind, int(shape[0]), int(shape[1]))
+
+
+def scan_scenes(paths: Sequence[str | Path], feature_dim: int = 512, what: str = "training") -> list[Scene]:
+    scenes, seen = [], {}
+    for p in paths:
+        scene = scan_scene(p, feature_dim)
+        key = scene.path.resolve()
+        if key in seen:
+            raise GenlsError(f"{p}: {what} scene given twice (also as {seen[key]}); "
+                             "genls does not de-duplicate silently")
+        seen[key] = p
+        scenes.append(scene)
+    return scenes
+
+
+def check_disjoint(train: Sequence[Scene], val: Sequence[Scene]) -> None:
+    """Held-out scenes are whole scenes that training never sees."""
+    train_paths = {s.path.resolve(): s for s in train}
+    for s in val:
+        if s.path.resolve() in train_paths:
+            raise GenlsError(f"{s.path}: is both a training and a validation scene; "
+                             "held-out scenes must be left out of FEATURE_DIRS")
+
+
+def read_rows(f: FeatureFile, feature_dim: int = 512) -> np.ndarray:
+    """All rows of one file: (rows, D) float16, unit length. Bad rows are an error."""
+    try:
+        if f.kind == "npz":
+            with np.load(f.path, allow_pickle=False) as z:
+                arr = z["features"]
+        else:
+            arr = np.load(f.path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+        raise GenlsError(f"{f.path}: unreadable feature file ({e})") from None
+    if arr.ndim != 2 or arr.shape != (f.rows, feature_dim):
+        raise GenlsError(f"{f.path}: features have shape {arr.shape}, expected ({f.rows}, {feature_dim}) "
+                         "(file changed since it was scanned?)")
+    x = arr.astype(np.float32)
+    finite = np.isfinite(x).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise GenlsError(f"{f.path}: {bad.size} feature row(s) contain NaN or inf (first: row {bad[0]})")
+    norm = np.linalg.norm(x, axis=1)
+    if (norm < 1e-6).any():
+        bad = np.flatnonzero(norm < 1e-6)
+        raise GenlsError(f"{f.path}: {bad.size} feature row(s) are all zeros (first: row {bad[0]})")
+    return (x / norm[:, None]).astype(np.float16)
+
+
+def partition(files: Sequence[FeatureFile], parts: int, seed: int) -> list[list[int]]:
+    """Split file indices into ``parts`` shards of nearly equal row counts (largest file first,
+    each to the lightest shard; ties in a seeded random order)."""
+    rng = np.random.default_rng([seed, 4242])
+    tie = rng.permutation(len(files))
+    order = sorted(range(len(files)), key=lambda i: (-files[i].rows, tie[i]))
+    shards: list[list[int]] = [[] for _ in range(parts)]
+    load = [0] * parts
+    for i in order:
+        r = min(range(parts), key=lambda j: (load[j], j))
+        shards[r].append(i)
+        load[r] += files[i].rows
+    return [sorted(s) for s in shards]
+
+
+class RowSource:
+    """Rows of a list of files, read on demand; held in memory when they fit in ``cache_rows``."""
+
+    def __init__(self, files: Sequence[FeatureFile], feature_dim: int, cache_rows: int) -> None:
+        self.files = list(files)
+        self.feature_dim = feature_dim
+        self.rows = sum(f.rows for f in self.files)
+        self.cached = self.rows <= cache_rows
+        self._cache: dict[int, np.ndarray] = {}
+
+    def validate(self) -> None:
+        """Read every file once (keeping it when cached): surfaces bad rows before training."""
+        for i in range(len(self.files)):
+            self.load(i)
+
+    def load(self, i: int) -> np.ndarray:
+        if i in self._cache:
+            return self._cache[i]
+        rows = read_rows(self.files[i], self.feature_dim)
+        if self.cached:
+            self._cache[i] = rows
+        return rows
+
+
+def shuffled_batches(load: Callable[[int], np.ndarray], order: Sequence[int], batch: int, steps: int,
+                     buffer_rows: int, rng: np.random.Generator) -> Iterator[np.ndarray]:
+    """Yield ``steps`` batches of ``batch`` rows drawn from the files in ``order``.
+
+    Files are read in order into a pool of about ``buffer_rows`` rows; the pool is shuffled and
+    cut into batches; the remainder (< one batch) starts the next pool. Rows beyond
+    ``steps * batch`` are left for this epoch (a different set each epoch, as the order changes).
+    """
+    carry = None
+    it = iter(order)
+    emitted = 0
+    exhausted = False
+    while emitted < steps:
+        parts = [] if carry is None else [carry]
+        n = 0 if carry is None else len(carry)
+        while n < buffer_rows:
+            try:
+                i = next(it)
+            except StopIteration:
+                exhausted = True
+                break
+            a = load(i)
+            parts.append(a)
+            n += len(a)
+        if n < batch:
+            return
+        pool = np.concatenate(parts) if len(parts) > 1 else parts[0]
+        pool = pool[rng.permutation(len(pool))]
+        full = len(pool) // batch
+        for b in range(full):
+            if emitted == steps:
+                return
+            yield pool[b * batch:(b + 1) * batch]
+            emitted += 1
+        carry = pool[full * batch:]
+        if exhausted and len(carry) < batch:
+            return

@@ -1,0 +1,335 @@
+"""Pretraining the generalized autoencoder on the features of many scenes (``genls ae-pretrain``).
+
+Loss per sample: ``L1(f, f_hat)`` (mean absolute error over the D dims; ``l2``: mean squared
+error) ``+ cos_weight * (1 - cos(f, f_hat))``, averaged over the batch. Adam, constant learning
+rate. Metrics: MSE = mean over samples and dims of (f - f_hat)^2 (the paper's MSE ~ 3e-4 at
+k = 16), cosine = mean cos(f, f_hat).
+
+Data: training scenes are split by file into one shard per rank (nearly equal row counts,
+:func:`genls_cli.ae.data.partition`); each rank streams its shard through a shuffle pool of
+``buffer_rows`` rows (the shard stays in memory if it fits, else it is re-read each epoch).
+``batch_size`` is the global batch: every step each of the N ranks takes ``batch_size / N`` rows
+of its own shard and DDP averages the gradients, so one step sees ``batch_size`` rows whatever N.
+Every rank runs the same number of steps per epoch, ``min over ranks of rows // local batch``;
+leftover rows of an epoch are different each epoch (the order is reshuffled with the seed and the
+epoch number). Held-out scenes are whole scenes, sharded the same way and evaluated after every
+epoch (sums all-reduced).
+
+Checkpoints: whenever the held-out loss improves (every epoch when there are no held-out scenes)
+rank 0 writes the checkpoint atomically, so an interrupted run leaves the last good one intact.
+After every epoch it also writes ``<output>.resume`` (model, Adam state, counters; safetensors)
+that ``resume=True`` continues from; it is removed when training finishes. Early stopping: after
+``patience`` epochs without a held-out improvement. At the end the best weights are written once
+more with the final summary (epochs run, early stop, history) in their metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from genls_cli import __version__
+from genls_cli.ae.config import TrainConfig
+from genls_cli.ae.data import RowSource, Scene, partition, shuffled_batches
+from genls_cli.ae.distributed import Dist
+from genls_cli.errors import GenlsError
+from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder, save_autoencoder
+
+RESUME_FORMAT = "genls-autoencoder-resume"
+Event = Callable[..., None]
+
+
+def loss_terms(recon: torch.Tensor, x: torch.Tensor, loss: str, cos_weight: float):
+    """Per-sample (loss, mse, cosine)."""
+    diff = recon - x
+    mse = diff.pow(2).mean(dim=1)
+    cos = F.cosine_similarity(recon, x, dim=1)
+    base = diff.abs().mean(dim=1) if loss == "l1" else mse
+    return base + cos_weight * (1.0 - cos), mse, cos
+
+
+def metrics_from_sums(s: torch.Tensor | Sequence[float]) -> dict[str, float] | None:
+    loss, mse, cos, n = (float(v) for v in s)
+    if n <= 0:
+        return None
+    return {"loss": loss / n, "mse": mse / n, "cosine": cos / n, "features": int(round(n))}
+
+
+@torch.no_grad()
+def eval_sums(model: LanguageAutoencoder, source: RowSource, indices: Sequence[int], groups: Sequence[int],
+              n_groups: int, loss: str, cos_weight: float, batch: int, device: torch.device) -> torch.Tensor:
+    """(n_groups, 4) float64 sums of loss, mse, cosine and count over the files ``indices``
+    (file ``indices[j]`` counted in group ``groups[j]``); eval mode, float32."""
+    was = model.training
+    model.eval()
+    sums = torch.zeros((n_groups, 4), dtype=torch.float64, device=device)
+    try:
+        for i, g in zip(indices, groups):
+            rows = source.load(i)
+            for start in range(0, len(rows), batch):
+                x = torch.from_numpy(rows[start:start + batch]).to(device).float()
+                recon, _ = model(x)
+                l, m, c = loss_terms(recon, x, loss, cos_weight)
+                sums[g] += torch.stack([l.sum(), m.sum(), c.sum(), torch.tensor(float(len(x)), device=device)
+                                        ]).double()
+    finally:
+        model.train(was)
+    return sums
+
+
+def evaluate_scenes(model: LanguageAutoencoder, scenes: Sequence[Scene], loss: str = "l1", cos_weight: float = 0.1,
+                    batch: int = 65536, dist: Dist | None = None, feature_dim: int = 512) -> dict[str, Any]:
+    """Metrics of ``model`` on ``scenes``: overall and per scene (files sharded over ranks)."""
+    dist = dist or Dist(device=next(model.parameters()).device)
+    files, groups = [], []
+    for g, s in enumerate(scenes):
+        files += s.files
+        groups += [g] * len(s.files)
+    source = RowSource(files, feature_dim, cache_rows=0)
+    mine = partition(files, dist.world, 0)[dist.rank]
+    sums = dist.all_reduce_sum(eval_sums(model, source, mine, [groups[i] for i in mine], len(scenes), loss,
+                                         cos_weight, batch, dist.device)).cpu()
+    per = [{"name": s.name, "path": str(s.path), **metrics_from_sums(sums[g])} for g, s in enumerate(scenes)]
+    return {"overall": metrics_from_sums(sums.sum(dim=0)), "scenes": per}
+
+
+@dataclass
+class TrainResult:
+    output: Path
+    weights_sha256: str
+    best_epoch: int
+    epochs_run: int
+    stopped_early: bool
+    train: dict[str, float] | None
+    heldout: dict[str, float] | None
+    history: list[dict[str, Any]] = field(default_factory=list)
+    samples_per_s: float = 0.0
+    world_size: int = 1
+    resumed_from_epoch: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["output"] = str(self.output)
+        d.pop("meta")
+        return d
+
+
+def resume_path(output: str | Path) -> Path:
+    return Path(str(output) + ".resume")
+
+
+def train_autoencoder(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: TrainConfig,
+                      output: str | Path, dist: Dist | None = None, resume: bool = False,
+                      on_event: Event | None = None) -> TrainResult:
+    """Train one autoencoder; see the module docstring. Only rank 0 writes files."""
+    dist = dist or Dist()
+    cfg.check(dist.world)
+    output = Path(output)
+    emit = on_event or (lambda *a, **k: None)
+    device = dist.device
+    local_batch = cfg.batch_size // dist.world
+
+    # ---- data: shard by file, validate every row before the first step
+    train_files = [f for s in train_scenes for f in s.files]
+    val_files = [f for s in val_scenes for f in s.files]
+    train_shards = partition(train_files, dist.world, cfg.seed)
+    val_shards = partition(val_files, dist.world, cfg.seed)
+    shard_rows = [sum(train_files[i].rows for i in sh) for sh in train_shards]
+    steps = min(shard_rows) // local_batch
+    if steps < 1:
+        raise GenlsError(f"too few training features for one step: {sum(shard_rows)} rows in "
+                         f"{len(train_files)} file(s) over {dist.world} process(es), per-process batch "
+                         f"{local_batch}; lower --batch-size")
+    mine = train_shards[dist.rank]
+    train_src = RowSource([train_files[i] for i in mine], cfg.feature_dim, cfg.buffer_rows)
+    val_src = RowSource(val_files, cfg.feature_dim, cfg.buffer_rows)
+    val_mine = val_shards[dist.rank]
+    problems = []
+    try:
+        train_src.validate()
+        for i in val_mine:
+            val_src.load(i)
+    except GenlsError as e:
+        problems.append(str(e))
+    problems = [p for ps in dist.gather_objects(problems) for p in ps]
+    if problems:
+        raise GenlsError(problems[0])
+
+    # ---- model, optimiser, resume
+    torch.manual_seed(cfg.seed)
+    model = LanguageAutoencoder(cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm)
+    model.to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    fingerprint = {"config": cfg.fingerprint(),
+                   "train": [[str(s.path), s.rows] for s in train_scenes],
+                   "val": [[str(s.path), s.rows] for s in val_scenes]}
+    state = {"epoch": 0, "best_loss": None, "best_epoch": 0, "bad_epochs": 0, "history": [],
+             "best_metrics": {"train": None, "heldout": None}}
+    rpath = resume_path(output)
+    if resume and rpath.exists():
+        state = _load_resume(rpath, model, opt, fingerprint, device)
+    resumed_from = state["epoch"]
+    ddp = model
+    if dist.active:
+        from torch.nn.parallel import DistributedDataParallel
+
+        ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    base_meta = {
+        "kind": "genls generalized language autoencoder (Gen-LangSplat)",
+        "loss": {"reconstruction": cfg.loss, "cos_weight": cfg.cos_weight,
+                 "formula": f"{cfg.loss.upper()}(f, f_hat) + {cfg.cos_weight} * (1 - cos(f, f_hat))"},
+        "training": {"scenes": [s.summary() for s in train_scenes],
+                     "features": sum(s.rows for s in train_scenes),
+                     "heldout_scenes": [s.summary() for s in val_scenes],
+                     "heldout_features": sum(s.rows for s in val_scenes),
+                     "optimizer": "adam", "lr": cfg.lr, "batch_size": cfg.batch_size, "epochs": cfg.epochs,
+                     "patience": cfg.patience, "seed": cfg.seed, "buffer_rows": cfg.buffer_rows,
+                     "steps_per_epoch": steps, "world_size": dist.world, "device": device.type,
+                     "feature_dim": cfg.feature_dim},
+    }
+    emit("start", epochs=cfg.epochs, steps=steps, start_epoch=state["epoch"], params=model.num_parameters(),
+         train_rows=sum(shard_rows), val_rows=sum(f.rows for f in val_files), cached=train_src.cached,
+         world=dist.world)
+
+    train_time, samples = 0.0, 0
+    stopped_early = False
+    for epoch in range(state["epoch"], cfg.epochs):
+        ddp.train()
+        rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
+        order = rng.permutation(len(mine)).tolist()
+        sums = torch.zeros(4, dtype=torch.float64, device=device)
+        t0 = time.perf_counter()
+        emit("epoch_start", epoch=epoch, steps=steps)
+        for step, batch in enumerate(shuffled_batches(train_src.load, order, local_batch, steps, cfg.buffer_rows,
+                                                      rng)):
+            x = torch.from_numpy(batch).to(device, non_blocking=True).float()
+            recon, _ = ddp(x)
+            per, mse, cos = loss_terms(recon, x, cfg.loss, cfg.cos_weight)
+            loss = per.mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                sums += torch.stack([per.sum(), mse.sum(), cos.sum(), per.new_tensor(float(len(x)))]).double()
+            emit("step", epoch=epoch, step=step, steps=steps, loss=loss.detach())
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        train_time += time.perf_counter() - t0
+        samples += steps * cfg.batch_size
+        train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
+        held_m = None
+        if val_files:
+            held = eval_sums(model, val_src, val_mine, [0] * len(val_mine), 1, cfg.loss, cfg.cos_weight,
+                             cfg.eval_batch, device)[0]
+            held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
+            held_m["scenes"] = [s.name for s in val_scenes]
+        score = held_m["loss"] if held_m else train_m["loss"]
+        improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
+        if improved:
+            state.update(best_loss=score, best_epoch=epoch + 1, bad_epochs=0,
+                         best_metrics={"train": train_m, "heldout": held_m})
+        else:
+            state["bad_epochs"] += 1
+        record = {"epoch": epoch + 1, "train": train_m, "heldout": held_m, "improved": improved,
+                  "seconds": round(time.perf_counter() - t0, 3)}
+        state["history"].append(record)
+        state["epoch"] = epoch + 1
+        if dist.is_main:
+            if improved:
+                meta = _meta(base_meta, state, finished=False)
+                save_autoencoder(output, model, meta)
+            _save_resume(rpath, model, opt, state, fingerprint)
+        dist.barrier()
+        emit("epoch", **record, best_epoch=state["best_epoch"])
+        if held_m is not None and cfg.patience > 0 and state["bad_epochs"] >= cfg.patience:
+            stopped_early = True
+            break
+
+    epochs_run = state["epoch"]
+    meta: dict[str, Any] = {}
+    sha = ""
+    if dist.is_main:
+        best_model, _ = load_autoencoder(output)
+        meta = _meta(base_meta, state, finished=True)
+        meta["training"].update(epochs_run=epochs_run, stopped_early=stopped_early,
+                                resumed_from_epoch=resumed_from,
+                                samples_per_s=round(samples / train_time, 1) if train_time else None)
+        meta["history"] = state["history"]
+        sha = save_autoencoder(output, best_model, meta)
+        rpath.unlink(missing_ok=True)
+    dist.barrier()
+    sha = dist.gather_objects(sha)[0]
+    return TrainResult(output=output, weights_sha256=sha, best_epoch=state["best_epoch"], epochs_run=epochs_run,
+                       stopped_early=stopped_early, train=state["best_metrics"]["train"],
+                       heldout=state["best_metrics"]["heldout"], history=state["history"],
+                       samples_per_s=samples / train_time if train_time else 0.0, world_size=dist.world,
+                       resumed_from_epoch=resumed_from, meta=meta)
+
+
+def _meta(base: dict[str, Any], state: dict[str, Any], finished: bool) -> dict[str, Any]:
+    meta = json.loads(json.dumps(base))
+    meta["training"].update(best_epoch=state["best_epoch"], finished=finished)
+    meta["metrics"] = state["best_metrics"]
+    return meta
+
+
+# --------------------------------------------------------------------------- resume state
+
+def _save_resume(path: Path, model: LanguageAutoencoder, opt: torch.optim.Optimizer, state: dict[str, Any],
+                 fingerprint: dict[str, Any]) -> None:
+    from safetensors.torch import save_file
+
+    from genls_cli.formats.atomic import atomic_path
+
+    tensors = {f"model.{k}": v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+    osd = opt.state_dict()
+    for pid, st in osd["state"].items():
+        for name, t in st.items():
+            tensors[f"optim.{pid}.{name}"] = torch.as_tensor(t).detach().cpu().contiguous().clone()
+    doc = {"state": state, "fingerprint": fingerprint, "param_groups": osd["param_groups"],
+           "genls_version": __version__}
+    with atomic_path(path, suffix=".resume") as tmp:
+        save_file(tensors, str(tmp), metadata={"format": RESUME_FORMAT, "genls": json.dumps(doc)})
+
+
+def _load_resume(path: Path, model: LanguageAutoencoder, opt: torch.optim.Optimizer, fingerprint: dict[str, Any],
+                 device: torch.device) -> dict[str, Any]:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            header = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        if header.get("format") != RESUME_FORMAT:
+            raise ValueError("not a genls resume state")
+        doc = json.loads(header["genls"])
+    except Exception as e:
+        raise GenlsError(f"{path}: unreadable resume state ({str(e).splitlines()[0] if str(e) else e!r}); "
+                         "delete it to start afresh") from None
+    old = doc.get("fingerprint", {})
+    differs = [k for k in ("config", "train", "val") if old.get(k) != fingerprint[k]]
+    if differs:
+        detail = []
+        if "config" in differs:
+            detail = [k for k in fingerprint["config"] if old.get("config", {}).get(k) != fingerprint["config"][k]]
+        raise GenlsError(f"{path}: the resume state belongs to a different run (differs in "
+                         f"{', '.join(detail + [d for d in differs if d != 'config'])}); "
+                         "delete it or run without --resume")
+    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    model.to(device)
+    ostate: dict[int, dict[str, torch.Tensor]] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim."):
+            _, pid, name = k.split(".", 2)
+            ostate.setdefault(int(pid), {})[name] = v
+    opt.load_state_dict({"state": ostate, "param_groups": doc["param_groups"]})
+    return doc["state"]

@@ -1,0 +1,107 @@
+"""What ae-pretrain, ae-ablate, ae-eval and ae-info share: training flags, rank handling, progress."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Annotated, Iterator, Optional
+
+import typer
+
+from genls_cli.commands._common import console
+
+DirsArg = Annotated[list[Path], typer.Argument(
+    help="Scene feature directories: a scene root holding language_features/, or that folder itself "
+         "(genls <stem>.npz or LangSplat <stem>_f.npy).", show_default=False)]
+ValOpt = Annotated[Optional[list[Path]], typer.Option(
+    "--val-scenes", "--val", help="A held-out scene directory (repeat the flag for several). Whole scenes, "
+    "never trained on; early stopping and the reported held-out metrics use them.", show_default=False)]
+EncOpt = Annotated[str, typer.Option("--encoder-dims", help="Hidden widths of the encoder, input and latent "
+                                     "excluded (LangSplat: 512-256-128-64-32-k).")]
+DecOpt = Annotated[str, typer.Option("--decoder-dims", help="Hidden widths of the decoder, latent and output "
+                                     "excluded (LangSplat: k-32-64-128-256-256-512).")]
+NormOpt = Annotated[str, typer.Option("--norm", help="Between encoder layers: layer (LayerNorm, default: batch-"
+                                      "independent), batch (LangSplat's BatchNorm, running stats saved) or none.")]
+LossOpt = Annotated[str, typer.Option("--loss", help="Reconstruction term: l1 or l2 (mean over the 512 dims).")]
+CosOpt = Annotated[float, typer.Option("--cos-weight", help="Weight of the (1 - cosine) term added to the loss.")]
+EpochsOpt = Annotated[int, typer.Option("--epochs", help="Maximum number of passes over the training features.")]
+BatchOpt = Annotated[int, typer.Option("--batch-size", help="Global batch size (split evenly over torchrun "
+                                       "processes).")]
+LrOpt = Annotated[float, typer.Option("--lr", help="Adam learning rate (constant).")]
+PatienceOpt = Annotated[int, typer.Option("--patience", help="Stop after this many epochs without a held-out "
+                                          "improvement (0: never stop early).")]
+BufferOpt = Annotated[int, typer.Option("--buffer-rows", help="Shuffle pool size in feature rows (1 KiB each): "
+                                        "the bound on training rows held in memory per process.")]
+FeatDimOpt = Annotated[int, typer.Option("--feature-dim", help="Expected feature width (512 for CLIP ViT-B/16).")]
+
+
+def rank() -> int:
+    return int(os.environ.get("RANK", "0") or 0)
+
+
+def world_size() -> int:
+    """The number of torchrun processes (1 outside torchrun)."""
+    return max(1, int(os.environ.get("WORLD_SIZE", "1") or 1))
+
+
+@contextlib.contextmanager
+def quiet_on_other_ranks() -> Iterator[None]:
+    """Under torchrun only rank 0 reports: other ranks exit with the same code, silently."""
+    from genls_cli.errors import GenlsError
+
+    try:
+        yield
+    except GenlsError as e:
+        if rank() != 0:
+            raise typer.Exit(e.exit_code) from None
+        raise
+
+
+def fmt(m: dict | None, key: str, spec: str) -> str:
+    return "-" if not m else format(m[key], spec)
+
+
+class TrainProgress:
+    """The event callback of genls_cli.ae.train drawn as a rich progress bar (rank 0 only)."""
+
+    def __init__(self, enabled: bool, label: str = "ae-pretrain") -> None:
+        self.enabled = enabled
+        self.label = label
+        self.bar = None
+        self.task = None
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> "TrainProgress":
+        if self.enabled:
+            from genls_cli.commands._common import progress
+
+            self.bar = self._stack.enter_context(progress())
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stack.close()
+
+    def __call__(self, event: str, **kw) -> None:
+        if not self.enabled or self.bar is None:
+            return
+        if event == "ablation_dim":
+            self.label = f"k={kw['latent_dim']}"
+        elif event == "start":
+            total = (kw["epochs"] - kw["start_epoch"]) * kw["steps"]
+            if self.task is not None:
+                self.bar.remove_task(self.task)
+            self.task = self.bar.add_task(self.label, total=total, status="")
+            console().print(f"{self.label}: {kw['train_rows']} training and {kw['val_rows']} held-out features, "
+                            f"{kw['steps']} steps per epoch, {kw['params']} parameters, {kw['world']} process(es)"
+                            + (", resuming after epoch %d" % kw["start_epoch"] if kw["start_epoch"] else ""),
+                            markup=False)
+        elif event == "step":
+            if kw["step"] % 20 == 0 or kw["step"] == kw["steps"] - 1:
+                self.bar.update(self.task, status=f"epoch {kw['epoch'] + 1} loss {float(kw['loss']):.5f}")
+            self.bar.advance(self.task)
+        elif event == "epoch":
+            tr, he = kw["train"], kw["heldout"]
+            console().print(f"  epoch {kw['epoch']:>3}  train mse {fmt(tr, 'mse', '.3e')} cos {fmt(tr, 'cosine', '.4f')}"
+                            f"  held-out mse {fmt(he, 'mse', '.3e')} cos {fmt(he, 'cosine', '.4f')}"
+                            + ("  saved" if kw["improved"] else ""), markup=False, highlight=False)

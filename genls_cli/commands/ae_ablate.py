@@ -1,0 +1,93 @@
+"""genls ae-ablate: held-out MSE and cosine against the latent dim k (the paper's ablation)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
+                                    LossOpt, LrOpt, NormOpt, PatienceOpt, TrainProgress, ValOpt,
+                                    quiet_on_other_ranks, world_size)
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
+
+
+def ae_ablate(
+    feature_dirs: DirsArg,
+    output: Annotated[Path, typer.Option("--output", "-o", help="Output directory: ae_k<k>.safetensors per k, "
+                                         "ablation.csv, ablation.json, ablation.png.")],
+    dims: Annotated[str, typer.Option("--dims", help="Latent dims to train, comma-separated.")]
+    = "1,2,3,4,8,16,32,64,128",
+    val_scenes: ValOpt = None,
+    knee_eps: Annotated[float, typer.Option("--knee-eps", help="Knee: the smallest k whose held-out cosine is "
+                                            "within this of the best.")] = 0.01,
+    encoder_dims: EncOpt = "256,128,64,32",
+    decoder_dims: DecOpt = "32,64,128,256,256",
+    norm: NormOpt = "layer",
+    loss: LossOpt = "l1",
+    cos_weight: CosOpt = 0.1,
+    epochs: EpochsOpt = 100,
+    batch_size: BatchOpt = 4096,
+    lr: LrOpt = 1e-3,
+    patience: PatienceOpt = 10,
+    buffer_rows: BufferOpt = 262144,
+    feature_dim: FeatDimOpt = 512,
+    device: DeviceOpt = "auto",
+    seed: SeedOpt = 0,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train one autoencoder per latent dim on the same scenes; compare them on held-out scenes.
+
+    Hidden layers narrower than k are widened to k for that run. The knee is the smallest k whose held-out cosine is within --knee-eps of the best one. Table on stderr, JSON on stdout (--json), CSV and a PNG plot in the output directory.
+
+    Example:
+      genls ae-ablate scannet/scene0*/ --dims 1,2,4,8,16,32,64 --val-scenes scannet/scene0707_00 -o ablation/
+    """
+    from genls_cli.ae.config import TrainConfig, parse_dims
+    from genls_cli.ae.data import check_disjoint, scan_scenes
+    from genls_cli.errors import GenlsError
+
+    with quiet_on_other_ranks():
+        ks = parse_dims(dims)
+        cfg = TrainConfig(encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
+                          decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")), norm=norm, loss=loss,
+                          cos_weight=cos_weight, epochs=epochs, batch_size=batch_size, lr=lr, patience=patience,
+                          seed=seed, buffer_rows=buffer_rows, feature_dim=feature_dim)
+        for k in ks:
+            TrainConfig(**{**cfg.__dict__, "latent_dim": k}).check(world_size())
+        if not val_scenes:
+            raise GenlsError("ae-ablate measures on held-out scenes: give at least one --val-scenes DIR")
+        if output.exists() and not output.is_dir():
+            raise GenlsError(f"{output}: exists and is not a directory")
+        train = scan_scenes(feature_dirs, feature_dim, "training")
+        val = scan_scenes(val_scenes, feature_dim, "held-out")
+        check_disjoint(train, val)
+        from genls_cli.ae.ablate import run_ablation
+        from genls_cli.ae.distributed import init_distributed
+
+        dist = init_distributed(device)
+        try:
+            with TrainProgress(dist.is_main, "ablation") as bar:
+                doc = run_ablation(train, val, cfg, ks, output, dist=dist, eps=knee_eps, on_event=bar)
+            if dist.is_main:
+                _table(doc)
+                if json_out:
+                    emit_json(doc)
+        finally:
+            dist.close()
+
+
+def _table(doc) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"latent-dim ablation on {len(doc['heldout_scenes'])} held-out scene(s)  "
+                    f"(knee k={doc['knee']}: {doc['knee_rule']})")
+    for col in ("k", "held-out MSE", "held-out cosine", "train cosine", "best epoch", "parameters", ""):
+        t.add_column(col, justify="right")
+    for r in doc["rows"]:
+        t.add_row(str(r["latent_dim"]), f"{r['heldout_mse']:.3e}", f"{r['heldout_cosine']:.4f}",
+                  f"{r['train_cosine']:.4f}", f"{r['best_epoch']}/{r['epochs_run']}", f"{r['parameters']:,}",
+                  "knee" if r["knee"] else "")
+    console().print(t)
+    console().print(f"wrote {doc['csv']}, {doc['plot']}, {doc['json']}", markup=False)

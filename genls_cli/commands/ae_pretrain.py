@@ -1,0 +1,93 @@
+"""genls ae-pretrain: one autoencoder for the features of many scenes (Gen-LangSplat)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
+                                    LossOpt, LrOpt, NormOpt, PatienceOpt, TrainProgress, ValOpt, fmt,
+                                    quiet_on_other_ranks, world_size)
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
+
+
+def ae_pretrain(
+    feature_dirs: DirsArg,
+    output: Annotated[Path, typer.Option("--output", "-o", help="Checkpoint to write (.safetensors); "
+                                         "rewritten atomically at every held-out improvement.")],
+    latent_dim: Annotated[int, typer.Option("--latent-dim", "-k", help="Latent width k.")] = 16,
+    encoder_dims: EncOpt = "256,128,64,32",
+    decoder_dims: DecOpt = "32,64,128,256,256",
+    norm: NormOpt = "layer",
+    loss: LossOpt = "l1",
+    cos_weight: CosOpt = 0.1,
+    epochs: EpochsOpt = 100,
+    batch_size: BatchOpt = 4096,
+    lr: LrOpt = 1e-3,
+    val_scenes: ValOpt = None,
+    patience: PatienceOpt = 10,
+    buffer_rows: BufferOpt = 262144,
+    feature_dim: FeatDimOpt = 512,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from OUTPUT.resume (written after every "
+                                         "epoch) if it exists.")] = False,
+    device: DeviceOpt = "auto",
+    seed: SeedOpt = 0,
+    json_out: JsonOpt = False,
+) -> None:
+    """Pretrain ONE language autoencoder (512 -> k -> 512) across scenes; no per-scene training later.
+
+    Features are streamed file by file through a shuffle pool (--buffer-rows), whole scenes given with --val-scenes are held out for early stopping and the reported metrics. Data-parallel with torchrun (gloo on CPU, NCCL on GPU); only rank 0 writes and prints.
+
+    Example:
+      genls ae-pretrain scannet/scene0*/ -o ae.safetensors --latent-dim 16 --val-scenes scannet/scene0707_00
+      torchrun --nproc_per_node 4 -m genls_cli ae-pretrain scannet/scene0*/ -o ae.safetensors
+    """
+    from genls_cli.ae.config import TrainConfig, parse_dims
+    from genls_cli.ae.data import check_disjoint, scan_scenes
+    from genls_cli.formats.atomic import check_writable
+
+    with quiet_on_other_ranks():
+        cfg = TrainConfig(latent_dim=latent_dim, encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
+                          decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")), norm=norm, loss=loss,
+                          cos_weight=cos_weight, epochs=epochs, batch_size=batch_size, lr=lr, patience=patience,
+                          seed=seed, buffer_rows=buffer_rows, feature_dim=feature_dim)
+        cfg.check(world_size())
+        train = scan_scenes(feature_dirs, feature_dim, "training")
+        val = scan_scenes(val_scenes or [], feature_dim, "held-out")
+        check_disjoint(train, val)
+        check_writable(output)
+        from genls_cli.ae.distributed import init_distributed
+        from genls_cli.ae.train import train_autoencoder
+
+        dist = init_distributed(device)
+        try:
+            if not val and dist.is_main:
+                console().print("warning: no --val-scenes: no held-out metrics and no early stopping; "
+                                "the checkpoint is rewritten after every epoch", markup=False)
+            with TrainProgress(dist.is_main) as bar:
+                res = train_autoencoder(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
+            if dist.is_main:
+                _report(res)
+                if json_out:
+                    emit_json({"latent_dim": latent_dim, **res.to_json(),
+                               "training_scenes": [s.summary() for s in train],
+                               "heldout_scenes": [s.summary() for s in val]})
+        finally:
+            dist.close()
+
+
+def _report(res) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{res.output}  (best epoch {res.best_epoch} of {res.epochs_run}"
+                    f"{', stopped early' if res.stopped_early else ''})")
+    for col in ("", "MSE", "cosine", "loss", "features"):
+        t.add_column(col, justify="right")
+    for name, m in (("train (running)", res.train), ("held-out scenes", res.heldout)):
+        t.add_row(name, fmt(m, "mse", ".3e"), fmt(m, "cosine", ".4f"), fmt(m, "loss", ".5f"),
+                  fmt(m, "features", "d"))
+    console().print(t)
+    console().print(f"weights sha256 {res.weights_sha256}  ({res.samples_per_s:,.0f} samples/s, "
+                    f"{res.world_size} process(es))", markup=False)
