@@ -63,7 +63,9 @@ def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
         raise GenlsError(f"{d}: holds both genls .npz and LangSplat _f.npy feature files; "
                          "keep one kind per scene (nothing is de-duplicated)")
     if not npz and not npy:
-        raise GenlsError(f"{d}: no feature files (expected genls <stem>.npz or LangSplat <stem>_f.npy)")
+        nested = sum(1 for c in d.iterdir() if c.is_dir() and (c / FEATURE_DIR).is_dir())
+        hint = f"; it holds {nested} scene folders: pass each scene, e.g. {d}/*/" if nested else ""
+        raise GenlsError(f"{d}: no feature files (expected genls <stem>.npz or LangSplat <stem>_f.npy){hint}")
     files = [_scan_npz(p) for p in npz] if npz else [_scan_npy(p) for p in npy]
     for f in files:
         if f.width != feature_dim:

@@ -59,10 +59,12 @@ def ae_pretrain(
         check_disjoint(train, val)
         check_writable(output)
         from genls_cli.ae.distributed import init_distributed
-        from genls_cli.ae.train import train_autoencoder
+        from genls_cli.ae.train import resume_path, train_autoencoder
 
         dist = init_distributed(device)
         try:
+            if resume and dist.is_main and not resume_path(output).exists():
+                console().print(f"no {resume_path(output)}: nothing to resume, starting from scratch", markup=False)
             if not val and dist.is_main:
                 console().print("warning: no --val-scenes: no held-out metrics and no early stopping; "
                                 "the checkpoint is rewritten after every epoch", markup=False)
