@@ -19,6 +19,10 @@ from genls_cli.errors import GenlsError
 COMMANDS: list[tuple[str, str, str]] = [
     ("synth", "synth", "synth"),
     ("preprocess", "preprocess", "preprocess"),
+    ("ae-pretrain", "ae_pretrain", "ae_pretrain"),
+    ("ae-ablate", "ae_ablate", "ae_ablate"),
+    ("ae-eval", "ae_info", "ae_eval"),
+    ("ae-info", "ae_info", "ae_info"),
 ]
 
 app = typer.Typer(

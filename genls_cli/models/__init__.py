@@ -1,1 +1,1 @@
-"""Model loaders shared by the commands: OpenCLIP (image and text towers) and SAM."""
+"""Models: OpenCLIP (image and text towers), SAM, and the generalized language autoencoder."""
