@@ -6,11 +6,26 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain preprocess synth --help --version" -- "$cur"))
         return
     fi
     local opts=""
     case "$cmd" in
+        ae-ablate)
+            opts="--help -h"
+            ;;
+        ae-eval)
+            opts="--help -h"
+            ;;
+        ae-info)
+            opts="--help -h"
+            ;;
+        ae-pretrain)
+            opts="--help -h"
+            ;;
+        preprocess)
+            opts="--help -h"
+            ;;
         synth)
             opts="--help -h"
             ;;
