@@ -88,6 +88,8 @@ def preprocess(
 
     Writes SCENE_DIR/language_features/<stem>.npz, skipping images already done (resumable).
 
+    Example: genls preprocess scenes/ramen --sam-checkpoint sam_vit_h_4b8939.pth --shard 0/4 --json
+
     For tests only: --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same pipeline with tiny random-weight models, no downloads.
     """
     from genls_cli.errors import GenlsError, require_dir
