@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+import genls_cli  # noqa: F401  (first, so its OpenMP settings apply before torch loads)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -18,6 +18,10 @@ using torch::Tensor;
 namespace {
 
 constexpr int TS = GENLS_TILE_SIZE;
+// Below these sizes a loop runs on one thread: waking the team costs more than it saves, and on a
+// busy machine threads that wait at a barrier for a descheduled peer waste whole time slices.
+constexpr int64_t PAR_MIN_GAUSSIANS = 20000;
+constexpr int64_t PAR_MIN_KEYS = 20000;
 
 genls::Camera make_camera(const Tensor& viewmat, const Tensor& K, int64_t width, int64_t height) {
   auto V = viewmat.to(torch::kFloat32).contiguous();
@@ -187,7 +191,7 @@ std::vector<Tensor> project_forward(Tensor means, Tensor quats, Tensor scales, T
   float *om = means2d.data_ptr<float>(), *oc = conics.data_ptr<float>(), *od = depths.data_ptr<float>();
   float* oo = opac.data_ptr<float>();
   int* orad = radii.data_ptr<int>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n >= PAR_MIN_GAUSSIANS)
   for (int64_t g = 0; g < n; ++g) {
     genls::ProjCache k;
     genls::Projected p;
@@ -221,7 +225,7 @@ std::vector<Tensor> project_backward(Tensor means, Tensor quats, Tensor scales, 
   const float *gd = v_depths.data_ptr<float>(), *go = v_opac.data_ptr<float>();
   float *vm = v_means.data_ptr<float>(), *vq = v_quats.data_ptr<float>(), *vs = v_scales.data_ptr<float>();
   float* vo = v_opacities.data_ptr<float>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n >= PAR_MIN_GAUSSIANS)
   for (int64_t g = 0; g < n; ++g) {
     if (rad[2 * g] <= 0 || rad[2 * g + 1] <= 0) continue;
     genls::ProjCache k;
@@ -248,7 +252,7 @@ std::vector<Tensor> bin_tiles(Tensor means2d, Tensor radii, Tensor depths, int64
   Tensor gauss_offsets = torch::zeros({n + 1}, i64);
   int64_t* goff = gauss_offsets.data_ptr<int64_t>();
   std::vector<int> rect(4 * n);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n >= PAR_MIN_GAUSSIANS)
   for (int64_t g = 0; g < n; ++g) {
     int x0 = 0, x1 = 0, y0 = 0, y1 = 0;
     if (rad[2 * g] > 0 && rad[2 * g + 1] > 0) {
@@ -265,7 +269,7 @@ std::vector<Tensor> bin_tiles(Tensor means2d, Tensor radii, Tensor depths, int64
   const int64_t total = goff[n];
   std::vector<int32_t> key_tile(total);
   std::vector<int32_t> key_gid(total);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n >= PAR_MIN_GAUSSIANS)
   for (int64_t g = 0; g < n; ++g) {
     int64_t k = goff[g];
     for (int ty = rect[4 * g + 2]; ty < rect[4 * g + 3]; ++ty)
@@ -286,7 +290,7 @@ std::vector<Tensor> bin_tiles(Tensor means2d, Tensor radii, Tensor depths, int64
     std::vector<int64_t> cursor(toff, toff + n_tiles);
     for (int64_t k = 0; k < total; ++k) slot[cursor[key_tile[k]]++] = k;  // stable: index order
   }
-#pragma omp parallel for schedule(dynamic, 16)
+#pragma omp parallel for schedule(dynamic, 16) if (total >= PAR_MIN_KEYS)
   for (int64_t t = 0; t < n_tiles; ++t) {
     std::stable_sort(slot + toff[t], slot + toff[t + 1], [&](int64_t a, int64_t b) {
       return dep[key_gid[a]] < dep[key_gid[b]];
@@ -396,7 +400,7 @@ std::vector<Tensor> rasterize_forward(Tensor means2d, Tensor conics, Tensor opac
   float* img = image.data_ptr<float>();
   double* tfin = t_final.data_ptr<double>();
   int* lst = last.data_ptr<int>();
-#pragma omp parallel
+#pragma omp parallel if (gauss_ids.numel() >= PAR_MIN_KEYS)
   {
     FwdScratch s;
     s.acc.resize(in.C * 256);
@@ -533,7 +537,7 @@ std::vector<Tensor> rasterize_backward(Tensor means2d, Tensor conics, Tensor opa
   const double* tfin = t_final.data_ptr<double>();
   const int* lst = last.data_ptr<int>();
   const float *vimg = v_image.data_ptr<float>(), *valpha = v_alpha.data_ptr<float>();
-#pragma omp parallel
+#pragma omp parallel if (gauss_ids.numel() >= PAR_MIN_KEYS)
   {
     BwdScratch s;
     s.B.resize(C * 256);
@@ -549,7 +553,7 @@ std::vector<Tensor> rasterize_backward(Tensor means2d, Tensor conics, Tensor opa
   const int64_t* goff = gauss_offsets.data_ptr<int64_t>();
   float *vm = v_means2d.data_ptr<float>(), *vc = v_conics.data_ptr<float>(), *vo = v_opac.data_ptr<float>();
   float* vfe = v_features.data_ptr<float>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n >= PAR_MIN_GAUSSIANS)
   for (int64_t g = 0; g < n; ++g) {
     for (int64_t s = goff[g]; s < goff[g + 1]; ++s) {
       const float* kg = key_grad.data() + s * stride;
