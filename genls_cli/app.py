@@ -23,6 +23,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("ae-ablate", "ae_ablate", "ae_ablate"),
     ("ae-eval", "ae_info", "ae_eval"),
     ("ae-info", "ae_info", "ae_info"),
+    ("fit-rgb", "fit_rgb", "fit_rgb"),
 ]
 
 app = typer.Typer(

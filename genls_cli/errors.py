@@ -16,6 +16,12 @@ class GenlsError(Exception):
     exit_code = 2
 
 
+class Interrupted(GenlsError):
+    """Ctrl-C during a long run, after its state was saved; exits 130 like a shell interrupt."""
+
+    exit_code = 130
+
+
 def require_file(path: str | Path, what: str = "file") -> Path:
     """Return ``path`` as a Path if it is an existing regular file, else raise GenlsError."""
     p = Path(path)

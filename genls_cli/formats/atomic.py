@@ -22,6 +22,8 @@ def check_writable(path: str | Path) -> Path:
             parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise GenlsError(f"{p}: cannot create output directory ({e.strerror})") from None
+    if not parent.is_dir():
+        raise GenlsError(f"{p}: cannot write here, {parent} is not a directory")
     if not os.access(parent, os.W_OK):
         raise GenlsError(f"{p}: output directory is not writable")
     return p

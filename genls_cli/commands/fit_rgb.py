@@ -1,0 +1,180 @@
+"""``genls fit-rgb``: photometric 3D Gaussian Splatting of a posed image set."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, emit_json, log, progress
+
+_TRAIN = "Training (3DGS defaults)"
+_DENSE = "Densification"
+_IO = "Evaluation and output"
+
+
+def fit_rgb(
+    scene_dir: Annotated[Path, typer.Argument(help="Scene folder (COLMAP sparse/0 + images/, or transforms.json).",
+                                              show_default=False)],
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", show_default=False,
+                                                   help="Output PLY [default: SCENE_DIR/scene.ply].")] = None,
+    iterations: Annotated[int, typer.Option("--iterations", min=1, rich_help_panel=_TRAIN)] = 30_000,
+    sh_degree: Annotated[int, typer.Option("--sh-degree", min=0, max=3, rich_help_panel=_TRAIN,
+                                           help="Largest SH degree, reached one step per 1000 iterations.")] = 3,
+    resolution: Annotated[Optional[int], typer.Option(
+        "--resolution", "-r", show_default=False, rich_help_panel=_TRAIN,
+        help="1, 2, 4, 8 divide the image size; other values are a target width. Default: height capped at 1080.")] = None,
+    lambda_dssim: Annotated[float, typer.Option("--lambda-dssim", rich_help_panel=_TRAIN,
+                                                help="Weight of (1 - SSIM) in the loss.")] = 0.2,
+    random_background: Annotated[bool, typer.Option("--random-background", rich_help_panel=_TRAIN,
+                                                    help="Render on a random colour each iteration.")] = False,
+    background: Annotated[str, typer.Option("--background", rich_help_panel=_TRAIN,
+                                            help="Background colour R,G,B in [0, 1].")] = "0,0,0",
+    densify_from: Annotated[int, typer.Option("--densify-from", rich_help_panel=_DENSE)] = 500,
+    densify_until: Annotated[Optional[int], typer.Option(
+        "--densify-until", rich_help_panel=_DENSE, show_default=False,
+        help="Last densification (and opacity reset) iteration [default: half the run, at most 15000].")] = None,
+    densify_interval: Annotated[int, typer.Option("--densify-interval", min=1, rich_help_panel=_DENSE)] = 100,
+    densify_grad_threshold: Annotated[float, typer.Option("--densify-grad-threshold", rich_help_panel=_DENSE,
+                                                          help="Mean view-space gradient (NDC units) that triggers "
+                                                               "clone/split.")] = 0.0002,
+    opacity_reset_interval: Annotated[int, typer.Option("--opacity-reset-interval", min=1,
+                                                        rich_help_panel=_DENSE)] = 3000,
+    eval: Annotated[bool, typer.Option("--eval", rich_help_panel=_IO,
+                                       help="Hold out every 8th image as a test view and report PSNR/SSIM.")] = False,
+    test_every: Annotated[int, typer.Option("--test-every", min=0, rich_help_panel=_IO,
+                                            help="Evaluate the test views every N iterations (0: at the end only).")] = 0,
+    save_every: Annotated[int, typer.Option("--save-every", min=0, rich_help_panel=_IO,
+                                            help="Write a checkpoint every N iterations (0: only on Ctrl-C).")] = 0,
+    checkpoint: Annotated[Optional[Path], typer.Option(
+        "--checkpoint", show_default=False, rich_help_panel=_IO,
+        help="Checkpoint file [default: OUTPUT with .ckpt.safetensors].")] = None,
+    resume: Annotated[bool, typer.Option("--resume", rich_help_panel=_IO,
+                                         help="Continue from the checkpoint.")] = False,
+    save_renders: Annotated[Optional[Path], typer.Option(
+        "--save-renders", show_default=False, rich_help_panel=_IO,
+        help="Write PNG renders of the test views (all views without --eval) to this folder.")] = None,
+    backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto, torch, cpu or cuda.")] = "auto",
+    device: DeviceOpt = "auto",
+    seed: SeedOpt = 0,
+    json_out: JsonOpt = False,
+) -> None:
+    """Fit a 3D Gaussian Splatting scene to posed images (the geometry the language field attaches to).
+
+    Writes a 3DGS-compatible PLY. Ctrl-C saves a checkpoint and a valid PLY; --resume continues.
+
+    Example: genls fit-rgb scenes/demo -o demo.ply --iterations 7000 --eval --json
+    """
+    from genls_cli.errors import GenlsError, Interrupted, require_dir
+    from genls_cli.formats.atomic import check_writable
+
+    root = require_dir(scene_dir, "scene directory")
+    out = output or root / "scene.ply"
+    check_writable(out)
+    ckpt = checkpoint or out.with_name(out.name + ".ckpt.safetensors")
+    check_writable(ckpt)
+    if resume and not ckpt.is_file():
+        raise GenlsError(f"{ckpt}: no checkpoint to resume from")
+    if save_renders is not None:
+        if save_renders.exists() and not save_renders.is_dir():
+            raise GenlsError(f"{save_renders}: exists and is not a directory")
+    try:
+        bg = tuple(float(v) for v in background.split(","))
+    except ValueError:
+        bg = ()
+    if len(bg) != 3 or not all(0.0 <= v <= 1.0 for v in bg):
+        raise GenlsError(f"--background {background}: expected three numbers in [0, 1], e.g. 1,1,1")
+    if backend not in ("auto", "torch", "cpu", "cuda"):
+        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+
+    import torch
+
+    from genls_cli.device import resolve_device
+    from genls_cli.fitting.densify import DensifyConfig
+    from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, train
+    from genls_cli.formats.ply import write_ply
+    from genls_cli.scenes import load_scene
+
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    scene = load_scene(root, resolution)
+    cfg = RGBConfig(iterations=iterations, sh_degree=sh_degree, lambda_dssim=lambda_dssim,
+                    densify_from=densify_from, densify_until=densify_until, densify_interval=densify_interval,
+                    opacity_reset_interval=opacity_reset_interval,
+                    densify=DensifyConfig(grad_threshold=densify_grad_threshold),
+                    random_background=random_background, background=bg, seed=seed, backend=backend)
+    trainer = RGBTrainer(scene, cfg, device=dev, eval=eval)
+    resumed_from = None
+    if resume:
+        trainer.load_checkpoint(ckpt)
+        resumed_from = trainer.iteration
+        log(f"resumed from {ckpt} at iteration {trainer.iteration}")
+    log(f"fit-rgb: {len(trainer.train_cams)} training and {len(trainer.test_cams)} test views, "
+        f"{trainer.gaussians.num} initial Gaussians, device {dev}")
+    evals: list[dict] = []
+
+    def on_eval(it: int, metrics: dict) -> None:
+        evals.append({"iteration": it, **metrics})
+        log(f"[iteration {it}] test PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.4f}")
+
+    recent: list[float] = []
+    seconds = 0.0
+    with progress() as bar:
+        task = bar.add_task("fit-rgb", total=iterations, completed=trainer.iteration, status="")
+
+        def on_step(it: int, info: dict) -> None:
+            recent.append(info["psnr"])
+            del recent[:-100]
+            if it % 10 == 0 or it == iterations:
+                bar.update(task, completed=it, status=f"loss {info['loss']:.4f}  PSNR {sum(recent) / len(recent):.2f}"
+                                                      f"  {trainer.gaussians.num} Gaussians")
+
+        try:
+            seconds = train(trainer, iterations, on_step, test_every, on_eval, save_every, ckpt)
+        except KeyboardInterrupt:
+            trainer.save_checkpoint(ckpt)
+            write_ply(out, trainer.cloud())
+            raise Interrupted(f"interrupted at iteration {trainer.iteration}: wrote {out} and {ckpt}; "
+                                 "continue with --resume") from None
+
+    write_ply(out, trainer.cloud())
+    if save_every:
+        trainer.save_checkpoint(ckpt)
+    result = {"output": str(out), "iterations": trainer.iteration, "gaussians": trainer.gaussians.num,
+              "seconds": round(seconds, 2), "device": dev, "backend": backend,
+              "train_psnr": round(sum(recent) / len(recent), 3) if recent else None,
+              "resumed_from": resumed_from}
+    if trainer.test_cams:
+        final = trainer.evaluate()
+        result["test"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in final.items()}
+        result["evaluations"] = evals
+        log(f"test PSNR {final['psnr']:.2f} dB, SSIM {final['ssim']:.4f} on {final['views']} views")
+        from genls_cli.fitting.metrics import lpips_fn
+
+        lp = lpips_fn(dev)
+        if lp is not None:
+            result["test"]["lpips"] = round(sum(lp(trainer.render(c).image.clamp(0, 1), trainer.test_images.get(c))
+                                                for c in trainer.test_cams) / len(trainer.test_cams), 4)
+    if save_renders is not None:
+        result["renders"] = _save_renders(trainer, save_renders)
+    log(f"wrote {out} ({trainer.gaussians.num} Gaussians, {seconds:.1f} s)")
+    if json_out:
+        emit_json(result)
+
+
+def _save_renders(trainer, folder: Path) -> list[str]:
+    import cv2
+    import numpy as np
+    import torch
+
+    folder.mkdir(parents=True, exist_ok=True)
+    cams = trainer.test_cams or trainer.train_cams
+    paths = []
+    with torch.no_grad():
+        for cam in cams:
+            img = trainer.render(cam).image.clamp(0, 1).cpu().numpy()
+            path = folder / f"{cam.stem}.png"
+            cv2.imwrite(str(path), cv2.cvtColor(np.round(img * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+            paths.append(str(path))
+    return paths

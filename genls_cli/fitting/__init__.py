@@ -1,0 +1,1 @@
+"""Fitting: photometric 3DGS (fit-rgb) and the language field (fit-lang)."""

@@ -1,0 +1,269 @@
+"""Photometric 3D Gaussian Splatting (Kerbl et al. 2023) on the genls op layer.
+
+The recipe is 3DGS's: initialisation from the scene's points, SH degree raised every 1000
+iterations, Adam with the paper's learning rates (position decayed exponentially and scaled by
+the scene extent), loss (1 - λ) L1 + λ (1 - SSIM), densification from 500 to 15000 every 100
+iterations, opacity reset every 3000. Everything the loop depends on (parameters, Adam moments,
+densification statistics, the random generator, the camera order) is in the checkpoint, so a
+resumed run continues to the same state as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from genls_cli import __version__
+from genls_cli.errors import GenlsError
+from genls_cli.fitting import densify as D
+from genls_cli.fitting.adam import Adam
+from genls_cli.fitting.gaussians import PARAMS, Gaussians, init_from_points
+from genls_cli.fitting.metrics import psnr, ssim
+from genls_cli.ops import rasterize
+from genls_cli.scenes import Camera, Scene
+
+
+@dataclass
+class RGBConfig:
+    iterations: int = 30_000
+    sh_degree: int = 3
+    sh_interval: int = 1000
+    position_lr_init: float = 0.00016
+    position_lr_final: float = 0.0000016
+    position_lr_max_steps: int | None = None  # None: decay over the whole run (3DGS: 30000 = iterations)
+    feature_lr: float = 0.0025
+    opacity_lr: float = 0.05
+    scaling_lr: float = 0.005
+    rotation_lr: float = 0.001
+    lambda_dssim: float = 0.2
+    densify_from: int = 500
+    densify_until: int | None = None  # None: half the run, at most 15000 (3DGS: 15000 of 30000)
+    densify_interval: int = 100
+    opacity_reset_interval: int = 3000
+    densify: D.DensifyConfig = field(default_factory=D.DensifyConfig)
+    random_background: bool = False
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    max_points: int = 100_000  # random initial points when the scene has none
+    seed: int = 0
+    backend: str = "auto"
+
+
+def expon_lr(step: int, init: float, final: float, max_steps: int) -> float:
+    """3DGS's log-linear decay from ``init`` (step 0) to ``final`` (``max_steps`` and after)."""
+    if step < 0 or (init == 0 and final == 0):
+        return 0.0
+    t = min(max(step / max(max_steps, 1), 0.0), 1.0)
+    return math.exp(math.log(init) * (1 - t) + math.log(final) * t)
+
+
+class ImageCache:
+    """Training images as uint8 tensors on the device (float copies would take 4x the memory)."""
+
+    def __init__(self, cameras: list[Camera], device):
+        self.images = {}
+        for cam in cameras:
+            img = cam.load_image()
+            self.images[cam.name] = torch.from_numpy(np.round(img * 255).astype(np.uint8)).to(device)
+
+    def get(self, cam: Camera) -> torch.Tensor:
+        return self.images[cam.name].float() / 255.0
+
+
+class RGBTrainer:
+    def __init__(self, scene: Scene, cfg: RGBConfig, device: str = "cpu", eval: bool = False):
+        self.scene, self.cfg, self.device = scene, cfg, torch.device(device)
+        self.train_cams, self.test_cams = scene.split(eval=eval)
+        if not self.train_cams:
+            raise GenlsError(f"{scene.root}: no training images")
+        self.extent = scene.extent
+        points, colors = scene.initial_points(cfg.max_points, seed=cfg.seed)
+        if len(points) == 0:
+            raise GenlsError(f"{scene.root}: no points to initialise the Gaussians from")
+        self.gaussians = init_from_points(points, colors, cfg.sh_degree, device=self.device)
+        self.opt = Adam(self.gaussians.params(), self._lrs(0))
+        self.stats = D.DensifyStats.zeros(self.gaussians.num, self.device)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.iteration = 0
+        self.active_sh = 0
+        self.order: list[int] = []
+        self.images = ImageCache(self.train_cams, self.device)
+        self.test_images = ImageCache(self.test_cams, self.device) if self.test_cams else None
+        self._enable_grads()
+
+    # ------------------------------------------------------------------ helpers
+    def _lrs(self, step: int) -> dict[str, float]:
+        c = self.cfg
+        return {
+            "means": expon_lr(step, c.position_lr_init * self.extent, c.position_lr_final * self.extent,
+                              c.position_lr_max_steps or c.iterations),
+            "sh_dc": c.feature_lr, "sh_rest": c.feature_lr / 20.0, "opacity_logits": c.opacity_lr,
+            "log_scales": c.scaling_lr, "quats": c.rotation_lr,
+        }
+
+    def _enable_grads(self) -> None:
+        for name in PARAMS:
+            t = getattr(self.gaussians, name)
+            if not t.requires_grad:
+                setattr(self.gaussians, name, t.detach().requires_grad_(True))
+
+    def _next_camera(self) -> Camera:
+        if not self.order:
+            self.order = torch.randperm(len(self.train_cams), generator=self.generator).tolist()
+        return self.train_cams[self.order.pop()]
+
+    def camera_tensors(self, cam: Camera):
+        viewmat = torch.as_tensor(cam.viewmat, dtype=torch.float32, device=self.device)
+        K = torch.as_tensor(cam.K, dtype=torch.float32, device=self.device)
+        center = torch.as_tensor(cam.center, dtype=torch.float32, device=self.device)
+        return viewmat, K, center
+
+    def render(self, cam: Camera, background: torch.Tensor | None = None, sh_degree: int | None = None):
+        g = self.gaussians
+        viewmat, K, center = self.camera_tensors(cam)
+        bg = background if background is not None else torch.tensor(self.cfg.background, device=self.device)
+        colors = g.colors(center, self.active_sh if sh_degree is None else sh_degree)
+        return rasterize(g.means, g.quats, g.scales(), g.opacities(), colors, viewmat, K, cam.width, cam.height,
+                         background=bg, backend=self.cfg.backend)
+
+    # ------------------------------------------------------------------ training
+    @property
+    def densify_until(self) -> int:
+        c = self.cfg
+        return c.densify_until if c.densify_until is not None else min(15_000, c.iterations // 2)
+
+    def step(self, report: Callable[[int], None] | None = None) -> dict[str, float]:
+        """One iteration. ``report(iteration)`` runs after the parameter update and before
+        densification and the opacity reset, where 3DGS reports its test metrics."""
+        c = self.cfg
+        until = self.densify_until
+        self.iteration += 1
+        it = self.iteration
+        self.opt.lrs = self._lrs(it)
+        if it % c.sh_interval == 0 and self.active_sh < c.sh_degree:
+            self.active_sh += 1
+        cam = self._next_camera()
+        gt = self.images.get(cam)
+        if c.random_background:
+            bg = torch.rand(3, generator=self.generator).to(self.device)
+        else:
+            bg = torch.tensor(c.background, device=self.device)
+        out = self.render(cam, bg)
+        out.means2d.retain_grad()
+        l1 = (out.image - gt).abs().mean()
+        loss = (1.0 - c.lambda_dssim) * l1 + c.lambda_dssim * (1.0 - ssim(out.image, gt))
+        for p in self.gaussians.params().values():
+            p.grad = None
+        loss.backward()
+        with torch.no_grad():
+            if it < until:
+                self.stats.add(out.means2d.grad, out.radii, cam.width, cam.height)
+            self.opt.step(self.gaussians.params())
+            info = {"loss": float(loss), "psnr": psnr(out.image.detach().clamp(0, 1), gt)}
+        if report is not None:
+            report(it)
+        with torch.no_grad():
+            if it < until:
+                if it > c.densify_from and it % c.densify_interval == 0:
+                    screen = c.densify.max_screen_size if it > c.opacity_reset_interval else None
+                    info.update(D.densify_and_prune(self.gaussians, self.opt, self.stats, c.densify, self.extent,
+                                                    screen, self.generator))
+                    self._enable_grads()
+                if it % c.opacity_reset_interval == 0:
+                    D.reset_opacity(self.gaussians, self.opt)
+                    self._enable_grads()
+        return info
+
+    @torch.no_grad()
+    def evaluate(self, cameras: list[Camera] | None = None) -> dict:
+        cams = self.test_cams if cameras is None else cameras
+        if not cams:
+            return {}
+        cache = self.test_images if cameras is None else ImageCache(cams, self.device)
+        ps, ss = [], []
+        for cam in cams:
+            img = self.render(cam).image.clamp(0, 1)
+            gt = cache.get(cam)
+            ps.append(psnr(img, gt))
+            ss.append(float(ssim(img, gt)))
+        return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cams)}
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        t = {f"param.{k}": v.detach().contiguous().cpu() for k, v in self.gaussians.params().items()}
+        t.update({k: v.contiguous().cpu() for k, v in self.opt.state_tensors().items()})
+        for name in ("grad_accum", "denom", "max_radii"):
+            t[f"stats.{name}"] = getattr(self.stats, name).contiguous().cpu()
+        t["rng"] = self.generator.get_state()
+        t["order"] = torch.tensor(self.order, dtype=torch.int64)
+        return t
+
+    def save_checkpoint(self, path: Path) -> None:
+        from safetensors.torch import save_file
+
+        from genls_cli.formats.atomic import atomic_path
+
+        meta = {"genls": __version__, "kind": "genls fit-rgb checkpoint", "iteration": str(self.iteration),
+                "active_sh": str(self.active_sh), "config": json.dumps(_config_dict(self.cfg)),
+                "scene": str(self.scene.root), "cameras": str(len(self.train_cams))}
+        with atomic_path(path, suffix=".safetensors") as tmp:
+            save_file(self.state_tensors(), str(tmp), metadata=meta)
+
+    def load_checkpoint(self, path: Path) -> None:
+        from safetensors import SafetensorError, safe_open
+
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata() or {}
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
+        except (SafetensorError, OSError, ValueError) as e:
+            raise GenlsError(f"{path}: not a readable checkpoint ({e})") from None
+        if meta.get("kind") != "genls fit-rgb checkpoint":
+            raise GenlsError(f"{path}: not a genls fit-rgb checkpoint")
+        if int(meta.get("cameras", -1)) != len(self.train_cams):
+            raise GenlsError(f"{path}: checkpoint was made with {meta.get('cameras')} training images, "
+                             f"the scene has {len(self.train_cams)}")
+        for k in PARAMS:
+            setattr(self.gaussians, k, tensors[f"param.{k}"].to(self.device))
+        self.opt.load_state_tensors(tensors, self.device)
+        self.stats = D.DensifyStats(*(tensors[f"stats.{n}"].to(self.device) for n in ("grad_accum", "denom", "max_radii")))
+        self.generator.set_state(tensors["rng"])
+        self.order = tensors["order"].tolist()
+        self.iteration = int(meta["iteration"])
+        self.active_sh = int(meta["active_sh"])
+        self._enable_grads()
+
+    def cloud(self):
+        meta = {"genls_version": __version__}
+        return self.gaussians.to_cloud(meta)
+
+
+def _config_dict(cfg: RGBConfig) -> dict:
+    d = asdict(cfg)
+    return d
+
+
+def train(trainer: RGBTrainer, until: int, on_step: Callable[[int, dict], None] | None = None,
+          test_every: int = 0, on_eval: Callable[[int, dict], None] | None = None,
+          save_every: int = 0, checkpoint: Path | None = None) -> float:
+    """Run iterations up to ``until``; returns the seconds spent. KeyboardInterrupt propagates
+    after the caller-visible state is consistent (between iterations)."""
+    start = time.perf_counter()
+    def report(it: int) -> None:
+        if test_every and it % test_every == 0 and trainer.test_cams and on_eval:
+            on_eval(it, trainer.evaluate())
+
+    while trainer.iteration < until:
+        info = trainer.step(report)
+        it = trainer.iteration
+        if on_step:
+            on_step(it, info)
+        if save_every and checkpoint is not None and it % save_every == 0:
+            trainer.save_checkpoint(checkpoint)
+    return time.perf_counter() - start
