@@ -8,6 +8,7 @@ the op layer falls back to the torch backend.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import os
 import shutil
@@ -42,8 +43,21 @@ def _build(name: str, sources: list[Path], cuda: bool, verbose: bool = False):
 
     cflags = ["-O3", "-ffp-contract=off", "-fopenmp", "-Wno-psabi"]
     ldflags = ["-fopenmp"]
-    cuda_flags = ["-O3"] if cuda else None
-    tag = _source_hash(sources, f"{torch.__version__}|{cflags}|{cuda_flags}")
+    # --fmad=false: nvcc would otherwise contract a*b+c into one FMA (a single rounding), while
+    # the CPU kernel (-ffp-contract=off) and the torch reference round every operation. genls_exp's
+    # round-to-integer trick and the sigma/alpha/transmittance steps must round the same way for the
+    # skip/stop decisions to agree bit for bit, and one flag covers all of genls_math.h (projection
+    # included) without spelling every product as __fmul_rn/__fadd_rn. The cost is a few more
+    # instructions in the inner loops.
+    cuda_flags = ["-O3", "--fmad=false"] if cuda else None
+    # the target architectures are part of the build: a cache built for one GPU must not be
+    # loaded for another
+    arch = ""
+    if cuda:
+        arch = os.environ.get("TORCH_CUDA_ARCH_LIST", "")
+        if not arch and torch.cuda.is_available():  # torch then builds for the visible GPU
+            arch = "%d.%d" % torch.cuda.get_device_capability()
+    tag = _source_hash(sources, f"{torch.__version__}|{cflags}|{cuda_flags}|{arch}")
     build_dir = cache_root() / f"{name}_{tag}"
     build_dir.mkdir(parents=True, exist_ok=True)
     kwargs = dict(
@@ -79,11 +93,25 @@ def load_cpu_kernels(required: bool = False):
         return None
 
 
-def nvcc_available() -> bool:
+def cuda_toolkit_root() -> str | None:
+    """A CUDA toolkit root holding both bin/nvcc and include/cuda_runtime_api.h, or None.
+
+    torch guesses CUDA_HOME from the nvcc on PATH, which goes wrong when that nvcc is a wrapper
+    script (``/usr/local/bin/nvcc`` gives ``/usr/local``, where the headers are not): so the
+    candidates are checked for the headers too, the usual install places last.
+    """
     from torch.utils import cpp_extension
 
-    home = cpp_extension.CUDA_HOME
-    return bool(home) and (Path(home) / "bin" / "nvcc").exists()
+    candidates = [os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH"), cpp_extension.CUDA_HOME,
+                  "/usr/local/cuda", *sorted(glob.glob("/usr/local/cuda-*"), reverse=True)]
+    for root in candidates:
+        if root and (Path(root) / "bin" / "nvcc").exists() and (Path(root) / "include" / "cuda_runtime_api.h").exists():
+            return root
+    return None
+
+
+def nvcc_available() -> bool:
+    return cuda_toolkit_root() is not None
 
 
 @lru_cache(maxsize=None)
@@ -94,8 +122,12 @@ def load_cuda_kernels(required: bool = False):
     try:
         if torch.version.cuda is None:
             raise KernelBuildError("this torch build has no CUDA support")
-        if not nvcc_available():
-            raise KernelBuildError("nvcc not found (set CUDA_HOME)")
+        root = cuda_toolkit_root()
+        if root is None:
+            raise KernelBuildError("no CUDA toolkit found (nvcc and cuda_runtime_api.h; set CUDA_HOME)")
+        from torch.utils import cpp_extension
+
+        cpp_extension.CUDA_HOME = root  # the include, library and nvcc paths of the build use it
         if "TORCH_CUDA_ARCH_LIST" not in os.environ and not torch.cuda.is_available():
             # no GPU to detect: compile for Ampere with PTX that newer GPUs JIT-compile
             os.environ["TORCH_CUDA_ARCH_LIST"] = "8.0+PTX"
