@@ -44,10 +44,20 @@ namespace {
 
 constexpr int TS = GENLS_TILE_SIZE;
 
+const char* dtype_name(torch::ScalarType t) {  // as Python spells them
+  switch (t) {
+    case torch::kFloat32: return "float32";
+    case torch::kFloat64: return "float64";
+    case torch::kInt32: return "int32";
+    case torch::kInt64: return "int64";
+    default: return c10::toString(t);
+  }
+}
+
 void check_cuda(const Tensor& t, const char* name, torch::ScalarType dtype, const Tensor& like) {
   TORCH_CHECK(t.is_cuda(), name, " must be a CUDA tensor");
   TORCH_CHECK(t.device() == like.device(), name, " is on ", t.device(), " but the inputs are on ", like.device());
-  TORCH_CHECK(t.scalar_type() == dtype, name, " must be ", c10::toString(dtype), ", got ", t.scalar_type());
+  TORCH_CHECK(t.scalar_type() == dtype, name, " must be ", dtype_name(dtype), ", got ", dtype_name(t.scalar_type()));
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
 }
 

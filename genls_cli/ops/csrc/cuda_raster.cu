@@ -19,6 +19,12 @@
 #include "genls_constants.h"
 #include "genls_math.h"
 
+// Every launch goes through this macro, so that tests/cuda_emu can run this file's kernels on the
+// host (fibers for threads) to check their logic on machines without a GPU.
+#ifndef GENLS_LAUNCH
+#define GENLS_LAUNCH(kernel, grid, block, stream) kernel<<<(grid), (block), 0, (stream)>>>
+#endif
+
 namespace {
 
 constexpr int TS = GENLS_TILE_SIZE;
@@ -390,13 +396,13 @@ __global__ void __launch_bounds__(BLOCK) rasterize_backward_kernel(RasterArgs a,
 template <int CM>
 cudaError_t launch_forward_cm(int n_tiles, const RasterArgs& a, float* image, double* t_final, int* last,
                               cudaStream_t s) {
-  rasterize_forward_kernel<CM><<<n_tiles, BLOCK, 0, s>>>(a, image, t_final, last);
+  GENLS_LAUNCH(rasterize_forward_kernel<CM>, n_tiles, BLOCK, s)(a, image, t_final, last);
   return cudaGetLastError();
 }
 
 template <int CM>
 cudaError_t launch_backward_cm(int n_tiles, const RasterArgs& a, const BackwardArgs& o, cudaStream_t s) {
-  rasterize_backward_kernel<CM><<<n_tiles, BLOCK, 0, s>>>(a, o);
+  GENLS_LAUNCH(rasterize_backward_kernel<CM>, n_tiles, BLOCK, s)(a, o);
   return cudaGetLastError();
 }
 
@@ -421,8 +427,8 @@ cudaError_t project_forward(int64_t n, const float* means, const float* quats, c
                             const float* opacities, const genls::Camera& cam, bool antialias, float* means2d,
                             float* conics, float* depths, int* radii, float* opac, cudaStream_t s) {
   if (n == 0) return cudaSuccess;
-  project_forward_kernel<<<blocks_for(n, 256), 256, 0, s>>>(n, means, quats, scales, opacities, cam, antialias,
-                                                            means2d, conics, depths, radii, opac);
+  GENLS_LAUNCH(project_forward_kernel, blocks_for(n, 256), 256, s)(n, means, quats, scales, opacities, cam,
+                                                                  antialias, means2d, conics, depths, radii, opac);
   return cudaGetLastError();
 }
 
@@ -432,29 +438,29 @@ cudaError_t project_backward(int64_t n, const float* means, const float* quats, 
                              const float* v_opac, float* v_means, float* v_quats, float* v_scales,
                              float* v_opacities, cudaStream_t s) {
   if (n == 0) return cudaSuccess;
-  project_backward_kernel<<<blocks_for(n, 256), 256, 0, s>>>(n, means, quats, scales, opacities, cam, antialias,
-                                                             radii, v_means2d, v_conics, v_depths, v_opac, v_means,
-                                                             v_quats, v_scales, v_opacities);
+  GENLS_LAUNCH(project_backward_kernel, blocks_for(n, 256), 256, s)(n, means, quats, scales, opacities, cam,
+                                                                   antialias, radii, v_means2d, v_conics, v_depths,
+                                                                   v_opac, v_means, v_quats, v_scales, v_opacities);
   return cudaGetLastError();
 }
 
 cudaError_t tile_rects(int64_t n, const float* means2d, const int* radii, int tiles_x, int tiles_y, int* rects,
                        int64_t* counts, cudaStream_t s) {
   if (n == 0) return cudaSuccess;
-  tile_rects_kernel<<<blocks_for(n, 256), 256, 0, s>>>(n, means2d, radii, tiles_x, tiles_y, rects, counts);
+  GENLS_LAUNCH(tile_rects_kernel, blocks_for(n, 256), 256, s)(n, means2d, radii, tiles_x, tiles_y, rects, counts);
   return cudaGetLastError();
 }
 
 cudaError_t fill_keys(int64_t n, const int* rects, const int64_t* gauss_offsets, const float* depths, int tiles_x,
                       int64_t* keys, int64_t* key_gid, cudaStream_t s) {
   if (n == 0) return cudaSuccess;
-  fill_keys_kernel<<<blocks_for(n, 256), 256, 0, s>>>(n, rects, gauss_offsets, depths, tiles_x, keys, key_gid);
+  GENLS_LAUNCH(fill_keys_kernel, blocks_for(n, 256), 256, s)(n, rects, gauss_offsets, depths, tiles_x, keys, key_gid);
   return cudaGetLastError();
 }
 
 cudaError_t tile_offsets(int64_t m, const int64_t* sorted_keys, int64_t n_tiles, int64_t* offsets, cudaStream_t s) {
   if (m == 0) return cudaSuccess;
-  tile_offsets_kernel<<<blocks_for(m, 256), 256, 0, s>>>(m, sorted_keys, n_tiles, offsets);
+  GENLS_LAUNCH(tile_offsets_kernel, blocks_for(m, 256), 256, s)(m, sorted_keys, n_tiles, offsets);
   return cudaGetLastError();
 }
 
