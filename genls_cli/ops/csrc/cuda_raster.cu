@@ -167,7 +167,7 @@ __global__ void __launch_bounds__(BLOCK) rasterize_forward_kernel(RasterArgs a, 
   const int tid = threadIdx.x;
   const int i = (tile / a.tiles_x) * TS + tid / TS, j = (tile % a.tiles_x) * TS + tid % TS;
   const bool inside = i < a.H && j < a.W;
-  const int64_t pix = (int64_t)i * a.W + j;
+  const int64_t pix = inside ? (int64_t)i * a.W + j : 0;  // pixels past the edge touch no memory
   const int C = a.C;
   const float px = (float)j + 0.5f, py = (float)i + 0.5f;
 
@@ -264,7 +264,7 @@ __global__ void __launch_bounds__(BLOCK) rasterize_backward_kernel(RasterArgs a,
   const int tid = threadIdx.x, lane = tid & 31;
   const int i = (tile / a.tiles_x) * TS + tid / TS, j = (tile % a.tiles_x) * TS + tid % TS;
   const bool inside = i < a.H && j < a.W;
-  const int64_t pix = (int64_t)i * a.W + j;
+  const int64_t pix = inside ? (int64_t)i * a.W + j : 0;  // pixels past the edge touch no memory
   const int C = a.C;
   const float px = (float)j + 0.5f, py = (float)i + 0.5f;
   const int64_t start = a.tile_offsets[tile];
