@@ -543,3 +543,14 @@ def test_command_module_imports_no_numpy():
 
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert proc.stdout.split() == ["False", "False"], proc.stderr
+
+
+def test_package_generate_stays_a_function_after_use(tmp_path):
+    """The writer lives in its own module, so importing it never shadows the package's generate()."""
+    import types
+
+    import genls_cli.synth as synth
+
+    synth.generate(tmp_path / "a", preset="tiny", seed=0)
+    assert isinstance(synth.generate, types.FunctionType)
+    synth.generate(tmp_path / "b", preset="tiny", seed=0)

@@ -38,7 +38,7 @@ def synth(
     """
     import time
 
-    from genls_cli.synth.generate import check_out_dir, generate, get_preset
+    from genls_cli.synth.writer import check_out_dir, generate, get_preset
 
     spec = get_preset(preset)  # fail before any work on a bad preset or folder
     check_out_dir(out_dir, overwrite)

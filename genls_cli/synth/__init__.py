@@ -35,15 +35,15 @@ def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite
              progress=None) -> dict:
     """Write the ``preset`` scene for ``seed`` into ``out_dir``; returns the manifest (scene.json).
 
-    See :func:`genls_cli.synth.generate.generate` for the files and the manifest's fields.
+    See :func:`genls_cli.synth.writer.generate` for the files and the manifest's fields.
     """
-    from genls_cli.synth.generate import generate as _generate
+    from genls_cli.synth.writer import generate as _generate
 
     return _generate(out_dir, preset=preset, seed=seed, overwrite=overwrite, progress=progress)
 
 
 def read_manifest(scene_dir: str | Path) -> dict:
     """The scene.json of a scene written by :func:`generate`."""
-    from genls_cli.synth.generate import read_manifest as _read
+    from genls_cli.synth.writer import read_manifest as _read
 
     return _read(scene_dir)
