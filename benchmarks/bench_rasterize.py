@@ -27,22 +27,10 @@ sys.path.insert(0, str(ROOT))
 
 
 def garden(channels: int):
-    import numpy as np
-    import torch
+    from genls_cli.ops.scenes import garden_scene
 
-    d = np.load(ROOT / "tests" / "data" / "test_garden.npz")
-    means = torch.from_numpy(d["means3d"]).float()
-    means = means[(means.abs() <= 2).all(1)].contiguous()
-    n = means.shape[0]
-    g = torch.Generator().manual_seed(0)
-    scales = torch.rand(n, 3, generator=g) * (0.02 - 1e-4) + 1e-4
-    quats = torch.randn(n, 4, generator=g)
-    quats = quats / quats.norm(dim=1, keepdim=True)
-    opac = torch.rand(n, generator=g)
-    feats = torch.rand(n, channels, generator=g)
-    viewmat = torch.from_numpy(d["viewmats"][0]).float()
-    K = torch.from_numpy(d["Ks"][0]).float()
-    return (means, quats, scales, opac, feats), viewmat, K, int(d["width"]), int(d["height"])
+    scene, viewmat, K, w, h = garden_scene(channels=channels)
+    return tuple(scene), viewmat, K, w, h
 
 
 def time_backend(backend: str, channels: int, repeats: int) -> dict:

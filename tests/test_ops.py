@@ -12,37 +12,11 @@ import torch
 from genls_cli.ops import RasterOutput, kernels, rasterize, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.ops import constants as C
+from genls_cli.ops.scenes import garden_scene, random_scene
+from genls_cli.ops.scenes import test_camera as camera
 
 CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")
-
-
-def camera(width, height, f=None):
-    f = f or 0.9 * max(width, height)
-    K = torch.tensor([[f, 0.0, width / 2 + 0.3], [0.0, f * 1.05, height / 2 - 0.2], [0.0, 0.0, 1.0]])
-    a = 0.1
-    R = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-    viewmat = torch.eye(4)
-    viewmat[:3, :3] = R
-    viewmat[:3, 3] = torch.tensor([0.1, -0.05, 0.2])
-    return viewmat, K
-
-
-def random_scene(n=200, channels=3, seed=0, dtype=torch.float32, mix=True):
-    """Gaussians in front of the camera, plus (with ``mix``) some behind it, huge, tiny and off-screen."""
-    g = torch.Generator().manual_seed(seed)
-    means = torch.randn(n, 3, generator=g) * torch.tensor([1.0, 0.7, 0.8]) + torch.tensor([0.0, 0.0, 4.0])
-    scales = torch.rand(n, 3, generator=g) * 0.25 + 0.02
-    if mix:
-        k = n // 10
-        means[:k, 2] = -torch.rand(k, generator=g) * 3 - 0.5  # behind the camera
-        scales[k:2 * k] = torch.rand(k, 3, generator=g) * 3 + 2  # huge
-        scales[2 * k:3 * k] = torch.rand(k, 3, generator=g) * 1e-3 + 1e-5  # tiny
-        means[3 * k:4 * k, 0] += 40.0  # far off-screen to the right
-    quats = torch.randn(n, 4, generator=g)
-    opac = torch.rand(n, generator=g) * 0.95 + 0.04
-    feats = torch.randn(n, channels, generator=g)
-    return [t.to(dtype) for t in (means, quats, scales, opac, feats)]
 
 
 def rasterize_with(mod, means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
@@ -131,28 +105,9 @@ def test_cpu_matches_torch_antialiased_no_background(antialias):
         assert_grad_close(a, b, name)
 
 
-def garden_scene(path, scale=0.25, channels=3):
-    """gsplat's profiling setup: the garden points cropped to [-2, 2]^3, seeded attributes."""
-    d = np.load(path)
-    means = torch.from_numpy(d["means3d"]).float()
-    means = means[(means.abs() <= 2).all(1)]
-    n = means.shape[0]
-    g = torch.Generator().manual_seed(0)
-    scales = torch.rand(n, 3, generator=g) * (0.02 - 1e-4) + 1e-4
-    quats = torch.randn(n, 4, generator=g)
-    quats = quats / quats.norm(dim=1, keepdim=True)
-    opac = torch.rand(n, generator=g)
-    feats = torch.rand(n, channels, generator=g)
-    viewmat = torch.from_numpy(d["viewmats"][0]).float()
-    K = torch.from_numpy(d["Ks"][0]).float().clone()
-    K[:2] *= scale
-    width, height = int(int(d["width"]) * scale), int(int(d["height"]) * scale)
-    return (means, quats, scales, opac, feats), viewmat, K, width, height
-
-
 @needs_cpu
 def test_garden_stagewise_exact_and_end_to_end(garden_path):
-    scene, viewmat, K, width, height = garden_scene(garden_path)
+    scene, viewmat, K, width, height = garden_scene(garden_path, scale=0.25)
     assert scene[0].shape[0] == 111_785
     means, quats, scales, opac, feats = scene
     # Stage 1, projection: both backends from the same inputs.

@@ -33,6 +33,9 @@ import time
 import traceback
 from pathlib import Path
 
+from genls_cli.ops.scenes import random_scene
+from genls_cli.ops.scenes import test_camera as camera
+
 PACKAGE_PARENT = Path(__file__).resolve().parents[2]
 FUNCTIONS = ("project_forward", "project_backward", "bin_tiles", "rasterize_forward", "rasterize_backward")
 GARDEN_CANDIDATES = [PACKAGE_PARENT / "tests" / "data" / "test_garden.npz",
@@ -75,37 +78,6 @@ class Report:
 
 # ---------------------------------------------------------------------------- scenes
 
-def camera(width, height, f=None):
-    import torch
-
-    f = f or 0.9 * max(width, height)
-    K = torch.tensor([[f, 0.0, width / 2 + 0.3], [0.0, f * 1.05, height / 2 - 0.2], [0.0, 0.0, 1.0]])
-    a = 0.1
-    R = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-    viewmat = torch.eye(4)
-    viewmat[:3, :3] = R
-    viewmat[:3, 3] = torch.tensor([0.1, -0.05, 0.2])
-    return viewmat, K
-
-
-def random_scene(n=160, channels=3, seed=0):
-    """Gaussians in front of the camera and some behind it, huge, tiny and off-screen (as tests/test_ops.py)."""
-    import torch
-
-    g = torch.Generator().manual_seed(seed)
-    means = torch.randn(n, 3, generator=g) * torch.tensor([1.0, 0.7, 0.8]) + torch.tensor([0.0, 0.0, 4.0])
-    scales = torch.rand(n, 3, generator=g) * 0.25 + 0.02
-    k = n // 10
-    means[:k, 2] = -torch.rand(k, generator=g) * 3 - 0.5
-    scales[k:2 * k] = torch.rand(k, 3, generator=g) * 3 + 2
-    scales[2 * k:3 * k] = torch.rand(k, 3, generator=g) * 1e-3 + 1e-5
-    means[3 * k:4 * k, 0] += 40.0
-    quats = torch.randn(n, 4, generator=g)
-    opac = torch.rand(n, generator=g) * 0.95 + 0.04
-    feats = torch.randn(n, channels, generator=g)
-    return [means, quats, scales, opac, feats]
-
-
 def garden_path() -> Path:
     for p in GARDEN_CANDIDATES:
         if p.exists():
@@ -114,25 +86,9 @@ def garden_path() -> Path:
 
 
 def garden_scene(scale=1.0, channels=3):
-    """gsplat's profiling setup: the garden points cropped to [-2, 2]^3, seeded attributes, camera 0."""
-    import numpy as np
-    import torch
+    from genls_cli.ops.scenes import garden_scene as load
 
-    d = np.load(garden_path())
-    means = torch.from_numpy(d["means3d"]).float()
-    means = means[(means.abs() <= 2).all(1)]
-    n = means.shape[0]
-    g = torch.Generator().manual_seed(0)
-    scales = torch.rand(n, 3, generator=g) * (0.02 - 1e-4) + 1e-4
-    quats = torch.randn(n, 4, generator=g)
-    quats = quats / quats.norm(dim=1, keepdim=True)
-    opac = torch.rand(n, generator=g)
-    feats = torch.rand(n, channels, generator=g)
-    viewmat = torch.from_numpy(d["viewmats"][0]).float()
-    K = torch.from_numpy(d["Ks"][0]).float().clone()
-    K[:2] *= scale
-    width, height = int(int(d["width"]) * scale), int(int(d["height"]) * scale)
-    return [means, quats, scales, opac, feats], viewmat, K, width, height
+    return load(garden_path(), scale, channels)
 
 
 # ---------------------------------------------------------------------------- comparisons
