@@ -17,7 +17,7 @@ from functools import lru_cache
 from pathlib import Path
 
 CSRC = Path(__file__).with_name("csrc")
-HEADERS = ("genls_constants.h", "genls_math.h")
+HEADERS = ("genls_constants.h", "genls_math.h", "genls_camera.h")
 
 
 class KernelBuildError(RuntimeError):

@@ -12,6 +12,7 @@
 
 #include "genls_constants.h"
 #include "genls_math.h"
+#include "genls_camera.h"
 
 using torch::Tensor;
 
@@ -22,25 +23,6 @@ constexpr int TS = GENLS_TILE_SIZE;
 // busy machine threads that wait at a barrier for a descheduled peer waste whole time slices.
 constexpr int64_t PAR_MIN_GAUSSIANS = 20000;
 constexpr int64_t PAR_MIN_KEYS = 20000;
-
-genls::Camera make_camera(const Tensor& viewmat, const Tensor& K, int64_t width, int64_t height) {
-  auto V = viewmat.to(torch::kFloat32).contiguous();
-  auto Kf = K.to(torch::kFloat32).contiguous();
-  const float* v = V.data_ptr<float>();
-  const float* k = Kf.data_ptr<float>();
-  genls::Camera cam;
-  for (int i = 0; i < 3; ++i) {
-    for (int j = 0; j < 3; ++j) cam.R[i * 3 + j] = v[i * 4 + j];
-    cam.t[i] = v[i * 4 + 3];
-  }
-  cam.fx = k[0];
-  cam.fy = k[4];
-  cam.cx = k[2];
-  cam.cy = k[5];
-  cam.width = (int)width;
-  cam.height = (int)height;
-  return cam;
-}
 
 void check_cpu_f32(const Tensor& t, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
@@ -306,7 +288,29 @@ struct RasterInputs {
   const int64_t *toff, *gids;
   int64_t C;
   int W, H, tiles_x;
+  int64_t n_tiles;
 };
+
+RasterInputs raster_inputs(const Tensor& means2d, const Tensor& conics, const Tensor& opac, const Tensor& features,
+                           const Tensor& background, const Tensor& radii, const Tensor& tile_offsets,
+                           const Tensor& gauss_ids, int64_t width, int64_t height) {
+  check_cpu_f32(features, "features");
+  RasterInputs in;
+  in.C = features.size(1);
+  in.W = (int)width;
+  in.H = (int)height;
+  in.tiles_x = (in.W + TS - 1) / TS;
+  in.n_tiles = (int64_t)in.tiles_x * ((in.H + TS - 1) / TS);
+  in.m = means2d.data_ptr<float>();
+  in.con = conics.data_ptr<float>();
+  in.op = opac.data_ptr<float>();
+  in.feat = features.data_ptr<float>();
+  in.bg = background.numel() > 0 ? background.data_ptr<float>() : nullptr;
+  in.rad = radii.data_ptr<int>();
+  in.toff = tile_offsets.data_ptr<int64_t>();
+  in.gids = gauss_ids.data_ptr<int64_t>();
+  return in;
+}
 
 struct FwdScratch {
   alignas(64) double T[256];
@@ -378,25 +382,13 @@ TILE_KERNEL void forward_tile(const RasterInputs& in, int64_t t, FwdScratch& s, 
 std::vector<Tensor> rasterize_forward(Tensor means2d, Tensor conics, Tensor opac, Tensor features,
                                       Tensor background, Tensor radii, Tensor tile_offsets, Tensor gauss_ids,
                                       int64_t width, int64_t height) {
-  check_cpu_f32(features, "features");
-  RasterInputs in;
-  in.C = features.size(1);
-  in.W = (int)width;
-  in.H = (int)height;
-  in.tiles_x = (in.W + TS - 1) / TS;
-  const int64_t n_tiles = (int64_t)in.tiles_x * ((in.H + TS - 1) / TS);
+  const RasterInputs in = raster_inputs(means2d, conics, opac, features, background, radii, tile_offsets, gauss_ids,
+                                        width, height);
+  const int64_t n_tiles = in.n_tiles;
   auto f32 = features.options();
   Tensor image = torch::zeros({in.H, in.W, in.C}, f32);
   Tensor t_final = torch::ones({in.H, in.W}, f32.dtype(torch::kFloat64));
   Tensor last = torch::zeros({in.H, in.W}, f32.dtype(torch::kInt32));
-  in.m = means2d.data_ptr<float>();
-  in.con = conics.data_ptr<float>();
-  in.op = opac.data_ptr<float>();
-  in.feat = features.data_ptr<float>();
-  in.bg = background.numel() > 0 ? background.data_ptr<float>() : nullptr;
-  in.rad = radii.data_ptr<int>();
-  in.toff = tile_offsets.data_ptr<int64_t>();
-  in.gids = gauss_ids.data_ptr<int64_t>();
   float* img = image.data_ptr<float>();
   double* tfin = t_final.data_ptr<double>();
   int* lst = last.data_ptr<int>();
@@ -517,21 +509,10 @@ std::vector<Tensor> rasterize_backward(Tensor means2d, Tensor conics, Tensor opa
                                        Tensor v_image, Tensor v_alpha, int64_t width, int64_t height) {
   check_cpu_f32(v_image, "v_image");
   check_cpu_f32(v_alpha, "v_alpha");
-  RasterInputs in;
-  in.C = features.size(1);
-  in.W = (int)width;
-  in.H = (int)height;
-  in.tiles_x = (in.W + TS - 1) / TS;
+  const RasterInputs in = raster_inputs(means2d, conics, opac, features, background, radii, tile_offsets, gauss_ids,
+                                        width, height);
   const int64_t n = means2d.size(0), C = in.C, stride = 6 + C;
-  const int64_t n_tiles = (int64_t)in.tiles_x * ((in.H + TS - 1) / TS);
-  in.m = means2d.data_ptr<float>();
-  in.con = conics.data_ptr<float>();
-  in.op = opac.data_ptr<float>();
-  in.feat = features.data_ptr<float>();
-  in.bg = background.numel() > 0 ? background.data_ptr<float>() : nullptr;
-  in.rad = radii.data_ptr<int>();
-  in.toff = tile_offsets.data_ptr<int64_t>();
-  in.gids = gauss_ids.data_ptr<int64_t>();
+  const int64_t n_tiles = in.n_tiles;
   std::vector<float> key_grad(gauss_ids.numel() * stride, 0.f);
   const int64_t* slot = key_slot.data_ptr<int64_t>();
   const double* tfin = t_final.data_ptr<double>();

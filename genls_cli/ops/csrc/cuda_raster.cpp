@@ -10,6 +10,7 @@
 
 #include "genls_constants.h"
 #include "genls_math.h"
+#include "genls_camera.h"
 
 using torch::Tensor;
 
@@ -67,27 +68,6 @@ void check_shape(const Tensor& t, const char* name, std::vector<int64_t> shape) 
 
 void check_launch(cudaError_t err, const char* what) {
   TORCH_CHECK(err == cudaSuccess, "genls CUDA kernel ", what, " failed: ", cudaGetErrorString(err));
-}
-
-genls::Camera make_camera(const Tensor& viewmat, const Tensor& K, int64_t width, int64_t height) {
-  TORCH_CHECK(viewmat.numel() == 16 && K.numel() == 9, "viewmat must be 4x4 and K 3x3");
-  TORCH_CHECK(width > 0 && height > 0, "width and height must be positive");
-  auto V = viewmat.to(torch::kCPU, torch::kFloat32).contiguous();
-  auto Kf = K.to(torch::kCPU, torch::kFloat32).contiguous();
-  const float* v = V.data_ptr<float>();
-  const float* k = Kf.data_ptr<float>();
-  genls::Camera cam;
-  for (int i = 0; i < 3; ++i) {
-    for (int j = 0; j < 3; ++j) cam.R[i * 3 + j] = v[i * 4 + j];
-    cam.t[i] = v[i * 4 + 3];
-  }
-  cam.fx = k[0];
-  cam.fy = k[4];
-  cam.cx = k[2];
-  cam.cy = k[5];
-  cam.width = (int)width;
-  cam.height = (int)height;
-  return cam;
 }
 
 void check_gaussians(const Tensor& means, const Tensor& quats, const Tensor& scales, const Tensor& opacities) {
