@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain fit-rgb preprocess synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain eval fit-rgb pca-viz preprocess synth --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -23,7 +23,13 @@ _genls() {
         ae-pretrain)
             opts="--help -h"
             ;;
+        eval)
+            opts="--help -h"
+            ;;
         fit-rgb)
+            opts="--help -h"
+            ;;
+        pca-viz)
             opts="--help -h"
             ;;
         preprocess)

@@ -1,0 +1,1 @@
+"""Pictures of the language field (pca-viz)."""
