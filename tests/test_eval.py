@@ -325,3 +325,22 @@ def test_aggregator_puts_results_beside_the_paper(tmp_path):
         load_results([bad])
     with pytest.raises(GenlsError, match="twice"):
         aggregate(load_results([paths[0], paths[0]]))
+
+
+def test_paper_tables_script_prints_and_writes_the_tables(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    p = tmp_path / "teatime.json"
+    p.write_text(json.dumps({"scene": "teatime", "protocol": "lerf", "summary": {"localization": 0.9, "iou": 0.6}}))
+    md = tmp_path / "tables.md"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "paper_tables.py"), str(p), "--markdown", str(md)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "| teatime | 90.0 | 88.1 | 88.9 |" in proc.stdout and md.read_text().strip() == proc.stdout.strip()
+    assert "missing: ramen, figurines, waldo_kitchen" in proc.stdout
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "paper_tables.py"), str(tmp_path / "nope.json")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unreadable eval result" in bad.stderr
