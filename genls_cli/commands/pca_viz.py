@@ -77,6 +77,8 @@ def pca_viz(
         raise GenlsError(f"--background {background}: expected three numbers in [0, 1], e.g. 1,1,1")
     if scene is not None:
         require_dir(scene, "scene directory")
+    elif views.strip() not in ("", "all"):
+        raise GenlsError(f"--views {views}: renders need --scene (the cameras)")
     if output.exists() and not output.is_dir():
         raise GenlsError(f"{output}: exists and is not a directory")
 
