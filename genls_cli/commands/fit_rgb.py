@@ -18,7 +18,7 @@ def fit_rgb(
     scene_dir: Annotated[Path, typer.Argument(help="Scene folder (COLMAP sparse/0 + images/, or transforms.json).",
                                               show_default=False)],
     output: Annotated[Optional[Path], typer.Option("--output", "-o", show_default=False,
-                                                   help="Output PLY [default: SCENE_DIR/scene.ply].")] = None,
+                                                   help="Output PLY (default: SCENE_DIR/scene.ply).")] = None,
     iterations: Annotated[int, typer.Option("--iterations", min=1, rich_help_panel=_TRAIN)] = 30_000,
     sh_degree: Annotated[int, typer.Option("--sh-degree", min=0, max=3, rich_help_panel=_TRAIN,
                                            help="Largest SH degree, reached one step per 1000 iterations.")] = 3,
@@ -34,7 +34,7 @@ def fit_rgb(
     densify_from: Annotated[int, typer.Option("--densify-from", rich_help_panel=_DENSE)] = 500,
     densify_until: Annotated[Optional[int], typer.Option(
         "--densify-until", rich_help_panel=_DENSE, show_default=False,
-        help="Last densification (and opacity reset) iteration [default: half the run, at most 15000].")] = None,
+        help="Last densification (and opacity reset) iteration (default: half the run, at most 15000).")] = None,
     densify_interval: Annotated[int, typer.Option("--densify-interval", min=1, rich_help_panel=_DENSE)] = 100,
     densify_grad_threshold: Annotated[float, typer.Option("--densify-grad-threshold", rich_help_panel=_DENSE,
                                                           help="Mean view-space gradient (NDC units) that triggers "
@@ -49,7 +49,7 @@ def fit_rgb(
                                             help="Write a checkpoint every N iterations (0: only on Ctrl-C).")] = 0,
     checkpoint: Annotated[Optional[Path], typer.Option(
         "--checkpoint", show_default=False, rich_help_panel=_IO,
-        help="Checkpoint file [default: OUTPUT with .ckpt.safetensors].")] = None,
+        help="Checkpoint file (default: OUTPUT with .ckpt.safetensors appended).")] = None,
     resume: Annotated[bool, typer.Option("--resume", rich_help_panel=_IO,
                                          help="Continue from the checkpoint.")] = False,
     save_renders: Annotated[Optional[Path], typer.Option(
