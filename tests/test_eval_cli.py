@@ -30,7 +30,7 @@ def planted(tmp_path_factory):
     from eval_scaffold import build
 
     from genls_cli.models.clip import load_clip
-    from genls_cli.synth.generate import generate
+    from genls_cli.synth import generate
 
     root = tmp_path_factory.mktemp("eval")
     scene = root / "demo"
