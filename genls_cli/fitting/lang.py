@@ -1,0 +1,500 @@
+"""The 3D language field (``genls fit-lang``): a k-d latent per Gaussian and level s, m, l.
+
+Geometry and colour of the Gaussians are frozen; only the latents are computed. The target of a
+pixel at a level is the frozen autoencoder's latent of the feature of the mask that covers it
+there (``language_features/<stem>.npz``); pixels without a mask at a level take no part in that
+level. All levels are rendered together: one rasterization pass with L·k channels.
+
+Methods
+-------
+``gradient`` (LangSplat / Gen-LangSplat): latents start at zero, each Gaussian's latent is
+L2-normalised per level before blending, Adam (lr 0.0025) on L1 + γ·(1 − cos) between rendered
+and target latents over mask-covered pixels, one random training view per iteration.
+
+``lift`` (training-free, after Occam's LGS): every Gaussian's latent is the rendering-weight
+(α·T) weighted mean of the target latents of the pixels it contributes to, over all training
+views, then normalised. The sums come from the op layer's backward in one forward + backward
+per view: with ``features`` zero, d(Σ_p g_p·image_p)/d features_i = Σ_p w_ip g_p, so the
+gradient for ``g = [targets·mask, mask, 1]`` is, per Gaussian, Σ w·target, Σ w over covered
+pixels and Σ w over all pixels, for every level at once.
+
+``lift+gradient``: lift, then a few gradient iterations starting from the lifted latents.
+
+Language support (genls' rule, the same for every method)
+--------------------------------------------------------
+A Gaussian carries language at a level only where at least ``min_coverage`` (default ½) of its
+rendering weight over the training views falls on pixels that a mask of that level covers;
+otherwise its latent there is zero. Without the rule, Gaussians of unsegmented surfaces (a
+table) that overlap an object's border inherit the object's latent and halo it, and Gaussians no
+mask ever touches keep meaningless values. A zero latent renders as "no language" (query gives
+such pixels relevancy 0). Gaussians with no rendering weight at all in any training view are
+*unseen*: zero latents everywhere, and removed by ``prune_unseen``. ``min_coverage = 0`` keeps
+every latent the method produced (LangSplat's behaviour for gradient fitting).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from genls_cli.errors import GenlsError
+from genls_cli.fitting.adam import Adam
+from genls_cli.fitting.gaussians import Gaussians
+from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
+from genls_cli.formats.ply import LEVELS
+from genls_cli.ops import rasterize
+from genls_cli.scenes import Camera
+
+METHODS = ("lift", "gradient", "lift+gradient")
+DEFAULT_ITERATIONS = {"gradient": 30_000, "lift+gradient": 1_000, "lift": 0}
+_EPS = 1e-9
+
+Progress = Callable[[str, int, int], None]  # (stage, done, total)
+
+
+@dataclass
+class LangConfig:
+    method: str = "lift"
+    iterations: int | None = None  # None: DEFAULT_ITERATIONS[method]
+    levels: tuple[str, ...] = LEVELS
+    lr: float = 0.0025
+    cos_weight: float = 0.1
+    init_norm: float = 0.1  # gradient: random initial latents of this length, 0 = zeros (see GradientFitter)
+    min_coverage: float = 0.5
+    prune_unseen: bool = False
+    seed: int = 0
+    backend: str = "auto"
+
+    def check(self) -> None:
+        if self.method not in METHODS:
+            raise GenlsError(f"--method {self.method}: expected one of {', '.join(METHODS)}")
+        bad = [lv for lv in self.levels if lv not in LEVELS]
+        if bad or not self.levels or len(set(self.levels)) != len(self.levels):
+            raise GenlsError(f"--levels {','.join(self.levels)}: expected distinct levels among s, m, l (e.g. s,m,l)")
+        if self.iterations is not None and self.iterations < 0:
+            raise GenlsError(f"--iterations {self.iterations}: expected >= 0")
+        if not 0.0 <= self.min_coverage <= 1.0:
+            raise GenlsError(f"--min-coverage {self.min_coverage}: expected a number in [0, 1]")
+        if not self.lr > 0:
+            raise GenlsError(f"--lr {self.lr}: expected a positive number")
+        if not self.cos_weight >= 0:
+            raise GenlsError(f"--cos-weight {self.cos_weight}: expected a number >= 0")
+
+    @property
+    def gradient_iterations(self) -> int:
+        if self.method == "lift":
+            return 0
+        return DEFAULT_ITERATIONS[self.method] if self.iterations is None else self.iterations
+
+
+def parse_levels(text: str) -> tuple[str, ...]:
+    """'s,m,l' -> ('s', 'm', 'l'), in the canonical order; a one-line error for anything else."""
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    bad = [t for t in items if t not in LEVELS]
+    if not items or bad or len(set(items)) != len(items):
+        what = f"unknown level {bad[0]!r}" if bad else "expected distinct levels"
+        raise GenlsError(f"--levels {text}: {what}; choose among s, m, l (e.g. s,m,l)")
+    return tuple(lv for lv in LEVELS if lv in items)
+
+
+# ---------------------------------------------------------------------------- targets
+
+@dataclass
+class ViewTargets:
+    """One view's targets: the encoder latents of its masks and, per level, which mask covers a pixel."""
+
+    camera: Camera
+    latents: torch.Tensor  # (M, k) float32
+    seg: torch.Tensor  # (L, H, W) int32: a row of ``latents`` or -1 (no mask at that level)
+
+    @property
+    def k(self) -> int:
+        return int(self.latents.shape[1])
+
+    def dense(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """targets (H, W, L·k), zero where uncovered, and mask (H, W, L) in {0, 1}."""
+        seg = self.seg.long()
+        covered = seg >= 0
+        t = self.latents[seg.clamp_min(0)] * covered[..., None]  # (L, H, W, k)
+        L, H, W = seg.shape
+        return t.permute(1, 2, 0, 3).reshape(H, W, L * self.k), covered.permute(1, 2, 0).to(self.latents.dtype)
+
+
+def missing_feature_files(scene_dir: str | Path, cameras: Sequence[Camera]) -> list[Camera]:
+    return [c for c in cameras if not feature_path(scene_dir, c.stem).is_file()]
+
+
+def missing_features_message(scene_dir: str | Path, missing: Sequence[Camera], total: int) -> str:
+    names = ", ".join(c.stem for c in missing[:5]) + (", …" if len(missing) > 5 else "")
+    return (f"{scene_dir}: {len(missing)} of {total} training views have no language features "
+            f"(language_features/<stem>.npz missing for {names}); make them with `genls preprocess {scene_dir}`")
+
+
+def load_targets(scene_dir: str | Path, cameras: Sequence[Camera], model, levels: Sequence[str],
+                 device: str | torch.device = "cpu") -> list[ViewTargets]:
+    """Read each camera's feature file and encode its masks with the frozen autoencoder.
+
+    Segmentation maps of another size than the camera (features made at another resolution)
+    are resized with nearest-neighbour sampling when the aspect ratio agrees.
+    """
+    from genls_cli.models.autoencoder import encode
+
+    rows = [FEATURE_LEVELS.index(lv) for lv in levels]
+    out = []
+    for cam in cameras:
+        path = feature_path(scene_dir, cam.stem)
+        feats = read_features(path)
+        seg = feats.seg_maps[rows]
+        h, w = seg.shape[1:]
+        if (h, w) != (cam.height, cam.width):
+            if abs(w / h - cam.width / cam.height) > 0.02:
+                raise GenlsError(f"{path}: segmentation maps are {w}x{h} but the image is {cam.width}x{cam.height} "
+                                 "(a different aspect ratio: were they made for this scene?)")
+            seg = _resize_nearest(seg, cam.width, cam.height)
+        x = feats.features.astype(np.float32)
+        if x.shape[1] != model.in_dim:
+            raise GenlsError(f"{path}: features are {x.shape[1]}-d but the autoencoder takes {model.in_dim}-d input")
+        z = encode(model, x) if len(x) else np.zeros((0, model.latent_dim), np.float32)
+        out.append(ViewTargets(cam, torch.from_numpy(z).to(device), torch.from_numpy(np.ascontiguousarray(seg)).to(device)))
+    return out
+
+
+def _resize_nearest(seg: np.ndarray, width: int, height: int) -> np.ndarray:
+    h, w = seg.shape[1:]
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    return seg[:, rows][:, :, cols]
+
+
+# ---------------------------------------------------------------------------- rendering
+
+def _camera(cam: Camera, device) -> tuple[torch.Tensor, torch.Tensor]:
+    return (torch.as_tensor(cam.viewmat, dtype=torch.float32, device=device),
+            torch.as_tensor(cam.K, dtype=torch.float32, device=device))
+
+
+def normalize_levels(z: torch.Tensor, num_levels: int) -> torch.Tensor:
+    """(N, L·k) -> each level's k-block L2-normalised per Gaussian (zero blocks stay zero)."""
+    n = z.shape[0]
+    blocks = z.reshape(n, num_levels, -1)
+    return (blocks / blocks.norm(dim=-1, keepdim=True).clamp_min(_EPS)).reshape(n, -1)
+
+
+class FrozenGeometry:
+    """The activated, frozen Gaussian parameters the language passes render with."""
+
+    def __init__(self, g: Gaussians, backend: str = "auto"):
+        with torch.no_grad():
+            self.means = g.means.detach().contiguous()
+            self.quats = g.quats.detach().contiguous()
+            self.scales = g.scales().detach().contiguous()
+            self.opacities = g.opacities().detach().contiguous()
+        self.backend = backend
+        self.num = g.num
+        self.device = g.device
+
+    def render(self, features: torch.Tensor, cam: Camera):
+        viewmat, K = _camera(cam, self.device)
+        return rasterize(self.means, self.quats, self.scales, self.opacities, features, viewmat, K,
+                         cam.width, cam.height, backend=self.backend)
+
+
+# ---------------------------------------------------------------------------- lift
+
+@dataclass
+class LiftSums:
+    """Per-Gaussian sums over the training views (L levels, k latent channels)."""
+
+    weighted: torch.Tensor  # (N, L, k): Σ_p w_ip · target_p over covered pixels
+    covered: torch.Tensor  # (N, L): Σ_p w_ip over covered pixels
+    total: torch.Tensor  # (N,): Σ_p w_ip over all pixels
+
+    @property
+    def seen(self) -> torch.Tensor:
+        return self.total > 0
+
+    def support(self, min_coverage: float) -> torch.Tensor:
+        """(N, L) bool: the Gaussian carries language at the level (see the module docstring)."""
+        return (self.covered > 0) & (self.covered >= min_coverage * self.total[:, None])
+
+    def latents(self, min_coverage: float) -> torch.Tensor:
+        """(N, L, k): the normalised weighted means, zero where there is no support."""
+        z = self.weighted / self.weighted.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+        return z * self.support(min_coverage)[..., None]
+
+
+def lift_sums(geom: FrozenGeometry, views: Sequence[ViewTargets], progress: Progress | None = None) -> LiftSums:
+    """One forward + backward per view; see the module docstring."""
+    if not views:
+        raise GenlsError("no training views to lift from")
+    L, k = views[0].seg.shape[0], views[0].k
+    channels = L * k + L + 1
+    feats = torch.zeros(geom.num, channels, device=geom.device, requires_grad=True)
+    acc = torch.zeros(geom.num, channels, device=geom.device, dtype=torch.float64)
+    for i, view in enumerate(views):
+        out = geom.render(feats, view.camera)
+        targets, mask = view.dense()
+        ones = torch.ones_like(mask[..., :1])
+        (grad,) = torch.autograd.grad(out.image, feats, torch.cat([targets, mask, ones], -1))
+        acc += grad.double()
+        if progress:
+            progress("lift", i + 1, len(views))
+    acc = acc.float()
+    return LiftSums(acc[:, :L * k].reshape(-1, L, k), acc[:, L * k:L * k + L], acc[:, -1])
+
+
+# ---------------------------------------------------------------------------- gradient
+
+def masked_losses(rendered: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, k: int):
+    """Per level (L1 over covered pixels and channels, mean 1 − cos over covered pixels, pixel count).
+
+    rendered, targets (H, W, L·k); mask (H, W, L)."""
+    H, W, L = mask.shape
+    r = rendered.reshape(H, W, L, k)
+    t = targets.reshape(H, W, L, k)
+    count = mask.sum((0, 1))  # (L,)
+    denom = count.clamp_min(1.0)
+    l1 = ((r - t).abs().mean(-1) * mask).sum((0, 1)) / denom
+    cos = torch.nn.functional.cosine_similarity(r, t, dim=-1, eps=1e-8)
+    one_minus_cos = ((1.0 - cos) * mask).sum((0, 1)) / denom
+    return l1, one_minus_cos, count
+
+
+class GradientFitter:
+    """LangSplat's optimisation of the latents of all levels at once (one L·k-channel pass).
+
+    Initial latents: LangSplat starts from zeros, but zero is the singular point of the
+    normalisation before blending (z / max(|z|, ε) has gradient 1/ε there): the first gradient
+    is ~1e9 times too large and fills Adam's second moment, which then shrinks every step for
+    thousands of iterations (measured: no progress at all between 250 and 500 iterations).
+    genls starts from random directions of length ``cfg.init_norm`` (0.1: short enough that the
+    early steps of size lr turn the directions fast). With ``init`` (lift+gradient) the lifted
+    latents are the start; zero (unsupported) rows there get the same random start.
+    """
+
+    def __init__(self, geom: FrozenGeometry, views: Sequence[ViewTargets], cfg: LangConfig,
+                 init: torch.Tensor | None = None):
+        self.geom, self.views, self.cfg = geom, list(views), cfg
+        self.L, self.k = views[0].seg.shape[0], views[0].k
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        rand = torch.randn(geom.num, self.L, self.k, generator=self.generator)
+        z0 = cfg.init_norm * rand / rand.norm(dim=-1, keepdim=True)  # init_norm 0: LangSplat's zeros
+        if init is not None:
+            init = init.reshape(geom.num, self.L, self.k).to(z0)
+            z0 = torch.where(init.norm(dim=-1, keepdim=True) > 0, init, z0)
+        z0 = z0.reshape(geom.num, -1)
+        self.z = z0.to(geom.device).requires_grad_(True)
+        self.opt = Adam({"lang": self.z}, {"lang": cfg.lr})
+        self.order: list[int] = []
+        self.iteration = 0
+
+    def _next_view(self) -> ViewTargets:
+        if not self.order:
+            self.order = torch.randperm(len(self.views), generator=self.generator).tolist()
+        return self.views[self.order.pop()]
+
+    def step(self) -> dict[str, float]:
+        view = self._next_view()
+        out = self.geom.render(normalize_levels(self.z, self.L), view.camera)
+        targets, mask = view.dense()
+        l1, omc, count = masked_losses(out.image, targets, mask, self.k)
+        present = (count > 0).to(l1.dtype)
+        loss = ((l1 + self.cfg.cos_weight * omc) * present).sum()
+        self.z.grad = None
+        if loss.requires_grad:
+            loss.backward()
+            self.opt.step({"lang": self.z})
+        self.iteration += 1
+        return {"loss": float(loss.detach())}
+
+    def latents(self) -> torch.Tensor:
+        """(N, L, k) normalised."""
+        with torch.no_grad():
+            return normalize_levels(self.z.detach(), self.L).reshape(self.geom.num, self.L, self.k)
+
+
+# ---------------------------------------------------------------------------- evaluation
+
+@torch.no_grad()
+def fit_error(geom: FrozenGeometry, latents: torch.Tensor, views: Sequence[ViewTargets],
+              levels: Sequence[str]) -> dict[str, dict[str, float]]:
+    """Per level over the covered pixels of ``views``: mean L1 (per channel) and mean cosine
+    between the rendered latent, normalised per pixel, and the target; plus the pixel count."""
+    L, k = len(levels), latents.shape[-1]
+    feats = latents.reshape(geom.num, L * k)
+    sums = torch.zeros(L, 3, dtype=torch.float64)
+    for view in views:
+        out = geom.render(feats, view.camera)
+        targets, mask = view.dense()
+        H, W = mask.shape[:2]
+        r = out.image.reshape(H, W, L, k)
+        r = r / r.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+        t = targets.reshape(H, W, L, k)
+        m = mask.double()
+        sums[:, 0] += ((r - t).abs().mean(-1).double() * m).sum((0, 1)).cpu()
+        sums[:, 1] += ((r * t).sum(-1).double() * m).sum((0, 1)).cpu()
+        sums[:, 2] += m.sum((0, 1)).cpu()
+    out = {}
+    for i, lv in enumerate(levels):
+        n = float(sums[i, 2])
+        out[lv] = {"l1": float(sums[i, 0]) / n if n else None, "cosine": float(sums[i, 1]) / n if n else None,
+                   "pixels": int(n)}
+    return out
+
+
+# ---------------------------------------------------------------------------- the whole fit
+
+@dataclass
+class LangResult:
+    gaussians: Gaussians  # with .lang filled (and pruned when asked)
+    method: str
+    levels: tuple[str, ...]
+    latent_dim: int
+    seconds: float
+    lift_seconds: float = 0.0
+    gradient_seconds: float = 0.0
+    iterations: int = 0
+    unseen: int = 0
+    pruned: int = 0
+    without_language: dict[str, int] = field(default_factory=dict)
+    final_loss: float | None = None
+
+
+def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConfig,
+                 progress: Progress | None = None) -> LangResult:
+    """Compute the latents of ``g`` (geometry frozen) with ``cfg.method``; returns a LangResult
+    whose Gaussians carry ``lang`` = {level: (N, k)}."""
+    cfg.check()
+    if not train_views:
+        raise GenlsError("no training views with language features")
+    L = len(cfg.levels)
+    if train_views[0].seg.shape[0] != L:
+        raise ValueError("targets were loaded for other levels than cfg.levels")
+    k = train_views[0].k
+    torch.manual_seed(cfg.seed)
+    geom = FrozenGeometry(g, cfg.backend)
+    start = time.perf_counter()
+
+    # the coverage sums decide support for every method; lift also takes its latents from them
+    sums = lift_sums(geom, train_views, progress)
+    lift_seconds = time.perf_counter() - start
+    support = sums.support(cfg.min_coverage)
+    latents = sums.latents(cfg.min_coverage) if cfg.method != "gradient" else None
+
+    iterations = cfg.gradient_iterations
+    grad_seconds, final_loss = 0.0, None
+    if cfg.method in ("gradient", "lift+gradient"):
+        t0 = time.perf_counter()
+        fitter = GradientFitter(geom, train_views, cfg, init=latents)
+        recent: list[float] = []
+        for it in range(iterations):
+            info = fitter.step()
+            recent.append(info["loss"])
+            del recent[:-100]
+            if progress and ((it + 1) % 10 == 0 or it + 1 == iterations):
+                progress("gradient", it + 1, iterations)
+        final_loss = sum(recent) / len(recent) if recent else None
+        latents = fitter.latents() * support[..., None]
+        grad_seconds = time.perf_counter() - t0
+    assert latents is not None
+    seen = sums.seen
+    latents = latents * seen[:, None, None]
+
+    out = Gaussians(means=g.means.detach(), sh_dc=g.sh_dc.detach(), sh_rest=g.sh_rest.detach(),
+                    opacity_logits=g.opacity_logits.detach(), log_scales=g.log_scales.detach(),
+                    quats=g.quats.detach(),
+                    lang={lv: latents[:, i].contiguous() for i, lv in enumerate(cfg.levels)})
+    unseen = int((~seen).sum())
+    without = {lv: int((~support[:, i] & seen).sum()) for i, lv in enumerate(cfg.levels)}
+    pruned = 0
+    if cfg.prune_unseen and unseen:
+        out = subset_gaussians(out, seen)
+        pruned = unseen
+    return LangResult(gaussians=out, method=cfg.method, levels=tuple(cfg.levels), latent_dim=k,
+                      seconds=time.perf_counter() - start, lift_seconds=lift_seconds,
+                      gradient_seconds=grad_seconds, iterations=iterations, unseen=unseen, pruned=pruned,
+                      without_language=without, final_loss=final_loss)
+
+
+def subset_gaussians(g: Gaussians, keep: torch.Tensor) -> Gaussians:
+    return Gaussians(means=g.means[keep], sh_dc=g.sh_dc[keep], sh_rest=g.sh_rest[keep],
+                     opacity_logits=g.opacity_logits[keep], log_scales=g.log_scales[keep], quats=g.quats[keep],
+                     lang={lv: z[keep] for lv, z in g.lang.items()})
+
+
+# ---------------------------------------------------------------------------- files in, files out
+
+def lang_meta(result: LangResult, cfg: LangConfig, ae_sha256: str, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The ``comment genls`` header entries of a language PLY (write_ply adds lang_dim and levels)."""
+    from genls_cli import __version__
+
+    meta = dict(base or {})
+    meta.update({"genls_version": __version__, "ae_sha256": ae_sha256, "lang_method": cfg.method,
+                 "lang_iterations": str(result.iterations), "lang_min_coverage": f"{cfg.min_coverage:g}",
+                 "lang_unseen": str(result.unseen - result.pruned)})
+    return meta
+
+
+def fit_lang_files(scene_dir: str | Path, scene_ply: str | Path, ae_path: str | Path, output: str | Path,
+                   cfg: LangConfig, eval: bool = True, resolution: int | None = None, device: str = "cpu",
+                   progress: Progress | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """``genls fit-lang`` as a function: read the scene, PLY, features and autoencoder, fit, write
+    ``output`` atomically and return the JSON report (time, counts, fit error per level on the
+    held-out views, or on the training views when ``eval`` is False)."""
+    from genls_cli.errors import require_dir
+    from genls_cli.formats.atomic import check_writable
+    from genls_cli.formats.ply import read_ply, write_ply
+    from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
+    from genls_cli.scenes import load_scene
+
+    say = log or (lambda m: None)
+    cfg.check()
+    root = require_dir(scene_dir, "scene directory")
+    check_writable(output)
+    cloud = read_ply(scene_ply)
+    model, _ = load_autoencoder(ae_path, device=device)
+    sha = autoencoder_sha256(ae_path, verify=False)  # load_autoencoder verified it
+    scene = load_scene(root, resolution)
+    train, test = scene.split(eval=eval)
+    if not train:
+        raise GenlsError(f"{root}: no training views")
+    missing = missing_feature_files(root, train)
+    if missing:
+        raise GenlsError(missing_features_message(root, missing, len(train)))
+    t0 = time.perf_counter()
+    train_views = load_targets(root, train, model, cfg.levels, device)
+    load_seconds = time.perf_counter() - t0
+    base_meta = {k: v for k, v in cloud.meta.items() if not k.startswith(("lang_", "ae_", "query"))}
+    cloud.lang = {}
+    g = Gaussians.from_cloud(cloud, device=device)
+    say(f"fit-lang: {cfg.method}, {g.num} Gaussians, {len(train_views)} training views, levels "
+        f"{','.join(cfg.levels)}, {model.latent_dim}-d latents, device {device}")
+    result = fit_language(g, train_views, cfg, progress)
+    write_ply(output, result.gaussians.to_cloud(lang_meta(result, cfg, sha, base_meta)))
+
+    no_features = {c.name for c in missing_feature_files(root, test)}
+    err_cams = [c for c in test if c.name not in no_features] if eval else train
+    err_views = load_targets(root, err_cams, model, cfg.levels, device) if eval else train_views
+    latents = torch.stack([result.gaussians.lang[lv] for lv in cfg.levels], 1)
+    error = fit_error(FrozenGeometry(result.gaussians, cfg.backend), latents, err_views, cfg.levels) \
+        if err_views else None
+    doc = {"output": str(output), "method": cfg.method, "levels": list(cfg.levels), "latent_dim": result.latent_dim,
+           "gaussians": result.gaussians.num, "unseen": result.unseen, "pruned": result.pruned,
+           "without_language": result.without_language, "iterations": result.iterations,
+           "seconds": round(result.seconds, 3), "lift_seconds": round(result.lift_seconds, 3),
+           "gradient_seconds": round(result.gradient_seconds, 3), "target_seconds": round(load_seconds, 3),
+           "final_loss": result.final_loss, "train_views": len(train_views), "ae_sha256": sha, "device": str(device),
+           "fit_error": {"views": "heldout" if eval else "train", "count": len(err_views), "levels": error}
+           if error else None}
+    if eval and no_features:
+        doc["fit_error_note"] = f"{len(no_features)} held-out views have no feature files"
+    if error:
+        parts = ", ".join(f"{lv} cos {e['cosine']:.3f}" for lv, e in error.items() if e["cosine"] is not None)
+        say(f"fit error on {doc['fit_error']['views']} views: {parts}")
+    say(f"wrote {output} ({result.gaussians.num} Gaussians, {result.unseen} unseen, {result.seconds:.1f} s)")
+    return doc
