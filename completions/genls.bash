@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain fit-rgb preprocess synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain fit-lang fit-rgb preprocess query synth --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -23,10 +23,16 @@ _genls() {
         ae-pretrain)
             opts="--help -h"
             ;;
+        fit-lang)
+            opts="--help -h"
+            ;;
         fit-rgb)
             opts="--help -h"
             ;;
         preprocess)
+            opts="--help -h"
+            ;;
+        query)
             opts="--help -h"
             ;;
         synth)

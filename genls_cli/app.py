@@ -24,6 +24,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("ae-eval", "ae_info", "ae_eval"),
     ("ae-info", "ae_info", "ae_info"),
     ("fit-rgb", "fit_rgb", "fit_rgb"),
+    ("fit-lang", "fit_lang", "fit_lang"),
+    ("query", "query", "query"),
 ]
 
 app = typer.Typer(

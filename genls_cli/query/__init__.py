@@ -1,0 +1,21 @@
+"""Text queries of a language field (``genls query``) and the pieces eval and pca-viz reuse.
+
+Library API::
+
+    from genls_cli.query import load_field, encode_queries, relevancy_maps, render_field, decode_map
+    field = load_field("scene_lang.ply", "ae.safetensors")          # sha256 and latent-size checks
+    queries = encode_queries(clip, ["red teapot", "brown cup"])       # LERF relevancy (+ options)
+    maps = relevancy_maps(field, camera, queries)                     # {level: (H, W, Q)}, 2D
+    rel = gaussian_relevancy(field, queries)                          # {level: (N, Q)}, 3D
+
+See :mod:`genls_cli.query.relevancy` (the rule), :mod:`genls_cli.query.maps` (2D),
+:mod:`genls_cli.query.gaussians` (3D, exact or through a cached codebook).
+"""
+
+from genls_cli.query.field import LangField, load_field
+from genls_cli.query.maps import MIN_SUPPORT, RenderedField, decode_map, relevancy_maps, render_field, score_features
+from genls_cli.query.relevancy import Queries, clean_queries, encode_queries, queries_from_embeddings
+
+__all__ = ["LangField", "load_field", "MIN_SUPPORT", "RenderedField", "decode_map", "relevancy_maps",
+           "render_field", "score_features", "Queries", "clean_queries", "encode_queries",
+           "queries_from_embeddings"]

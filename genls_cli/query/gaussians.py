@@ -1,0 +1,77 @@
+"""3D: relevancy of every Gaussian (no cameras), the selection and its summary."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from genls_cli.query.field import LangField
+from genls_cli.query.maps import DECODE_BATCH, decode_map
+from genls_cli.query.relevancy import Queries
+
+
+@torch.no_grad()
+def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ...] | None = None,
+                       exact: bool = False, codebook=None, batch_size: int = DECODE_BATCH) -> dict[str, torch.Tensor]:
+    """{level: (N, Q)} relevancy of each Gaussian's latent; 0 for Gaussians without a latent there.
+
+    ``exact`` decodes every latent with the decoder (batched, nothing 512-d is kept); otherwise
+    the field's cached codebook is used (``codebook`` to pass one already built), see
+    :mod:`genls_cli.query.codebook`."""
+    levels = field.check_levels(levels)
+    if not exact:
+        from genls_cli.query.codebook import get_codebook
+
+        cb = codebook if codebook is not None else get_codebook(field, levels)
+        return {lv: cb.scores(queries, lv) for lv in levels}
+    q = queries.to(field.device)
+    out = {}
+    for lv in levels:
+        z = field.latents(lv)
+        has = field.has_language(lv)
+        idx = torch.nonzero(has).flatten()
+        rel = torch.zeros(field.num, queries.num, dtype=torch.float32, device=z.device)
+        for s in range(0, len(idx), batch_size):
+            part = idx[s:s + batch_size]
+            rel[part] = q.scores(decode_map(field.ae, z[part], batch_size=batch_size))
+        out[lv] = rel
+    return out
+
+
+@dataclass
+class Selection:
+    text: str
+    level: str  # the best level: where the query's highest relevancy is reached
+    index: np.ndarray  # (n,) indices of the selected Gaussians
+    max_score: float
+    mean_score: float  # over the selected Gaussians (0 when none)
+    per_level: dict  # level -> {"count", "max"}
+
+    def summary(self, means: np.ndarray) -> dict:
+        pts = means[self.index].astype(np.float64)
+        box = {"min": pts.min(0).round(6).tolist(), "max": pts.max(0).round(6).tolist()} if len(pts) else None
+        return {"query": self.text, "count": int(len(self.index)), "best_level": self.level,
+                "max_score": round(self.max_score, 6), "mean_score": round(self.mean_score, 6),
+                "centroid": pts.mean(0).round(6).tolist() if len(pts) else None, "bbox": box,
+                "levels": self.per_level}
+
+
+def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> list[Selection]:
+    """Per query: the level with the highest maximum relevancy (ties: the one selecting more
+    Gaussians), and the Gaussians above ``threshold`` there."""
+    out = []
+    levels = list(rel)
+    for qi, text in enumerate(texts):
+        per = {}
+        for lv in levels:
+            r = rel[lv][:, qi]
+            per[lv] = {"count": int((r > threshold).sum()), "max": round(float(r.max()) if len(r) else 0.0, 6)}
+        best = max(levels, key=lambda lv: (per[lv]["max"], per[lv]["count"]))
+        r = rel[best][:, qi]
+        idx = torch.nonzero(r > threshold).flatten()
+        sel = r[idx]
+        out.append(Selection(text, best, idx.cpu().numpy(), float(r.max()) if len(r) else 0.0,
+                             float(sel.mean()) if len(sel) else 0.0, per))
+    return out

@@ -1,0 +1,107 @@
+"""2D: render a language field from a camera, decode the latent maps, score them against queries.
+
+One rasterization pass renders, for every level, the k latent channels (each Gaussian's latent
+L2-normalised before blending, as LangSplat does) and one *support* channel: the rendering
+weight of Gaussians that carry a latent at that level. Pixels whose support is below
+``MIN_SUPPORT`` show no language (mostly unsegmented surfaces) and score 0 for every query.
+Rendered latents are blends, shorter than the unit latents the autoencoder was trained on; they
+are normalised per pixel before decoding, which puts them back on the latent sphere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from genls_cli.query.field import LangField
+from genls_cli.query.relevancy import Queries
+from genls_cli.scenes import Camera
+
+MIN_SUPPORT = 0.5
+DECODE_BATCH = 65536
+
+
+@dataclass
+class RenderedField:
+    latents: dict[str, torch.Tensor]  # level -> (H, W, k), as blended (not normalised)
+    support: dict[str, torch.Tensor]  # level -> (H, W) in [0, 1]
+    alpha: torch.Tensor  # (H, W)
+
+    def language_mask(self, level: str, min_support: float = MIN_SUPPORT) -> torch.Tensor:
+        return self.support[level] >= min_support
+
+
+@torch.no_grad()
+def render_field(field: LangField, cam: Camera, levels: tuple[str, ...] | None = None,
+                 backend: str = "auto") -> RenderedField:
+    """All ``levels``' latent maps and support maps in ONE pass (L·(k+1) channels)."""
+    from genls_cli.ops import rasterize
+
+    levels = field.check_levels(levels)
+    g = field.gaussians
+    k = field.latent_dim
+    parts, flags = [], []
+    for lv in levels:
+        z = g.lang[lv]
+        norm = z.norm(dim=-1, keepdim=True)
+        parts.append(z / norm.clamp_min(1e-9))
+        flags.append((norm > 0).to(z.dtype))
+    feats = torch.cat(parts + flags, dim=1).contiguous()
+    viewmat = torch.as_tensor(cam.viewmat, dtype=torch.float32, device=g.device)
+    K = torch.as_tensor(cam.K, dtype=torch.float32, device=g.device)
+    out = rasterize(g.means, g.quats, g.scales(), g.opacities(), feats, viewmat, K, cam.width, cam.height,
+                    backend=backend)
+    img = out.image
+    L = len(levels)
+    lat = {lv: img[..., i * k:(i + 1) * k] for i, lv in enumerate(levels)}
+    sup = {lv: img[..., L * k + i] for i, lv in enumerate(levels)}
+    return RenderedField(lat, sup, out.alpha[..., 0])
+
+
+@torch.no_grad()
+def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, normalize: bool = True) -> torch.Tensor:
+    """(..., k) rendered latents -> (..., D) unit CLIP-space features, decoded in batches.
+
+    ``normalize`` rescales each latent to unit length first (see the module docstring); zero
+    latents stay zero and decode to whatever the decoder gives for 0 (mask them out)."""
+    from genls_cli.models.autoencoder import decode
+
+    z = latent_map
+    if normalize:
+        z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return decode(ae, z, batch_size=batch_size)
+
+
+@torch.no_grad()
+def score_features(features: torch.Tensor, queries: Queries, batch_size: int = DECODE_BATCH) -> torch.Tensor:
+    """(..., D) -> (..., Q) relevancy, in batches of rows."""
+    lead = features.shape[:-1]
+    flat = features.reshape(-1, features.shape[-1])
+    q = queries.to(flat.device)
+    out = torch.empty(flat.shape[0], queries.num, dtype=torch.float32, device=flat.device)
+    for s in range(0, flat.shape[0], batch_size):
+        out[s:s + batch_size] = q.scores(flat[s:s + batch_size])
+    return out.reshape(*lead, queries.num)
+
+
+@torch.no_grad()
+def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tuple[str, ...] | None = None,
+                   backend: str = "auto", rendered: RenderedField | None = None,
+                   min_support: float = MIN_SUPPORT) -> dict[str, torch.Tensor]:
+    """{level: (H, W, Q) relevancy}, 0 where the level has no language (support < min_support).
+
+    Decoding is exact (the autoencoder's decoder on every pixel whose support passes)."""
+    levels = field.check_levels(levels)
+    r = rendered if rendered is not None else render_field(field, cam, levels, backend)
+    out = {}
+    for lv in levels:
+        lat = r.latents[lv]
+        H, W, _ = lat.shape
+        keep = r.language_mask(lv, min_support)
+        rel = torch.zeros(H, W, queries.num, dtype=torch.float32, device=lat.device)
+        if bool(keep.any()):
+            feats = decode_map(field.ae, lat[keep])
+            rel[keep] = score_features(feats, queries)
+        out[lv] = rel
+    return out

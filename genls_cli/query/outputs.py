@@ -1,0 +1,75 @@
+"""2D query outputs: LERF's localization point, heatmap and mask images, file names."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+LOCALIZATION_FILTER = 30  # LERF: a 30x30 mean filter before the argmax
+
+
+def smooth(rel: np.ndarray, size: int = LOCALIZATION_FILTER) -> np.ndarray:
+    """(H, W) -> the size x size mean filter (cut to the image size), borders reflected."""
+    import cv2
+
+    h, w = rel.shape
+    kx, ky = max(1, min(size, w)), max(1, min(size, h))
+    return cv2.blur(np.ascontiguousarray(rel, np.float32), (kx, ky), borderType=cv2.BORDER_REFLECT_101)
+
+
+def localize(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZATION_FILTER) -> dict:
+    """LERF's localization over levels: the level whose smoothed relevancy has the highest
+    maximum, and the pixels reaching it (``ties``: the smoothed map has plateaus wherever the
+    window covers a whole small region). One point is reported: among the tied pixels the one
+    with the highest raw relevancy, the first in row-major order. Returns {"level", "point":
+    [x, y] (pixel centre), "ties", "ties_bbox": [x0, y0, x1, y1], "smoothed_max", "per_level"}."""
+    best, best_val, best_map = None, -np.inf, None
+    per = {}
+    for lv, rel in rel_by_level.items():
+        sm = smooth(rel, size)
+        m = float(sm.max())
+        per[lv] = round(m, 6)
+        if m > best_val:
+            best, best_val, best_map = lv, m, sm
+    tied = best_map >= best_val - 1e-6 * max(abs(best_val), 1e-12)
+    raw = np.where(tied, rel_by_level[best], -np.inf)
+    y, x = np.unravel_index(int(np.argmax(raw)), raw.shape)
+    ys, xs = np.nonzero(tied)
+    return {"level": best, "point": [float(x) + 0.5, float(y) + 0.5], "ties": int(tied.sum()),
+            "ties_bbox": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())],
+            "smoothed_max": round(best_val, 6), "per_level": per}
+
+
+def heatmap_rgb(rel: np.ndarray) -> np.ndarray:
+    """(H, W) relevancy in [0, 1] -> (H, W, 3) uint8 RGB with the turbo colormap (absolute scale,
+    so heatmaps of different views and queries compare)."""
+    import cv2
+
+    u8 = np.clip(np.round(rel * 255.0), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+
+
+def write_png(path: Path, img: np.ndarray) -> None:
+    import cv2
+
+    from genls_cli.errors import GenlsError
+    from genls_cli.formats.atomic import atomic_path
+
+    data = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
+    with atomic_path(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), data):
+            raise GenlsError(f"{path}: could not write image")
+
+
+def slug(text: str, taken: set[str] | None = None) -> str:
+    """A file-name-safe version of a query ('red teapot' -> 'red_teapot'), unique within ``taken``."""
+    s = re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_").lower()[:60] or "query"
+    if taken is not None:
+        base, i = s, 2
+        while s in taken:
+            s = f"{base}_{i}"
+            i += 1
+        taken.add(s)
+    return s
