@@ -42,3 +42,13 @@ def garden_path() -> Path:
     if not p.exists():
         pytest.skip("test_garden.npz not available")
     return p
+
+
+@pytest.fixture(scope="session")
+def lang_world(tmp_path_factory):
+    """The language world of tests/lang_world.py (built once per session, about a minute):
+    a held-out synthetic scene with planted features, an autoencoder pretrained on other scenes,
+    a fit-rgb PLY and its lift language field. See :class:`lang_world.LangWorld` for the API."""
+    from lang_world import build_lang_world
+
+    return build_lang_world(tmp_path_factory.mktemp("lang_world"))
