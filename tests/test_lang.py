@@ -18,7 +18,7 @@ from genls_cli.fitting.lang import (FrozenGeometry, GradientFitter, LangConfig, 
 from genls_cli.formats.ply import read_ply
 from genls_cli.langfield import CANONICAL_PHRASES
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps
-from genls_cli.query.codebook import build_codebook
+from genls_cli.query.cache import build_cache, scores
 from genls_cli.query.gaussians import gaussian_relevancy
 from genls_cli.query.outputs import localize
 from genls_cli.scenes import make_camera
@@ -288,18 +288,29 @@ def test_3d_selection_finds_each_entitys_gaussians(lang_world):
             assert share_known > 0.6 and precision >= 0.9 and recall >= 0.8, (name, lv, precision, recall)
 
 
-def test_codebook_relevancy_matches_exact_decoding(lang_world):
+def test_cached_features_give_exact_selections_and_bounded_scores(lang_world):
+    """The low-rank feature cache: every cached score within its proven bound of exact decoding,
+    and with a threshold the selection is exactly exact decoding's."""
     w = lang_world
     field = w.field()
     q = encode_queries(w.clip, w.names, compete=True)
     exact = gaussian_relevancy(field, q, exact=True)
-    cb = build_codebook(field, field.levels)
-    approx = gaussian_relevancy(field, q, codebook=cb)
+    cache = build_cache(field, field.levels, rank=6)  # a low rank, so that the bound matters here
+    assert cache.stats["max_residual"] > 0.01
+    redone = total = 0
     for lv in field.levels:
-        err = (exact[lv] - approx[lv]).abs()
-        flips = ((exact[lv] > 0.5) != (approx[lv] > 0.5)).float().mean()
-        assert float(err.max()) < 0.02 and float(flips) < 0.001, (lv, float(err.max()), float(flips))
-    assert cb.stats["over_tolerance"] == 0 and cb.stats["max_latent_error"] <= cb.stats["tolerance"]
+        idx, m, bound = cache.margins(q, lv)
+        exact_margin = torch.logit(exact[lv][idx].double().clamp(1e-12, 1 - 1e-12)) / q.temperature
+        ok = (exact_margin - m.double()).abs() <= bound[:, None].double() + 1e-5
+        assert bool(ok[exact[lv][idx] < 0.999].all())  # (logit of a saturated float is not recoverable)
+        approx, info = scores(cache, field, q, lv)
+        assert float((approx - exact[lv]).abs().max()) <= 10 / 4 * float(bound.max()) + 1e-4
+        checked, info = scores(cache, field, q, lv, threshold=0.5)
+        assert torch.equal(checked > 0.5, exact[lv] > 0.5)
+        redone, total = redone + info["decoded_exactly"], total + info["latents"]
+    assert 0 < redone < total  # some latents had to be decoded again, not all
+    via_api = gaussian_relevancy(field, q, cache=cache, threshold=0.5)
+    assert all(torch.equal(via_api[lv] > 0.5, exact[lv] > 0.5) for lv in field.levels)
 
 
 # ---------------------------------------------------------------------------- fit-lang CLI
@@ -378,7 +389,7 @@ def test_query_cli_3d_writes_the_selection_and_a_summary(lang_world, tmp_path):
     w = lang_world
     texts = ["white teapot"] + [n for n in w.names if n != "white teapot"]
     out = tmp_path / "sel.ply"
-    env = {**ENV, "GENLS_CODEBOOKS": str(tmp_path / "cache")}
+    env = {**ENV, "GENLS_QUERY_CACHE": str(tmp_path / "cache")}
     proc = run_genls("query", w.lang_ply, texts[0], "--ae", w.ae_path, *CLIP, "--compete", "--stdin", "-o", out,
                      input="\n" + "\n".join(texts[1:]) + "\n", env=env)
     assert proc.returncode == 0, proc.stderr
@@ -391,7 +402,7 @@ def test_query_cli_3d_writes_the_selection_and_a_summary(lang_world, tmp_path):
         sel = np.flatnonzero(rel[s["best_level"]][:, qi].numpy() > 0.5)
         assert s["query"] == texts[qi] and s["best_level"] in "sml"
         assert float(rel[s["best_level"]][:, qi].max()) == pytest.approx(float(rel[best][:, qi].max()), abs=0.02)
-        assert abs(s["count"] - len(sel)) <= max(2, 0.01 * len(sel))  # codebook vs exact decoding
+        assert s["count"] == len(sel)  # the cached features select exactly what exact decoding does
         if s["count"]:
             pts = field.cloud.means[sel]
             np.testing.assert_allclose(s["centroid"], pts.mean(0), atol=0.01)
@@ -401,13 +412,13 @@ def test_query_cli_3d_writes_the_selection_and_a_summary(lang_world, tmp_path):
             assert np.all(sub.means <= np.array(s["bbox"]["max"]) + 1e-5)
     teapot = doc["gaussians"][0]
     assert teapot["count"] > 100 and teapot["best_level"] in ("m", "l") and teapot["mean_score"] > 0.5
-    # the second run reuses the cached codebook and gives the same answer; a repeated query does
-    # not compete with itself
+    # the second run reuses the feature cache and gives the same answer; a repeated query does not
+    # compete with itself
     again = run_genls("query", w.lang_ply, *texts, texts[0], "--ae", w.ae_path, *CLIP, "--compete", env=env)
     assert again.returncode == 0, again.stderr
     counts = [s["count"] for s in json.loads(again.stdout)["gaussians"]]
     assert counts[0] == counts[-1] == teapot["count"] and counts[:-1] == [s["count"] for s in doc["gaussians"]]
-    assert "cached codebook" in again.stderr
+    assert "cached feature cache" in again.stderr and list((tmp_path / "cache").glob("*.npz"))
 
 
 def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):

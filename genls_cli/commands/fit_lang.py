@@ -59,14 +59,16 @@ def fit_lang(
     Example: genls fit-lang scenes/demo demo.ply --ae ae.safetensors -o demo_lang.ply --json
     """
     from genls_cli.errors import GenlsError, require_dir
-    from genls_cli.fitting.lang import METHODS, LangConfig, parse_levels
+    from genls_cli.lang_options import parse_levels
 
     require_dir(scene_dir, "scene directory")
-    if method not in METHODS:
-        raise GenlsError(f"--method {method}: expected one of {', '.join(METHODS)}")
+    if method not in ("lift", "gradient", "lift+gradient"):
+        raise GenlsError(f"--method {method}: expected lift, gradient or lift+gradient")
     lv = parse_levels(levels)
     if backend not in ("auto", "torch", "cpu", "cuda"):
         raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    from genls_cli.fitting.lang import LangConfig
+
     cfg = LangConfig(method=method, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,
                      min_coverage=min_coverage, prune_unseen=prune_unseen, seed=seed, backend=backend)
     cfg.check()

@@ -38,7 +38,8 @@ def query(
              "describing it best.")] = False,
     exact: Annotated[bool, typer.Option(
         "--exact", rich_help_panel=_REL,
-        help="3D: decode every latent with the decoder instead of the cached codebook (slow on CPU).")] = False,
+        help="3D: decode every latent with the decoder instead of the cached low-rank features "
+             "(the selection is the same; scores exact too).")] = False,
     output: Annotated[Optional[Path], typer.Option(
         "--output", "-o", show_default=False,
         help="Write the selected Gaussians as a PLY (one query) or OUTPUT_<query>.ply per query.")] = None,
@@ -74,8 +75,7 @@ def query(
 
     if not 0.0 <= threshold <= 1.0:
         raise GenlsError(f"--threshold {threshold}: expected a number in [0, 1]")
-    from genls_cli.fitting.lang import parse_levels
-    from genls_cli.query.relevancy import clean_queries
+    from genls_cli.lang_options import clean_queries, parse_levels
 
     lv = parse_levels(levels) if levels is not None else None
     if scene is None and (views is not None or out_dir is not None or resolution is not None):
@@ -127,13 +127,14 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     from genls_cli.query.outputs import slug
 
     t0 = time.perf_counter()
-    cb = None
+    cache = None
     if not exact:
-        from genls_cli.query.codebook import get_codebook
+        from genls_cli.query.cache import get_cache
 
-        cb = get_codebook(field, levels)
+        cache = get_cache(field, levels)
     t1 = time.perf_counter()
-    rel = gaussian_relevancy(field, queries, levels, exact=exact, codebook=cb)
+    info: dict = {}
+    rel = gaussian_relevancy(field, queries, levels, exact=exact, cache=cache, threshold=threshold, info=info)
     sels = select(rel, queries.texts, threshold)
     t2 = time.perf_counter()
     means = field.cloud.means
@@ -152,8 +153,13 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
                 s["output"] = None
         out.append(s)
         log(f"{sel.text!r}: {s['count']} Gaussians at level {sel.level} (max {sel.max_score:.3f})")
-    how = "exact decoding" if exact else ("cached codebook" if cb is not None and cb.stats.get("cached") else "codebook")
-    log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how}; codebook {t1 - t0:.2f} s)")
+    redone = sum(v["decoded_exactly"] for v in info.values())
+    if exact:
+        how = f"exact decoding of {redone} latents"
+    else:
+        how = (f"{'cached' if cache.stats.get('cached') else 'new'} feature cache ({t1 - t0:.2f} s), "
+               f"{redone} latents near the threshold decoded exactly")
+    log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
     return out
 
 

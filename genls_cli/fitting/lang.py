@@ -47,6 +47,7 @@ from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
 from genls_cli.formats.ply import LEVELS
+from genls_cli.lang_options import parse_levels  # noqa: F401  (re-exported)
 from genls_cli.ops import rasterize
 from genls_cli.scenes import Camera
 
@@ -90,16 +91,6 @@ class LangConfig:
         if self.method == "lift":
             return 0
         return DEFAULT_ITERATIONS[self.method] if self.iterations is None else self.iterations
-
-
-def parse_levels(text: str) -> tuple[str, ...]:
-    """'s,m,l' -> ('s', 'm', 'l'), in the canonical order; a one-line error for anything else."""
-    items = [t.strip() for t in str(text).split(",") if t.strip()]
-    bad = [t for t in items if t not in LEVELS]
-    if not items or bad or len(set(items)) != len(items):
-        what = f"unknown level {bad[0]!r}" if bad else "expected distinct levels"
-        raise GenlsError(f"--levels {text}: {what}; choose among s, m, l (e.g. s,m,l)")
-    return tuple(lv for lv in LEVELS if lv in items)
 
 
 # ---------------------------------------------------------------------------- targets

@@ -9,7 +9,8 @@ Library API::
     rel = gaussian_relevancy(field, queries)                          # {level: (N, Q)}, 3D
 
 See :mod:`genls_cli.query.relevancy` (the rule), :mod:`genls_cli.query.maps` (2D),
-:mod:`genls_cli.query.gaussians` (3D, exact or through a cached codebook).
+:mod:`genls_cli.query.gaussians` (3D, exact or through the cached low-rank features of
+:mod:`genls_cli.query.cache`).
 """
 
 from genls_cli.query.field import LangField, load_field

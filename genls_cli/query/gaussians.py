@@ -14,29 +14,38 @@ from genls_cli.query.relevancy import Queries
 
 @torch.no_grad()
 def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ...] | None = None,
-                       exact: bool = False, codebook=None, batch_size: int = DECODE_BATCH) -> dict[str, torch.Tensor]:
+                       exact: bool = False, cache=None, threshold: float | None = None,
+                       batch_size: int = DECODE_BATCH, info: dict | None = None) -> dict[str, torch.Tensor]:
     """{level: (N, Q)} relevancy of each Gaussian's latent; 0 for Gaussians without a latent there.
 
-    ``exact`` decodes every latent with the decoder (batched, nothing 512-d is kept); otherwise
-    the field's cached codebook is used (``codebook`` to pass one already built), see
-    :mod:`genls_cli.query.codebook`."""
+    ``exact`` decodes every latent with the decoder (batched; nothing 512-d is kept). Otherwise
+    the field's feature cache is used (``cache`` to pass one already built; see
+    :mod:`genls_cli.query.cache`): scores within a proven bound of exact, and with a
+    ``threshold`` the undecided latents are decoded exactly, so ``> threshold`` is exact.
+    ``info`` (a dict) receives per-level counts of latents decoded at query time."""
     levels = field.check_levels(levels)
     if not exact:
-        from genls_cli.query.codebook import get_codebook
+        from genls_cli.query.cache import get_cache, scores
 
-        cb = codebook if codebook is not None else get_codebook(field, levels)
-        return {lv: cb.scores(queries, lv) for lv in levels}
+        c = cache if cache is not None else get_cache(field, levels)
+        out = {}
+        for lv in levels:
+            out[lv], stats = scores(c, field, queries, lv, threshold)
+            if info is not None:
+                info[lv] = stats
+        return out
     q = queries.to(field.device)
     out = {}
     for lv in levels:
         z = field.latents(lv)
-        has = field.has_language(lv)
-        idx = torch.nonzero(has).flatten()
+        idx = torch.nonzero(field.has_language(lv)).flatten()
         rel = torch.zeros(field.num, queries.num, dtype=torch.float32, device=z.device)
         for s in range(0, len(idx), batch_size):
             part = idx[s:s + batch_size]
             rel[part] = q.scores(decode_map(field.ae, z[part], batch_size=batch_size))
         out[lv] = rel
+        if info is not None:
+            info[lv] = {"latents": int(len(idx)), "decoded_exactly": int(len(idx))}
     return out
 
 

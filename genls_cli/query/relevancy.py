@@ -23,21 +23,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from genls_cli.errors import GenlsError
+from genls_cli.lang_options import clean_queries
 from genls_cli.langfield import CANONICAL_PHRASES, RELEVANCY_TEMPERATURE
-
-
-def clean_queries(texts: Sequence[str]) -> list[str]:
-    """Strip each query; an empty one is an error (one line naming its position)."""
-    out = []
-    for i, t in enumerate(texts):
-        s = " ".join(str(t).split())
-        if not s:
-            raise GenlsError(f"query {i + 1} is empty: give a non-empty text, e.g. \"red teapot\"")
-        out.append(s)
-    if not out:
-        raise GenlsError("no query text given (pass TEXT arguments or --stdin)")
-    return out
 
 
 @dataclass
@@ -59,8 +46,9 @@ class Queries:
         return Queries(self.texts, self.positives.to(device), self.negatives.to(device), self.negative_texts,
                        self.compete, self.temperature)
 
-    def scores_from_dots(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
-        """Relevancy from dot products: pos (..., Q) with the queries, neg (..., M) with the negatives."""
+    def margins_from_dots(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
+        """φ·q − max over q's negatives of φ·n, from dot products: pos (..., Q) with the queries,
+        neg (..., M) with the negatives. Relevancy is sigmoid(τ · margin)."""
         worst = neg.max(dim=-1, keepdim=True).values  # (..., 1)
         if self.compete:
             # the best competing query, per query; a text given twice does not compete with itself
@@ -73,7 +61,14 @@ class Queries:
                 first, second = top2.values[..., :1], top2.values[..., 1:2]
                 is_first = uniq[top2.indices[..., :1]] == group  # (..., Q)
                 worst = torch.maximum(worst, torch.where(is_first, second, first))
-        return torch.sigmoid(self.temperature * (pos - worst))
+        return pos - worst
+
+    def scores_from_dots(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.temperature * self.margins_from_dots(pos, neg))
+
+    def texts_matrix(self) -> torch.Tensor:
+        """(Q + M, D): the queries, then the negatives."""
+        return torch.cat([self.positives, self.negatives])
 
     def scores(self, features: torch.Tensor) -> torch.Tensor:
         """(..., D) features -> (..., Q) relevancy in (0, 1)."""

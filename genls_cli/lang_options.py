@@ -1,0 +1,32 @@
+"""Checks of fit-lang and query options that need no torch, so bad flags fail in milliseconds."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from genls_cli.errors import GenlsError
+
+LEVELS = ("s", "m", "l")  # the language levels, as in formats/ply.py
+
+
+def parse_levels(text: str) -> tuple[str, ...]:
+    """'s,m,l' -> ('s', 'm', 'l'), in the canonical order; a one-line error for anything else."""
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    bad = [t for t in items if t not in LEVELS]
+    if not items or bad or len(set(items)) != len(items):
+        what = f"unknown level {bad[0]!r}" if bad else "expected distinct levels"
+        raise GenlsError(f"--levels {text}: {what}; choose among s, m, l (e.g. s,m,l)")
+    return tuple(lv for lv in LEVELS if lv in items)
+
+
+def clean_queries(texts: Sequence[str]) -> list[str]:
+    """Collapse white space in each query; an empty one is an error naming its position."""
+    out = []
+    for i, t in enumerate(texts):
+        s = " ".join(str(t).split())
+        if not s:
+            raise GenlsError(f"query {i + 1} is empty: give a non-empty text, e.g. \"red teapot\"")
+        out.append(s)
+    if not out:
+        raise GenlsError("no query text given (pass TEXT arguments or --stdin)")
+    return out

@@ -1,0 +1,202 @@
+"""Fast 3D queries: every latent decoded once, kept as a low-rank code with an error bound.
+
+Decoding every latent of a million-Gaussian field (3 levels, the default decoder: 0.24 MMAC per
+latent, 0.7 TMAC in all) takes 10-20 s on a CPU: too slow per query, fine once per field. Then
+relevancy needs only dot products of the decoded features with a few texts, and those are linear
+in the feature. So the cache stores, for every latent, the feature decoded exactly and projected
+onto an r-dimensional PCA basis (r = 64, the basis from a sample of decoded features), as float16
+coefficients c, plus the exact residual ρ = |φ − (μ + Bᵀc)| (the float16 rounding included).
+
+A query computes φ̂·t = μ·t + c·(B t) for the Q queries and M negatives: N·r·(Q+M) MACs. For a
+unit text t, |φ·t − φ̂·t| ≤ ρ, so a relevancy margin (φ·q − max over negatives) is off by at
+most 2ρ; with a threshold, every latent whose margin lies within 2ρ of the threshold's is
+decoded again exactly, so **the selection equals exact decoding's**; only the reported scores of
+the other latents are approximate, by at most the bound (the benchmark measures the real error).
+
+The cache lives in ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``;
+``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY path, size, modification time,
+autoencoder sha256, levels, rank): a changed PLY or autoencoder gets a new one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from genls_cli.query.field import LangField
+from genls_cli.query.relevancy import Queries
+
+RANK = 64
+SAMPLE = 65_536
+BATCH = 65_536
+CACHE_VERSION = 3
+_SLACK = 1e-4  # float32 arithmetic in the bound itself
+
+
+@dataclass
+class FeatureCache:
+    levels: tuple[str, ...]
+    index: dict[str, torch.Tensor]  # level -> (n,) int64: the Gaussians with a latent there, ascending
+    offset: dict[str, int]  # level -> first row of its latents in coeffs / resid (rows are contiguous)
+    mean: torch.Tensor  # (D,)
+    basis: torch.Tensor  # (r, D), orthonormal rows
+    coeffs: torch.Tensor  # (R, r) float16
+    resid: torch.Tensor  # (R,) float32, exact |φ − φ̂|
+    stats: dict = field(default_factory=dict)
+
+    def margins(self, queries: Queries, level: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(rows with a latent (n,), approximate margins (n, Q), their error bound (n,))."""
+        T = queries.texts_matrix().to(self.basis.device)
+        proj, off = T @ self.basis.T, T @ self.mean  # (Q+M, r), (Q+M,)
+        idx, o = self.index[level], self.offset[level]
+        n = len(idx)
+        dots = torch.empty(n, T.shape[0], dtype=torch.float32, device=self.basis.device)
+        for s in range(0, n, BATCH):
+            dots[s:s + BATCH] = torch.addmm(off, self.coeffs[o + s:o + min(s + BATCH, n)].float(), proj.T)
+        m = queries.margins_from_dots(dots[:, :queries.num], dots[:, queries.num:])
+        return idx, m, 2.0 * self.resid[o:o + n] + _SLACK
+
+
+def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
+           threshold: float | None = None) -> tuple[torch.Tensor, dict]:
+    """(N, Q) relevancy at ``level`` (0 where no latent) and how it was computed. With a
+    ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly."""
+    from genls_cli.query.maps import decode_map
+
+    tau = queries.temperature
+    idx, m, bound = cache.margins(queries, level)
+    redone = 0
+    if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
+        cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
+        unsure = torch.nonzero(((m - cut).abs() <= bound[:, None]).any(1)).flatten()
+        redone = len(unsure)
+        q = queries.to(field.device)
+        for s in range(0, redone, BATCH):
+            part = unsure[s:s + BATCH]
+            feats = decode_map(field.ae, field.latents(level)[idx[part]])
+            m[part] = q.margins_from_dots(feats @ q.positives.T, feats @ q.negatives.T).to(m)
+    out = torch.zeros(field.num, queries.num, dtype=torch.float32, device=m.device)
+    out[idx] = torch.sigmoid(tau * m)
+    return out, {"latents": int(len(idx)), "decoded_exactly": redone}
+
+
+# ---------------------------------------------------------------------------- build, save, load
+
+def cache_dir() -> Path:
+    """``$GENLS_QUERY_CACHE``, else ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``)."""
+    if os.environ.get("GENLS_QUERY_CACHE"):
+        return Path(os.environ["GENLS_QUERY_CACHE"])
+    return Path(os.environ.get("GENLS_CACHE") or Path.home() / ".cache" / "genls") / "query"
+
+
+def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
+    st = field.path.stat()
+    ident = (f"v{CACHE_VERSION}|{field.path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{field.ae_sha256}|"
+             f"{','.join(levels)}|{rank}")
+    return hashlib.sha256(ident.encode()).hexdigest()[:32]
+
+
+def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True,
+              seed: int = 0) -> FeatureCache:
+    """The field's feature cache: loaded when present, else built (and saved)."""
+    levels = field.check_levels(levels)
+    path = cache_dir() / f"{cache_key(field, levels, rank)}.npz"
+    if use_cache and path.is_file():
+        try:
+            return _load(path, levels, field.device)
+        except (OSError, ValueError, KeyError):
+            pass  # a damaged entry is rebuilt
+    cache = build_cache(field, levels, rank, seed)
+    if use_cache:
+        try:
+            _save(path, cache)
+        except OSError:
+            pass  # an unwritable cache only costs the rebuild next time
+    return cache
+
+
+@torch.no_grad()
+def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0) -> FeatureCache:
+    from genls_cli.query.maps import decode_map
+
+    t0 = time.perf_counter()
+    index, offset, blocks, start = {}, {}, [], 0
+    for lv in levels:
+        nz = torch.nonzero(field.has_language(lv)).flatten()
+        index[lv], offset[lv] = nz, start
+        blocks.append((lv, nz))
+        start += len(nz)
+    total = start
+    D = field.ae.in_dim
+    # the PCA basis from a sample of decoded features
+    gen = torch.Generator().manual_seed(seed)
+    pick = torch.randperm(total, generator=gen)[:SAMPLE] if total > SAMPLE else torch.arange(total)
+    sample_z = _gather(field, blocks, pick)
+    sample = decode_map(field.ae, sample_z) if len(sample_z) else torch.zeros(0, D)
+    mean = sample.mean(0) if len(sample) else torch.zeros(D)
+    rank = min(rank, D)
+    if len(sample) > 1:
+        cov = (sample - mean).T @ (sample - mean) / len(sample)
+        _, vecs = torch.linalg.eigh(cov.double())
+        basis = vecs[:, -rank:].flip(1).T.float().contiguous()  # (r, D), largest first
+    else:
+        basis = torch.eye(D)[:rank]
+    t1 = time.perf_counter()
+    coeffs = torch.empty(total, rank, dtype=torch.float16)
+    resid = torch.empty(total, dtype=torch.float32)
+    s = 0
+    for lv, nz in blocks:
+        z = field.latents(lv)
+        for b in range(0, len(nz), BATCH):
+            part = nz[b:b + BATCH]
+            feats = decode_map(field.ae, z[part]).float()
+            c = ((feats - mean) @ basis.T).half()
+            resid[s:s + len(part)] = (feats - mean - c.float() @ basis).norm(dim=1)
+            coeffs[s:s + len(part)] = c
+            s += len(part)
+    stats = {"latents": int(total), "rank": rank, "max_residual": float(resid.max()) if total else 0.0,
+             "mean_residual": float(resid.mean()) if total else 0.0,
+             "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
+    return FeatureCache(levels, index, offset, mean, basis, coeffs, resid, stats)
+
+
+def _gather(field: LangField, blocks, pick: torch.Tensor) -> torch.Tensor:
+    out, start = [], 0
+    for lv, nz in blocks:
+        mine = pick[(pick >= start) & (pick < start + len(nz))] - start
+        out.append(field.latents(lv)[nz[mine]])
+        start += len(nz)
+    return torch.cat(out) if out else torch.zeros(0, field.latent_dim)
+
+
+def _save(path: Path, c: FeatureCache) -> None:
+    from genls_cli.formats.atomic import atomic_path
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"index_{lv}": c.index[lv].cpu().numpy().astype(np.int32) for lv in c.levels}
+    arrays["offsets"] = np.array([c.offset[lv] for lv in c.levels], np.int64)
+    arrays.update(mean=c.mean.cpu().numpy(), basis=c.basis.cpu().numpy(), coeffs=c.coeffs.cpu().numpy(),
+                  resid=c.resid.cpu().numpy(), levels=np.array(",".join(c.levels)), stats=np.array(json.dumps(c.stats)))
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
+
+
+def _load(path: Path, levels: tuple[str, ...], device) -> FeatureCache:
+    with np.load(path, allow_pickle=False) as z:
+        if str(z["levels"]) != ",".join(levels):
+            raise ValueError("levels differ")
+        t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device)  # noqa: E731
+        index = {lv: t(z[f"index_{lv}"].astype(np.int64)) for lv in levels}
+        offset = {lv: int(o) for lv, o in zip(levels, z["offsets"])}
+        cache = FeatureCache(levels, index, offset, t(z["mean"]), t(z["basis"]), t(z["coeffs"]), t(z["resid"]),
+                             json.loads(str(z["stats"])))
+    cache.stats["cached"] = True
+    return cache
