@@ -44,7 +44,8 @@ class LangWorld:
     deduplicated), ``levels`` (scene.json's {level: [names]}), ``gt_ids(stem)`` ((3, H, W) ids per
     level s, m, l; -1 = table or background), ``embed(texts)`` (the tiny CLIP text encoder the
     features were planted with), ``clip`` (that encoder), ``scene`` (genls Scene), ``train_cams``
-    and ``test_cams``, ``field()`` (the loaded LangField), ``timings`` (seconds per build step).
+    and ``test_cams``, ``field()`` (the loaded LangField), ``gaussian_labels(means)`` (ground-truth
+    entity ids of 3D points from the ray caster's maps), ``timings`` (seconds per build step).
     """
 
     root: Path
@@ -94,6 +95,32 @@ class LangWorld:
     def gt_ids(self, stem: str) -> np.ndarray:
         with np.load(self.scene_dir / "gt" / f"{stem}.npz") as z:
             return z["ids"]
+
+    def gaussian_labels(self, means: np.ndarray, tol: float = 0.03) -> np.ndarray:
+        """(N, 3) ground-truth entity ids (levels s, m, l) of each Gaussian centre from the ray
+        caster's maps: in every view where the centre projects inside the image within ``tol`` of
+        the surface depth there (so it is on the visible surface), the id at that pixel votes; the
+        majority wins. -2: never on a visible surface (unknown); -1: table or background."""
+        n_ids = max(len(self.levels[lv]) for lv in ("s", "m", "l"))
+        votes = np.zeros((len(means), 3, n_ids + 1), np.int32)  # last bin: id -1
+        X = np.concatenate([means.astype(np.float64), np.ones((len(means), 1))], 1)
+        for cam in self.scene.cameras:
+            with np.load(self.scene_dir / "gt" / f"{cam.stem}.npz") as z:
+                ids, depth = z["ids"], z["depth"]
+            pc = X @ cam.viewmat.T
+            zc = pc[:, 2]
+            u = cam.K[0, 0] * pc[:, 0] / zc + cam.K[0, 2]
+            v = cam.K[1, 1] * pc[:, 1] / zc + cam.K[1, 2]
+            j, i = np.floor(u).astype(int), np.floor(v).astype(int)
+            ok = (zc > 0) & (j >= 0) & (j < cam.width) & (i >= 0) & (i < cam.height)
+            ok[ok] &= np.abs(depth[i[ok], j[ok]] - zc[ok]) < tol
+            rows = np.flatnonzero(ok)
+            for li in range(3):
+                votes[rows, li, ids[li, i[rows], j[rows]]] += 1  # id -1 lands in the last bin
+        lab = votes.argmax(2)
+        lab[lab == n_ids] = -1
+        lab[votes.sum(2) == 0] = -2
+        return lab
 
     def field(self):
         from genls_cli.query import load_field

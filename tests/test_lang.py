@@ -235,43 +235,15 @@ def test_canonical_phrases_alone_suffice_where_the_embedding_separates_names(lan
             assert s.iou >= 0.8, (s.name, s.level, s.iou)
 
 
-def gaussian_labels(w, means: np.ndarray, tol: float = 0.03) -> np.ndarray:
-    """(N, 3) ground-truth entity ids (levels s, m, l) of each Gaussian centre from the ray
-    caster's maps: in every view where the centre projects inside the image within ``tol`` of
-    the surface depth there (so it is on the visible surface), the id at that pixel votes; the
-    majority wins. -2: never on a visible surface (unknown); -1: table or background."""
-    with np.load(w.scene_dir / "gt" / "points3D.npz") as z:  # only to size the id range
-        n_ids = int(z["ids"].max()) + 2
-    votes = np.zeros((len(means), 3, n_ids + 1), np.int32)  # last bin: id -1
-    X = np.concatenate([means.astype(np.float64), np.ones((len(means), 1))], 1)
-    for cam in w.scene.cameras:
-        with np.load(w.scene_dir / "gt" / f"{cam.stem}.npz") as z:
-            ids, depth = z["ids"], z["depth"]
-        pc = X @ cam.viewmat.T
-        zc = pc[:, 2]
-        u = cam.K[0, 0] * pc[:, 0] / zc + cam.K[0, 2]
-        v = cam.K[1, 1] * pc[:, 1] / zc + cam.K[1, 2]
-        j, i = np.floor(u).astype(int), np.floor(v).astype(int)
-        ok = (zc > 0) & (j >= 0) & (j < cam.width) & (i >= 0) & (i < cam.height)
-        ok[ok] &= np.abs(depth[i[ok], j[ok]] - zc[ok]) < tol
-        rows = np.flatnonzero(ok)
-        for li in range(3):
-            votes[rows, li, ids[li, i[rows], j[rows]]] += 1  # id -1 lands in the last bin
-    lab = votes.argmax(2)
-    lab[lab == n_ids] = -1
-    lab[votes.sum(2) == 0] = -2
-    return lab
-
-
 def test_3d_selection_finds_each_entitys_gaussians(lang_world):
     """3D mode: the Gaussians selected for a name are that entity's, and they are most of its
-    Gaussians (ground truth: gaussian_labels, from the ray caster's id and depth maps). Gaussians
-    never on a visible surface (inside objects, floaters) have no ground truth and are skipped."""
+    Gaussians (ground truth: LangWorld.gaussian_labels, from the ray caster's id and depth maps).
+    Gaussians never on a visible surface (inside objects, floaters) have no ground truth."""
     w = lang_world
     field = w.field()
     q = encode_queries(w.clip, w.names, compete=True)
     rel = gaussian_relevancy(field, q, exact=True)
-    labels = gaussian_labels(w, field.cloud.means)
+    labels = w.gaussian_labels(field.cloud.means)
     for li, lv in enumerate("sml"):
         has = field.has_language(lv).numpy()
         for e, name in enumerate(w.levels[lv]):

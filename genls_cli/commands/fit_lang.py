@@ -28,7 +28,7 @@ def fit_lang(
              "lift+gradient: lift, then refine.")] = "lift",
     iterations: Annotated[Optional[int], typer.Option(
         "--iterations", min=0, show_default=False, rich_help_panel=_FIT,
-        help="Gradient iterations (default: 30000 for gradient, 1000 for lift+gradient; unused by lift).")] = None,
+        help="Gradient iterations (default: 30000 for gradient, 200 for lift+gradient; unused by lift).")] = None,
     levels: Annotated[str, typer.Option("--levels", rich_help_panel=_FIT, help="Levels to fit, among s, m, l.")] = "s,m,l",
     min_coverage: Annotated[float, typer.Option(
         "--min-coverage", rich_help_panel=_FIT,

@@ -143,7 +143,8 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     for sel in sels:
         s = sel.summary(means)
         if output is not None:
-            path = output if len(sels) == 1 else output.with_name(f"{output.stem}_{slug(sel.text, taken)}{output.suffix or '.ply'}")
+            suffix = output.suffix or ".ply"
+            path = output if len(sels) == 1 else output.with_name(f"{output.stem}_{slug(sel.text, taken)}{suffix}")
             if len(sel.index):
                 sub = field.cloud.subset(sel.index)
                 sub.meta = {**sub.meta, "query": sel.text.replace("\n", " "), "query_level": sel.level}
@@ -176,7 +177,9 @@ def _query_2d(field, queries, levels, threshold: float, scene_dir: Path, views: 
     from genls_cli.scenes import load_scene
 
     sc = load_scene(scene_dir, resolution)
-    names = None if views is None or views.strip().lower() == "all" else [v.strip() for v in views.split(",") if v.strip()]
+    names = None
+    if views is not None and views.strip().lower() != "all":
+        names = [v.strip() for v in views.split(",") if v.strip()]
     if names is not None and not names:
         raise GenlsError(f"--views {views!r}: expected view names, stems or 'all'")
     cams = sc.select(names)

@@ -7,9 +7,10 @@ level. All levels are rendered together: one rasterization pass with L·k channe
 
 Methods
 -------
-``gradient`` (LangSplat / Gen-LangSplat): latents start at zero, each Gaussian's latent is
-L2-normalised per level before blending, Adam (lr 0.0025) on L1 + γ·(1 − cos) between rendered
-and target latents over mask-covered pixels, one random training view per iteration.
+``gradient`` (LangSplat / Gen-LangSplat): each Gaussian's latent is L2-normalised per level
+before blending, Adam (lr 0.0025) on L1 + γ·(1 − cos) between rendered and target latents over
+mask-covered pixels, one random training view per iteration. LangSplat starts from zeros; genls
+from short random latents (see :class:`GradientFitter` for why).
 
 ``lift`` (training-free, after Occam's LGS): every Gaussian's latent is the rendering-weight
 (α·T) weighted mean of the target latents of the pixels it contributes to, over all training
@@ -18,7 +19,7 @@ per view: with ``features`` zero, d(Σ_p g_p·image_p)/d features_i = Σ_p w_ip 
 gradient for ``g = [targets·mask, mask, 1]`` is, per Gaussian, Σ w·target, Σ w over covered
 pixels and Σ w over all pixels, for every level at once.
 
-``lift+gradient``: lift, then a few gradient iterations starting from the lifted latents.
+``lift+gradient``: lift, then a few (default 200) gradient iterations from the lifted latents.
 
 Language support (genls' rule, the same for every method)
 --------------------------------------------------------
@@ -52,7 +53,7 @@ from genls_cli.ops import rasterize
 from genls_cli.scenes import Camera
 
 METHODS = ("lift", "gradient", "lift+gradient")
-DEFAULT_ITERATIONS = {"gradient": 30_000, "lift+gradient": 1_000, "lift": 0}
+DEFAULT_ITERATIONS = {"gradient": 30_000, "lift+gradient": 200, "lift": 0}
 _EPS = 1e-9
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
@@ -65,7 +66,7 @@ class LangConfig:
     levels: tuple[str, ...] = LEVELS
     lr: float = 0.0025
     cos_weight: float = 0.1
-    init_norm: float = 0.1  # gradient: random initial latents of this length, 0 = zeros (see GradientFitter)
+    init_norm: float = 0.1  # gradient: random initial latents this long, 0 = zeros (see GradientFitter)
     min_coverage: float = 0.5
     prune_unseen: bool = False
     seed: int = 0
@@ -151,7 +152,8 @@ def load_targets(scene_dir: str | Path, cameras: Sequence[Camera], model, levels
         if x.shape[1] != model.in_dim:
             raise GenlsError(f"{path}: features are {x.shape[1]}-d but the autoencoder takes {model.in_dim}-d input")
         z = encode(model, x) if len(x) else np.zeros((0, model.latent_dim), np.float32)
-        out.append(ViewTargets(cam, torch.from_numpy(z).to(device), torch.from_numpy(np.ascontiguousarray(seg)).to(device)))
+        seg_t = torch.from_numpy(np.ascontiguousarray(seg)).to(device)
+        out.append(ViewTargets(cam, torch.from_numpy(z).to(device), seg_t))
     return out
 
 
@@ -420,7 +422,8 @@ def subset_gaussians(g: Gaussians, keep: torch.Tensor) -> Gaussians:
 
 # ---------------------------------------------------------------------------- files in, files out
 
-def lang_meta(result: LangResult, cfg: LangConfig, ae_sha256: str, base: dict[str, str] | None = None) -> dict[str, str]:
+def lang_meta(result: LangResult, cfg: LangConfig, ae_sha256: str,
+              base: dict[str, str] | None = None) -> dict[str, str]:
     """The ``comment genls`` header entries of a language PLY (write_ply adds lang_dim and levels)."""
     from genls_cli import __version__
 

@@ -4,14 +4,16 @@ Decoding every latent of a million-Gaussian field (3 levels, the default decoder
 latent, 0.7 TMAC in all) takes 10-20 s on a CPU: too slow per query, fine once per field. Then
 relevancy needs only dot products of the decoded features with a few texts, and those are linear
 in the feature. So the cache stores, for every latent, the feature decoded exactly and projected
-onto an r-dimensional PCA basis (r = 64, the basis from a sample of decoded features), as float16
-coefficients c, plus the exact residual ρ = |φ − (μ + Bᵀc)| (the float16 rounding included).
+onto an r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float16
+coefficients c, plus the norms of the exact residual r = φ − (μ + Bᵀc) outside and inside the
+basis (inside: the float16 rounding).
 
 A query computes φ̂·t = μ·t + c·(B t) for the Q queries and M negatives: N·r·(Q+M) MACs. For a
-unit text t, |φ·t − φ̂·t| ≤ ρ, so a relevancy margin (φ·q − max over negatives) is off by at
-most 2ρ; with a threshold, every latent whose margin lies within 2ρ of the threshold's is
-decoded again exactly, so **the selection equals exact decoding's**; only the reported scores of
-the other latents are approximate, by at most the bound (the benchmark measures the real error).
+unit text t, |φ·t − φ̂·t| ≤ ε(t) = |r_⊥|·|t_⊥| + |r_∥|·|B t|, so a relevancy margin (φ·q − max
+over negatives) is off by at most 2·max_t ε(t); with a threshold, every latent whose margin lies
+within that bound of the threshold's is decoded again exactly, so **the selection equals exact
+decoding's**; only the reported scores of the other latents are approximate, by at most the
+bound (the benchmark measures the real error).
 
 The cache lives in ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``;
 ``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY path, size, modification time,
@@ -34,10 +36,10 @@ import torch
 from genls_cli.query.field import LangField
 from genls_cli.query.relevancy import Queries
 
-RANK = 64
+RANK = 128
 SAMPLE = 65_536
 BATCH = 65_536
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 _SLACK = 1e-4  # float32 arithmetic in the bound itself
 
 
@@ -49,20 +51,29 @@ class FeatureCache:
     mean: torch.Tensor  # (D,)
     basis: torch.Tensor  # (r, D), orthonormal rows
     coeffs: torch.Tensor  # (R, r) float16
-    resid: torch.Tensor  # (R,) float32, exact |φ − φ̂|
+    resid: torch.Tensor  # (R, 2) float32: |r_⊥| and |r_∥| of the residual r = φ − φ̂
     stats: dict = field(default_factory=dict)
 
     def margins(self, queries: Queries, level: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(rows with a latent (n,), approximate margins (n, Q), their error bound (n,))."""
+        """(rows with a latent (n,), approximate margins (n, Q), their error bound (n,)).
+
+        For a text t, r·t = r_⊥·t_⊥ + r_∥·(Bᵀ B t), so |r·t| ≤ |r_⊥| |t_⊥| + |r_∥| |B t|, with r_⊥
+        the part of the residual outside the basis (what rank r leaves out) and r_∥ the part
+        inside (float16 rounding of the coefficients); the margin is off by at most twice the
+        largest of these over the texts."""
         T = queries.texts_matrix().to(self.basis.device)
         proj, off = T @ self.basis.T, T @ self.mean  # (Q+M, r), (Q+M,)
+        t_in = proj.norm(dim=1)
+        t_out = (1.0 - t_in.pow(2)).clamp_min(0.0).sqrt()
         idx, o = self.index[level], self.offset[level]
         n = len(idx)
         dots = torch.empty(n, T.shape[0], dtype=torch.float32, device=self.basis.device)
         for s in range(0, n, BATCH):
             dots[s:s + BATCH] = torch.addmm(off, self.coeffs[o + s:o + min(s + BATCH, n)].float(), proj.T)
         m = queries.margins_from_dots(dots[:, :queries.num], dots[:, queries.num:])
-        return idx, m, 2.0 * self.resid[o:o + n] + _SLACK
+        res = self.resid[o:o + n]
+        per_text = res[:, :1] * t_out + res[:, 1:] * t_in  # (n, Q+M): bound on |φ·t − φ̂·t|
+        return idx, m, 2.0 * per_text.max(dim=1).values + _SLACK
 
 
 def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
@@ -139,31 +150,39 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
     # the PCA basis from a sample of decoded features
     gen = torch.Generator().manual_seed(seed)
     pick = torch.randperm(total, generator=gen)[:SAMPLE] if total > SAMPLE else torch.arange(total)
+    pick = pick.to(field.device)
     sample_z = _gather(field, blocks, pick)
-    sample = decode_map(field.ae, sample_z) if len(sample_z) else torch.zeros(0, D)
-    mean = sample.mean(0) if len(sample) else torch.zeros(D)
+    sample = decode_map(field.ae, sample_z).float() if len(sample_z) else torch.zeros(0, D, device=field.device)
+    mean = sample.mean(0) if len(sample) else torch.zeros(D, device=field.device)
     rank = min(rank, D)
     if len(sample) > 1:
         cov = (sample - mean).T @ (sample - mean) / len(sample)
         _, vecs = torch.linalg.eigh(cov.double())
         basis = vecs[:, -rank:].flip(1).T.float().contiguous()  # (r, D), largest first
     else:
-        basis = torch.eye(D)[:rank]
+        basis = torch.eye(D, device=field.device)[:rank]
     t1 = time.perf_counter()
-    coeffs = torch.empty(total, rank, dtype=torch.float16)
-    resid = torch.empty(total, dtype=torch.float32)
+    dev = field.device
+    mean, basis = mean.to(dev), basis.to(dev)
+    coeffs = torch.empty(total, rank, dtype=torch.float16, device=dev)
+    resid = torch.empty(total, 2, dtype=torch.float32, device=dev)
     s = 0
     for lv, nz in blocks:
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
             feats = decode_map(field.ae, z[part]).float()
-            c = ((feats - mean) @ basis.T).half()
-            resid[s:s + len(part)] = (feats - mean - c.float() @ basis).norm(dim=1)
+            exact_c = (feats - mean) @ basis.T
+            c = exact_c.half()
+            r = feats - mean - c.float() @ basis
+            r_in = r @ basis.T  # (the float16 rounding, inside the basis)
+            resid[s:s + len(part), 0] = (r - r_in @ basis).norm(dim=1)
+            resid[s:s + len(part), 1] = r_in.norm(dim=1)
             coeffs[s:s + len(part)] = c
             s += len(part)
-    stats = {"latents": int(total), "rank": rank, "max_residual": float(resid.max()) if total else 0.0,
-             "mean_residual": float(resid.mean()) if total else 0.0,
+    full = resid.norm(dim=1)
+    stats = {"latents": int(total), "rank": rank, "max_residual": float(full.max()) if total else 0.0,
+             "mean_residual": float(full.mean()) if total else 0.0,
              "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
     return FeatureCache(levels, index, offset, mean, basis, coeffs, resid, stats)
 
@@ -174,7 +193,7 @@ def _gather(field: LangField, blocks, pick: torch.Tensor) -> torch.Tensor:
         mine = pick[(pick >= start) & (pick < start + len(nz))] - start
         out.append(field.latents(lv)[nz[mine]])
         start += len(nz)
-    return torch.cat(out) if out else torch.zeros(0, field.latent_dim)
+    return torch.cat(out) if out else torch.zeros(0, field.latent_dim, device=field.device)
 
 
 def _save(path: Path, c: FeatureCache) -> None:
