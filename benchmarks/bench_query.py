@@ -1,0 +1,222 @@
+"""genls query on a 1M-Gaussian language field: load, feature cache, query time, and the cache's error.
+
+Builds a field of N Gaussians (default 1,000,000; SH degree 3; 3 levels of 16-d latents) with a
+default-size autoencoder (512-256-128-64-32-16, decoder 16-32-64-128-256-256-512), briefly
+trained on tiny-CLIP embeddings of the synthetic vocabulary. Two latent distributions:
+
+* ``scene``: like a lifted field: each Gaussian's latent is a normalised blend of 1-3 of ~300
+  mask latents (Dirichlet weights, as at boundaries) plus noise (σ = 0.03 per channel); 40% of
+  the Gaussians have no latent at a level (zeros);
+* ``clustered``: the same with σ = 0.005 (Gaussians inside one mask region, as lift makes them);
+* ``uniform``: every latent uniform on the unit sphere (the low-rank cache's worst case).
+
+For each: PLY write/read, ``load_field``, the feature cache (genls_cli/query/cache.py) built
+(cold) and loaded (warm), a query of 1 and of 10 competing texts (relevancy of every Gaussian at
+3 levels and the selection at 0.5, the undecided latents decoded exactly), and the error
+against exact decoding on a random subset of Gaussians: max, p99 and mean |Δ relevancy| of the
+cached scores, and selections that differ (0 by construction; checked). Reference row: exact
+decoding of all N x 3 latents, timed on the subset and scaled (measured in the same run).
+
+    python benchmarks/bench_query.py [--gaussians 1000000] [--subset 100000] [-o bench_query.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import genls_cli  # noqa: E402,F401
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+COLORS = ("red", "orange", "yellow", "green", "teal", "blue", "purple", "pink", "white", "grey", "brown")
+NOUNS = ("ball", "cup", "mug", "teapot", "book", "block", "lamp", "vase", "bowl", "bottle", "potted plant",
+         "soda can", "apple")
+PARTS = ("mug body", "mug handle", "teapot body", "teapot lid", "teapot spout", "teapot handle", "lamp base",
+         "lamp pole", "lamp shade", "bottle body", "bottle neck", "bottle cap", "plant pot", "plant leaves")
+GROUPS = ("tea set", "book stack", "fruit bowl", "toy blocks")
+QUERIES = ["red teapot", "teapot lid", "tea set", "green apple", "blue vase", "lamp shade", "toy blocks",
+           "white mug", "fruit bowl", "grey soda can"]
+
+
+def vocabulary() -> list[str]:
+    return [f"{c} {n}" for c in COLORS for n in NOUNS] + list(PARTS) + list(GROUPS)
+
+
+def train_ae(emb: np.ndarray, steps: int, seed: int = 0):
+    from genls_cli.ae.train import loss_terms
+    from genls_cli.models.autoencoder import LanguageAutoencoder
+
+    torch.manual_seed(seed)
+    model = LanguageAutoencoder()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    x = torch.from_numpy(emb)
+    for _ in range(steps):
+        batch = x[torch.randint(0, len(x), (256,))]
+        batch = torch.nn.functional.normalize(batch + 0.01 * torch.randn_like(batch), dim=1)
+        recon, _ = model(batch)
+        loss = loss_terms(recon, batch, "l1", 0.1)[0].mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    return model
+
+
+def make_latents(kind: str, n: int, mask_latents: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    k = mask_latents.shape[1]
+    if kind == "uniform":
+        z = rng.standard_normal((n, k)).astype(np.float32)
+    else:
+        m = len(mask_latents)
+        count = rng.integers(1, 4, n)
+        z = np.zeros((n, k), np.float32)
+        for c in (1, 2, 3):
+            rows = np.flatnonzero(count == c)
+            w = rng.dirichlet(np.ones(c), len(rows)).astype(np.float32)
+            pick = rng.integers(0, m, (len(rows), c))
+            z[rows] = np.einsum("rc,rck->rk", w, mask_latents[pick])
+        z += (0.005 if kind == "clustered" else 0.03) * rng.standard_normal((n, k)).astype(np.float32)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    if kind != "uniform":
+        z[rng.random(n) < 0.4] = 0.0
+    return z
+
+
+def make_cloud(n: int, latents: dict, rng: np.random.Generator):
+    from genls_cli.formats.ply import GaussianCloud
+
+    return GaussianCloud(means=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+                         sh=(0.3 * rng.standard_normal((n, 16, 3))).astype(np.float32),
+                         opacity_logits=rng.standard_normal(n).astype(np.float32),
+                         log_scales=rng.uniform(-5, -3, (n, 3)).astype(np.float32),
+                         quats=rng.standard_normal((n, 4)).astype(np.float32), lang=latents)
+
+
+def timed(fn, repeat: int = 1):
+    times, out = [], None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return out, float(np.median(times))
+
+
+def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp: Path) -> dict:
+    from genls_cli.formats.ply import read_ply, write_ply
+    from genls_cli.models.autoencoder import autoencoder_sha256
+    from genls_cli.query import encode_queries, load_field
+    from genls_cli.query.cache import get_cache, scores
+    from genls_cli.query.gaussians import gaussian_relevancy, select
+    from genls_cli.query.maps import decode_map
+
+    rng = np.random.default_rng([1, len(kind)])
+    n = args.gaussians
+    lat = {lv: make_latents(kind, n, mask_latents, rng) for lv in ("s", "m", "l")}
+    cloud = make_cloud(n, lat, rng)
+    cloud.meta = {"ae_sha256": autoencoder_sha256(ae_path)}
+    ply = tmp / f"{kind}.ply"
+    _, t_write = timed(lambda: write_ply(ply, cloud))
+    del cloud
+    _, t_read = timed(lambda: read_ply(ply))
+    field, t_load = timed(lambda: load_field(ply, ae_path))
+    os.environ["GENLS_QUERY_CACHE"] = str(tmp / "query_cache")
+    cache_cold, t_cold = timed(lambda: get_cache(field, rank=args.rank))
+    cache_warm, t_warm = timed(lambda: get_cache(field, rank=args.rank))
+    assert cache_warm.stats.get("cached")
+    row = {"latents": kind, "gaussians": n, "ply_mb": round(ply.stat().st_size / 2**20, 1),
+           "write_s": t_write, "read_ply_s": t_read, "load_field_s": t_load,
+           "cache_build_s": t_cold, "cache_load_s": t_warm, "cache": cache_cold.stats}
+    for nq in (1, 10):
+        texts = QUERIES[:nq]
+        info: dict = {}
+
+        def query():
+            q = encode_queries(clip, texts, compete=nq > 1)
+            return select(gaussian_relevancy(field, q, cache=cache_warm, threshold=0.5, info=info), texts, 0.5)
+
+        _, row[f"query_{nq}_s"] = timed(query, repeat=3)
+        row[f"query_{nq}_decoded_exactly"] = sum(v["decoded_exactly"] for v in info.values())
+
+    # error against exact decoding on a subset (every level, 10 queries, compete)
+    q = encode_queries(clip, QUERIES, compete=True)
+    idx = torch.from_numpy(np.sort(rng.choice(n, min(args.subset, n), replace=False)))
+    errs, flips, count, t_exact = [], 0, 0, 0.0
+    for lv in ("s", "m", "l"):
+        z = field.latents(lv)[idx]
+        has = z.abs().amax(1) > 0
+        t = time.perf_counter()
+        exact = torch.zeros(len(idx), q.num)
+        exact[has] = q.scores(decode_map(field.ae, z[has]))
+        t_exact += time.perf_counter() - t
+        approx = scores(cache_warm, field, q, lv)[0][idx]  # no threshold: the cached scores only
+        checked = scores(cache_warm, field, q, lv, threshold=0.5)[0][idx]
+        errs.append((exact - approx).abs()[has].flatten())
+        flips += int(((exact > 0.5) != (checked > 0.5))[has].sum())
+        count += int(has.sum()) * q.num
+    e = torch.cat(errs)
+    total_latents = sum(int(field.has_language(lv).sum()) for lv in ("s", "m", "l"))
+    subset_latents = count // q.num
+    row.update({"error_subset": len(idx), "max_abs_rel_error": float(e.max()), "mean_abs_rel_error": float(e.mean()),
+                "p99_abs_rel_error": float(e.quantile(0.99)), "selection_flips": flips / max(count, 1),
+                "exact_subset_s": t_exact,
+                "exact_all_s_extrapolated": t_exact * total_latents / max(subset_latents, 1)})
+    ply.unlink()
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--gaussians", type=int, default=1_000_000)
+    ap.add_argument("--subset", type=int, default=100_000)
+    ap.add_argument("--ae-steps", type=int, default=600)
+    ap.add_argument("--cases", default="clustered,scene,uniform")
+    ap.add_argument("--rank", type=int, default=128, help="rank of the cached features")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("-o", "--output", type=Path, default=ROOT / "benchmarks" / "results" / "bench_query.json")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from genls_cli.models.autoencoder import encode, save_autoencoder
+    from genls_cli.models.clip import load_clip
+
+    clip = load_clip("genls-tiny", None)
+    emb = clip.encode_text(vocabulary())
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        model = train_ae(emb, args.ae_steps)
+        ae_path = tmp / "ae.safetensors"
+        save_autoencoder(ae_path, model, {"kind": "bench_query: vocabulary embeddings"})
+        mask_latents = encode(model, emb)
+        rows = [run_case(kind, args, ae_path, clip, mask_latents, tmp) for kind in args.cases.split(",")]
+
+    print(f"\n{'latents':9s} {'N':>9s} {'read PLY':>9s} {'load':>6s} {'cache':>7s} {'cached':>7s} "
+          f"{'1 query':>8s} {'10 q':>7s} {'exact (ref)':>11s} {'x':>5s} {'max |dr|':>9s} {'p99':>8s} "
+          f"{'mean |dr|':>10s} {'flips':>6s} {'redecoded 1q/10q':>17s}")
+    for r in rows:
+        print(f"{r['latents']:9s} {r['gaussians']:9d} {r['read_ply_s']:9.2f} {r['load_field_s']:6.2f} "
+              f"{r['cache_build_s']:7.2f} {r['cache_load_s']:7.2f} {r['query_1_s']:8.3f} {r['query_10_s']:7.3f} "
+              f"{r['exact_all_s_extrapolated']:11.1f} {r['exact_all_s_extrapolated'] / r['query_1_s']:5.0f} "
+              f"{r['max_abs_rel_error']:9.4f} {r['p99_abs_rel_error']:8.4f} {r['mean_abs_rel_error']:10.5f} "
+              f"{r['selection_flips']:6.4f} {r['query_1_decoded_exactly']:8d}/{r['query_10_decoded_exactly']:<8d}")
+    print("(seconds; load = load_field: PLY + autoencoder + checks; cache = build (cold), cached = load (warm); "
+          "x = exact time / 1-query time; errors of the cached scores on a random subset, every level, 10 "
+          "competing queries; flips = selections at 0.5 that differ from exact decoding)")
+    doc = {"benchmark": "genls query, 3D mode", "host": platform.node(), "torch": torch.__version__,
+           "threads": torch.get_num_threads(), "rank": args.rank, "rows": rows}
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {args.output}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
