@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain eval fit-rgb pca-viz preprocess synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain eval fit-lang fit-rgb pca-viz preprocess query synth --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -26,6 +26,9 @@ _genls() {
         eval)
             opts="--help -h"
             ;;
+        fit-lang)
+            opts="--help -h"
+            ;;
         fit-rgb)
             opts="--help -h"
             ;;
@@ -33,6 +36,9 @@ _genls() {
             opts="--help -h"
             ;;
         preprocess)
+            opts="--help -h"
+            ;;
+        query)
             opts="--help -h"
             ;;
         synth)
