@@ -176,7 +176,7 @@ def build_lang_world(root: Path) -> LangWorld:
     from genls_cli.models.clip import load_clip
     from genls_cli.scenes import load_scene
     from genls_cli.synth import generate
-    from genls_cli.synth.generate import write_scene
+    from genls_cli.synth.writer import write_scene
     from genls_cli.synth.planted import plant_features
     from genls_cli.synth.presets import Preset
 
