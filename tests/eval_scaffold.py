@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from genls_cli.formats.ply import GaussianCloud, write_ply
-from genls_cli.langfield import CANONICAL_PHRASES
+from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.models.autoencoder import LanguageAutoencoder, encode, save_autoencoder
 from genls_cli.scenes import load_scene
 from genls_cli.synth.writer import read_manifest

@@ -16,7 +16,7 @@ from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.fitting.lang import (FrozenGeometry, GradientFitter, LangConfig, ViewTargets, lift_sums,
                                     masked_losses)
 from genls_cli.formats.ply import read_ply
-from genls_cli.langfield import CANONICAL_PHRASES
+from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps
 from genls_cli.query.cache import build_cache, scores
 from genls_cli.query.gaussians import gaussian_relevancy

@@ -42,6 +42,10 @@ def evaluate(
                                                     "scene instead of stopping.")] = False,
     force: Annotated[bool, typer.Option("--force", rich_help_panel=_IN,
                                         help="Evaluate even when the PLY records a different autoencoder.")] = False,
+    compete: Annotated[bool, typer.Option(
+        "--compete", rich_help_panel=_IN,
+        help="Score each label against the frame's other labels too, not only the canonical phrases "
+             "(genls query --compete; not LangSplat's protocol: for encoders that do not separate the names).")] = False,
     clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model name.",
                                             rich_help_panel=_CLIP)] = "ViT-B-16",
     clip_pretrained: Annotated[str, typer.Option(
@@ -150,25 +154,14 @@ def evaluate(
     from genls_cli.evaluation.frames import match_frames
     from genls_cli.evaluation.report import summary_table, write_csv
     from genls_cli.evaluation.run import Protocol, evaluate_lerf, evaluate_ovs
-    from genls_cli.fitting.gaussians import Gaussians
-    from genls_cli.models.autoencoder import load_autoencoder
     from genls_cli.models.clip import load_clip
+    from genls_cli.query.field import load_field
     from genls_cli.scenes import load_scene
 
     dev = resolve_device(device)
-    model, ae_meta = load_autoencoder(ae, dev)
-    ae_sha = ae_meta["weights_sha256"]
-    ply_sha = cloud.meta.get("ae_sha256")
-    if ply_sha is None:
-        log(f"warning: {scene_ply} records no ae_sha256; cannot check that {ae} is the autoencoder it was fitted with")
-    elif ply_sha != ae_sha:
-        msg = (f"{scene_ply} was fitted with autoencoder {ply_sha[:12]}…, but --ae {ae} is {ae_sha[:12]}…: "
-               "its latents mean nothing to this decoder")
-        if not force:
-            raise GenlsError(msg + " (pass --force to evaluate anyway)")
-        log(f"warning: {msg}; evaluating anyway (--force)")
-    if cloud.lang_dim != model.latent_dim:
-        raise GenlsError(f"{scene_ply}: latents have {cloud.lang_dim} dims but {ae} has latent dim {model.latent_dim}")
+    field = load_field(scene_ply, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
+    model = field.ae
+    ae_sha, ply_sha = field.ae_sha256, cloud.meta.get("ae_sha256")
 
     sc = load_scene(scene_dir, resolution)
     names = [f.name for f in frames] if frames is not None else list(ovs.views)
@@ -177,8 +170,8 @@ def evaluate(
     clip = load_clip(clip_model, clip_pretrained, dev)
     if clip.dim != model.in_dim:
         raise GenlsError(f"--clip-model {clip_model} embeds to {clip.dim} dims but {ae} decodes to {model.in_dim}")
-    g = Gaussians.from_cloud(cloud, dev)
-    scorer = FieldScorer(g, model, TextBank(clip, dev), chosen, backend=backend, chunk=batch_size)
+    g = field.gaussians
+    scorer = FieldScorer(field, TextBank(clip, dev), chosen, backend=backend, compete=compete, batch_size=batch_size)
     proto = Protocol(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
                      ovs_threshold=threshold, stability=stability, min_area=min_area, max_area=max_area)
     log(f"eval {protocol}: {len(names)} labelled views, {g.num} Gaussians, levels {','.join(chosen)}, device {dev}")
@@ -197,7 +190,8 @@ def evaluate(
 
     doc = {"scene": name or scene_dir.resolve().name, **doc, "ply": str(scene_ply), "scene_dir": str(scene_dir),
            "labels": str(label_dir), "ae": str(ae), "ae_sha256": ae_sha, "ply_ae_sha256": ply_sha,
-           "clip": {"model": clip_model, "pretrained": clip_pretrained}, "device": dev, "backend": backend,
+           "clip": {"model": clip_model, "pretrained": clip_pretrained}, "compete": compete, "device": dev,
+           "backend": backend,
            "seconds": round(time.perf_counter() - start, 2)}
     console().print(summary_table(doc))
     for s in doc["skipped"][:10]:

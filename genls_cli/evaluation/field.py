@@ -1,10 +1,7 @@
-"""Per-view relevancy maps of a language field: render all levels' latents in one pass, decode
-with the autoencoder in chunks, score every text query against LERF's canonical phrases.
-
-The decoded 512-d maps are never held whole (at 1080p, three levels and 512 floats a pixel they
-would take 12 GB): each chunk of latents is decoded and immediately reduced to its Q relevancy
-values.
-"""
+"""Per-view relevancy maps for evaluation, computed exactly as `genls query` computes its 2D maps
+(:func:`genls_cli.query.relevancy_maps`): all levels' latents rendered in one pass, each pixel's
+latent normalised and decoded in bounded batches, LERF relevancy against the canonical phrases
+(optionally also against the frame's other labels, ``--compete``)."""
 
 from __future__ import annotations
 
@@ -13,28 +10,14 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from genls_cli.fitting.gaussians import Gaussians
-from genls_cli.langfield import CANONICAL_PHRASES, relevancy, render_language
-from genls_cli.models.autoencoder import LanguageAutoencoder, decode
+from genls_cli.query.field import LangField
+from genls_cli.query.maps import DECODE_BATCH, relevancy_maps
+from genls_cli.query.relevancy import CANONICAL_PHRASES, Queries
 from genls_cli.scenes import Camera
-
-DEFAULT_CHUNK = 1 << 18  # latents decoded per step
-
-
-def relevancy_maps(ae: LanguageAutoencoder, latents: torch.Tensor, positives: torch.Tensor,
-                   canonical: torch.Tensor, chunk: int = DEFAULT_CHUNK) -> torch.Tensor:
-    """(L, H, W, k) rendered latents -> (L, Q, H, W) float32 relevancy of the Q ``positives``."""
-    L, H, W, k = latents.shape
-    flat = latents.reshape(-1, k)
-    out = torch.empty((flat.shape[0], positives.shape[0]), dtype=torch.float32, device=latents.device)
-    for start in range(0, flat.shape[0], chunk):
-        feats = decode(ae, flat[start:start + chunk], batch_size=chunk)
-        out[start:start + chunk] = relevancy(feats.float(), positives, canonical).to(out.device)
-    return out.reshape(L, H, W, -1).permute(0, 3, 1, 2).contiguous()
 
 
 class TextBank:
-    """CLIP text embeddings of queries (cached by string) and of the canonical phrases."""
+    """CLIP text embeddings of label texts (cached by string) and of the canonical phrases."""
 
     def __init__(self, clip, device) -> None:
         self.clip = clip
@@ -45,29 +28,31 @@ class TextBank:
     def embed(self, texts: Sequence[str]) -> torch.Tensor:
         todo = [t for t in dict.fromkeys(texts) if t not in self._cache]
         if todo:
-            emb = np.asarray(self.clip.encode_text(todo), np.float32)
+            emb = torch.from_numpy(np.asarray(self.clip.encode_text(todo), np.float32)).to(self.device)
+            emb = emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             for t, e in zip(todo, emb):
-                self._cache[t] = torch.from_numpy(e).to(self.device)
+                self._cache[t] = e
         if not texts:
-            return torch.zeros((0, 512), device=self.device)
+            return torch.zeros((0, self.canonical.shape[1] if hasattr(self, "canonical") else 512), device=self.device)
         return torch.stack([self._cache[t] for t in texts])
 
 
 class FieldScorer:
     """Relevancy maps of one scene's language field for any camera and list of texts."""
 
-    def __init__(self, gaussians: Gaussians, ae: LanguageAutoencoder, texts: TextBank, levels: Sequence[str],
-                 backend: str = "auto", chunk: int = DEFAULT_CHUNK) -> None:
-        self.g = gaussians
-        self.ae = ae
+    def __init__(self, field: LangField, texts: TextBank, levels: Sequence[str], backend: str = "auto",
+                 compete: bool = False, batch_size: int = DECODE_BATCH) -> None:
+        self.field = field
         self.texts = texts
         self.levels = tuple(levels)
         self.backend = backend
-        self.chunk = chunk
+        self.compete = compete
+        self.batch_size = batch_size
 
     @torch.no_grad()
     def relevancy(self, cam: Camera, queries: Sequence[str]) -> torch.Tensor:
         """(L, Q, H, W) relevancy of ``queries`` in the view of ``cam``, levels in ``self.levels``."""
-        maps, _, _ = render_language(self.g, cam, self.levels, backend=self.backend)
-        latents = torch.stack([maps[level] for level in self.levels])
-        return relevancy_maps(self.ae, latents, self.texts.embed(list(queries)), self.texts.canonical, self.chunk)
+        q = Queries(list(queries), self.texts.embed(list(queries)), self.texts.canonical, list(CANONICAL_PHRASES),
+                    self.compete)
+        maps = relevancy_maps(self.field, cam, q, self.levels, self.backend, batch_size=self.batch_size)
+        return torch.stack([maps[lv].permute(2, 0, 1) for lv in self.levels])

@@ -60,6 +60,14 @@ class Gaussians:
         dirs = self.means - camera_center[None, :]
         return torch.clamp_min(eval_sh(degree, sh, dirs) + 0.5, 0.0)
 
+    def render(self, cam, features: torch.Tensor, background: torch.Tensor | None = None, backend: str = "auto"):
+        """Rasterize (N, C) ``features`` of these Gaussians from camera ``cam`` (a scenes.Camera)."""
+        from genls_cli.ops import rasterize
+
+        viewmat, K = cam.tensors(self.device)
+        return rasterize(self.means, self.quats, self.scales(), self.opacities(), features, viewmat, K,
+                         cam.width, cam.height, background=background, backend=backend)
+
     @classmethod
     def from_cloud(cls, cloud: GaussianCloud, device: str | torch.device = "cpu") -> "Gaussians":
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)  # noqa: E731

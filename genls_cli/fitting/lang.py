@@ -166,11 +166,6 @@ def _resize_nearest(seg: np.ndarray, width: int, height: int) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- rendering
 
-def _camera(cam: Camera, device) -> tuple[torch.Tensor, torch.Tensor]:
-    return (torch.as_tensor(cam.viewmat, dtype=torch.float32, device=device),
-            torch.as_tensor(cam.K, dtype=torch.float32, device=device))
-
-
 def normalize_levels(z: torch.Tensor, num_levels: int) -> torch.Tensor:
     """(N, L·k) -> each level's k-block L2-normalised per Gaussian (zero blocks stay zero)."""
     n = z.shape[0]
@@ -192,7 +187,7 @@ class FrozenGeometry:
         self.device = g.device
 
     def render(self, features: torch.Tensor, cam: Camera):
-        viewmat, K = _camera(cam, self.device)
+        viewmat, K = cam.tensors(self.device)
         return rasterize(self.means, self.quats, self.scales, self.opacities, features, viewmat, K,
                          cam.width, cam.height, backend=self.backend)
 

@@ -26,7 +26,6 @@ from genls_cli.fitting import densify as D
 from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.gaussians import PARAMS, Gaussians, init_from_points
 from genls_cli.fitting.metrics import psnr, ssim
-from genls_cli.ops import rasterize
 from genls_cli.scenes import Camera, Scene
 
 
@@ -118,19 +117,12 @@ class RGBTrainer:
             self.order = torch.randperm(len(self.train_cams), generator=self.generator).tolist()
         return self.train_cams[self.order.pop()]
 
-    def camera_tensors(self, cam: Camera):
-        viewmat = torch.as_tensor(cam.viewmat, dtype=torch.float32, device=self.device)
-        K = torch.as_tensor(cam.K, dtype=torch.float32, device=self.device)
-        center = torch.as_tensor(cam.center, dtype=torch.float32, device=self.device)
-        return viewmat, K, center
-
     def render(self, cam: Camera, background: torch.Tensor | None = None, sh_degree: int | None = None):
         g = self.gaussians
-        viewmat, K, center = self.camera_tensors(cam)
         bg = background if background is not None else torch.tensor(self.cfg.background, device=self.device)
+        center = torch.as_tensor(cam.center, dtype=torch.float32, device=self.device)
         colors = g.colors(center, self.active_sh if sh_degree is None else sh_degree)
-        return rasterize(g.means, g.quats, g.scales(), g.opacities(), colors, viewmat, K, cam.width, cam.height,
-                         background=bg, backend=self.cfg.backend)
+        return g.render(cam, colors, bg, self.cfg.backend)
 
     # ------------------------------------------------------------------ training
     @property

@@ -36,8 +36,6 @@ class RenderedField:
 def render_field(field: LangField, cam: Camera, levels: tuple[str, ...] | None = None,
                  backend: str = "auto") -> RenderedField:
     """All ``levels``' latent maps and support maps in ONE pass (L·(k+1) channels)."""
-    from genls_cli.ops import rasterize
-
     levels = field.check_levels(levels)
     g = field.gaussians
     k = field.latent_dim
@@ -48,10 +46,7 @@ def render_field(field: LangField, cam: Camera, levels: tuple[str, ...] | None =
         parts.append(z / norm.clamp_min(1e-9))
         flags.append((norm > 0).to(z.dtype))
     feats = torch.cat(parts + flags, dim=1).contiguous()
-    viewmat = torch.as_tensor(cam.viewmat, dtype=torch.float32, device=g.device)
-    K = torch.as_tensor(cam.K, dtype=torch.float32, device=g.device)
-    out = rasterize(g.means, g.quats, g.scales(), g.opacities(), feats, viewmat, K, cam.width, cam.height,
-                    backend=backend)
+    out = g.render(cam, feats, backend=backend)
     img = out.image
     L = len(levels)
     lat = {lv: img[..., i * k:(i + 1) * k] for i, lv in enumerate(levels)}
@@ -88,10 +83,12 @@ def score_features(features: torch.Tensor, queries: Queries, batch_size: int = D
 @torch.no_grad()
 def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tuple[str, ...] | None = None,
                    backend: str = "auto", rendered: RenderedField | None = None,
-                   min_support: float = MIN_SUPPORT) -> dict[str, torch.Tensor]:
+                   min_support: float = MIN_SUPPORT, batch_size: int = DECODE_BATCH) -> dict[str, torch.Tensor]:
     """{level: (H, W, Q) relevancy}, 0 where the level has no language (support < min_support).
 
-    Decoding is exact (the autoencoder's decoder on every pixel whose support passes)."""
+    Decoding is exact (the autoencoder's decoder on every pixel whose support passes), a batch of
+    pixels at a time, each batch reduced to its Q scores at once: the decoded 512-d maps are never
+    held whole (at 1080p they would take 3 GB a level)."""
     levels = field.check_levels(levels)
     r = rendered if rendered is not None else render_field(field, cam, levels, backend)
     out = {}
@@ -101,7 +98,11 @@ def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tupl
         keep = r.language_mask(lv, min_support)
         rel = torch.zeros(H, W, queries.num, dtype=torch.float32, device=lat.device)
         if bool(keep.any()):
-            feats = decode_map(field.ae, lat[keep])
-            rel[keep] = score_features(feats, queries)
+            kept = lat[keep]
+            scores = torch.empty(kept.shape[0], queries.num, dtype=torch.float32, device=lat.device)
+            q = queries.to(lat.device)
+            for s in range(0, kept.shape[0], batch_size):
+                scores[s:s + batch_size] = q.scores(decode_map(field.ae, kept[s:s + batch_size], batch_size))
+            rel[keep] = scores
         out[lv] = rel
     return out

@@ -24,7 +24,10 @@ import numpy as np
 import torch
 
 from genls_cli.lang_options import clean_queries
-from genls_cli.langfield import CANONICAL_PHRASES, RELEVANCY_TEMPERATURE
+
+
+CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
+RELEVANCY_TEMPERATURE = 10.0
 
 
 @dataclass

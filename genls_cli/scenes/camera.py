@@ -94,6 +94,13 @@ class Camera:
     def stem(self) -> str:
         return Path(self.name).stem
 
+    def tensors(self, device="cpu"):
+        """(viewmat, K) as float32 torch tensors on ``device``, as the rasterizer takes them."""
+        import torch
+
+        return (torch.as_tensor(self.viewmat, dtype=torch.float32, device=device),
+                torch.as_tensor(self.K, dtype=torch.float32, device=device))
+
     @property
     def center(self) -> np.ndarray:
         """Camera centre in world coordinates."""

@@ -123,11 +123,6 @@ def colored_cloud(cloud: GaussianCloud, colors: np.ndarray) -> GaussianCloud:
 
 def render_colors(g, colors: torch.Tensor, cam, background=(0.0, 0.0, 0.0), backend: str = "auto") -> np.ndarray:
     """(H, W, 3) float image in [0, 1] of the Gaussians ``g`` painted with ``colors``."""
-    from genls_cli.langfield import camera_tensors
-    from genls_cli.ops import rasterize
-
-    viewmat, K = camera_tensors(cam, g.device)
     bg = torch.tensor(background, dtype=torch.float32, device=g.device)
-    out = rasterize(g.means, g.quats, g.scales(), g.opacities(), colors.to(g.device).float().contiguous(), viewmat,
-                    K, cam.width, cam.height, background=bg, backend=backend)
+    out = g.render(cam, colors.to(g.device).float().contiguous(), bg, backend)
     return out.image.clamp(0.0, 1.0).detach().cpu().numpy()
