@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import assert_one_line_error, run_genls
 
@@ -183,3 +184,38 @@ def test_pca_viz_latent_space_needs_no_autoencoder(planted, tmp_path):
     assert torch.equal(colors, again)
     proc = run_genls("pca-viz", planted["ply"], "--space", "decoded", "-o", tmp_path / "x")
     assert_one_line_error(proc, "--ae")
+
+
+# ---------------------------------------------------------------------------- the real pipeline
+
+def test_lerf_acceptance_on_the_fit_lang_field(lang_world, tmp_path):
+    """The acceptance on a field made by the real pipeline: planted features of a held-out
+    synthetic scene, an autoencoder pretrained on other scenes, fit-rgb, fit-lang (lift). All
+    labels of the test views are scored by `genls eval`. Filters are scaled to the 160x120 images
+    (LangSplat's 30/7 are set for ~1000 px wide views) and labels compete with each other: the
+    random test text encoder places names that share a word ("teapot lid", "teapot body")
+    closer to each other than to the canonical phrases, which real CLIP does not."""
+    from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder, save_autoencoder
+
+    w = lang_world
+    args = ["eval", w.lang_ply, "--scene", w.scene_dir, "--ae", w.ae_path, *TINY_CLIP, *SCALED, "--compete", "--json"]
+    proc = run_genls(*args)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    s = doc["summary"]
+    assert s["frames"] == len(w.test_cams) and s["skipped"] == 0 and doc["compete"] is True
+    assert s["localization"] == 1.0 and s["iou"] >= 0.8, s
+
+    # a deliberately wrong autoencoder (same shape, other weights) is refused, and scores low when forced
+    model, meta = load_autoencoder(w.ae_path)
+    torch.manual_seed(123)
+    wrong = LanguageAutoencoder(model.in_dim, model.latent_dim, meta["architecture"]["encoder_dims"],
+                                meta["architecture"]["decoder_dims"], meta["architecture"]["norm"])
+    wrong_path = tmp_path / "wrong.safetensors"
+    save_autoencoder(wrong_path, wrong, {})
+    wrong_args = ["eval", w.lang_ply, "--scene", w.scene_dir, "--ae", wrong_path, *TINY_CLIP, *SCALED, "--compete"]
+    assert_one_line_error(run_genls(*wrong_args), "--force")
+    proc = run_genls(*wrong_args, "--force", "--json")
+    assert proc.returncode == 0, proc.stderr
+    bad = json.loads(proc.stdout)["summary"]
+    assert bad["localization"] < s["localization"] - 0.3 and bad["iou"] < s["iou"] - 0.3, bad
