@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-HELD_OUT = {"seed": 0, "width": 160, "height": 120, "views": 24, "objects": 3, "groups": 1, "points": 2000}
+HELD_OUT = {"preset": "quick", "seed": 0}  # tiny's layout for seed 0 at 160x120, 24 views
 RGB_ITERATIONS = 1000
 AE = {"latent_dim": 16, "encoder_dims": (128, 64), "decoder_dims": (64, 128), "epochs": 60, "batch_size": 128,
       "lr": 2e-3}
@@ -143,27 +143,6 @@ def torch_threads(n: int):
         torch.set_num_threads(old)
 
 
-def covering_seeds(held_names: set[str], skip: int, limit: int = 500) -> list[int]:
-    """Seeds of tiny scenes that together contain every name in ``held_names`` (greedy, in seed
-    order; each chosen scene adds at least one uncovered name), never ``skip``."""
-    from genls_cli.synth.catalog import build_scene
-    from genls_cli.synth.presets import PRESETS
-
-    covered: set[str] = set()
-    chosen = []
-    for seed in range(limit):
-        if seed == skip:
-            continue
-        lv = build_scene(PRESETS["tiny"], seed).scene.levels()
-        names = {n for level in ("s", "m", "l") for n in lv[level]}
-        if names & (held_names - covered):
-            chosen.append(seed)
-            covered |= names & held_names
-        if covered == held_names:
-            return chosen
-    raise RuntimeError(f"no tiny scenes cover {sorted(held_names - covered)}")
-
-
 def build_lang_world(root: Path) -> LangWorld:
     import torch
 
@@ -176,24 +155,19 @@ def build_lang_world(root: Path) -> LangWorld:
     from genls_cli.models.clip import load_clip
     from genls_cli.scenes import load_scene
     from genls_cli.synth import generate
-    from genls_cli.synth.writer import write_scene
+    from genls_cli.synth.covering import covering_seeds
     from genls_cli.synth.planted import plant_features
-    from genls_cli.synth.presets import Preset
 
     timings = {}
     t = time.perf_counter()
     clip = load_clip("genls-tiny", None)
     embed = clip.encode_text
-    h = HELD_OUT
-    spec = Preset("lang-test", h["width"], h["height"], h["views"], h["objects"], h["groups"], 2, h["points"],
-                  "fit-lang / query tests: tiny's layout at demo resolution")
     scene_dir = root / "heldout"
-    scene_dir.mkdir(parents=True)
-    manifest = write_scene(scene_dir, spec, h["seed"])
+    manifest = generate(scene_dir, preset=HELD_OUT["preset"], seed=HELD_OUT["seed"])
     plant_features(scene_dir, embed)
     held_names = {n for lv in ("s", "m", "l") for n in manifest["levels"][lv]}
     ae_scenes = []
-    for seed in covering_seeds(held_names, skip=h["seed"]):
+    for seed in covering_seeds(held_names, skip=HELD_OUT["seed"]):
         d = root / f"ae_scene_{seed}"
         generate(d, preset="tiny", seed=seed)
         plant_features(d, embed)

@@ -19,6 +19,12 @@ def synth(
     preset: Annotated[str, typer.Option("--preset", "-p", help=f"Scene size: {_PRESET_HELP}.")] = "tiny",
     seed: SeedOpt = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace OUT_DIR if it holds an earlier scene (scene.json).")] = False,
+    plant_features: Annotated[bool, typer.Option(
+        "--plant-features", help="Also write language_features/: each mask's feature is the CLIP text embedding "
+        "of its ground-truth name (planted features, for pipelines without SAM).")] = False,
+    clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model for --plant-features.")] = "ViT-B-16",
+    clip_pretrained: Annotated[str, typer.Option(
+        "--clip-pretrained", help="OpenCLIP tag or weights file for --plant-features ('none': random weights).")] = "laion2b_s34b_b88k",
     json: JsonOpt = False,
 ) -> None:
     """Generate a synthetic scene, rendered by an analytic ray caster.
@@ -50,6 +56,13 @@ def synth(
             bar.update(task, completed=done, total=total, status=stage)
 
         manifest = generate(out_dir, preset=spec.name, seed=seed, overwrite=overwrite, progress=report)
+        if plant_features:
+            from genls_cli.models.clip import load_clip
+            from genls_cli.synth.planted import plant_features as plant
+
+            bar.update(task, status="planting features")
+            pretrained = None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained
+            plant(out_dir, load_clip(clip_model, pretrained).encode_text)
     seconds = time.perf_counter() - start
     levels = manifest["levels"]
     if json:
@@ -65,6 +78,7 @@ def synth(
             "groups": [g["name"] for g in manifest["groups"]],
             "levels": levels,
             "points": manifest["num_points"],
+            "planted_features": plant_features,
             "seconds": round(seconds, 3),
         })
     else:

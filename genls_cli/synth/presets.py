@@ -6,6 +6,7 @@ Kept free of numpy so that ``genls synth --help`` can list them cheaply.
 preset   image      views  objects  groups  samples/px  points3D  meant for
 =======  =========  =====  =======  ======  ==========  ========  ============================
 tiny     64 x 48    10     3        1       2x2         1500      unit tests (< 5 s)
+quick    160 x 120  24     3        1       2x2         2000      ``genls demo --quick``, language tests
 demo     160 x 120  28     6        2       2x2         6000      the demo, ``fit-rgb --eval``
 large    320 x 240  48     8        2       2x2         20000     longer end-to-end runs
 =======  =========  =====  =======  ======  ==========  ========  ============================
@@ -38,6 +39,7 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", 64, 48, 10, 3, 1, 2, 1500, "unit tests, under 5 s"),
+    "quick": Preset("quick", 160, 120, 24, 3, 1, 2, 2000, "genls demo --quick and the language-field tests"),
     "demo": Preset("demo", 160, 120, 28, 6, 2, 2, 6000, "the demo and fit-rgb --eval"),
     "large": Preset("large", 320, 240, 48, 8, 2, 2, 20000, "longer end-to-end runs"),
 }
