@@ -434,7 +434,7 @@ def test_interrupted_generation_leaves_nothing(tmp_path):
 
 
 def test_library_errors(tmp_path, monkeypatch):
-    with pytest.raises(GenlsError, match="tiny, demo, large"):
+    with pytest.raises(GenlsError, match="tiny, quick, demo, large"):
         generate(tmp_path / "x", preset="huge")
     (tmp_path / "file").write_text("x")
     with pytest.raises(GenlsError, match="not a directory"):
