@@ -28,6 +28,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("query", "query", "query"),
     ("eval", "eval", "evaluate"),
     ("pca-viz", "pca_viz", "pca_viz"),
+    ("demo", "demo", "demo"),
 ]
 
 app = typer.Typer(
@@ -60,10 +61,20 @@ for _name, _module, _func in COMMANDS:
     app.command(_name)(getattr(_mod, _func))
 
 
-def main() -> None:
-    """Console entry point: user errors become one line on stderr and a non-zero exit."""
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: user errors (bad input, bad flags) become one line on stderr and a
+    non-zero exit, never a traceback or a usage box."""
     try:
-        app(prog_name="genls")
+        rv = app(prog_name="genls", args=argv, standalone_mode=False)
+    except typer.TyperException as e:  # click's usage errors, as vendored by typer
+        ctx = getattr(e, "ctx", None)
+        if type(e).__name__ == "NoArgsIsHelpError":  # `genls` or `genls CMD` alone: the help was shown
+            sys.exit(2)
+        where = f"{ctx.command_path}: " if ctx is not None else ""
+        hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+        _fail(f"{where}{e.format_message()}{hint}", getattr(e, "exit_code", 2))
+    except typer.Abort:
+        _fail("interrupted", 130)
     except GenlsError as e:
         _fail(str(e), e.exit_code)
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
@@ -71,6 +82,10 @@ def main() -> None:
         _fail(f"{where}{e.strerror or e}", 2)
     except KeyboardInterrupt:
         _fail("interrupted", 130)
+    if rv == 130:  # typer turns a bare KeyboardInterrupt into exit code 130
+        _fail("interrupted", 130)
+    if isinstance(rv, int) and rv:
+        sys.exit(rv)
 
 
 def _fail(message: str, code: int) -> None:

@@ -129,6 +129,8 @@ def check_checkpoint(model_type: str, checkpoint: str | Path | None) -> None:
     if not p.is_file():
         what = "is a directory" if p.is_dir() else "file not found"
         raise GenlsError(f"--sam-checkpoint {p}: {what}; {download_hint(config)}")
+    if p.stat().st_size == 0:
+        raise GenlsError(f"--sam-checkpoint {p}: the file is empty; {download_hint(config)}")
 
 
 def download_hint(config: SamConfig) -> str:
