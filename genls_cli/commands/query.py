@@ -200,8 +200,8 @@ def _query_2d(field, queries, levels, threshold: float, scene_dir: Path, views: 
             loc = localize(per)
             rel = per[loc["level"]]
             mask = rel > threshold
-            heat_path = folder / cam.stem / f"{slugs[qi]}_heatmap.png"
-            mask_path = folder / cam.stem / f"{slugs[qi]}_mask.png"
+            heat_path = folder / cam.stem / f"{slugs[qi]}.heatmap.png"
+            mask_path = folder / cam.stem / f"{slugs[qi]}.mask.png"
             heat_path.parent.mkdir(parents=True, exist_ok=True)
             write_png(heat_path, heatmap_rgb(rel))
             write_png(mask_path, (mask * 255).astype(np.uint8))
