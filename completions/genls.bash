@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain eval fit-lang fit-rgb pca-viz preprocess query synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb pca-viz preprocess query synth --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -21,6 +21,9 @@ _genls() {
             opts="--help -h"
             ;;
         ae-pretrain)
+            opts="--help -h"
+            ;;
+        demo)
             opts="--help -h"
             ;;
         eval)

@@ -1,0 +1,79 @@
+"""``genls demo``: the whole pipeline on synthetic scenes, in minutes, without weights or a GPU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json, log
+
+
+def demo(
+    out_dir: Annotated[Path, typer.Argument(help="Folder for everything the demo writes.")] = Path("genls-demo"),
+    quick: Annotated[bool, typer.Option("--quick", help="A smaller scene and shorter fits: under 2 minutes on 2 CPU "
+                                                        "cores (the full demo: under 10).")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier demo in OUT_DIR.")] = False,
+    sam_checkpoint: Annotated[Optional[Path], typer.Option(
+        "--sam-checkpoint", show_default=False,
+        help="Real SAM weights (with --clip-pretrained): run genls preprocess instead of planting features.")] = None,
+    sam_model: Annotated[str, typer.Option("--sam-model", help="vit_h, vit_l or vit_b, matching --sam-checkpoint.")] = "vit_h",
+    clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model for the real preprocess.")] = "ViT-B-16",
+    clip_pretrained: Annotated[Optional[str], typer.Option(
+        "--clip-pretrained", show_default=False,
+        help="Real CLIP weights (tag or file, with --sam-checkpoint).")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Show every stage's own progress and logs.")] = False,
+    device: DeviceOpt = "auto",
+    seed: SeedOpt = 0,
+    json_out: JsonOpt = False,
+) -> None:
+    """Run Gen-LangSplat end to end on synthetic scenes: pretrain ONE autoencoder on several scenes,
+    then build and query the language field of an UNSEEN scene.
+
+    Stages: synth, planted features (or the real preprocess when SAM and CLIP weights are
+    given), ae-pretrain, ae-eval on the unseen scene, fit-rgb, fit-lang, query, eval (LERF-OVS),
+    pca-viz. Each is a real genls command; the summary lists them so any step can be rerun.
+
+    Example: genls demo /tmp/genls-demo --quick
+    """
+    from rich.table import Table
+
+    from genls_cli.demo import DemoConfig, run_demo
+
+    cfg = DemoConfig(out_dir=out_dir, quick=quick, seed=seed, device=device, sam_checkpoint=sam_checkpoint,
+                     sam_model=sam_model, clip_model=clip_model, clip_pretrained=clip_pretrained, verbose=verbose)
+    con = console()
+    status = con.status("genls demo", spinner="dots") if not verbose else None
+    if status is not None:
+        status.start()
+
+    def on_start(what: str) -> None:
+        if status is not None:
+            status.update(f"genls demo: {what}")
+        else:
+            log(f"--- {what}")
+
+    def on_done(stage) -> None:
+        con.print(f"[green]done[/green] {stage.name:<12} {stage.seconds:>7.1f} s  {stage.metric}", highlight=False)
+
+    try:
+        result = run_demo(cfg, overwrite, on_start, on_done)
+    finally:
+        if status is not None:
+            status.stop()
+
+    con.print(f"\n[bold]Features:[/bold] {result['features']}.", highlight=False)
+    table = Table(title=f"genls demo ({result['mode']}), {result['total_seconds']:.0f} s")
+    for col in ("stage", "time (s)", "key metric"):
+        table.add_column(col)
+    for st in result["stages"]:
+        table.add_row(st["name"], f"{st['seconds']:.1f}", st["metric"])
+    con.print(table)
+    files = Table(title="where everything is", show_header=False)
+    for what, path in result["files"].items():
+        files.add_row(what, path)
+    con.print(files)
+    con.print(f"Every command the demo ran is in {Path(out_dir) / 'demo.json'} (stages[].commands).", highlight=False)
+    if json_out:
+        emit_json(result)
