@@ -254,9 +254,15 @@ def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
     texts = [q for q, _ in queries]
     view = manifest["test_views"][0]
     compete = [] if cfg.real_features else ["--compete"]
-    q3 = run.genls(st, "query", lang, *texts, "--ae", ae, *cfg.clip_args, *compete, "-o", out / "query" / "selected.ply",
+    # the random tiny CLIP needs the scene's other names as negatives besides the canonical phrases
+    # (eval's --compete does the same with each frame's labels); real CLIP does not
+    others = [n for n in dict.fromkeys(n for lv in ("s", "m", "l") for n in manifest["levels"][lv]) if n not in texts]
+    negatives = [] if cfg.real_features else [a for n in others for a in ("--negative", n)]
+    q3 = run.genls(st, "query", lang, *texts, "--ae", ae, *cfg.clip_args, *compete, *negatives,
+                   "-o", out / "query" / "selected.ply",
                    "--device", cfg.device)
-    q2 = run.genls(st, "query", lang, *texts, "--ae", ae, *cfg.clip_args, *compete, "--scene", unseen, "--views", view,
+    q2 = run.genls(st, "query", lang, *texts, "--ae", ae, *cfg.clip_args, *compete, *negatives, "--scene", unseen,
+                   "--views", view,
                    "--out-dir", out / "query", "--device", cfg.device, "--json")
     st.result = {"3d": q3, "2d": q2, "queries": queries}
     found = [f"{g['query']!r} {g['count']} ({g['best_level']})" for g in q3.get("gaussians", [])]
@@ -277,7 +283,7 @@ def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
     t0 = time.perf_counter()
     st = Stage("pca-viz", 0.0, "")
     doc = run.genls(st, "pca-viz", lang, "--ae", ae, "--scene", unseen, "--views", view, "--level", "m",
-                    "-o", out / "pca", "--json")
+                    "-o", out / "pca", "--device", cfg.device, "--json")
     st.result = doc
     st.metric = f"{out / 'pca'}"
     finish(st, t0)

@@ -1,5 +1,6 @@
-"""TEST SCAFFOLDING for the eval acceptance tests, until `genls fit-lang` lands (then the tests
-switch to it): a planted language field built from a synthetic scene's ground truth.
+"""An oracle language field for the eval and pca-viz tests: planted latents on Gaussians built
+from a synthetic scene's ground truth. It isolates the evaluation protocol from fitting: the
+fitted field (fit-rgb + fit-lang) is scored by `test_lerf_acceptance_on_the_fit_lang_field`.
 
 * Planted features. With the random-weight ``genls-tiny`` CLIP, raw text embeddings of object
   names are too alike for LERF's relevancy (a "lamp shade" feature scores 0.98 for the query

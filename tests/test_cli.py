@@ -78,3 +78,20 @@ def test_library_errors_are_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert_one_line_error(proc, "scene.ply: the PLY contains no Gaussians")
     assert proc.returncode == 2
+
+
+def test_shared_options_have_the_same_names_on_every_command():
+    import typer.main
+
+    from genls_cli.app import app
+
+    group = typer.main.get_command(app)
+    expected = {"device": ["--device"], "seed": ["--seed"], "json_out": ["--json"], "output": ["--output", "-o"]}
+    seen = {k: 0 for k in expected}
+    for name, cmd in group.commands.items():
+        for p in cmd.params:
+            if p.name in expected:
+                assert sorted(p.opts) == sorted(expected[p.name]), (name, p.name, p.opts)
+                seen[p.name] += 1
+        assert any(p.name == "json_out" for p in cmd.params), f"{name} has no --json"
+    assert all(seen.values()), seen

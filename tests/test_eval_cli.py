@@ -1,6 +1,6 @@
-"""`genls eval` and `genls pca-viz` end to end on a synthetic scene with a planted language field
-(tests/eval_scaffold.py: test scaffolding until `genls fit-lang` is merged; then the fixture
-switches to it).
+"""`genls eval` and `genls pca-viz` end to end on a synthetic scene: with an oracle language field
+(tests/eval_scaffold.py), which pins the protocol, and with the field the real pipeline fits
+(tests/lang_world.py).
 
 The synthetic demo scene is 160x120: LangSplat's 30x30 mean filter and 7x7 majority filter are
 sized for LERF's ~1000 px wide images and wider than most of its objects (5-20 px), so the

@@ -101,6 +101,8 @@ def query(
     from genls_cli.models.clip import load_clip
     from genls_cli.query import encode_queries, load_field
 
+    if compete and len(all_texts) < 2:
+        log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     dev = resolve_device(device)
     field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
     lv = field.check_levels(lv)

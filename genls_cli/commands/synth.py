@@ -25,7 +25,7 @@ def synth(
     clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model for --plant-features.")] = "ViT-B-16",
     clip_pretrained: Annotated[str, typer.Option(
         "--clip-pretrained", help="OpenCLIP tag or weights file for --plant-features ('none': random weights).")] = "laion2b_s34b_b88k",
-    json: JsonOpt = False,
+    json_out: JsonOpt = False,
 ) -> None:
     """Generate a synthetic scene, rendered by an analytic ray caster.
 
@@ -65,7 +65,7 @@ def synth(
             plant(out_dir, load_clip(clip_model, pretrained).encode_text)
     seconds = time.perf_counter() - start
     levels = manifest["levels"]
-    if json:
+    if json_out:
         emit_json({
             "out_dir": str(Path(out_dir).absolute()),
             "preset": manifest["preset"],

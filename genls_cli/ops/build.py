@@ -37,9 +37,25 @@ def _source_hash(sources: list[Path], extra: str) -> str:
     return h.hexdigest()[:12]
 
 
+def _cpp_extension():
+    """torch.utils.cpp_extension, imported without its "No CUDA runtime is found" warning, which
+    every CPU-only machine with nvcc installed would otherwise print on every command."""
+    import logging
+
+    log = logging.getLogger("torch.utils.cpp_extension")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        from torch.utils import cpp_extension
+    finally:
+        log.setLevel(level)
+    return cpp_extension
+
+
 def _build(name: str, sources: list[Path], cuda: bool, verbose: bool = False):
     import torch
-    from torch.utils import cpp_extension
+
+    cpp_extension = _cpp_extension()
 
     cflags = ["-O3", "-ffp-contract=off", "-fopenmp", "-Wno-psabi"]
     ldflags = ["-fopenmp"]
@@ -102,8 +118,7 @@ def cuda_toolkit_root() -> str | None:
     script (``/usr/local/bin/nvcc`` gives ``/usr/local``, where the headers are not): so the
     candidates are checked for the headers too, the usual install places last.
     """
-    from torch.utils import cpp_extension
-
+    cpp_extension = _cpp_extension()
     candidates = [os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH"), cpp_extension.CUDA_HOME,
                   "/usr/local/cuda", *sorted(glob.glob("/usr/local/cuda-*"), reverse=True)]
     for root in candidates:
@@ -127,8 +142,7 @@ def load_cuda_kernels(required: bool = False):
         root = cuda_toolkit_root()
         if root is None:
             raise KernelBuildError("no CUDA toolkit found (nvcc and cuda_runtime_api.h; set CUDA_HOME)")
-        from torch.utils import cpp_extension
-
+        cpp_extension = _cpp_extension()
         cpp_extension.CUDA_HOME = root  # the include, library and nvcc paths of the build use it
         if "TORCH_CUDA_ARCH_LIST" not in os.environ and not torch.cuda.is_available():
             # no GPU to detect: compile for Ampere with PTX that newer GPUs JIT-compile
