@@ -70,7 +70,9 @@ def assert_grad_close(a, b, name, rtol=1e-3):
 # ---------------------------------------------------------------------------- cpu vs torch
 
 @needs_cpu
-@pytest.mark.parametrize("channels", [1, 3, 16, 19, 48])
+# 16: channel-major buffers both ways; 19: pixel-major backward with a scalar channel tail; 37 and
+# 48: pixel-major both ways, with and without a tail (cpu_raster.cpp, pixel_major)
+@pytest.mark.parametrize("channels", [1, 3, 16, 19, 37, 48])
 @pytest.mark.parametrize("size", [(67, 45), (17, 9)])
 def test_cpu_matches_torch_random(channels, size):
     width, height = size

@@ -312,6 +312,17 @@ RasterInputs raster_inputs(const Tensor& means2d, const Tensor& conics, const Te
   return in;
 }
 
+// Per-tile channel buffers (accumulated colour in the forward pass; v_image and the colour
+// behind in the backward pass) hold C x 256 floats each. While a tile's buffers fit a 32 KiB L1
+// data cache they are channel-major (c * 256 + p), and one vector spans 8 pixels of a channel;
+// beyond that they are pixel-major (p * C + c), one vector spans 8 channels of a pixel, and only
+// the pixels a Gaussian really reaches are touched (measured on the garden scene: the crossover
+// is near C = 32 forward and C = 16-24 backward). Both orders do the same operations per element
+// in the same sequence, so the forward image is the same either way.
+constexpr int64_t L1_FLOATS = 32 * 1024 / 4;
+inline bool pixel_major(int64_t C, int buffers) { return C * 256 * buffers > L1_FLOATS; }
+inline int64_t chan_index(bool pm, int64_t C, int p, int64_t c) { return pm ? p * C + c : c * 256 + p; }
+
 struct FwdScratch {
   alignas(64) double T[256];
   alignas(64) int last[256];
@@ -322,6 +333,7 @@ struct FwdScratch {
 TILE_KERNEL void forward_tile(const RasterInputs& in, int64_t t, FwdScratch& s, float* img, double* tfin,
                               int* lst) {
   const int64_t C = in.C;
+  const bool pm = pixel_major(C, 1);
   const int px0 = (int)(t % in.tiles_x) * TS, py0 = (int)(t / in.tiles_x) * TS;
   const int px1 = std::min(px0 + TS, in.W), py1 = std::min(py0 + TS, in.H);
   const int n_pix = (px1 - px0) * (py1 - py0);
@@ -357,8 +369,20 @@ TILE_KERNEL void forward_tile(const RasterInputs& in, int64_t t, FwdScratch& s, 
         const vi stop = valid & join_m(n_lo <= GENLS_T_MIN, n_hi <= GENLS_T_MIN);
         const vi inc = valid & ~stop;
         const vf w = inc ? alpha * join_f(t_lo, t_hi) : vsplat(0.f);
-        float* acc = s.acc.data() + p0;
-        for (int64_t c = 0; c < C; ++c) vstore(acc + c * 256, vload(acc + c * 256) + w * q.f[c]);
+        if (pm) {
+          for (int l = 0; l < LANES; ++l) {
+            if (!inc[l]) continue;  // w = 0 there: adding 0 * f changes nothing
+            float* acc = s.acc.data() + (int64_t)(p0 + l) * C;
+            const float wl = w[l];
+            const vf ws = vsplat(wl);
+            int64_t c = 0;
+            for (; c + LANES <= C; c += LANES) vstore(acc + c, vload(acc + c) + ws * vload(q.f + c));
+            for (; c < C; ++c) acc[c] += wl * q.f[c];
+          }
+        } else {
+          float* acc = s.acc.data() + p0;
+          for (int64_t c = 0; c < C; ++c) vstore(acc + c * 256, vload(acc + c * 256) + w * q.f[c]);
+        }
         vdstore(s.T + p0, lo_m(inc) ? n_lo : t_lo);
         vdstore(s.T + p0 + 4, hi_m(inc) ? n_hi : t_hi);
         vistore(s.last + p0, inc ? rank : viload(s.last + p0));
@@ -373,7 +397,10 @@ TILE_KERNEL void forward_tile(const RasterInputs& in, int64_t t, FwdScratch& s, 
       const int64_t pix = (int64_t)i * in.W + j;
       const float tf = (float)s.T[p];
       float* out = img + pix * C;
-      for (int64_t c = 0; c < C; ++c) out[c] = in.bg ? s.acc[c * 256 + p] + tf * in.bg[c] : s.acc[c * 256 + p];
+      for (int64_t c = 0; c < C; ++c) {
+        const float a = s.acc[chan_index(pm, C, p, c)];
+        out[c] = in.bg ? a + tf * in.bg[c] : a;
+      }
       tfin[pix] = s.T[p];
       lst[pix] = s.last[p];
     }
@@ -386,9 +413,10 @@ std::vector<Tensor> rasterize_forward(Tensor means2d, Tensor conics, Tensor opac
                                         width, height);
   const int64_t n_tiles = in.n_tiles;
   auto f32 = features.options();
-  Tensor image = torch::zeros({in.H, in.W, in.C}, f32);
-  Tensor t_final = torch::ones({in.H, in.W}, f32.dtype(torch::kFloat64));
-  Tensor last = torch::zeros({in.H, in.W}, f32.dtype(torch::kInt32));
+  // every pixel is written by its tile
+  Tensor image = torch::empty({in.H, in.W, in.C}, f32);
+  Tensor t_final = torch::empty({in.H, in.W}, f32.dtype(torch::kFloat64));
+  Tensor last = torch::empty({in.H, in.W}, f32.dtype(torch::kInt32));
   float* img = image.data_ptr<float>();
   double* tfin = t_final.data_ptr<double>();
   int* lst = last.data_ptr<int>();
@@ -415,6 +443,7 @@ TILE_KERNEL void backward_tile(const RasterInputs& in, int64_t t, BwdScratch& s,
                                const double* tfin, const int* lst, const float* vimg, const float* valpha,
                                float* key_grad) {
   const int64_t C = in.C, stride = 6 + C;
+  const bool pm = pixel_major(C, 2);
   const int px0 = (int)(t % in.tiles_x) * TS, py0 = (int)(t / in.tiles_x) * TS;
   const int px1 = std::min(px0 + TS, in.W), py1 = std::min(py0 + TS, in.H);
   std::fill(s.last, s.last + 256, 0);
@@ -429,7 +458,7 @@ TILE_KERNEL void backward_tile(const RasterInputs& in, int64_t t, BwdScratch& s,
       kmax = std::max(kmax, lst[pix]);
       float bgdot = 0.f;
       for (int64_t c = 0; c < C; ++c) {
-        s.dout[c * 256 + p] = vimg[pix * C + c];
+        s.dout[chan_index(pm, C, p, c)] = vimg[pix * C + c];
         if (in.bg) bgdot += in.bg[c] * vimg[pix * C + c];
       }
       s.extra[p] = (valpha[pix] - bgdot) * (float)tfin[pix];
@@ -468,13 +497,40 @@ TILE_KERNEL void backward_tile(const RasterInputs& in, int64_t t, BwdScratch& s,
         const vf tb = join_f(b_lo, b_hi);
         const vf w = valid ? alpha * tb : vsplat(0.f);
         vf v_a{};
-        float* Bp = s.B.data() + p0;
-        const float* dp = s.dout.data() + p0;
-        for (int64_t c = 0; c < C; ++c) {
-          const vf d = vload(dp + c * 256), b = vload(Bp + c * 256);
-          vstore(vfeat + c * LANES, vload(vfeat + c * LANES) + w * d);
-          v_a += (q.f[c] - b) * d;
-          vstore(Bp + c * 256, valid ? alpha * q.f[c] + om * b : b);
+        if (pm) {
+          for (int l = 0; l < LANES; ++l) {
+            if (!valid[l]) continue;  // nothing flows through an invalid lane (its v_a is masked below)
+            const int64_t p = p0 + l;
+            float* Bp = s.B.data() + p * C;
+            const float* dp = s.dout.data() + p * C;
+            const float al = alpha[l], oml = om[l], wl = w[l];
+            const vf as = vsplat(al), os = vsplat(oml), ws = vsplat(wl);
+            vf va{};
+            int64_t c = 0;
+            for (; c + LANES <= C; c += LANES) {
+              const vf d = vload(dp + c), b = vload(Bp + c), f = vload(q.f + c);
+              vstore(vfeat + c, vload(vfeat + c) + ws * d);
+              va += (f - b) * d;
+              vstore(Bp + c, as * f + os * b);
+            }
+            float vs = vsum(va);
+            for (; c < C; ++c) {
+              const float d = dp[c], b = Bp[c], f = q.f[c];
+              vfeat[c] += wl * d;
+              vs += (f - b) * d;
+              Bp[c] = al * f + oml * b;
+            }
+            v_a[l] = vs;
+          }
+        } else {
+          float* Bp = s.B.data() + p0;
+          const float* dp = s.dout.data() + p0;
+          for (int64_t c = 0; c < C; ++c) {
+            const vf d = vload(dp + c * 256), b = vload(Bp + c * 256);
+            vstore(vfeat + c * LANES, vload(vfeat + c * LANES) + w * d);
+            v_a += (q.f[c] - b) * d;
+            vstore(Bp + c * 256, valid ? alpha * q.f[c] + om * b : b);
+          }
         }
         v_a = v_a * tb + vload(s.extra + p0) / om;
         const vi gm = valid & (og <= GENLS_ALPHA_MAX);  // a clamped alpha passes no gradient to opacity or shape
@@ -496,9 +552,14 @@ TILE_KERNEL void backward_tile(const RasterInputs& in, int64_t t, BwdScratch& s,
     out[3] = vsum(g_cb);
     out[4] = vsum(g_cc);
     out[5] = vsum(g_o);
-    for (int64_t c = 0; c < C; ++c) {
-      out[6 + c] = vsum(vload(vfeat + c * LANES));
-      vstore(vfeat + c * LANES, vf{});
+    if (pm) {
+      for (int64_t c = 0; c < C; ++c) out[6 + c] = vfeat[c];
+      std::fill(vfeat, vfeat + C, 0.f);
+    } else {
+      for (int64_t c = 0; c < C; ++c) {
+        out[6 + c] = vsum(vload(vfeat + c * LANES));
+        vstore(vfeat + c * LANES, vf{});
+      }
     }
   }
 }
@@ -529,23 +590,28 @@ std::vector<Tensor> rasterize_backward(Tensor means2d, Tensor conics, Tensor opa
   }
 
   auto f32 = features.options();
-  Tensor v_means2d = torch::zeros({n, 2}, f32), v_conics = torch::zeros({n, 3}, f32);
-  Tensor v_opac = torch::zeros({n}, f32), v_features = torch::zeros({n, C}, f32);
+  // every Gaussian's sums are written once, zero where it has no keys
+  Tensor v_means2d = torch::empty({n, 2}, f32), v_conics = torch::empty({n, 3}, f32);
+  Tensor v_opac = torch::empty({n}, f32), v_features = torch::empty({n, C}, f32);
   const int64_t* goff = gauss_offsets.data_ptr<int64_t>();
   float *vm = v_means2d.data_ptr<float>(), *vc = v_conics.data_ptr<float>(), *vo = v_opac.data_ptr<float>();
   float* vfe = v_features.data_ptr<float>();
 #pragma omp parallel for schedule(static) if (n >= PAR_MIN_GAUSSIANS)
   for (int64_t g = 0; g < n; ++g) {
+    float geo[6] = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f};
+    float* fg = vfe + g * C;
+    std::fill(fg, fg + C, 0.f);
     for (int64_t s = goff[g]; s < goff[g + 1]; ++s) {
       const float* kg = key_grad.data() + s * stride;
-      vm[2 * g] += kg[0];
-      vm[2 * g + 1] += kg[1];
-      vc[3 * g] += kg[2];
-      vc[3 * g + 1] += kg[3];
-      vc[3 * g + 2] += kg[4];
-      vo[g] += kg[5];
-      for (int64_t c = 0; c < C; ++c) vfe[g * C + c] += kg[6 + c];
+      for (int j = 0; j < 6; ++j) geo[j] += kg[j];
+      for (int64_t c = 0; c < C; ++c) fg[c] += kg[6 + c];
     }
+    vm[2 * g] = geo[0];
+    vm[2 * g + 1] = geo[1];
+    vc[3 * g] = geo[2];
+    vc[3 * g + 1] = geo[3];
+    vc[3 * g + 2] = geo[4];
+    vo[g] = geo[5];
   }
   return {v_means2d, v_conics, v_opac, v_features};
 }
