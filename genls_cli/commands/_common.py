@@ -15,6 +15,31 @@ SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, sa
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document with the results on stdout.")]
 
 
+BACKENDS = ("auto", "torch", "cpu", "cuda")
+
+
+def check_backend(backend: str) -> str:
+    """A --backend value, or the one-line error every rendering command gives for a bad one."""
+    from genls_cli.errors import GenlsError
+
+    if backend not in BACKENDS:
+        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    return backend
+
+
+def parse_background(text: str) -> tuple[float, float, float]:
+    """--background R,G,B with every value in [0, 1]."""
+    from genls_cli.errors import GenlsError
+
+    try:
+        bg = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        bg = ()
+    if len(bg) != 3 or not all(0.0 <= v <= 1.0 for v in bg):
+        raise GenlsError(f"--background {text}: expected three numbers in [0, 1], e.g. 1,1,1")
+    return bg
+
+
 def console():
     """A rich console on stderr: progress, logs and tables never pollute stdout."""
     from rich.console import Console

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, console, emit_json, log, progress
+from genls_cli.commands._common import DeviceOpt, JsonOpt, check_backend, console, emit_json, log, progress
 
 _IN = "Inputs"
 _CLIP = "CLIP"
@@ -100,8 +100,7 @@ def evaluate(
     start = time.perf_counter()
     if protocol not in PROTOCOLS:
         raise GenlsError(f"--protocol {protocol}: expected lerf or 3dovs")
-    if backend not in ("auto", "torch", "cpu", "cuda"):
-        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    check_backend(backend)
     if smooth_filter and smooth_filter % 2 == 0:
         raise GenlsError(f"--smooth-filter {smooth_filter}: expected an odd size (or 0 to turn it off)")
     if threshold is not None and not 0.0 <= threshold < 1.0:

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, emit_json, log, progress
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, check_backend, emit_json, log, progress
 
 _FIT = "Fitting"
 _IO = "Views and output"
@@ -65,8 +65,7 @@ def fit_lang(
     if method not in ("lift", "gradient", "lift+gradient"):
         raise GenlsError(f"--method {method}: expected lift, gradient or lift+gradient")
     lv = parse_levels(levels)
-    if backend not in ("auto", "torch", "cpu", "cuda"):
-        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    check_backend(backend)
     from genls_cli.fitting.lang import LangConfig
 
     cfg = LangConfig(method=method, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,

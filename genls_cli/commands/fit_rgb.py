@@ -7,7 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, emit_json, log, progress
+from genls_cli.commands._common import (DeviceOpt, JsonOpt, SeedOpt, check_backend, emit_json,
+                                          log, parse_background, progress)
 
 _TRAIN = "Training (3DGS defaults)"
 _DENSE = "Densification"
@@ -79,14 +80,8 @@ def fit_rgb(
     if save_renders is not None:
         if save_renders.exists() and not save_renders.is_dir():
             raise GenlsError(f"{save_renders}: exists and is not a directory")
-    try:
-        bg = tuple(float(v) for v in background.split(","))
-    except ValueError:
-        bg = ()
-    if len(bg) != 3 or not all(0.0 <= v <= 1.0 for v in bg):
-        raise GenlsError(f"--background {background}: expected three numbers in [0, 1], e.g. 1,1,1")
-    if backend not in ("auto", "torch", "cpu", "cuda"):
-        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    bg = parse_background(background)
+    check_backend(backend)
 
     import torch
 

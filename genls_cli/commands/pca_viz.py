@@ -7,7 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, emit_json, log, progress
+from genls_cli.commands._common import (DeviceOpt, JsonOpt, SeedOpt, check_backend, emit_json,
+                                          log, parse_background, progress)
 
 
 def pca_viz(
@@ -63,18 +64,12 @@ def pca_viz(
         raise GenlsError("--space decoded needs --ae (or use --space latent)")
     if ae is not None:
         require_file(ae, "autoencoder")
-    if backend not in ("auto", "torch", "cpu", "cuda"):
-        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    check_backend(backend)
     try:
         lo, hi = (float(v) for v in percentiles.split(","))
     except ValueError:
         raise GenlsError(f"--percentiles {percentiles}: expected two numbers, e.g. 1,99") from None
-    try:
-        bg = tuple(float(v) for v in background.split(","))
-    except ValueError:
-        bg = ()
-    if len(bg) != 3 or not all(0.0 <= v <= 1.0 for v in bg):
-        raise GenlsError(f"--background {background}: expected three numbers in [0, 1], e.g. 1,1,1")
+    bg = parse_background(background)
     if scene is not None:
         require_dir(scene, "scene directory")
     elif views.strip() not in ("", "all"):

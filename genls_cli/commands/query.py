@@ -7,7 +7,7 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, emit_json, log
+from genls_cli.commands._common import DeviceOpt, JsonOpt, check_backend, emit_json, log
 
 _REL = "Relevancy"
 _2D = "2D mode (rendered views)"
@@ -81,8 +81,7 @@ def query(
     if scene is None and (views is not None or out_dir is not None or resolution is not None):
         flag = "--views" if views is not None else "--out-dir" if out_dir is not None else "--resolution"
         raise GenlsError(f"{flag} needs --scene SCENE_DIR (2D mode)")
-    if backend not in ("auto", "torch", "cpu", "cuda"):
-        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
+    check_backend(backend)
     all_texts = list(texts or [])
     queries_given = bool(all_texts)
     if all_texts:
