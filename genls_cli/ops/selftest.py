@@ -294,8 +294,6 @@ def check_empty(kern: Kernels):
 
 
 def check_bad_inputs(kern: Kernels):
-    import torch
-
     from genls_cli.ops import rasterize
 
     if kern.emulated:
@@ -423,7 +421,6 @@ def bench_one(backend: str, device: str, channels: int, scale: float, reps: int)
         fwd_bwd()
         torch.cuda.synchronize()
         row["peak_mb"] = round((torch.cuda.max_memory_allocated() - base) / 2 ** 20, 1)
-    del ins
     return row, image
 
 

@@ -179,7 +179,6 @@ def rasterize_pixels(means2d, conics, opacities, features, background, radii, de
     ts = C.TILE_SIZE
     offsets, gauss_ids = bin_tiles(means2d, radii, depths, width, height)
     tiles_x = (width + ts - 1) // ts
-    n_tiles = offsets.numel() - 1
     counts = offsets[1:] - offsets[:-1]
 
     # pixel offsets inside a tile, row-major

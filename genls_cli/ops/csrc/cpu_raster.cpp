@@ -154,6 +154,23 @@ VINLINE vf centre_x(int x0) {
   for (int l = 0; l < LANES; ++l) lane[l] = x0 + l;
   return __builtin_convertvector(lane, vf) + 0.5f;
 }
+
+// A Gaussian on one half row of a tile (columns x0..x0+7, pixel centres cx): the lanes it covers,
+// their dx, and the parts of sigma that do not change from row to row. The forward and the
+// backward pass both evaluate sigma through row_sigma, so they decide skip and stop from the same
+// float operations.
+struct HalfRow {
+  vi cols;
+  vf dx, adxdx, bdx;
+};
+VINLINE bool misses_half(const Gauss& q, int x0) { return q.j1 < x0 || q.j0 >= x0 + LANES; }
+VINLINE HalfRow half_row(const Gauss& q, int x0, vf cx) {
+  const vf dx = vsplat(q.mx) - cx;
+  return {col_mask(q, x0), dx, q.ca * dx * dx, q.cb * dx};
+}
+VINLINE vf row_sigma(const Gauss& q, const HalfRow& r, float dy) {
+  return 0.5f * (r.adxdx + q.cc * dy * dy) + r.bdx * dy;
+}
 }  // namespace
 
 std::vector<Tensor> project_forward(Tensor means, Tensor quats, Tensor scales, Tensor opacities,
@@ -179,15 +196,7 @@ std::vector<Tensor> project_forward(Tensor means, Tensor quats, Tensor scales, T
     genls::Projected p;
     const bool ok = genls::project_core(pm + 3 * g, pq + 4 * g, ps + 3 * g, po[g], cam, antialias, k, p);
     od[g] = k.z;  // depth is reported for every Gaussian
-    if (!ok) continue;
-    om[2 * g] = p.mx;
-    om[2 * g + 1] = p.my;
-    oc[3 * g] = p.ca;
-    oc[3 * g + 1] = p.cb;
-    oc[3 * g + 2] = p.cc;
-    oo[g] = p.opacity;
-    orad[2 * g] = p.rx;
-    orad[2 * g + 1] = p.ry;
+    if (ok) genls::store_projected(p, g, om, oc, oo, orad);
   }
   return {means2d, conics, depths, radii, opac};
 }
@@ -349,16 +358,14 @@ TILE_KERNEL void forward_tile(const RasterInputs& in, int64_t t, FwdScratch& s, 
     const vi rank = vi{} + (int)(k - start + 1);
     for (int h = 0; h < 2; ++h) {
       const int x0 = px0 + h * LANES;
-      if (q.j1 < x0 || q.j0 >= x0 + LANES) continue;  // the Gaussian misses this half of the tile
-      const vi cols = col_mask(q, x0);
-      const vf dx = vsplat(q.mx) - cx[h];
-      const vf adxdx = q.ca * dx * dx, bdx = q.cb * dx;
+      if (misses_half(q, x0)) continue;
+      const HalfRow r = half_row(q, x0, cx[h]);
       for (int i = q.i0; i <= q.i1; ++i) {
         const int p0 = (i - py0) * TS + h * LANES;
         const float dy = q.my - ((float)i + 0.5f);
-        const vf sigma = 0.5f * (adxdx + q.cc * dy * dy) + bdx * dy;
+        const vf sigma = row_sigma(q, r, dy);
         const vi done = viload(s.done + p0);
-        const vi ok = cols & ~done & (sigma >= 0.f) & (sigma <= q.bound);
+        const vi ok = r.cols & ~done & (sigma >= 0.f) & (sigma <= q.bound);
         if (!vany(ok)) continue;
         const vf og = q.o * vexp(-sigma);
         const vf alpha = og > GENLS_ALPHA_MAX ? vsplat(GENLS_ALPHA_MAX) : og;
@@ -474,15 +481,14 @@ TILE_KERNEL void backward_tile(const RasterInputs& in, int64_t t, BwdScratch& s,
     bool touched = false;
     for (int h = 0; h < 2; ++h) {
       const int x0 = px0 + h * LANES;
-      if (q.j1 < x0 || q.j0 >= x0 + LANES) continue;
-      const vi cols = col_mask(q, x0);
-      const vf dx = vsplat(q.mx) - cx[h];
-      const vf adxdx = q.ca * dx * dx, bdx = q.cb * dx;
+      if (misses_half(q, x0)) continue;
+      const HalfRow r = half_row(q, x0, cx[h]);
+      const vf dx = r.dx;
       for (int i = q.i0; i <= q.i1; ++i) {
         const int p0 = (i - py0) * TS + h * LANES;
         const float dy = q.my - ((float)i + 0.5f);
-        const vf sigma = 0.5f * (adxdx + q.cc * dy * dy) + bdx * dy;
-        const vi ok = cols & (rank < viload(s.last + p0)) & (sigma >= 0.f) & (sigma <= q.bound);
+        const vf sigma = row_sigma(q, r, dy);
+        const vi ok = r.cols & (rank < viload(s.last + p0)) & (sigma >= 0.f) & (sigma <= q.bound);
         if (!vany(ok)) continue;
         const vf G = vexp(-sigma);
         const vf og = q.o * G;

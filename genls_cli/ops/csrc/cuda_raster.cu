@@ -49,15 +49,7 @@ __global__ void project_forward_kernel(int64_t n, const float* __restrict__ mean
   genls::Projected p;
   const bool ok = genls::project_core(means + 3 * g, quats + 4 * g, scales + 3 * g, opacities[g], cam, antialias, k, p);
   depths[g] = k.z;  // reported for every Gaussian, as on the CPU
-  if (!ok) return;  // the other outputs stay zero
-  means2d[2 * g] = p.mx;
-  means2d[2 * g + 1] = p.my;
-  conics[3 * g] = p.ca;
-  conics[3 * g + 1] = p.cb;
-  conics[3 * g + 2] = p.cc;
-  opac[g] = p.opacity;
-  radii[2 * g] = p.rx;
-  radii[2 * g + 1] = p.ry;
+  if (ok) genls::store_projected(p, g, means2d, conics, opac, radii);  // else the outputs stay zero
 }
 
 __global__ void project_backward_kernel(int64_t n, const float* __restrict__ means, const float* __restrict__ quats,

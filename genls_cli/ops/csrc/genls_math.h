@@ -30,6 +30,20 @@ struct Projected {
   int rx, ry;       // screen extent in pixels (0 = culled)
 };
 
+// One visible Gaussian's projection into the (N, 2) means2d, (N, 3) conics, (N,) opacities and
+// (N, 2) radii arrays every backend returns (depths are written for every Gaussian by the caller).
+GENLS_HD void store_projected(const Projected& p, long long g, float* means2d, float* conics, float* opac,
+                              int* radii) {
+  means2d[2 * g] = p.mx;
+  means2d[2 * g + 1] = p.my;
+  conics[3 * g] = p.ca;
+  conics[3 * g + 1] = p.cb;
+  conics[3 * g + 2] = p.cc;
+  opac[g] = p.opacity;
+  radii[2 * g] = p.rx;
+  radii[2 * g + 1] = p.ry;
+}
+
 // Intermediates of the projection that the backward pass needs again.
 struct ProjCache {
   float x, y, z;          // camera-space mean
