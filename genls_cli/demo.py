@@ -308,18 +308,19 @@ def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
         "eval table (CSV) and pictures": str(out / "eval"),
         "PCA pictures and coloured PLY": str(out / "pca"),
     }
+    res = {x.name: x.result for x in stages}
     result = {
         "out_dir": str(out), "mode": "quick" if cfg.quick else "full", "seed": cfg.seed,
-        "features": stages[0].result["features"], "total_seconds": total,
+        "features": res["scenes"]["features"], "total_seconds": total,
         "stages": [{"name": x.name, "seconds": x.seconds, "metric": x.metric, "commands": x.commands} for x in stages],
         "summary": {
-            "unseen_scene_cosine": _find_number(stages[2].result, "cosine"),
-            "test_psnr": stages[3].result["test"]["psnr"],
-            "gaussians": stages[3].result["gaussians"],
+            "unseen_scene_cosine": _find_number(res["ae-eval"], "cosine"),
+            "test_psnr": res["fit-rgb"]["test"]["psnr"],
+            "gaussians": res["fit-rgb"]["gaussians"],
             "queries": [{"text": g["query"], "count": g["count"], "level": g["best_level"]}
-                        for g in stages[5].result["3d"].get("gaussians", [])],
-            "localization": stages[6].result["summary"]["localization"],
-            "iou": stages[6].result["summary"]["iou"],
+                        for g in res["query"]["3d"].get("gaussians", [])],
+            "localization": res["eval"]["summary"]["localization"],
+            "iou": res["eval"]["summary"]["iou"],
         },
         "files": files,
     }

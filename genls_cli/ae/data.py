@@ -73,7 +73,8 @@ def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
                              "(CLIP ViT-B/16; see --feature-dim)")
     scene = Scene(name=name or str(d), path=d, files=[f for f in files if f.rows > 0])
     if scene.rows == 0:
-        raise GenlsError(f"{d}: feature files hold no feature rows (preprocess kept no SAM masks in any image: see its per-level mask counts)")
+        raise GenlsError(f"{d}: feature files hold no feature rows (preprocess kept no SAM masks in any "
+                         "image: see its per-level mask counts)")
     return scene
 
 
