@@ -36,6 +36,15 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> N
         assert needle in lines[0], lines[0]
 
 
+@pytest.fixture
+def one_torch_thread():
+    """Run the test on one torch thread (small models are faster so on a shared two-core machine)."""
+    from lang_world import torch_threads
+
+    with torch_threads(1):
+        yield
+
+
 @pytest.fixture(scope="session")
 def garden_path() -> Path:
     p = ROOT / "tests" / "data" / "test_garden.npz"

@@ -98,7 +98,7 @@ def planted_cloud(scene_dir: Path, views: Sequence[str], names: Sequence[str], l
     k = np.arange(shell) + 0.5
     phi, th = np.arccos(1 - 2 * k / shell), np.pi * (1 + 5 ** 0.5) * k
     sphere = ctr + radius * np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
-    n_obj, n = len(xyz), len(xyz) + shell
+    n = len(xyz) + shell
     log_scale = np.concatenate([np.log(scale * fp), np.full(shell, np.log(radius * np.sqrt(4 * np.pi / shell)))])
     lang = {}
     for li, lv in enumerate(("s", "m", "l")):

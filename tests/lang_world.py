@@ -144,8 +144,6 @@ def torch_threads(n: int):
 
 
 def build_lang_world(root: Path) -> LangWorld:
-    import torch
-
     from genls_cli.ae.config import TrainConfig
     from genls_cli.ae.data import scan_scenes
     from genls_cli.ae.train import train_autoencoder

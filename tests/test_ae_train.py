@@ -21,13 +21,7 @@ from genls_cli.models.autoencoder import decode, encode, load_autoencoder
 THREADS = {"OMP_NUM_THREADS": "1"}
 SMALL = ["--encoder-dims", "64", "--decoder-dims", "64", "--batch-size", "128", "--lr", "2e-3"]
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

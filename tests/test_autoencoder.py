@@ -17,13 +17,7 @@ from genls_cli.models.autoencoder import (LanguageAutoencoder, autoencoder_sha25
 
 THREADS = {"OMP_NUM_THREADS": "1"}
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def unit_rows(n, d=512, seed=0):

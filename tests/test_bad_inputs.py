@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY_CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]
 
 
-def _bad_paths(d: Path, lang_ply: Path, scene_dir: Path) -> dict[str, Path]:
+def _bad_paths(d: Path, lang_ply: Path) -> dict[str, Path]:
     d.mkdir(parents=True, exist_ok=True)
     p = {
         "missing": d / "no_such.ply",
@@ -152,7 +152,7 @@ def _cases(w, p: dict[str, Path], out: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def sweep(lang_world, tmp_path_factory):
     d = tmp_path_factory.mktemp("bad_inputs")
-    p = _bad_paths(d / "in", lang_world.lang_ply, lang_world.scene_dir)
+    p = _bad_paths(d / "in", lang_world.lang_ply)
     out = d / "out"
     out.mkdir()
     cases = _cases(lang_world, p, out)

@@ -110,7 +110,7 @@ def test_localization_ties_between_argmax_pixels_any_inside_hits():
     # two identical blobs: the filtered maximum is reached on both; the label's box covers one
     rel = T(blob_map(peaks=[(10, 10, 40, 0.9), (70, 110, 40, 0.9)]))[None]
     loc = localize(rel, [(110, 70, 149, 109)])
-    xs, ys = loc.points[:, 0], loc.points[:, 1]
+    xs = loc.points[:, 0]
     assert (xs < 60).any() and (xs > 100).any()  # argmax pixels on both blobs
     assert loc.hit and len(loc.points) == 2 * (40 - 29) ** 2
     assert not localize(rel, [(60, 0, 100, 119)]).hit

@@ -3,7 +3,6 @@ differences and hand-computed cases, bad inputs, and the CUDA build."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
