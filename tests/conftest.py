@@ -14,16 +14,36 @@ import genls_cli  # noqa: F401  (first, so its OpenMP settings apply before torc
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# The memory bound of the hostile-input tests. RLIMIT_DATA, not RLIMIT_AS: the CUDA build of
+# torch maps about 3.9 GB of shared libraries at import, so no address-space limit under that
+# can even start genls; the data limit counts what the process allocates (heap and anonymous
+# mappings, which is where a tensor or array a bad header asks for would live).
+MEMORY_LIMIT = 2 << 30
+
+
+def _limit_memory(limit: int):
+    import resource
+
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_DATA, (limit, limit))
+
+    return apply
+
+
 def run_genls(*args: str, input: str | None = None, timeout: float = 600, env: dict | None = None,
-              cwd: str | Path | None = None) -> subprocess.CompletedProcess:
-    """Run ``python -m genls_cli ARGS`` in a subprocess; returns the CompletedProcess (text)."""
+              cwd: str | Path | None = None, memory_limit: int | None = None) -> subprocess.CompletedProcess:
+    """Run ``python -m genls_cli ARGS`` in a subprocess; returns the CompletedProcess (text).
+
+    ``memory_limit`` (bytes) caps what the process may allocate (see MEMORY_LIMIT): an input that
+    makes genls allocate more fails with a MemoryError instead of swapping the machine."""
     full_env = dict(os.environ)
     full_env["PYTHONPATH"] = str(ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
     full_env.setdefault("COLUMNS", "200")
     if env:
         full_env.update(env)
     return subprocess.run([sys.executable, "-m", "genls_cli", *map(str, args)], capture_output=True,
-                          text=True, input=input, timeout=timeout, env=full_env, cwd=cwd)
+                          text=True, input=input, timeout=timeout, env=full_env, cwd=cwd,
+                          preexec_fn=_limit_memory(memory_limit) if memory_limit else None)
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
