@@ -43,13 +43,24 @@ def command_tree() -> list[Cmd]:
         cmd = group.get_command(ctx, name)
         opts = []
         for p in cmd.params:
-            if not isinstance(p, click.Option) or p.hidden:
+            # By duck type, not isinstance(p, click.Option): typer releases that bundle their own
+            # click have option classes unrelated to the installed click's.
+            if getattr(p, "param_type_name", "") != "option" or getattr(p, "hidden", False):
                 continue
-            choices = list(p.type.choices) if isinstance(p.type, click.Choice) else []
-            opts.append(Opt(list(p.opts) + list(p.secondary_opts), _first_line(p.help), not p.is_flag, choices))
+            opts.append(Opt(list(p.opts) + list(p.secondary_opts), _first_line(p.help), not p.is_flag, _choices(p)))
+        if not opts and any(getattr(p, "param_type_name", "") == "option" for p in cmd.params):
+            raise RuntimeError(f"completions: no options found for {name}; typer's parameter classes changed")
         opts.append(Opt(["--help", "-h"], "Show help and exit.", False, []))
         cmds.append(Cmd(name, _first_line(cmd.help or ""), opts))
     return cmds
+
+
+def _choices(param) -> list[str]:
+    """The values a choice option takes (Enum values, as typer passes them to click.Choice)."""
+    choices = getattr(getattr(param, "type", None), "choices", None)
+    if choices is None:  # typer >= 0.26: the choices live in its type descriptor
+        choices = getattr(getattr(param, "type_descriptor", None), "choices", None)
+    return [str(getattr(c, "value", c)) for c in choices or ()]
 
 
 def _first_line(text: str | None) -> str:

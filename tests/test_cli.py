@@ -61,6 +61,46 @@ def test_bash_completion_script_is_valid_bash():
     assert proc.returncode == 0, proc.stderr
 
 
+def _bash_complete(*words: str) -> list[str]:
+    """What the committed bash script offers for ``genls WORDS`` (the last word is being typed)."""
+    line = " ".join(["genls", *words])
+    script = (f"source {ROOT / 'completions' / 'genls.bash'}\n"
+              f"COMP_WORDS=(genls {' '.join(repr(w) for w in words)}); COMP_CWORD={len(words)}\n"
+              "_genls; printf '%s\\n' \"${COMPREPLY[@]}\"\n")
+    proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, (line, proc.stderr)
+    return proc.stdout.split()
+
+
+def _help_options(command: str) -> set[str]:
+    """The long options a command's own --help lists: the independent reference for the scripts."""
+    import re
+
+    text = run_genls(command, "--help", env={"COLUMNS": "250"}).stdout
+    rows = re.findall(r"^[│|]\s+\*?\s*(--[a-z][a-z0-9-]*)", text, flags=re.MULTILINE)  # the options tables
+    return set(rows) - {"--help"}
+
+
+def test_bash_completion_completes_options_and_commands():
+    assert "--iterations" in _bash_complete("fit-rgb", "--i")
+    assert _bash_complete("fit-r") == ["fit-rgb"]
+    assert "--threshold" in _bash_complete("query", "--thr")
+
+
+def test_completion_scripts_list_every_option_of_every_command():
+    zsh = (ROOT / "completions" / "_genls").read_text()
+    fish = (ROOT / "completions" / "genls.fish").read_text()
+    for name, _, _ in COMMANDS:
+        listed = _help_options(name)
+        assert listed, name
+        offered = set(_bash_complete(name, "--"))
+        assert listed <= offered, (name, sorted(listed - offered))
+        fish_cmd = [line for line in fish.splitlines() if f"__fish_seen_subcommand_from {name}'" in line]
+        for opt in listed:
+            assert any(f" -l {opt[2:]} " in line for line in fish_cmd), (name, opt, "fish")
+            assert opt in zsh, (name, opt, "zsh")
+
+
 def test_unknown_command_and_flag_fail_cleanly():
     proc = run_genls("no-such-command")
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
