@@ -39,7 +39,7 @@ def demo(
     """
     from rich.table import Table
 
-    from genls_cli.demo import DemoConfig, run_demo
+    from genls_cli.pipeline_demo import DemoConfig, run_demo
 
     cfg = DemoConfig(out_dir=out_dir, quick=quick, seed=seed, device=device, sam_checkpoint=sam_checkpoint,
                      sam_model=sam_model, clip_model=clip_model, clip_pretrained=clip_pretrained, verbose=verbose)

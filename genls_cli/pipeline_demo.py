@@ -152,165 +152,196 @@ def pick_queries(manifest: dict) -> list[tuple[str, str]]:
     return out
 
 
-def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
-             on_done: Callable[[Stage], None]) -> dict:
+@dataclass
+class DemoRun:
+    """What the stages share: the settings, the subprocess runner, the paths, earlier results."""
+
+    cfg: DemoConfig
+    run: Runner
+    out: Path
+    manifest: dict = field(default_factory=dict)
+    train_dirs: list[Path] = field(default_factory=list)
+    results: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def unseen(self) -> Path:
+        return self.out / "unseen"
+
+    @property
+    def ae(self) -> Path:
+        return self.out / "ae.safetensors"
+
+    @property
+    def rgb(self) -> Path:
+        return self.unseen / "scene.ply"
+
+    @property
+    def lang(self) -> Path:
+        return self.unseen / "scene_lang.ply"
+
+    @property
+    def view(self) -> str:
+        return self.manifest["test_views"][0]
+
+    @property
+    def compete(self) -> list[str]:
+        return [] if self.cfg.real_features else ["--compete"]
+
+
+def stage_scenes(d: DemoRun, st: Stage) -> None:
+    """1-2. The unseen scene, the autoencoder's training scenes, and their features."""
     from genls_cli.synth import generate
     from genls_cli.synth.covering import covering_seeds, scene_names
     from genls_cli.synth.planted import plant_features
 
-    check_config(cfg)
-    out = Path(cfg.out_dir)
-    prepare_out_dir(out, overwrite)
-    run = Runner(cfg, on_start)
-    t_start = time.perf_counter()
-    stages: list[Stage] = []
-
-    def finish(stage: Stage, t0: float) -> Stage:
-        stage.seconds = round(time.perf_counter() - t0, 1)
-        stages.append(stage)
-        on_done(stage)
-        return stage
-
-    # 1-2. scenes and their features
-    t0 = time.perf_counter()
-    st = Stage("scenes", 0.0, "")
-    unseen = out / "unseen"
-    on_start(f"scenes: the unseen scene ({cfg.preset}, seed {cfg.seed}) and the autoencoder's training scenes")
-    manifest = generate(unseen, preset=cfg.preset, seed=cfg.seed)
-    st.commands.append(f"genls synth {unseen} --preset {cfg.preset} --seed {cfg.seed}")
+    cfg = d.cfg
+    d.run.on_start(f"scenes: the unseen scene ({cfg.preset}, seed {cfg.seed}) and the autoencoder's training scenes")
+    d.manifest = generate(d.unseen, preset=cfg.preset, seed=cfg.seed)
+    st.commands.append(f"genls synth {d.unseen} --preset {cfg.preset} --seed {cfg.seed}")
     names = scene_names(cfg.preset, cfg.seed)
-    train_seeds = covering_seeds(names, "tiny", skip=cfg.seed)
-    train_dirs = []
-    for s in train_seeds:
-        d = out / "train" / f"tiny_{s:03d}"
-        generate(d, preset="tiny", seed=s)
-        st.commands.append(f"genls synth {d} --preset tiny --seed {s}")
-        train_dirs.append(d)
+    for s in covering_seeds(names, "tiny", skip=cfg.seed):
+        sd = d.out / "train" / f"tiny_{s:03d}"
+        generate(sd, preset="tiny", seed=s)
+        st.commands.append(f"genls synth {sd} --preset tiny --seed {s}")
+        d.train_dirs.append(sd)
     if cfg.real_features:
-        for d in [unseen, *train_dirs]:
-            run.genls(st, "preprocess", d, "--sam-checkpoint", cfg.sam_checkpoint, "--sam-model", cfg.sam_model,
-                      *cfg.clip_args, "--device", cfg.device, "--json")
+        for sd in [d.unseen, *d.train_dirs]:
+            d.run.genls(st, "preprocess", sd, "--sam-checkpoint", cfg.sam_checkpoint, "--sam-model", cfg.sam_model,
+                        *cfg.clip_args, "--device", cfg.device, "--json")
         st.result["features"] = "real (SAM + CLIP preprocess)"
     else:
         from genls_cli.models.clip import load_clip
 
         embed = load_clip("genls-tiny", None).encode_text
-        for d in [unseen, *train_dirs]:
-            plant_features(d, embed)
+        for sd in [d.unseen, *d.train_dirs]:
+            plant_features(sd, embed)
         st.commands = [c + " --plant-features " + " ".join(TINY_CLIP) for c in st.commands]
         st.result["features"] = "planted (CLIP text embeddings of the ground-truth names, random-weight tiny CLIP)"
-    st.result.update({"unseen": str(unseen), "training_scenes": [str(d) for d in train_dirs],
+    st.result.update({"unseen": str(d.unseen), "training_scenes": [str(x) for x in d.train_dirs],
                       "unseen_names": len(names)})
-    st.metric = f"1 unseen + {len(train_dirs)} training scenes, {len(names)} names to learn"
-    finish(st, t0)
+    st.metric = f"1 unseen + {len(d.train_dirs)} training scenes, {len(names)} names to learn"
 
-    # 3. one autoencoder across the training scenes
-    t0 = time.perf_counter()
-    st = Stage("ae-pretrain", 0.0, "")
-    ae = out / "ae.safetensors"
-    dims = ["--encoder-dims", "128,64", "--decoder-dims", "64,128"] if not cfg.real_features else []
-    epochs = "60" if cfg.quick else "80"
-    doc = run.genls(st, "ae-pretrain", *train_dirs, "-o", ae, "--latent-dim", "16", *dims, "--epochs", epochs,
-                    "--batch-size", "128", "--lr", "2e-3", "--seed", str(cfg.seed), "--device", cfg.device, "--json")
-    st.result = doc
+
+def stage_ae_pretrain(d: DemoRun, st: Stage) -> None:
+    """3. ONE autoencoder across the training scenes."""
+    dims = ["--encoder-dims", "128,64", "--decoder-dims", "64,128"] if not d.cfg.real_features else []
+    epochs = "60" if d.cfg.quick else "80"
+    doc = st.result = d.run.genls(st, "ae-pretrain", *d.train_dirs, "-o", d.ae, "--latent-dim", "16", *dims,
+                                  "--epochs", epochs, "--batch-size", "128", "--lr", "2e-3", "--seed", str(d.cfg.seed),
+                                  "--device", d.cfg.device, "--json")
     rows = sum(sc.get("features", 0) for sc in doc.get("training_scenes", []))
-    st.metric = f"latent 16, {rows} features from {len(train_dirs)} scenes, cosine {doc['train']['cosine']:.3f}"
-    finish(st, t0)
+    st.metric = f"latent 16, {rows} features from {len(d.train_dirs)} scenes, cosine {doc['train']['cosine']:.3f}"
 
-    # 4. on the unseen scene
-    t0 = time.perf_counter()
-    st = Stage("ae-eval", 0.0, "")
-    doc = run.genls(st, "ae-eval", ae, unseen, "--json")
-    st.result = doc
-    cos = _find_number(doc, "cosine")
+
+def stage_ae_eval(d: DemoRun, st: Stage) -> None:
+    """4. How well it compresses the unseen scene's features."""
+    st.result = d.run.genls(st, "ae-eval", d.ae, d.unseen, "--json")
+    cos = _find_number(st.result, "cosine")
     st.metric = f"unseen-scene cosine {cos:.3f}" if cos is not None else "done"
-    finish(st, t0)
 
-    # 5. geometry
-    t0 = time.perf_counter()
-    st = Stage("fit-rgb", 0.0, "")
-    rgb = unseen / "scene.ply"
-    doc = run.genls(st, "fit-rgb", unseen, "-o", rgb, "--iterations", cfg.rgb_iterations, "--sh-degree", "1",
-                    "--densify-from", "100", "--densify-until", str(int(cfg.rgb_iterations * 0.8)),
-                    "--eval", "--save-renders", out / "renders", "--seed", cfg.seed, "--device", cfg.device, "--json")
-    st.result = doc
+
+def stage_fit_rgb(d: DemoRun, st: Stage) -> None:
+    """5. Geometry."""
+    it = d.cfg.rgb_iterations
+    doc = st.result = d.run.genls(st, "fit-rgb", d.unseen, "-o", d.rgb, "--iterations", it, "--sh-degree", "1",
+                                  "--densify-from", "100", "--densify-until", str(int(it * 0.8)), "--eval",
+                                  "--save-renders", d.out / "renders", "--seed", d.cfg.seed, "--device", d.cfg.device,
+                                  "--json")
     st.metric = f"test PSNR {doc['test']['psnr']:.2f} dB, {doc['gaussians']} Gaussians"
-    finish(st, t0)
 
-    # 6. language field
-    t0 = time.perf_counter()
-    st = Stage("fit-lang", 0.0, "")
-    lang = unseen / "scene_lang.ply"
-    doc = run.genls(st, "fit-lang", unseen, rgb, "--ae", ae, "-o", lang, "--method", "lift", "--device", cfg.device,
-                    "--json")
-    st.result = doc
+
+def stage_fit_lang(d: DemoRun, st: Stage) -> None:
+    """6. The language field, by lift: nothing trained per scene but the geometry."""
+    doc = st.result = d.run.genls(st, "fit-lang", d.unseen, d.rgb, "--ae", d.ae, "-o", d.lang, "--method", "lift",
+                                  "--device", d.cfg.device, "--json")
     st.metric = f"lift, {doc.get('seconds', '?')} s"
-    finish(st, t0)
 
-    # 7. queries
-    t0 = time.perf_counter()
-    st = Stage("query", 0.0, "")
-    queries = pick_queries(manifest)
+
+def stage_query(d: DemoRun, st: Stage) -> None:
+    """7. A part, an object and a group: Gaussians in 3D, heatmaps and masks in 2D."""
+    queries = pick_queries(d.manifest)
     texts = [q for q, _ in queries]
-    view = manifest["test_views"][0]
-    compete = [] if cfg.real_features else ["--compete"]
     # the random tiny CLIP needs the scene's other names as negatives besides the canonical phrases
     # (eval's --compete does the same with each frame's labels); real CLIP does not
-    others = [n for n in dict.fromkeys(n for lv in ("s", "m", "l") for n in manifest["levels"][lv]) if n not in texts]
-    negatives = [] if cfg.real_features else [a for n in others for a in ("--negative", n)]
-    q3 = run.genls(st, "query", lang, *texts, "--ae", ae, *cfg.clip_args, *compete, *negatives,
-                   "-o", out / "query" / "selected.ply",
-                   "--device", cfg.device)
-    q2 = run.genls(st, "query", lang, *texts, "--ae", ae, *cfg.clip_args, *compete, *negatives, "--scene", unseen,
-                   "--views", view,
-                   "--out-dir", out / "query", "--device", cfg.device, "--json")
+    names = dict.fromkeys(n for lv in ("s", "m", "l") for n in d.manifest["levels"][lv])
+    negatives = [] if d.cfg.real_features else [a for n in names if n not in texts for a in ("--negative", n)]
+    common = [d.lang, *texts, "--ae", d.ae, *d.cfg.clip_args, *d.compete, *negatives]
+    q3 = d.run.genls(st, "query", *common, "-o", d.out / "query" / "selected.ply", "--device", d.cfg.device)
+    q2 = d.run.genls(st, "query", *common, "--scene", d.unseen, "--views", d.view, "--out-dir", d.out / "query",
+                     "--device", d.cfg.device, "--json")
     st.result = {"3d": q3, "2d": q2, "queries": queries}
-    found = [f"{g['query']!r} {g['count']} ({g['best_level']})" for g in q3.get("gaussians", [])]
-    st.metric = "; ".join(found)
-    finish(st, t0)
+    st.metric = "; ".join(f"{g['query']!r} {g['count']} ({g['best_level']})" for g in q3.get("gaussians", []))
 
-    # 8. benchmark protocol
-    t0 = time.perf_counter()
-    st = Stage("eval", 0.0, "")
-    doc = run.genls(st, "eval", lang, "--scene", unseen, "--ae", ae, *cfg.clip_args, *SCALED_FILTERS, *compete,
-                    "--csv", out / "eval" / "pairs.csv", "--save-vis", out / "eval", "--device", cfg.device, "--json")
-    st.result = doc
+
+def stage_eval(d: DemoRun, st: Stage) -> None:
+    """8. The LERF-OVS protocol on the held-out views."""
+    doc = st.result = d.run.genls(st, "eval", d.lang, "--scene", d.unseen, "--ae", d.ae, *d.cfg.clip_args,
+                                  *SCALED_FILTERS, *d.compete, "--csv", d.out / "eval" / "pairs.csv",
+                                  "--save-vis", d.out / "eval", "--device", d.cfg.device, "--json")
     s = doc["summary"]
     st.metric = f"LERF-OVS localization {100 * s['localization']:.1f}%, IoU {100 * s['iou']:.1f}% ({s['pairs']} pairs)"
-    finish(st, t0)
 
-    # 9. the picture
-    t0 = time.perf_counter()
-    st = Stage("pca-viz", 0.0, "")
-    doc = run.genls(st, "pca-viz", lang, "--ae", ae, "--scene", unseen, "--views", view, "--level", "m",
-                    "-o", out / "pca", "--device", cfg.device, "--json")
-    st.result = doc
-    st.metric = f"{out / 'pca'}"
-    finish(st, t0)
 
+def stage_pca_viz(d: DemoRun, st: Stage) -> None:
+    """9. A picture of the language field."""
+    st.result = d.run.genls(st, "pca-viz", d.lang, "--ae", d.ae, "--scene", d.unseen, "--views", d.view,
+                            "--level", "m", "-o", d.out / "pca", "--device", d.cfg.device, "--json")
+    st.metric = f"{d.out / 'pca'}"
+
+
+STAGES: list[tuple[str, Callable[[DemoRun, Stage], None]]] = [
+    ("scenes", stage_scenes), ("ae-pretrain", stage_ae_pretrain), ("ae-eval", stage_ae_eval),
+    ("fit-rgb", stage_fit_rgb), ("fit-lang", stage_fit_lang), ("query", stage_query), ("eval", stage_eval),
+    ("pca-viz", stage_pca_viz),
+]
+
+
+def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
+             on_done: Callable[[Stage], None]) -> dict:
+    """Every stage of :data:`STAGES` in order, then the overview picture and ``demo.json``."""
+    check_config(cfg)
+    out = Path(cfg.out_dir)
+    prepare_out_dir(out, overwrite)
+    d = DemoRun(cfg, Runner(cfg, on_start), out)
+    t_start = time.perf_counter()
+    stages: list[Stage] = []
+    for name, step in STAGES:
+        t0 = time.perf_counter()
+        st = Stage(name, 0.0, "")
+        step(d, st)
+        st.seconds = round(time.perf_counter() - t0, 1)
+        d.results[name] = st.result
+        stages.append(st)
+        on_done(st)
     overview = out / "overview.png"
-    write_overview(overview, view, [
-        ("ground truth", unseen / "images" / view),
-        ("fit-rgb render", out / "renders" / view),
-        ("language field (PCA, level m)", out / "pca" / "m" / view),
-        *[(f"relevancy of {q['query']!r}", Path(q["heatmap"])) for q in q2["views"][0]["queries"]],
+    write_overview(overview, d.view, [
+        ("ground truth", d.unseen / "images" / d.view),
+        ("fit-rgb render", out / "renders" / d.view),
+        ("language field (PCA, level m)", out / "pca" / "m" / d.view),
+        *[(f"relevancy of {q['query']!r}", Path(q["heatmap"])) for q in d.results["query"]["2d"]["views"][0]["queries"]],
     ], blend_from=3)
+    result = summarize(d, stages, overview, round(time.perf_counter() - t_start, 1))
+    (out / (MARKER + ".partial")).unlink(missing_ok=True)
+    (out / MARKER).write_text(json.dumps(result, indent=2) + "\n")
+    return result
 
-    total = round(time.perf_counter() - t_start, 1)
+
+def summarize(d: DemoRun, stages: list[Stage], overview: Path, total: float) -> dict:
+    """``demo.json``: the stages with their commands, the key figures, and where every file is."""
+    out, res, view = d.out, d.results, d.view
     files = {
         "overview picture": str(overview),
-        "unseen scene": str(unseen),
-        "autoencoder": str(ae),
-        "3DGS scene (loads in 3DGS viewers)": str(rgb),
-        "language field": str(lang),
+        "unseen scene": str(d.unseen),
+        "autoencoder": str(d.ae),
+        "3DGS scene (loads in 3DGS viewers)": str(d.rgb),
+        "language field": str(d.lang),
         "query selections (PLY per query)": str(out / "query"),
         "query heatmaps and masks": str(out / "query" / Path(view).stem),
         "eval table (CSV) and pictures": str(out / "eval"),
         "PCA pictures and coloured PLY": str(out / "pca"),
     }
-    res = {x.name: x.result for x in stages}
-    result = {
-        "out_dir": str(out), "mode": "quick" if cfg.quick else "full", "seed": cfg.seed,
+    return {
+        "out_dir": str(out), "mode": "quick" if d.cfg.quick else "full", "seed": d.cfg.seed,
         "features": res["scenes"]["features"], "total_seconds": total,
         "stages": [{"name": x.name, "seconds": x.seconds, "metric": x.metric, "commands": x.commands} for x in stages],
         "summary": {
@@ -324,9 +355,6 @@ def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
         },
         "files": files,
     }
-    (out / (MARKER + ".partial")).unlink(missing_ok=True)
-    (out / MARKER).write_text(json.dumps(result, indent=2) + "\n")
-    return result
 
 
 def write_overview(path: Path, view: str, tiles: list[tuple[str, Path]], blend_from: int, scale: int = 2) -> None:
