@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Sequence
 
 from genls_cli.errors import GenlsError
 
 LEVELS = ("s", "m", "l")  # the language levels, as in formats/ply.py
+
+
+class Maps(str, Enum):
+    """``--maps``: the rules that make relevancy maps from a rendered language field: genls's, or
+    LangSplat's evaluation to the letter (genls_cli.query.relevancy.MapRules)."""
+
+    genls = "genls"
+    langsplat = "langsplat"
 
 
 def parse_levels(text: str) -> tuple[str, ...]:

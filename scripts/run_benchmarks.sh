@@ -60,4 +60,4 @@ done
 shopt -s nullglob
 results=("$OUT"/lerf/*/eval.json "$OUT"/3dovs/*/eval.json)
 [ ${#results[@]} -gt 0 ] || { echo "no eval results under $OUT" >&2; exit 1; }
-python "$here/paper_tables.py" "${results[@]}" --markdown "$OUT/tables.md" --json "$OUT/tables.json"
+python "$here/paper_tables.py" "${results[@]}" --markdown "$OUT/tables.md" --json "$OUT/tables.json" --csv "$OUT/tables.csv"

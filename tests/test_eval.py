@@ -308,15 +308,16 @@ def test_aggregator_puts_results_beside_the_paper(tmp_path):
         paths.append(p)
     agg = aggregate(load_results(paths))
     loc = agg["lerf"]["tables"]["localization"]
-    assert [r["scene"] for r in loc] == ["ramen", "figurines", "teatime", "waldo_kitchen", "mean"]
-    assert loc[-1]["genls"] == pytest.approx(85.0) and loc[-1]["Gen-LangSplat"] == 84.4
+    assert [r["scene"] for r in loc] == ["ramen", "figurines", "teatime", "waldo_kitchen", "mean", "pooled"]
+    assert loc[-2]["genls"] == pytest.approx(85.0) and loc[-2]["Gen-LangSplat"] == 84.4
+    assert loc[-1]["genls"] is None and loc[-1]["queries"] is None  # these results do not count their queries
     assert loc[0]["LangSplat"] == 73.2 and agg["lerf"]["complete"]
     iou = agg["lerf"]["tables"]["iou"]
-    assert iou[-1]["genls"] == pytest.approx(50.0) and iou[-1]["Gen-LangSplat"] == 51.6
+    assert iou[-2]["genls"] == pytest.approx(50.0) and iou[-2]["Gen-LangSplat"] == 51.6
     ovs = agg["3dovs"]
     assert not ovs["complete"] and ovs["missing"] == ["bench", "room", "sofa"]
-    assert ovs["tables"]["miou"][-1]["genls"] == pytest.approx(92.5)
-    assert ovs["tables"]["miou"][-1]["Gen-LangSplat"] == 93.3
+    assert ovs["tables"]["miou"][-2]["genls"] == pytest.approx(92.5)
+    assert ovs["tables"]["miou"][-2]["Gen-LangSplat"] == 93.3
     md = render_markdown(agg)
     assert "| mean | 85.0 | 84.3 | 84.4 |" in md and "missing: bench, room, sofa" in md
     bad = tmp_path / "bad.json"

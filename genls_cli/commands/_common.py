@@ -9,10 +9,18 @@ from typing import Any
 import typer
 from typing import Annotated
 
+from genls_cli.lang_options import Maps
+
 # Options with the same name and meaning on every command.
 DeviceOpt = Annotated[str, typer.Option("--device", help="auto (cuda when available), cpu or cuda.")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, same output on the same backend.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document with the results on stdout.")]
+MapsOpt = Annotated[Maps, typer.Option(
+    "--maps", case_sensitive=False,
+    help="Rules from rendered latents to relevancy maps. genls: pixels with language support < 0.5 score 0, "
+         "each rendered latent is normalised before decoding, text embeddings are normalised in float32. "
+         "langsplat: LangSplat's evaluation as published (every pixel scored, latents decoded as rendered, "
+         "in float32; CLIP text tower in fp16, embeddings normalised in fp16).")]
 
 
 BACKENDS = ("auto", "torch", "cpu", "cuda")

@@ -2,19 +2,26 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, check_backend, console, emit_json, log, progress
+from genls_cli.commands._common import (DeviceOpt, JsonOpt, MapsOpt, check_backend, console, emit_json, log,
+                                        progress)
+from genls_cli.lang_options import Maps
 
 _IN = "Inputs"
 _CLIP = "CLIP"
 _LERF = "LERF-OVS protocol (LangSplat's constants)"
 _OVS = "3D-OVS protocol (Occam's LGS dynamic threshold)"
 _OUT = "Output"
-PROTOCOLS = ("lerf", "3dovs")
+
+
+class Benchmark(str, Enum):
+    lerf = "lerf"
+    ovs = "3dovs"
 
 
 def evaluate(
@@ -25,8 +32,10 @@ def evaluate(
                                         rich_help_panel=_IN)],
     ae: Annotated[Path, typer.Option("--ae", help="The autoencoder the latents were fitted with (.safetensors).",
                                      show_default=False, rich_help_panel=_IN)],
-    protocol: Annotated[str, typer.Option("--protocol", help="lerf (LERF-OVS: label/<scene>/frame_*.json) or "
-                                          "3dovs (segmentations/<view>/<class>.png).", rich_help_panel=_IN)] = "lerf",
+    benchmark: Annotated[Benchmark, typer.Option(
+        "--protocol", case_sensitive=False, rich_help_panel=_IN,
+        help="lerf (LERF-OVS: label/<scene>/frame_*.json) or 3dovs (segmentations/<view>/<class>.png).")
+    ] = Benchmark.lerf,
     labels: Annotated[Optional[Path], typer.Option(
         "--labels", show_default=False, rich_help_panel=_IN,
         help="Label folder (default: SCENE/label for lerf, SCENE/segmentations for 3dovs).")] = None,
@@ -46,6 +55,7 @@ def evaluate(
         "--compete", rich_help_panel=_IN,
         help="Score each label against the frame's other labels too, not only the canonical phrases "
              "(genls query --compete; not LangSplat's protocol: for encoders that do not separate the names).")] = False,
+    maps: MapsOpt = Maps.genls,
     clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model name.",
                                             rich_help_panel=_CLIP)] = "ViT-B-16",
     clip_pretrained: Annotated[str, typer.Option(
@@ -98,8 +108,7 @@ def evaluate(
     from genls_cli.formats.ply import LEVELS, read_ply
 
     start = time.perf_counter()
-    if protocol not in PROTOCOLS:
-        raise GenlsError(f"--protocol {protocol}: expected lerf or 3dovs")
+    protocol = Benchmark(benchmark).value
     check_backend(backend)
     if smooth_filter and smooth_filter % 2 == 0:
         raise GenlsError(f"--smooth-filter {smooth_filter}: expected an odd size (or 0 to turn it off)")
@@ -149,12 +158,13 @@ def evaluate(
     import torch
 
     from genls_cli.device import resolve_device
-    from genls_cli.evaluation.field import FieldScorer, TextBank
+    from genls_cli.evaluation.field import FieldScorer
     from genls_cli.evaluation.frames import match_frames
-    from genls_cli.evaluation.report import summary_table, write_csv
+    from genls_cli.evaluation.report import skipped_lines, summary_table, write_csv
     from genls_cli.evaluation.run import Protocol, evaluate_lerf, evaluate_ovs
     from genls_cli.models.clip import load_clip
     from genls_cli.query.field import load_field
+    from genls_cli.query.relevancy import MapRules
     from genls_cli.scenes import load_scene
 
     dev = resolve_device(device)
@@ -166,14 +176,16 @@ def evaluate(
     names = [f.name for f in frames] if frames is not None else list(ovs.views)
     match_frames(names, sc.cameras, skip_missing, "label" if frames is not None else "3D-OVS view")
 
-    clip = load_clip(clip_model, clip_pretrained, dev)
+    rules = MapRules.of(maps)
+    clip = load_clip(clip_model, clip_pretrained, dev, precision=rules.clip_precision)
     if clip.dim != model.in_dim:
         raise GenlsError(f"--clip-model {clip_model} embeds to {clip.dim} dims but {ae} decodes to {model.in_dim}")
     g = field.gaussians
-    scorer = FieldScorer(field, TextBank(clip, dev), chosen, backend=backend, compete=compete, batch_size=batch_size)
+    scorer = FieldScorer(field, clip, chosen, backend=backend, compete=compete, batch_size=batch_size, rules=rules)
     proto = Protocol(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
                      ovs_threshold=threshold, stability=stability, min_area=min_area, max_area=max_area)
-    log(f"eval {protocol}: {len(names)} labelled views, {g.num} Gaussians, levels {','.join(chosen)}, device {dev}")
+    log(f"eval {protocol}: {len(names)} labelled views, {g.num} Gaussians, levels {','.join(chosen)}, "
+        f"{rules.name} maps, device {dev}")
 
     with progress(transient=True) as bar:
         task = bar.add_task(f"eval {protocol}", total=len(names), status="")
@@ -189,14 +201,13 @@ def evaluate(
 
     doc = {"scene": name or scene_dir.resolve().name, **doc, "ply": str(scene_ply), "scene_dir": str(scene_dir),
            "labels": str(label_dir), "ae": str(ae), "ae_sha256": ae_sha, "ply_ae_sha256": ply_sha,
-           "clip": {"model": clip_model, "pretrained": clip_pretrained}, "compete": compete, "device": dev,
+           "clip": {"model": clip_model, "pretrained": clip_pretrained, "precision": clip.describe()["precision"]},
+           "maps": rules.describe(), "compete": compete, "device": dev,
            "backend": backend,
            "seconds": round(time.perf_counter() - start, 2)}
     console().print(summary_table(doc))
-    for s in doc["skipped"][:10]:
-        log(f"skipped: {s['frame']}{' / ' + s['label'] if s['label'] else ''}: {s['reason']}")
-    if len(doc["skipped"]) > 10:
-        log(f"skipped: … and {len(doc['skipped']) - 10} more (see --json)")
+    for line in skipped_lines(doc):
+        log(line)
     if csv_path is not None:
         write_csv(doc, csv_path)
     if save_vis is not None:

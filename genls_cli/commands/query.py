@@ -7,7 +7,8 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, check_backend, emit_json, log
+from genls_cli.commands._common import DeviceOpt, JsonOpt, MapsOpt, check_backend, emit_json, log
+from genls_cli.lang_options import Maps
 
 _REL = "Relevancy"
 _2D = "2D mode (rendered views)"
@@ -40,6 +41,7 @@ def query(
         "--exact", rich_help_panel=_REL,
         help="3D: decode every latent with the decoder instead of the cached low-rank features "
              "(the selection is the same; scores exact too).")] = False,
+    maps: MapsOpt = Maps.genls,
     output: Annotated[Optional[Path], typer.Option(
         "--output", "-o", show_default=False,
         help="Write the selected Gaussians as a PLY (one query) or OUTPUT_<query>.ply per query.")] = None,
@@ -99,23 +101,26 @@ def query(
     from genls_cli.device import resolve_device
     from genls_cli.models.clip import load_clip
     from genls_cli.query import encode_queries, load_field
+    from genls_cli.query.relevancy import MapRules
 
     if compete and len(all_texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     dev = resolve_device(device)
     field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
     lv = field.check_levels(lv)
+    rules = MapRules.of(maps)
     clip = load_clip(clip_model, None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained,
-                     device=dev)
-    queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev)
+                     device=dev, precision=rules.clip_precision)
+    queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev,
+                             text_dtype=rules.text_dtype)
 
     doc: dict = {"ply": str(scene_lang), "queries": all_texts, "threshold": threshold, "levels": list(lv),
-                 "negatives": queries.negative_texts, "compete": compete}
+                 "negatives": queries.negative_texts, "compete": compete, "maps": rules.name}
     if scene is None or output is not None:
         doc["gaussians"] = _query_3d(field, queries, lv, threshold, exact, output)
     if scene is not None:
         doc["views"], doc["out_dir"] = _query_2d(field, queries, lv, threshold, scene, views, out_dir, resolution,
-                                                 backend, scene_lang)
+                                                 backend, scene_lang, rules)
     if scene is None or json_out:
         emit_json(doc)
 
@@ -166,7 +171,7 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
 
 
 def _query_2d(field, queries, levels, threshold: float, scene_dir: Path, views: str | None, out_dir: Path | None,
-              resolution, backend: str, ply: Path):
+              resolution, backend: str, ply: Path, rules):
     import json
 
     import numpy as np
@@ -193,7 +198,8 @@ def _query_2d(field, queries, levels, threshold: float, scene_dir: Path, views: 
     results = []
     for cam in cams:
         rendered = render_field(field, cam, levels, backend)
-        maps = relevancy_maps(field, cam, queries, levels, backend, rendered=rendered)
+        maps = relevancy_maps(field, cam, queries, levels, backend, rendered=rendered, min_support=rules.min_support,
+                              normalize=rules.normalize_latents, half=rules.decode_half)
         maps = {lv: m.cpu().numpy() for lv, m in maps.items()}
         entry = {"view": cam.name, "width": cam.width, "height": cam.height, "queries": []}
         for qi, text in enumerate(queries.texts):

@@ -5,7 +5,15 @@ The paper reports 3D-OVS per scene for LangSplat only; for Gen-LangSplat only th
 
 ``aggregate(docs)`` takes the JSON documents of ``genls eval --json`` (one per scene, each with
 its ``scene`` name and ``protocol``) and returns the rows of both tables; ``render_markdown``
-prints them. ``python scripts/paper_tables.py RESULT.json ...`` is the command-line front.
+prints them, ``write_csv`` writes them. ``python scripts/paper_tables.py RESULT.json ...`` is the
+command-line front.
+
+Two summaries over scenes, because published tables mix them: ``mean`` is the mean of the
+per-scene scores (each scene's score being the mean over its own queries), as the Gen-LangSplat
+and LangSplat tables are; ``pooled`` is the score over all queries of all scenes together, so a
+scene with more queries weighs more (LangSplatV2's LERF-OVS localization 84.1 is pooled; the
+mean of its per-scene cells is 86.4). The paper columns have no pooled value: the papers do not
+give per-scene query counts.
 """
 
 from __future__ import annotations
@@ -39,6 +47,8 @@ PAPER = {
 }
 
 METRICS = {"lerf": ("localization", "iou"), "3dovs": ("miou",)}
+# the summary field that counts the queries (pairs) each metric is a mean over
+COUNTS = {"localization": "pairs", "iou": "iou_pairs", "miou": "pairs"}
 SCENES = {"lerf": LERF_SCENES, "3dovs": OVS_SCENES}
 TITLES = {"localization": "LERF-OVS localization accuracy (%)", "iou": "LERF-OVS mIoU (%)",
           "miou": "3D-OVS mIoU (%)"}
@@ -63,12 +73,20 @@ def _pct(v) -> float | None:
     return None if v is None else 100.0 * float(v)
 
 
+def _count(summary: dict, metric: str) -> int | None:
+    n = summary.get(COUNTS[metric])
+    return None if n is None else int(n)
+
+
 def aggregate(docs: Iterable[dict]) -> dict:
-    """{protocol: {metric: [{"scene", "genls", "LangSplat", "Gen-LangSplat"}, ..., mean row]}}.
+    """{protocol: {"tables": {metric: [scene rows..., mean row, pooled row]}, ...}}; each row
+    {"scene", "queries", "genls", "LangSplat", "Gen-LangSplat"}.
 
     Scenes follow the paper's order, then any others alphabetically. The genls mean is over the
-    scenes present; ``"complete"`` says whether all of the paper's scenes are there, so a partial
-    mean is never mistaken for the paper's. A scene evaluated twice is an error."""
+    scenes present (the mean of their scores); the pooled row is over all their queries (see the
+    module docstring; None when a result does not count its queries). ``"complete"`` says whether
+    all of the paper's scenes are there, so a partial mean is never mistaken for the paper's. A
+    scene evaluated twice is an error."""
     by_proto: dict[str, dict[str, dict]] = {}
     for doc in docs:
         proto, scene = doc["protocol"], str(doc["scene"])
@@ -84,11 +102,15 @@ def aggregate(docs: Iterable[dict]) -> dict:
             paper = PAPER[proto][metric]
             rows = []
             for s in order:
-                rows.append({"scene": s, "genls": _pct(scenes[s].get(metric)),
+                rows.append({"scene": s, "queries": _count(scenes[s], metric), "genls": _pct(scenes[s].get(metric)),
                              **{m: paper[m].get(s) for m in paper}})
-            vals = [r["genls"] for r in rows if r["genls"] is not None]
-            rows.append({"scene": "mean", "genls": sum(vals) / len(vals) if vals else None,
+            scored = [r for r in rows if r["genls"] is not None]
+            vals = [r["genls"] for r in scored]
+            total = sum(r["queries"] for r in scored) if all(r["queries"] is not None for r in scored) else None
+            pooled = (sum(r["genls"] * r["queries"] for r in scored) / total) if total else None
+            rows.append({"scene": "mean", "queries": total, "genls": sum(vals) / len(vals) if vals else None,
                          **{m: paper[m].get("mean") for m in paper}})
+            rows.append({"scene": "pooled", "queries": total, "genls": pooled, **{m: None for m in paper}})
             tables[metric] = rows
         out[proto] = {"tables": tables, "complete": all(s in scenes for s in SCENES[proto]),
                       "missing": [s for s in SCENES[proto] if s not in scenes]}
@@ -105,16 +127,39 @@ def render_markdown(agg: dict) -> str:
         if proto not in agg:
             continue
         for metric, rows in agg[proto]["tables"].items():
-            methods = [k for k in rows[0] if k not in ("scene", "genls")]
+            methods = [k for k in rows[0] if k not in ("scene", "queries", "genls")]
             lines.append(f"### {TITLES[metric]}")
             lines.append("")
             lines.append("| scene | genls | " + " | ".join(f"paper {m}" for m in methods) + " |")
             lines.append("| --- | ---: | " + " | ".join("---:" for _ in methods) + " |")
             for r in rows:
-                lines.append(f"| {r['scene']} | {_cell(r['genls'])} | "
+                name = r["scene"] if r["scene"] != "pooled" or r["queries"] is None else \
+                    f"pooled ({r['queries']} queries)"
+                lines.append(f"| {name} | {_cell(r['genls'])} | "
                              + " | ".join(_cell(r[m]) for m in methods) + " |")
+            lines.append("")
+            lines.append("mean: of the per-scene scores (as the papers' tables); pooled: over all queries of all "
+                         "scenes")
             if agg[proto]["missing"]:
-                lines.append("")
                 lines.append(f"genls mean over the scenes present; missing: {', '.join(agg[proto]['missing'])}")
             lines.append("")
     return "\n".join(lines)
+
+
+def write_csv(agg: dict, path: str | Path) -> None:
+    """One row per (protocol, metric, scene), the mean and pooled rows included."""
+    import csv
+    import io
+
+    from genls_cli.formats.atomic import write_text_atomic
+
+    fields = ["protocol", "metric", "scene", "queries", "genls", "LangSplat", "Gen-LangSplat"]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for proto, part in agg.items():
+        for metric, rows in part["tables"].items():
+            for r in rows:
+                w.writerow({k: "" if v is None else (round(v, 4) if isinstance(v, float) else v)
+                            for k, v in {"protocol": proto, "metric": metric, **r}.items()})
+    write_text_atomic(path, buf.getvalue())

@@ -29,8 +29,8 @@ def summary_table(doc: dict):
         table = Table(title="LERF-OVS", title_justify="left")
         for col in ("scene", "frames", "pairs", "localization (%)", "IoU (%)", "skipped"):
             table.add_column(col, justify="left" if col == "scene" else "right")
-        table.add_row(scene, str(s["frames"]), str(s["pairs"]), _pct(s["localization"]), _pct(s["iou"]),
-                      str(s["skipped"]))
+        table.add_row(scene, str(s["frames"]), str(s["pairs"]), f"{_pct(s['localization'])} ({s['hits']}/{s['pairs']})",
+                      _pct(s["iou"]), str(s["skipped"]))
         loc, iou = PAPER["lerf"]["localization"], PAPER["lerf"]["iou"]
         for method in ("Gen-LangSplat", "LangSplat"):
             key = scene if scene in loc[method] else None
@@ -45,6 +45,22 @@ def summary_table(doc: dict):
         if scene in values:
             table.add_row(f"  paper {method}", "", "", f"{values[scene]:.1f}", "")
     return table
+
+
+def skipped_lines(doc: dict, limit: int = 10) -> list[str]:
+    """One stderr line per skipped pair: every unscorable label (a data error to fix), then the
+    first ``limit`` other skips and a count of the rest (all of them are in the JSON)."""
+
+    def line(s: dict) -> str:
+        where = s.get("file") or s["frame"]
+        return f"skipped: {where}{': ' + s['label'] if s['label'] else ''}: {s['reason']}"
+
+    bad = [s for s in doc["skipped"] if s["reason"].startswith("unscorable label")]
+    rest = [s for s in doc["skipped"] if not s["reason"].startswith("unscorable label")]
+    lines = [line(s) for s in bad] + [line(s) for s in rest[:limit]]
+    if len(rest) > limit:
+        lines.append(f"skipped: … and {len(rest) - limit} more (see --json)")
+    return lines
 
 
 def write_csv(doc: dict, path: str | Path) -> None:

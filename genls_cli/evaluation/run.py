@@ -1,9 +1,11 @@
 """One scene's benchmark run: labelled frames -> relevancy maps -> scores -> a result document.
 
 Nothing is ever scored as a silent 0: a frame whose image is not in the scene is an error (or,
-when asked, a reported skip), and a pair that cannot be scored — a label whose polygons cover no
-pixel, a 3D-OVS class without a mask PNG in a view, or whose mask is empty there — is listed
-under ``skipped`` with its reason. A run with nothing left to score is an error.
+when asked, a reported skip), and a pair that cannot be scored — a LERF label with a non-finite
+box value or polygon vertex (neither scored), a label whose polygons cover no pixel (IoU not
+scored), a 3D-OVS class without a mask PNG in a view, or whose mask is empty there — is listed
+under ``skipped`` with its reason (LERF entries also name the label ``file``). A run with nothing
+left to score is an error.
 """
 
 from __future__ import annotations
@@ -77,16 +79,31 @@ def evaluate_lerf(scorer: FieldScorer, frames: Sequence[LabelFrame], cameras: Se
         raise GenlsError("no LERF-OVS label frames to evaluate")
     matched, missing = match_frames([f.name for f in frames], cameras, skip_missing, "label")
     by_name = {f.name: f for f in frames}
-    skipped = [{"frame": m, "label": None, "reason": "image not in the scene"} for m in missing]
+
+    def skip(frame: LabelFrame, label: str | None, reason: str) -> None:
+        skipped.append({"frame": frame.name, "file": str(frame.source) if frame.source else None, "label": label,
+                        "reason": reason})
+
+    skipped: list[dict] = []
+    for m in missing:
+        skip(by_name[m], None, "image not in the scene")
     pairs: list[dict] = []
     levels = scorer.levels
     for n, (name, cam) in enumerate(matched):
         if progress:
             progress(n, len(matched), name)
         frame = by_name[name]
-        cats = frame.categories()
+        if not frame.categories():
+            skip(frame, None, "label file lists no objects")
+            continue
+        cats = []
+        for cat in frame.categories():
+            why = frame.unscorable(cat)
+            if why:
+                skip(frame, cat, f"unscorable label ({why}): neither localization nor IoU scored")
+            else:
+                cats.append(cat)
         if not cats:
-            skipped.append({"frame": name, "label": None, "reason": "label file lists no objects"})
             continue
         sx, sy = _scale_to(frame, cam)
         rel = scorer.relevancy(cam, cats)  # (L, Q, H, W)
@@ -106,7 +123,7 @@ def evaluate_lerf(scorer: FieldScorer, frames: Sequence[LabelFrame], cameras: Se
                 if vis_dir is not None:
                     vis.save_heat_and_mask(vis_dir, Path(name).stem, cat, res.heat, res.mask, gt, image)
             else:
-                skipped.append({"frame": name, "label": cat, "reason": "polygons cover no pixel: IoU not scored"})
+                skip(frame, cat, "polygons cover no pixel: IoU not scored")
             if vis_dir is not None:
                 vis.save_points(vis_dir, Path(name).stem, cat, loc.filtered, loc.points, boxes, loc.hit, image)
             pairs.append(row)

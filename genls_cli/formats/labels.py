@@ -4,6 +4,13 @@ LERF-OVS (as LangSplat distributes it): ``label/<scene>/frame_XXXXX.json`` with
 ``info{name, width, height}`` and ``objects[{category, bbox [x1,y1,x2,y2], segmentation
 [[x,y],...]}]``. A category may appear in several objects; its mask is the union of their polygons.
 
+Polygons are rasterised as LangSplat's ``polygon_to_mask`` does: the vertices truncated to int32
+and drawn with ``cv2.fillPoly(mask, [pts], 1)`` on a uint8 image, whatever their number: two
+vertices draw the segment between them, one vertex its pixel (an object with no vertex draws
+nothing; LangSplat's cv2 call would stop with an assertion there). A box or vertex that is not a
+finite number cannot be scored (LangSplat's cast would stop or draw garbage): such labels are
+listed by :meth:`LabelFrame.unscorable` and the evaluation skips them, reported.
+
 3D-OVS: ``segmentations/classes.txt`` (one class per line) and
 ``segmentations/<view>/<class>.png`` (non-zero = the class).
 """
@@ -46,18 +53,36 @@ class LabelFrame:
     def boxes(self, category: str) -> list[tuple[float, float, float, float]]:
         return [o.bbox for o in self.objects if o.category == category]
 
+    def unscorable(self, category: str) -> str | None:
+        """Why the category's label cannot be scored (a non-finite box value or polygon vertex in
+        any of its objects), or None when it can."""
+        objs = [o for o in self.objects if o.category == category]
+        for n, o in enumerate(objs):
+            which = f"object {n + 1} of {len(objs)}" if len(objs) > 1 else "object"
+            if not np.isfinite(np.asarray(o.bbox, np.float64)).all():
+                return f"{which}: bbox {list(o.bbox)} is not finite"
+            bad = np.flatnonzero(~np.isfinite(o.polygon).all(axis=1)) if len(o.polygon) else []
+            if len(bad):
+                return f"{which}: polygon vertex {int(bad[0]) + 1} {o.polygon[bad[0]].tolist()} is not finite"
+        return None
+
     def mask(self, category: str, height: int | None = None, width: int | None = None) -> np.ndarray:
         """Union of the category's polygons as a bool (H, W) mask, rasterised as LangSplat does
-        (integer-truncated vertices, cv2.fillPoly). A different output size rescales the polygons."""
+        (see the module docstring: int32-truncated vertices, ``cv2.fillPoly`` for any number of
+        vertices). A different output size rescales the polygons first. A non-finite vertex is a
+        ValueError (check :meth:`unscorable` first)."""
         import cv2
 
         h, w = height or self.height, width or self.width
         sx, sy = w / self.width, h / self.height
         mask = np.zeros((h, w), np.uint8)
         for o in self.objects:
-            if o.category == category and len(o.polygon) >= 3:
-                pts = (o.polygon * np.array([sx, sy])).astype(np.int32)
-                cv2.fillPoly(mask, [pts], 1)
+            if o.category != category or len(o.polygon) == 0:
+                continue
+            if not np.isfinite(o.polygon).all():
+                raise ValueError(f"{self.source or self.name}: {category!r} has a non-finite polygon vertex")
+            pts = (o.polygon * np.array([sx, sy])).astype(np.int32)
+            cv2.fillPoly(mask, [pts], 1)
         return mask.astype(bool)
 
 

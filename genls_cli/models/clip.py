@@ -63,10 +63,14 @@ class ClipEncoder:
             emb = self.model.encode_image(x).float()
             return emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
-    def encode_text(self, texts: Sequence[str]):
-        """Strings -> (n, D) unit float32 numpy array."""
+    def encode_text(self, texts: Sequence[str], normalize_in: str = "float32"):
+        """Strings -> (n, D) unit float32 numpy array, L2-normalised in ``normalize_in``:
+        "float32", or "float16" as LangSplat's evaluation does (the embedding rounded to fp16,
+        divided by its fp16 norm, then widened to float32)."""
         import torch
 
+        if normalize_in not in ("float32", "float16"):
+            raise ValueError(f"normalize_in must be float32 or float16, got {normalize_in!r}")
         texts = [str(t) for t in texts]
         if not texts:
             import numpy as np
@@ -74,8 +78,13 @@ class ClipEncoder:
             return np.zeros((0, self.dim), np.float32)
         with torch.inference_mode():
             tokens = self.tokenizer(texts).to(self.device)
-            emb = self.model.encode_text(tokens).float()
-            emb = emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            emb = self.model.encode_text(tokens)
+            if normalize_in == "float16":
+                emb = emb.half()
+                emb = (emb / emb.norm(dim=-1, keepdim=True)).float()
+            else:
+                emb = emb.float()
+                emb = emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return emb.cpu().numpy()
 
     def normalize(self, images):

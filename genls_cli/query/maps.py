@@ -15,10 +15,9 @@ from dataclasses import dataclass
 import torch
 
 from genls_cli.query.field import LangField
-from genls_cli.query.relevancy import Queries
+from genls_cli.query.relevancy import MIN_SUPPORT, Queries
 from genls_cli.scenes import Camera
 
-MIN_SUPPORT = 0.5
 DECODE_BATCH = 65536
 
 
@@ -55,17 +54,19 @@ def render_field(field: LangField, cam: Camera, levels: tuple[str, ...] | None =
 
 
 @torch.no_grad()
-def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, normalize: bool = True) -> torch.Tensor:
+def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, normalize: bool = True,
+               half: bool | None = None) -> torch.Tensor:
     """(..., k) rendered latents -> (..., D) unit CLIP-space features, decoded in batches.
 
     ``normalize`` rescales each latent to unit length first (see the module docstring); zero
-    latents stay zero and decode to whatever the decoder gives for 0 (mask them out)."""
+    latents stay zero and decode to whatever the decoder gives for 0 (mask them out). ``half``:
+    fp16 autocast (None: on CUDA)."""
     from genls_cli.models.autoencoder import decode
 
     z = latent_map
     if normalize:
         z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    return decode(ae, z, batch_size=batch_size)
+    return decode(ae, z, batch_size=batch_size, half=half)
 
 
 @torch.no_grad()
@@ -83,8 +84,11 @@ def score_features(features: torch.Tensor, queries: Queries, batch_size: int = D
 @torch.no_grad()
 def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tuple[str, ...] | None = None,
                    backend: str = "auto", rendered: RenderedField | None = None,
-                   min_support: float = MIN_SUPPORT, batch_size: int = DECODE_BATCH) -> dict[str, torch.Tensor]:
-    """{level: (H, W, Q) relevancy}, 0 where the level has no language (support < min_support).
+                   min_support: float = MIN_SUPPORT, batch_size: int = DECODE_BATCH, normalize: bool = True,
+                   half: bool | None = None) -> dict[str, torch.Tensor]:
+    """{level: (H, W, Q) relevancy}, 0 where the level has no language (support < min_support;
+    ``min_support`` 0 scores every pixel). ``normalize``, ``half``: as in :func:`decode_map`
+    (:class:`genls_cli.query.relevancy.MapRules` holds the genls and LangSplat settings).
 
     Decoding is exact (the autoencoder's decoder on every pixel whose support passes), a batch of
     pixels at a time, each batch reduced to its Q scores at once: the decoded 512-d maps are never
@@ -95,14 +99,16 @@ def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tupl
     for lv in levels:
         lat = r.latents[lv]
         H, W, _ = lat.shape
-        keep = r.language_mask(lv, min_support)
+        keep = r.language_mask(lv, min_support) if min_support > 0 else torch.ones(H, W, dtype=torch.bool,
+                                                                                   device=lat.device)
         rel = torch.zeros(H, W, queries.num, dtype=torch.float32, device=lat.device)
         if bool(keep.any()):
             kept = lat[keep]
             scores = torch.empty(kept.shape[0], queries.num, dtype=torch.float32, device=lat.device)
             q = queries.to(lat.device)
             for s in range(0, kept.shape[0], batch_size):
-                scores[s:s + batch_size] = q.scores(decode_map(field.ae, kept[s:s + batch_size], batch_size))
+                scores[s:s + batch_size] = q.scores(decode_map(field.ae, kept[s:s + batch_size], batch_size,
+                                                               normalize, half))
             rel[keep] = scores
         out[lv] = rel
     return out

@@ -17,17 +17,57 @@ phrase can tell such siblings apart.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 import numpy as np
 import torch
 
-from genls_cli.lang_options import clean_queries
+from genls_cli.lang_options import Maps, clean_queries
 
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
 RELEVANCY_TEMPERATURE = 10.0
+MIN_SUPPORT = 0.5  # genls: a level's pixels with less language support than this score 0
+
+
+@dataclass(frozen=True)
+class MapRules:
+    """The choices between a rendered latent map and its relevancy map where genls and LangSplat's
+    evaluation (eval/evaluate_iou_loc.py, eval/openclip_encoder.py) differ.
+
+    * ``min_support``: relevancy is set to 0 where the level's language support (the rendering
+      weight of Gaussians that carry a latent there) is below it; 0 scores every pixel.
+      LangSplat scores every pixel, however little of it is covered.
+    * ``normalize_latents``: each rendered latent is L2-normalised before decoding. LangSplat
+      decodes the blended latent as rendered (``model.decode(sem_feat)``).
+    * ``text_dtype``: the dtype CLIP text embeddings are L2-normalised in before relevancy (in
+      float32). LangSplat normalises the fp16 embeddings in fp16 and casts them to float32.
+    * ``clip_precision``: the text tower's weights (None: fp16 on CUDA, fp32 elsewhere).
+      LangSplat loads OpenCLIP with ``precision="fp16"``.
+    * ``decode_half``: the decoder under fp16 autocast (None: on CUDA). LangSplat decodes in
+      float32.
+    """
+
+    name: str
+    min_support: float
+    normalize_latents: bool
+    text_dtype: str  # "float32" or "float16"
+    clip_precision: str | None
+    decode_half: bool | None
+
+    @classmethod
+    def of(cls, maps: "Maps | str") -> "MapRules":
+        return MAP_RULES[Maps(maps)]
+
+    def describe(self) -> dict:
+        return asdict(self)
+
+
+MAP_RULES = {
+    Maps.genls: MapRules("genls", MIN_SUPPORT, True, "float32", None, None),
+    Maps.langsplat: MapRules("langsplat", 0.0, False, "float16", "fp16", False),
+}
 
 
 @dataclass
@@ -79,17 +119,24 @@ class Queries:
         return self.scores_from_dots(f @ self.positives.T, f @ self.negatives.T)
 
 
+def embed_texts(clip, texts: Sequence[str], text_dtype: str = "float32",
+                device: str | torch.device = "cpu") -> torch.Tensor:
+    """(n, D) float32 unit text embeddings, normalised in ``text_dtype`` (see :class:`MapRules`)."""
+    emb = torch.from_numpy(np.asarray(clip.encode_text(list(texts), text_dtype), np.float32)).to(device)
+    if text_dtype == "float32":
+        emb = emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return emb
+
+
 def encode_queries(clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False,
-                   device: str | torch.device = "cpu") -> Queries:
+                   device: str | torch.device = "cpu", text_dtype: str = "float32") -> Queries:
     """Encode the queries and negatives with ``clip`` (a :class:`genls_cli.models.clip.ClipEncoder`)
     in one text-tower call."""
     texts = clean_queries(texts)
     extra = [" ".join(str(n).split()) for n in negatives]
     extra = [n for n in extra if n]
     neg_texts = list(CANONICAL_PHRASES) + [n for n in extra if n not in CANONICAL_PHRASES]
-    emb = np.asarray(clip.encode_text(texts + neg_texts), np.float32)
-    emb = torch.from_numpy(emb).to(device)
-    emb = emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    emb = embed_texts(clip, texts + neg_texts, text_dtype, device)
     return Queries(texts, emb[:len(texts)], emb[len(texts):], neg_texts, compete)
 
 
