@@ -218,3 +218,30 @@ def test_lerf_acceptance_on_the_fit_lang_field(lang_world, tmp_path):
     assert proc.returncode == 0, proc.stderr
     bad = json.loads(proc.stdout)["summary"]
     assert bad["localization"] < s["localization"] - 0.3 and bad["iou"] < s["iou"] - 0.3, bad
+
+
+def test_unscorable_labels_are_skipped_with_one_line_each_and_maps_langsplat_runs(planted, tmp_path):
+    labels = tmp_path / "label"
+    labels.mkdir()
+    src = planted["labels"] / "frame_00001.json"
+    doc = json.loads(src.read_text())
+    good = [o["category"] for o in doc["objects"]]
+    broken = dict(doc["objects"][0], category="broken box", bbox=[1.0, float("nan"), 5.0, 5.0])
+    doc["objects"].append(broken)
+    (labels / "frame_00001.json").write_text(json.dumps(doc))
+    proc = run_genls(*eval_args(planted, "--labels", labels, *SCALED, "--maps", "langsplat", "--json"))
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert sorted(p["label"] for p in out["pairs"]) == sorted(dict.fromkeys(good))
+    (skip,) = out["skipped"]
+    assert skip["label"] == "broken box" and skip["file"] == str(labels / "frame_00001.json")
+    lines = [line for line in proc.stderr.splitlines() if "broken box" in line]
+    assert len(lines) == 1 and str(labels / "frame_00001.json") in lines[0] and "not finite" in lines[0]
+    assert out["maps"]["name"] == "langsplat" and out["maps"]["min_support"] == 0.0
+    assert out["clip"]["precision"] == "float16"
+
+
+def test_eval_help_lists_the_choices():
+    proc = run_genls("eval", "--help", env={"COLUMNS": "200"})
+    assert proc.returncode == 0
+    assert "lerf|3dovs" in proc.stdout and "genls|langsplat" in proc.stdout
