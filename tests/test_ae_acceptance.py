@@ -49,7 +49,8 @@ def metrics(checkpoint: Path, x: np.ndarray) -> tuple[float, float]:
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("manifold8")
     train = write_synthetic_scenes(root, 6, intrinsic_dim=D_STAR, images=4, masks_per_image=250, seed=0)
-    val = write_synthetic_scenes(root, 2, intrinsic_dim=D_STAR, images=4, masks_per_image=250, seed=1, prefix="val")
+    val = write_synthetic_scenes(root / "heldout", 2, intrinsic_dim=D_STAR, images=4, masks_per_image=250, seed=1,
+                                 prefix="val")  # held-out scenes in their own folder
     return root, train, val
 
 

@@ -28,7 +28,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     train = write_synthetic_scenes(root, 3, intrinsic_dim=4, images=3, masks_per_image=100)
-    val = write_synthetic_scenes(root, 1, intrinsic_dim=4, images=2, masks_per_image=100, seed=5, prefix="val")
+    val = write_synthetic_scenes(root / "heldout", 1, intrinsic_dim=4, images=2, masks_per_image=100, seed=5,
+                                 prefix="val")  # held-out scenes in their own folder
     return train, val
 
 

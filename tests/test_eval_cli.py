@@ -245,3 +245,4 @@ def test_eval_help_lists_the_choices():
     proc = run_genls("eval", "--help", env={"COLUMNS": "200"})
     assert proc.returncode == 0
     assert "lerf|3dovs" in proc.stdout and "genls|langsplat" in proc.stdout
+    assert_one_line_error(run_genls("eval", "x.ply", "--scene", ".", "--ae", "a", "--maps", "paper"), "--maps")

@@ -80,6 +80,7 @@ def run_ablation(train: Sequence[Scene], val: Sequence[Scene], cfg: TrainConfig,
         r["knee"] = r["latent_dim"] == k_knee
     doc = {"knee": k_knee, "knee_rule": f"smallest k with held-out cosine >= best - {eps}", "knee_eps": eps,
            "heldout_scenes": [s.name for s in val], "training_scenes": [s.name for s in train],
+           "heldout_paths": [str(s.root) for s in val], "training_paths": [str(s.root) for s in train],
            "training_features": sum(s.rows for s in train), "heldout_features": sum(s.rows for s in val),
            "rows": rows, "csv": str(out / "ablation.csv"), "plot": str(out / "ablation.png"),
            "json": str(out / "ablation.json")}

@@ -11,12 +11,21 @@ length on reading (they are unit vectors already up to float16 rounding). A NaN/
 all-zero row, a width other than the expected one, an unreadable file or a scene without feature
 files is an error naming the file, never skipped.
 
+Held-out scenes (:func:`split_scenes`) cannot leak into training: ``--val-scenes`` takes several
+scenes after one flag (a comma list, or a quoted glob that genls expands), a training scene that
+is a held-out one or lies in the same parent folder as one is refused unless asked for (that is
+what ``train/* --val-scenes val/*`` unquoted looks like once the shell has expanded it: every
+held-out scene but the first becomes a training scene), and every scene is named in reports by
+the shortest suffix of its path that no other scene of the run shares (:func:`label_scenes`).
+
 Memory bound of :func:`shuffled_batches`: the shuffle pool holds at most ``buffer_rows`` rows plus
 one file (float16, so 1 KiB per 512-d row) and a shuffled copy of it while it is being drawn from.
 """
 
 from __future__ import annotations
 
+import glob
+import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +54,12 @@ class Scene:
     @property
     def rows(self) -> int:
         return sum(f.rows for f in self.files)
+
+    @property
+    def root(self) -> Path:
+        """The scene folder (``path`` without a trailing language_features/), resolved."""
+        p = self.path.resolve()
+        return p.parent if p.name == FEATURE_DIR else p
 
     def summary(self) -> dict:
         kinds = sorted({f.kind for f in self.files})
@@ -120,6 +135,7 @@ def _file(p: Path, kind: str, shape, dtype) -> FeatureFile:
 
 
 def scan_scenes(paths: Sequence[str | Path], feature_dim: int = 512, what: str = "training") -> list[Scene]:
+    """Scan every scene; a scene given twice is an error. Scenes are labelled (:func:`label_scenes`)."""
     scenes, seen = [], {}
     for p in paths:
         scene = scan_scene(p, feature_dim)
@@ -129,16 +145,89 @@ def scan_scenes(paths: Sequence[str | Path], feature_dim: int = 512, what: str =
                              "genls does not de-duplicate silently")
         seen[key] = p
         scenes.append(scene)
+    label_scenes(scenes)
     return scenes
 
 
-def check_disjoint(train: Sequence[Scene], val: Sequence[Scene]) -> None:
-    """Held-out scenes are whole scenes that training never sees."""
-    train_paths = {s.path.resolve(): s for s in train}
+def label_scenes(scenes: Sequence[Scene]) -> None:
+    """Name each scene by the shortest suffix of its resolved folder path that no other scene's
+    path ends in (``scene000``; ``a/scene000`` and ``b/scene000`` when two folders share a name).
+    Distinct paths give distinct labels: two equal labels would be equal suffixes of one length."""
+    parts = [s.root.parts for s in scenes]
+    for s, mine in zip(scenes, parts):
+        others = [p for p in parts if p is not mine]
+        for n in range(1, len(mine) + 1):
+            if all(p[-n:] != mine[-n:] for p in others):
+                break
+        s.name = "/".join(mine[-n:]).replace("//", "/")
+
+
+GLOB_CHARS = "*?["
+
+
+def expand_scene_args(values: Sequence[str | Path], flag: str = "--val-scenes") -> list[Path]:
+    """Scene folders from flag values: each value a folder, a comma list of folders, or a glob
+    (quoted, so the shell leaves it to genls), expanded to the folders it matches, sorted. An
+    existing path is taken as it is, commas or glob characters in its name included."""
+    out: list[Path] = []
+    for value in values:
+        value = str(value)
+        items = [value] if Path(value).exists() else [v.strip() for v in value.split(",")]
+        for item in items:
+            if not item:
+                raise GenlsError(f"{flag} {value!r}: an empty entry in the comma list")
+            if any(c in item for c in GLOB_CHARS) and not Path(item).exists():
+                hits = [Path(h) for h in sorted(glob.glob(os.path.expanduser(item))) if Path(h).is_dir()]
+                if not hits:
+                    raise GenlsError(f"{flag} {item}: the pattern matches no folder")
+                out.extend(hits)
+            else:
+                out.append(Path(item))
+    return out
+
+
+def check_disjoint(train: Sequence[Scene], val: Sequence[Scene], allow_shared_parent: bool = False) -> None:
+    """Held-out scenes are whole scenes that training never sees: no scene is both, and (unless
+    ``allow_shared_parent``) no training scene lies in the folder that holds a held-out one."""
+    train_paths = {s.root: s for s in train}
     for s in val:
-        if s.path.resolve() in train_paths:
+        if s.root in train_paths:
             raise GenlsError(f"{s.path}: is both a training and a validation scene; "
                              "held-out scenes must be left out of FEATURE_DIRS")
+    if allow_shared_parent:
+        return
+    val_parents = {s.root.parent: s for s in val}
+    for t in train:
+        v = val_parents.get(t.root.parent)
+        if v is not None:
+            given = t.path.parent if t.path.name == FEATURE_DIR else t.path
+            raise GenlsError(
+                f"{given}: training scene in {t.root.parent}, the folder of held-out scene {v.root.name} "
+                f"(an unquoted --val-scenes glob trains on all held-out scenes but the first: quote it, "
+                f"--val-scenes '{t.root.parent}/*', or give a comma list); if the scenes are separate, "
+                "pass --allow-shared-parent")
+
+
+def split_scenes(train_paths: Sequence[str | Path], val_values: Sequence[str | Path], feature_dim: int = 512,
+                 allow_shared_parent: bool = False) -> tuple[list[Scene], list[Scene]]:
+    """(training scenes, held-out scenes), scanned, checked and labelled across both lists."""
+    val_paths = expand_scene_args(val_values)
+    train = scan_scenes(train_paths, feature_dim, "training")
+    val = scan_scenes(val_paths, feature_dim, "held-out")
+    check_disjoint(train, val, allow_shared_parent)
+    label_scenes([*train, *val])
+    return train, val
+
+
+def describe_split(train: Sequence[Scene], val: Sequence[Scene], limit: int = 20) -> list[str]:
+    """Two stderr lines: the training and the held-out scene folders."""
+    def listing(scenes: Sequence[Scene]) -> str:
+        shown = ", ".join(str(s.root) for s in scenes[:limit])
+        return shown + (f" … and {len(scenes) - limit} more" if len(scenes) > limit else "")
+
+    lines = [f"training scenes ({len(train)}): {listing(train)}"]
+    lines.append(f"held-out scenes ({len(val)}): {listing(val)}" if val else "held-out scenes: none")
+    return lines
 
 
 def read_rows(f: FeatureFile, feature_dim: int = 512) -> np.ndarray:

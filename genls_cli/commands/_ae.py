@@ -14,9 +14,15 @@ from genls_cli.commands._common import console
 DirsArg = Annotated[list[Path], typer.Argument(
     help="Scene feature directories: a scene root holding language_features/, or that folder itself "
          "(genls <stem>.npz or LangSplat <stem>_f.npy).", show_default=False)]
-ValOpt = Annotated[Optional[list[Path]], typer.Option(
-    "--val-scenes", "--val", help="A held-out scene directory (repeat the flag for several). Whole scenes, "
-    "never trained on; early stopping and the reported held-out metrics use them.", show_default=False)]
+ValOpt = Annotated[Optional[list[str]], typer.Option(
+    "--val-scenes", "--val", help="Held-out scene directories: a comma list (a,b), a QUOTED glob ('val/*', "
+    "expanded by genls; unquoted, the shell would make all but the first training scenes), or the flag "
+    "repeated. Whole scenes, never trained on; early stopping and the reported held-out metrics use them. "
+    "A training scene in the folder of a held-out one is refused (see --allow-shared-parent).",
+    show_default=False)]
+SharedParentOpt = Annotated[bool, typer.Option(
+    "--allow-shared-parent", help="Allow training scenes in the same folder as a held-out scene (by default "
+    "refused: it is what an unquoted --val-scenes glob looks like after the shell expanded it).")]
 EncOpt = Annotated[str, typer.Option("--encoder-dims", help="Hidden widths of the encoder, input and latent "
                                      "excluded (LangSplat: 512-256-128-64-32-k).")]
 DecOpt = Annotated[str, typer.Option("--decoder-dims", help="Hidden widths of the decoder, latent and output "

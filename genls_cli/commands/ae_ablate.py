@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
-                                    LossOpt, LrOpt, NormOpt, PatienceOpt, TrainProgress, ValOpt,
-                                    quiet_on_other_ranks, world_size)
+                                    LossOpt, LrOpt, NormOpt, PatienceOpt, SharedParentOpt, TrainProgress, ValOpt,
+                                    quiet_on_other_ranks, rank, world_size)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
 
@@ -20,6 +20,7 @@ def ae_ablate(
     dims: Annotated[str, typer.Option("--dims", help="Latent dims to train, comma-separated.")]
     = "1,2,3,4,8,16,32,64,128",
     val_scenes: ValOpt = None,
+    allow_shared_parent: SharedParentOpt = False,
     knee_eps: Annotated[float, typer.Option("--knee-eps", help="Knee: the smallest k whose held-out cosine is "
                                             "within this of the best.")] = 0.01,
     encoder_dims: EncOpt = "256,128,64,32",
@@ -42,10 +43,10 @@ def ae_ablate(
     Hidden layers narrower than k are widened to k for that run. The knee is the smallest k whose held-out cosine is within --knee-eps of the best one. Table on stderr, JSON on stdout (--json), CSV and a PNG plot in the output directory.
 
     Example:
-      genls ae-ablate scannet/scene0*/ --dims 1,2,4,8,16,32,64 --val-scenes scannet/scene0707_00 -o ablation/
+      genls ae-ablate train/*/ --dims 1,2,4,8,16,32,64 --val-scenes 'val/*' -o ablation/
     """
     from genls_cli.ae.config import TrainConfig, parse_dims
-    from genls_cli.ae.data import check_disjoint, scan_scenes
+    from genls_cli.ae.data import describe_split, split_scenes
     from genls_cli.errors import GenlsError
 
     with quiet_on_other_ranks():
@@ -60,9 +61,10 @@ def ae_ablate(
             raise GenlsError("ae-ablate measures on held-out scenes: give at least one --val-scenes DIR")
         if output.exists() and not output.is_dir():
             raise GenlsError(f"{output}: exists and is not a directory")
-        train = scan_scenes(feature_dirs, feature_dim, "training")
-        val = scan_scenes(val_scenes, feature_dim, "held-out")
-        check_disjoint(train, val)
+        train, val = split_scenes(feature_dirs, val_scenes, feature_dim, allow_shared_parent)
+        if rank() == 0:
+            for line in describe_split(train, val):
+                console().print(line, markup=False, highlight=False)
         from genls_cli.ae.ablate import run_ablation
         from genls_cli.ae.distributed import init_distributed
 

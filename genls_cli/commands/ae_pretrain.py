@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
-                                    LossOpt, LrOpt, NormOpt, PatienceOpt, TrainProgress, ValOpt, fmt,
-                                    quiet_on_other_ranks, world_size)
+                                    LossOpt, LrOpt, NormOpt, PatienceOpt, SharedParentOpt, TrainProgress, ValOpt, fmt,
+                                    quiet_on_other_ranks, rank, world_size)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
 
@@ -27,6 +27,7 @@ def ae_pretrain(
     batch_size: BatchOpt = 4096,
     lr: LrOpt = 1e-3,
     val_scenes: ValOpt = None,
+    allow_shared_parent: SharedParentOpt = False,
     patience: PatienceOpt = 10,
     buffer_rows: BufferOpt = 262144,
     feature_dim: FeatDimOpt = 512,
@@ -41,11 +42,11 @@ def ae_pretrain(
     Features are streamed file by file through a shuffle pool (--buffer-rows), whole scenes given with --val-scenes are held out for early stopping and the reported metrics. Data-parallel with torchrun (gloo on CPU, NCCL on GPU); only rank 0 writes and prints.
 
     Example:
-      genls ae-pretrain scannet/scene0*/ -o ae.safetensors --latent-dim 16 --val-scenes scannet/scene0707_00
-      torchrun --nproc_per_node 4 -m genls_cli ae-pretrain scannet/scene0*/ -o ae.safetensors
+      genls ae-pretrain train/*/ -o ae.safetensors --latent-dim 16 --val-scenes 'val/*'
+      torchrun --nproc_per_node 4 -m genls_cli ae-pretrain train/*/ -o ae.safetensors
     """
     from genls_cli.ae.config import TrainConfig, parse_dims
-    from genls_cli.ae.data import check_disjoint, scan_scenes
+    from genls_cli.ae.data import describe_split, split_scenes
     from genls_cli.formats.atomic import check_writable
 
     with quiet_on_other_ranks():
@@ -54,10 +55,11 @@ def ae_pretrain(
                           cos_weight=cos_weight, epochs=epochs, batch_size=batch_size, lr=lr, patience=patience,
                           seed=seed, buffer_rows=buffer_rows, feature_dim=feature_dim)
         cfg.check(world_size())
-        train = scan_scenes(feature_dirs, feature_dim, "training")
-        val = scan_scenes(val_scenes or [], feature_dim, "held-out")
-        check_disjoint(train, val)
+        train, val = split_scenes(feature_dirs, val_scenes or [], feature_dim, allow_shared_parent)
         check_writable(output)
+        if rank() == 0:
+            for line in describe_split(train, val):
+                console().print(line, markup=False, highlight=False)
         from genls_cli.ae.distributed import init_distributed
         from genls_cli.ae.train import resume_path, train_autoencoder
 
