@@ -246,3 +246,16 @@ def test_eval_help_lists_the_choices():
     assert proc.returncode == 0
     assert "lerf|3dovs" in proc.stdout and "genls|langsplat" in proc.stdout
     assert_one_line_error(run_genls("eval", "x.ply", "--scene", ".", "--ae", "a", "--maps", "paper"), "--maps")
+
+
+def test_query_2d_takes_the_same_map_rules(planted, tmp_path):
+    docs = {}
+    for rules in ("genls", "langsplat"):
+        proc = run_genls("query", planted["ply"], planted["names"][0], "--ae", planted["ae"], *TINY_CLIP,
+                         "--scene", planted["scene"], "--views", VIEW, "--out-dir", tmp_path / rules, "--maps", rules,
+                         "--json")
+        assert proc.returncode == 0, proc.stderr
+        docs[rules] = json.loads(proc.stdout)
+        assert docs[rules]["maps"] == rules
+    q = {r: docs[r]["views"][0]["queries"][0] for r in docs}
+    assert q["genls"]["max"] != q["langsplat"]["max"]  # unit latents vs latents as rendered
