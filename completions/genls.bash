@@ -12,7 +12,7 @@ _genls() {
     local opts=""
     case "$cmd" in
         ae-ablate)
-            opts="--output -o --dims --val-scenes --val --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --help -h"
+            opts="--output -o --dims --val-scenes --val --allow-shared-parent --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --help -h"
             ;;
         ae-eval)
             opts="--batch-size --device --json --help -h"
@@ -21,13 +21,17 @@ _genls() {
             opts="--json --help -h"
             ;;
         ae-pretrain)
-            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --patience --buffer-rows --feature-dim --resume --device --seed --json --help -h"
+            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --resume --device --seed --json --help -h"
             ;;
         demo)
             opts="--quick --overwrite --sam-checkpoint --sam-model --clip-model --clip-pretrained --verbose -v --device --seed --json --help -h"
             ;;
         eval)
-            opts="--scene --ae --protocol --labels --levels --resolution -r --name --skip-missing --force --compete --clip-model --clip-pretrained --mean-filter --smooth-filter --mask-threshold --threshold --stability --min-area --max-area --csv --save-vis --batch-size --backend --device --json --help -h"
+            opts="--scene --ae --protocol --labels --levels --resolution -r --name --skip-missing --force --compete --maps --clip-model --clip-pretrained --mean-filter --smooth-filter --mask-threshold --threshold --stability --min-area --max-area --csv --save-vis --batch-size --backend --device --json --help -h"
+            case "$prev" in
+                --protocol) COMPREPLY=($(compgen -W "lerf 3dovs" -- "$cur")); return ;;
+                --maps) COMPREPLY=($(compgen -W "genls langsplat" -- "$cur")); return ;;
+            esac
             ;;
         fit-lang)
             opts="--ae --output -o --method --iterations --levels --min-coverage --lr --cos-weight --resolution -r --eval --no-eval --prune-unseen --backend --device --seed --json --help -h"
@@ -42,7 +46,10 @@ _genls() {
             opts="--sam-checkpoint --sam-model --clip-model --clip-pretrained --clip-precision --clip-batch-size --points-per-side --points-per-batch --pred-iou-thresh --stability-score-thresh --stability-score-offset --box-nms-thresh --crop-n-layers --crop-nms-thresh --crop-overlap-ratio --crop-n-points-downscale-factor --min-mask-region-area --nms-iou-thr --nms-score-thr --nms-inner-thr --resolution -r --images --shard --overwrite --from-langsplat --to-langsplat --device --json --help -h"
             ;;
         query)
-            opts="--ae --clip-model --clip-pretrained --threshold --levels --negative --compete --exact --output -o --scene --views --out-dir --resolution -r --stdin --force --backend --device --json --help -h"
+            opts="--ae --clip-model --clip-pretrained --threshold --levels --negative --compete --exact --maps --output -o --scene --views --out-dir --resolution -r --stdin --force --backend --device --json --help -h"
+            case "$prev" in
+                --maps) COMPREPLY=($(compgen -W "genls langsplat" -- "$cur")); return ;;
+            esac
             ;;
         synth)
             opts="--preset -p --seed --overwrite --plant-features --clip-model --clip-pretrained --json --help -h"
