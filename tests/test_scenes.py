@@ -206,9 +206,9 @@ def test_bad_scenes(tmp_path):
         load_scene(tmp_path / "missing")
     with pytest.raises(GenlsError, match="not a scene"):
         load_scene(tmp_path)
-    write_colmap(tmp_path / "fish", n_images=1, model="OPENCV_FISHEYE", params=(50, 50, 32, 24, 0.1, 0, 0, 0))
-    with pytest.raises(GenlsError, match="OPENCV_FISHEYE"):
-        load_scene(tmp_path / "fish")
+    write_colmap(tmp_path / "fov", n_images=1, model="FOV", params=(50, 50, 32, 24, 0.1))
+    with pytest.raises(GenlsError, match="FOV is not supported"):
+        load_scene(tmp_path / "fov")
     write_colmap(tmp_path / "mixed", n_images=2, image_sizes=[(64, 48), (60, 48)])
     cam = load_scene(tmp_path / "mixed").cameras[1]
     with pytest.raises(GenlsError, match="60x48"):

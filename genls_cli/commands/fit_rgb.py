@@ -31,7 +31,8 @@ def fit_rgb(
     random_background: Annotated[bool, typer.Option("--random-background", rich_help_panel=_TRAIN,
                                                     help="Render on a random colour each iteration.")] = False,
     background: Annotated[str, typer.Option("--background", rich_help_panel=_TRAIN,
-                                            help="Background colour R,G,B in [0, 1].")] = "0,0,0",
+                                            help="Background colour R,G,B in [0, 1]; RGBA images are composited on it "
+                                                 "(1,1,1 for Blender scenes, as 3DGS's --white_background).")] = "0,0,0",
     densify_from: Annotated[int, typer.Option("--densify-from", rich_help_panel=_DENSE)] = 500,
     densify_until: Annotated[Optional[int], typer.Option(
         "--densify-until", rich_help_panel=_DENSE, show_default=False,
@@ -93,7 +94,7 @@ def fit_rgb(
 
     dev = resolve_device(device)
     torch.manual_seed(seed)
-    scene = load_scene(root, resolution)
+    scene = load_scene(root, resolution, background=bg)  # RGBA images are composited on it
     cfg = RGBConfig(iterations=iterations, sh_degree=sh_degree, lambda_dssim=lambda_dssim,
                     densify_from=densify_from, densify_until=densify_until, densify_interval=densify_interval,
                     opacity_reset_interval=opacity_reset_interval,

@@ -1,4 +1,4 @@
-"""Cameras in genls conventions (DESIGN.md §3) and their lazily loaded, undistorted images.
+"""Cameras in genls conventions (docs/design.md, "Cameras and scenes") and their lazily loaded, undistorted images.
 
 * ``viewmat``: 4x4 world-to-camera in OpenCV axes (x right, y down, z forward).
 * ``K``: 3x3 pinhole intrinsics in pixels of the image genls uses (undistorted and resized);
@@ -16,9 +16,15 @@ from genls_cli.errors import GenlsError
 
 MAX_HEIGHT = 1080  # LangSplat's rule: taller images are resized to this height
 DIVISORS = (1, 2, 4, 8)
+# The largest image --resolution may ask for: 4x the source per side and 16384 px per side, far
+# beyond any useful upscale and far below what would make OpenCV allocate gigabytes.
+MAX_UPSCALE = 4
+MAX_SIDE = 16384
 
 # COLMAP camera models genls understands, with the OpenCV distortion vector they map to.
-SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV",
+                    "OPENCV_FISHEYE")
+EXIF_ORIENTATION = 0x0112
 
 
 def target_size(width: int, height: int, resolution: int | None = None) -> tuple[int, int]:
@@ -41,12 +47,20 @@ def target_size(width: int, height: int, resolution: int | None = None) -> tuple
         w, h = round(width / scale), round(height / scale)
     if w < 1 or h < 1:
         raise GenlsError(f"--resolution {resolution}: a {width}x{height} image would shrink to {w}x{h} pixels")
+    if w > min(MAX_UPSCALE * width, MAX_SIDE) or h > min(MAX_UPSCALE * height, MAX_SIDE):
+        raise GenlsError(f"--resolution {resolution}: would make a {width}x{height} image {w}x{h} pixels; "
+                         f"genls upscales at most {MAX_UPSCALE}x and to {MAX_SIDE} px per side")
     return int(w), int(h)
 
 
-def intrinsics_from_colmap(model: str, params: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Return (K, OpenCV distortion coefficients or None) for a COLMAP camera model."""
+def intrinsics_from_colmap(model: str, params: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    """Return (K, distortion coefficients or None, fisheye) for a COLMAP camera model.
+
+    The coefficients are OpenCV's (k1, k2, p1, p2[, k3, ...]) for the perspective models and
+    cv2.fisheye's (k1, k2, k3, k4) for OPENCV_FISHEYE (``fisheye`` True: an equidistant lens, whose
+    image needs undistorting even with all coefficients zero)."""
     p = [float(v) for v in params]
+    fisheye = False
     if model == "SIMPLE_PINHOLE":
         f, cx, cy = p
         fx = fy = f
@@ -68,12 +82,18 @@ def intrinsics_from_colmap(model: str, params: np.ndarray) -> tuple[np.ndarray, 
     elif model == "FULL_OPENCV":
         fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6 = p
         dist = np.array([k1, k2, p1, p2, k3, k4, k5, k6], np.float64)
+    elif model == "OPENCV_FISHEYE":
+        fx, fy, cx, cy, k1, k2, k3, k4 = p
+        dist = np.array([k1, k2, k3, k4], np.float64)
+        fisheye = True
     else:
         raise GenlsError(f"camera model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
+    if not np.all(np.isfinite(p)):
+        raise GenlsError(f"camera model {model}: parameters are not finite ({', '.join(map(str, p))})")
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
-    if dist is not None and not np.any(dist):
+    if dist is not None and not fisheye and not np.any(dist):
         dist = None
-    return K, dist
+    return K, dist, fisheye
 
 
 @dataclass
@@ -84,10 +104,12 @@ class Camera:
     K: np.ndarray  # (3, 3) float64, intrinsics of the image as genls uses it
     width: int
     height: int
-    source_size: tuple[int, int] = (0, 0)  # (width, height) of the file on disk
+    source_size: tuple[int, int] = (0, 0)  # (width, height) of the file on disk (as the camera sees it)
     source_K: np.ndarray | None = None  # intrinsics of the file on disk (before undistortion)
-    distortion: np.ndarray | None = None  # OpenCV distortion coefficients of the file
+    distortion: np.ndarray | None = None  # OpenCV (or cv2.fisheye) distortion coefficients of the file
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # for RGBA images
+    fisheye: bool = False  # OPENCV_FISHEYE: undistorted with cv2.fisheye
+    exif_upright: bool = True  # where the EXIF orientation keeps the size, apply it (see read_oriented)
     _undistort_K: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -108,14 +130,11 @@ class Camera:
         return -R.T @ t
 
     def load_image(self) -> np.ndarray:
-        """The image as float32 RGB in [0, 1], (height, width, 3): undistorted, then resized."""
+        """The image as float32 RGB in [0, 1], (height, width, 3): upright as its camera sees it,
+        alpha composited on ``background``, undistorted, then resized."""
         import cv2
 
-        if not self.image_path.is_file():
-            raise GenlsError(f"{self.image_path}: image file not found")
-        img = cv2.imread(str(self.image_path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise GenlsError(f"{self.image_path}: unreadable or corrupt image")
+        img = read_oriented(self.image_path, self.source_size, self.exif_upright)
         img = to_rgb_float(img, self.background)
         h, w = img.shape[:2]
         if (w, h) != tuple(self.source_size):
@@ -124,26 +143,116 @@ class Camera:
             )
         if self.distortion is not None:
             assert self.source_K is not None and self._undistort_K is not None
-            img = cv2.undistort(img, self.source_K, self.distortion, None, self._undistort_K)
+            if self.fisheye:
+                m1, m2 = cv2.fisheye.initUndistortRectifyMap(self.source_K, self.distortion, np.eye(3),
+                                                             self._undistort_K, (w, h), cv2.CV_32FC1)
+                img = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            else:
+                img = cv2.undistort(img, self.source_K, self.distortion, None, self._undistort_K)
         if (w, h) != (self.width, self.height):
             interp = cv2.INTER_AREA if self.width < w else cv2.INTER_LINEAR
             img = cv2.resize(img, (self.width, self.height), interpolation=interp)
         return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
 
 
+# ---------------------------------------------------------------------------- image files
+
+def exif_orientation(path: Path) -> int:
+    """The EXIF orientation tag (1..8) of an image file; 1 when it has none or it is unreadable."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            value = int(im.getexif().get(EXIF_ORIENTATION, 1))
+    except Exception:  # not an image PIL knows, or broken EXIF: no orientation to apply
+        return 1
+    return value if 1 <= value <= 8 else 1
+
+
+def apply_orientation(img: np.ndarray, orientation: int) -> np.ndarray:
+    """Turn a stored pixel grid upright by its EXIF orientation (as viewers and PIL's exif_transpose do)."""
+    if orientation == 2:
+        return img[:, ::-1]
+    if orientation == 3:
+        return img[::-1, ::-1]
+    if orientation == 4:
+        return img[::-1]
+    if orientation == 5:
+        return img.swapaxes(0, 1)
+    if orientation == 6:
+        return np.rot90(img, -1)
+    if orientation == 7:
+        return np.rot90(img, 2).swapaxes(0, 1)
+    if orientation == 8:
+        return np.rot90(img, 1)
+    return img
+
+
+def read_oriented(path: Path, size: tuple[int, int], exif_upright: bool = True) -> np.ndarray:
+    """cv2.imread(IMREAD_UNCHANGED) of ``path``, turned by its EXIF orientation where the camera sees it so.
+
+    IMREAD_UNCHANGED keeps alpha and 16 bits but ignores EXIF orientation. The camera's ``size``
+    decides which pixel grid it was calibrated on: the upright one when only it has that size (a
+    90-degree tag on a non-square photo), the stored one when only it has (COLMAP ignores EXIF
+    orientation); where both have it (180 degrees, mirrors, square images) ``exif_upright`` decides.
+    """
+    import cv2
+
+    if not path.is_file():
+        raise GenlsError(f"{path}: image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise GenlsError(f"{path}: unreadable or corrupt image")
+    orientation = exif_orientation(path)
+    if orientation != 1:
+        upright = np.ascontiguousarray(apply_orientation(img, orientation))
+        raw_fits = (img.shape[1], img.shape[0]) == tuple(size)
+        upright_fits = (upright.shape[1], upright.shape[0]) == tuple(size)
+        if upright_fits and (exif_upright or not raw_fits):
+            return upright
+    return img
+
+
+def image_size(path: Path, exif_upright: bool = True) -> tuple[int, int]:
+    """(width, height) of an image file from its header, upright by its EXIF orientation if asked."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except FileNotFoundError:
+        raise GenlsError(f"{path}: image file not found") from None
+    except Exception:  # a format PIL does not read: decode it with OpenCV
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise GenlsError(f"{path}: unreadable or corrupt image") from None
+        return img.shape[1], img.shape[0]
+    if exif_upright and exif_orientation(path) >= 5:
+        w, h = h, w
+    return int(w), int(h)
+
+
 def to_rgb_float(img: np.ndarray, background=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """cv2.imread output (gray, BGR or BGRA; 8 or 16 bit) to float32 RGB in [0, 1]."""
+    """cv2.imread output (gray, gray+alpha, BGR or BGRA; 8 or 16 bit) to float32 RGB in [0, 1].
+
+    Alpha is composited on ``background`` (straight alpha, as PNG stores it): rgb * a + bg * (1 - a).
+    """
     import cv2
 
     scale = 65535.0 if img.dtype == np.uint16 else 255.0 if img.dtype == np.uint8 else 1.0
     img = img.astype(np.float32) / scale
     if img.ndim == 2:
-        return np.repeat(img[:, :, None], 3, axis=2)
-    if img.shape[2] == 4:
-        rgb = cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2RGB)
-        a = img[:, :, 3:4]
+        img = img[:, :, None]
+    if img.shape[2] in (1, 2):
+        rgb = np.repeat(img[:, :, :1], 3, axis=2)
+    else:
+        rgb = cv2.cvtColor(np.ascontiguousarray(img[:, :, :3]), cv2.COLOR_BGR2RGB)
+    if img.shape[2] in (2, 4):
+        a = img[:, :, -1:]
         return rgb * a + np.asarray(background, np.float32) * (1.0 - a)
-    return cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2RGB)
+    return rgb
 
 
 def make_camera(
@@ -155,19 +264,30 @@ def make_camera(
     distortion: np.ndarray | None = None,
     resolution: int | None = None,
     background=(0.0, 0.0, 0.0),
+    fisheye: bool = False,
+    exif_upright: bool = True,
 ) -> Camera:
-    """A Camera for an image of ``size`` (w, h) with intrinsics K, undistorted then resized."""
+    """A Camera for an image of ``size`` (w, h) with intrinsics K, undistorted then resized.
+
+    Undistortion keeps the image size and picks the pinhole K that leaves no invalid pixels
+    (OpenCV's getOptimalNewCameraMatrix with alpha 0, or cv2.fisheye's balance 0)."""
     import cv2
 
     w, h = int(size[0]), int(size[1])
     if w < 1 or h < 1:
         raise GenlsError(f"{image_path}: camera size {w}x{h} is not positive")
     K_src = np.asarray(K, np.float64)
+    if not np.all(np.isfinite(K_src)) or K_src[0, 0] <= 0 or K_src[1, 1] <= 0:
+        raise GenlsError(f"{image_path}: focal lengths must be positive and finite (fx {K_src[0, 0]}, fy {K_src[1, 1]})")
     K_use = K_src
-    if distortion is not None:
+    if fisheye:
+        distortion = np.zeros(4) if distortion is None else np.asarray(distortion, np.float64)
+        K_use = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K_src, distortion, (w, h), np.eye(3),
+                                                                        balance=0.0)
+    elif distortion is not None:
         K_use, _ = cv2.getOptimalNewCameraMatrix(K_src, distortion, (w, h), 0.0, (w, h))
     tw, th = target_size(w, h, resolution)
-    K_out = K_use.copy()
+    K_out = np.asarray(K_use, np.float64).copy()
     K_out[0, :] *= tw / w
     K_out[1, :] *= th / h
     return Camera(
@@ -181,5 +301,7 @@ def make_camera(
         source_K=K_src,
         distortion=distortion,
         background=tuple(background),
+        fisheye=fisheye,
+        exif_upright=exif_upright,
         _undistort_K=K_use if distortion is not None else None,
     )
