@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -18,6 +18,12 @@ def synth(
                                             show_default=False)],
     preset: Annotated[str, typer.Option("--preset", "-p", help=f"Scene size: {_PRESET_HELP}.")] = "tiny",
     seed: SeedOpt = 0,
+    format: Annotated[Optional[str], typer.Option(
+        "--format", show_default=False,
+        help="Write images and cameras as that tool does: colmap (binary model), colmap-text, nerfstudio "
+             "(ns-process-data's transforms.json + sparse_pc.ply), instant-ngp (colmap2nerf's transforms.json, "
+             "no points) or blender (NeRF-synthetic transforms_train/val/test.json, RGBA PNGs, no points). "
+             "Default: images/ and genls's own COLMAP text model.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace OUT_DIR if it holds an earlier scene (scene.json).")] = False,
     plant_features: Annotated[bool, typer.Option(
         "--plant-features", help="Also write language_features/: each mask's feature is the CLIP text embedding "
@@ -46,7 +52,11 @@ def synth(
 
     from genls_cli.synth.writer import check_out_dir, generate, get_preset
 
-    spec = get_preset(preset)  # fail before any work on a bad preset or folder
+    from genls_cli.synth.dialects import check_format
+
+    spec = get_preset(preset)  # fail before any work on a bad preset, format or folder
+    if format is not None:
+        check_format(format)
     check_out_dir(out_dir, overwrite)
     start = time.perf_counter()
     with progress(transient=True) as bar:
@@ -55,7 +65,8 @@ def synth(
         def report(stage: str, done: int, total: int) -> None:
             bar.update(task, completed=done, total=total, status=stage)
 
-        manifest = generate(out_dir, preset=spec.name, seed=seed, overwrite=overwrite, progress=report)
+        manifest = generate(out_dir, preset=spec.name, seed=seed, overwrite=overwrite, progress=report,
+                            format=format)
         if plant_features:
             from genls_cli.models.clip import load_clip
             from genls_cli.synth.planted import plant_features as plant
@@ -79,6 +90,7 @@ def synth(
             "levels": levels,
             "points": manifest["num_points"],
             "planted_features": plant_features,
+            "format": format or "genls",
             "seconds": round(seconds, 3),
         })
     else:

@@ -32,14 +32,14 @@ __all__ = ["PRESETS", "Preset", "generate", "read_manifest"]
 
 
 def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite: bool = False,
-             progress=None) -> dict:
+             progress=None, format: str | None = None) -> dict:
     """Write the ``preset`` scene for ``seed`` into ``out_dir``; returns the manifest (scene.json).
 
     See :func:`genls_cli.synth.writer.generate` for the files and the manifest's fields.
     """
     from genls_cli.synth.writer import generate as _generate
 
-    return _generate(out_dir, preset=preset, seed=seed, overwrite=overwrite, progress=progress)
+    return _generate(out_dir, preset=preset, seed=seed, overwrite=overwrite, progress=progress, format=format)
 
 
 def read_manifest(scene_dir: str | Path) -> dict:

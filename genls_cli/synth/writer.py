@@ -79,7 +79,7 @@ def check_out_dir(out_dir: str | Path, overwrite: bool) -> Path:
 
 
 def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite: bool = False,
-             progress: Progress | None = None) -> dict:
+             progress: Progress | None = None, format: str | None = None) -> dict:
     """Generate the ``preset`` scene for ``seed`` into ``out_dir`` and return its manifest.
 
     Everything is written into a temporary folder beside ``out_dir`` that is renamed into place
@@ -90,15 +90,24 @@ def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite
     height, intrinsics (fx, fy, cx, cy and K), background, light, num_views, views (name, test flag,
     viewmat), test_views, levels {s, m, l: id -> name}, objects (name, kind, colour, parts, group,
     s_ids, m_id, l_id, bound), groups (name, members) and num_points.
+
+    ``format`` (one of :data:`genls_cli.synth.dialects.FORMATS`) rewrites images and cameras in
+    that tool's dialect (see :mod:`genls_cli.synth.dialects`); the manifest then also holds
+    ``format`` and ``image_paths`` (view name -> image file in that dialect). Labels and gt/
+    keep the view names' stems.
     """
     spec = get_preset(preset)
+    if format is not None:
+        from genls_cli.synth.dialects import check_format
+
+        check_format(format)
     if seed < 0:
         raise GenlsError(f"--seed {seed}: must be 0 or more")
     out = check_out_dir(out_dir, overwrite).resolve()
     parent = out.parent
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=parent))
     try:
-        manifest = write_scene(tmp, spec, seed, progress)
+        manifest = write_scene(tmp, spec, seed, progress, format)
         _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -121,7 +130,8 @@ def _move_into_place(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def write_scene(root: Path, spec: Preset, seed: int, progress: Progress | None = None) -> dict:
+def write_scene(root: Path, spec: Preset, seed: int, progress: Progress | None = None,
+                format: str | None = None) -> dict:
     """Render and write every file of the scene into the (existing, empty) folder ``root``."""
     import cv2
 
@@ -180,6 +190,11 @@ def write_scene(root: Path, spec: Preset, seed: int, progress: Progress | None =
     np.savez_compressed(root / "gt" / "points3D.npz", xyz=xyz, rgb=rgb, ids=pids)
 
     manifest = build_manifest(spec, seed, scene, views, test_names, len(xyz), visible)
+    if format is not None:
+        from genls_cli.synth.dialects import write_dialect
+
+        manifest["format"] = format
+        manifest["image_paths"] = write_dialect(root, format, set(test_names))
     (root / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest
 
