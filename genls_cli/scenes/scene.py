@@ -152,7 +152,7 @@ def load_scene(path: str | Path, resolution: int | None = None, images: str = "i
     RGBA images are composited on (fit-rgb's --background). ``warn`` is told, in one message,
     about listed images that are missing (default: one line on stderr)."""
     root = require_dir(path, "scene directory")
-    warn = warn or stderr_warning
+    warn = warn if warn is not None else stderr_warning
     sparse = find_colmap_model(root)
     if sparse is not None:
         scene = load_colmap(root, sparse, resolution, images, background, warn)
