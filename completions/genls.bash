@@ -52,7 +52,7 @@ _genls() {
             esac
             ;;
         synth)
-            opts="--preset -p --seed --overwrite --plant-features --clip-model --clip-pretrained --json --help -h"
+            opts="--preset -p --seed --format --overwrite --plant-features --clip-model --clip-pretrained --json --help -h"
             ;;
     esac
     if [[ "$cur" == -* ]]; then
