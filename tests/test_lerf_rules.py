@@ -196,7 +196,7 @@ def tiny_field(tmp_path_factory):
 
 
 def test_maps_langsplat_is_langsplats_formula_and_genls_its_own(tiny_field):
-    from genls_cli.evaluation.field import FieldScorer
+    from genls_cli.evaluation.scorer import FieldScorer
     from genls_cli.models.clip import load_clip
     from genls_cli.query.maps import render_field
 

@@ -158,7 +158,7 @@ def evaluate(
     import torch
 
     from genls_cli.device import resolve_device
-    from genls_cli.evaluation.field import FieldScorer
+    from genls_cli.evaluation.scorer import FieldScorer
     from genls_cli.evaluation.frames import match_frames
     from genls_cli.evaluation.report import skipped_lines, summary_table, write_csv
     from genls_cli.evaluation.run import Protocol, evaluate_lerf, evaluate_ovs

@@ -21,7 +21,7 @@ import torch
 from genls_cli.errors import GenlsError
 from genls_cli.evaluation import lerf as lerf_metrics
 from genls_cli.evaluation import ovs as ovs_metrics
-from genls_cli.evaluation.field import FieldScorer
+from genls_cli.evaluation.scorer import FieldScorer
 from genls_cli.evaluation.frames import match_frames
 from genls_cli.formats.labels import LabelFrame, OvsLabels
 from genls_cli.scenes import Camera
