@@ -11,8 +11,23 @@ import sys
 
 import typer
 
-from genls_cli import __version__
+from genls_cli import __version__, signals
 from genls_cli.errors import GenlsError
+
+
+def _usage_errors() -> tuple[type[BaseException], ...]:
+    """click's ClickException: typer versions that vendor click call it TyperException."""
+    found = [getattr(typer, "TyperException", None)]
+    try:
+        from click import ClickException
+
+        found.append(ClickException)
+    except ImportError:
+        pass
+    return tuple(c for c in found if c is not None)
+
+
+_USAGE_ERRORS = _usage_errors()
 
 # (command name, module under genls_cli.commands, function name). A command is listed here only
 # once it works end to end.
@@ -63,10 +78,18 @@ for _name, _module, _func in COMMANDS:
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: user errors (bad input, bad flags) become one line on stderr and a
-    non-zero exit, never a traceback or a usage box."""
+    non-zero exit, never a traceback or a usage box. SIGTERM is handled as Ctrl-C (exit 143)."""
+    previous = signals.install()
+    try:
+        _run(argv)
+    finally:
+        signals.restore(previous)
+
+
+def _run(argv: list[str] | None) -> None:
     try:
         rv = app(prog_name="genls", args=argv, standalone_mode=False)
-    except typer.TyperException as e:  # click's usage errors, as vendored by typer
+    except _USAGE_ERRORS as e:  # click's usage errors
         ctx = getattr(e, "ctx", None)
         if type(e).__name__ == "NoArgsIsHelpError":  # `genls` or `genls CMD` alone: the help was shown
             sys.exit(2)
@@ -74,16 +97,16 @@ def main(argv: list[str] | None = None) -> None:
         hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
         _fail(f"{where}{e.format_message()}{hint}", getattr(e, "exit_code", 2))
     except typer.Abort:
-        _fail("interrupted", 130)
+        _fail(signals.stopped_by(), signals.exit_code())
     except GenlsError as e:
         _fail(str(e), e.exit_code)
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
         where = f"{e.filename}: " if getattr(e, "filename", None) else ""
         _fail(f"{where}{e.strerror or e}", 2)
     except KeyboardInterrupt:
-        _fail("interrupted", 130)
-    if rv == 130:  # typer turns a bare KeyboardInterrupt into exit code 130
-        _fail("interrupted", 130)
+        _fail(signals.stopped_by(), signals.exit_code())
+    if rv == 130:  # typer turns a bare KeyboardInterrupt into exit code 130, whatever the signal
+        _fail(signals.stopped_by(), signals.exit_code())
     if isinstance(rv, int) and rv:
         sys.exit(rv)
 

@@ -17,9 +17,14 @@ class GenlsError(Exception):
 
 
 class Interrupted(GenlsError):
-    """Ctrl-C during a long run, after its state was saved; exits 130 like a shell interrupt."""
+    """Ctrl-C or SIGTERM during a long run, after its state was saved; exits 128 + the signal
+    (130, 143) like a shell reports it."""
 
-    exit_code = 130
+    @property
+    def exit_code(self) -> int:  # type: ignore[override]
+        from genls_cli.signals import exit_code
+
+        return exit_code()
 
 
 def require_file(path: str | Path, what: str = "file") -> Path:

@@ -35,11 +35,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from genls_cli import __version__
+from genls_cli import __version__, signals
 from genls_cli.ae.config import TrainConfig
 from genls_cli.ae.data import RowSource, Scene, partition, shuffled_batches
 from genls_cli.ae.distributed import Dist
-from genls_cli.errors import GenlsError
+from genls_cli.errors import GenlsError, Interrupted
 from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder, save_autoencoder
 
 RESUME_FORMAT = "genls-autoencoder-resume"
@@ -196,63 +196,92 @@ def train_autoencoder(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene]
                      "steps_per_epoch": steps, "world_size": dist.world, "device": device.type,
                      "feature_dim": cfg.feature_dim},
     }
-    emit("start", epochs=cfg.epochs, steps=steps, start_epoch=state["epoch"], params=model.num_parameters(),
-         train_rows=sum(shard_rows), val_rows=sum(f.rows for f in val_files), cached=train_src.cached,
-         world=dist.world)
+    start_step = int(state.get("step", 0))  # > 0: resumed inside an interrupted epoch
+    emit("start", epochs=cfg.epochs, steps=steps, start_epoch=state["epoch"], start_step=start_step,
+         params=model.num_parameters(), train_rows=sum(shard_rows), val_rows=sum(f.rows for f in val_files),
+         cached=train_src.cached, world=dist.world)
+
+    def interrupted(epoch: int, step: int, sums: torch.Tensor | None) -> Interrupted:
+        """Save what resumes the run at (epoch, step) and the output if none exists yet."""
+        where = f"epoch {epoch + 1} step {step}" if step else f"the end of epoch {epoch}"
+        wrote = [str(rpath)]
+        if dist.is_main:
+            if step:  # inside an epoch: the resume state carries the position and the running sums
+                _save_resume(rpath, model, opt, {**state, "step": step, "sums": sums.cpu().tolist()}, fingerprint)
+            if not output.exists():  # no epoch finished yet: the current weights, marked unfinished
+                save_autoencoder(output, model, {**_meta(base_meta, state, finished=False),
+                                                 "interrupted": {"epoch": epoch, "step": step}})
+                wrote.append(str(output))
+        dist.barrier()
+        return Interrupted(f"{signals.stopped_by()} at {where}: wrote {' and '.join(wrote)}; "
+                           "continue with --resume")
 
     train_time, samples = 0.0, 0
     stopped_early = False
-    for epoch in range(state["epoch"], cfg.epochs):
-        ddp.train()
-        rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
-        order = rng.permutation(len(mine)).tolist()
-        sums = torch.zeros(4, dtype=torch.float64, device=device)
-        t0 = time.perf_counter()
-        emit("epoch_start", epoch=epoch, steps=steps)
-        for step, batch in enumerate(shuffled_batches(train_src.load, order, local_batch, steps, cfg.buffer_rows,
-                                                      rng)):
-            x = torch.from_numpy(batch).to(device, non_blocking=True).float()
-            recon, _ = ddp(x)
-            per, mse, cos = loss_terms(recon, x, cfg.loss, cfg.cos_weight)
-            loss = per.mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            with torch.no_grad():
-                sums += torch.stack([per.sum(), mse.sum(), cos.sum(), per.new_tensor(float(len(x)))]).double()
-            emit("step", epoch=epoch, step=step, steps=steps, loss=loss.detach())
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        train_time += time.perf_counter() - t0
-        samples += steps * cfg.batch_size
-        train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
-        held_m = None
-        if val_files:
-            held = eval_sums(model, val_src, val_mine, [0] * len(val_mine), 1, cfg.loss, cfg.cos_weight,
-                             cfg.eval_batch, device)[0]
-            held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
-            held_m["scenes"] = [s.name for s in val_scenes]
-        score = held_m["loss"] if held_m else train_m["loss"]
-        improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
-        if improved:
-            state.update(best_loss=score, best_epoch=epoch + 1, bad_epochs=0,
-                         best_metrics={"train": train_m, "heldout": held_m})
-        else:
-            state["bad_epochs"] += 1
-        record = {"epoch": epoch + 1, "train": train_m, "heldout": held_m, "improved": improved,
-                  "seconds": round(time.perf_counter() - t0, 3)}
-        state["history"].append(record)
-        state["epoch"] = epoch + 1
-        if dist.is_main:
+    with signals.deferred() as stop:
+        for epoch in range(state["epoch"], cfg.epochs):
+            ddp.train()
+            rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
+            order = rng.permutation(len(mine)).tolist()
+            sums = torch.zeros(4, dtype=torch.float64, device=device)
+            first = 0
+            if start_step and epoch == state["epoch"]:
+                first, start_step = start_step, 0
+                sums += torch.tensor(state.pop("sums"), dtype=torch.float64, device=device)
+            t0 = time.perf_counter()
+            emit("epoch_start", epoch=epoch, steps=steps)
+            for step, batch in enumerate(shuffled_batches(train_src.load, order, local_batch, steps,
+                                                          cfg.buffer_rows, rng)):
+                if step < first:  # replay the epoch's batch order up to where it was interrupted
+                    continue
+                x = torch.from_numpy(batch).to(device, non_blocking=True).float()
+                recon, _ = ddp(x)
+                per, mse, cos = loss_terms(recon, x, cfg.loss, cfg.cos_weight)
+                loss = per.mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                with torch.no_grad():
+                    sums += torch.stack([per.sum(), mse.sum(), cos.sum(), per.new_tensor(float(len(x)))]).double()
+                emit("step", epoch=epoch, step=step, steps=steps, loss=loss.detach())
+                if step + 1 < steps and _stop_requested(stop, dist):
+                    raise interrupted(epoch, step + 1, sums)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            train_time += time.perf_counter() - t0
+            samples += (steps - first) * cfg.batch_size
+            train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
+            held_m = None
+            if val_files:
+                held = eval_sums(model, val_src, val_mine, [0] * len(val_mine), 1, cfg.loss, cfg.cos_weight,
+                                 cfg.eval_batch, device)[0]
+                held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
+                held_m["scenes"] = [s.name for s in val_scenes]
+            score = held_m["loss"] if held_m else train_m["loss"]
+            improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
             if improved:
-                meta = _meta(base_meta, state, finished=False)
-                save_autoencoder(output, model, meta)
-            _save_resume(rpath, model, opt, state, fingerprint)
-        dist.barrier()
-        emit("epoch", **record, best_epoch=state["best_epoch"])
-        if held_m is not None and cfg.patience > 0 and state["bad_epochs"] >= cfg.patience:
-            stopped_early = True
-            break
+                state.update(best_loss=score, best_epoch=epoch + 1, bad_epochs=0,
+                             best_metrics={"train": train_m, "heldout": held_m})
+            else:
+                state["bad_epochs"] += 1
+            record = {"epoch": epoch + 1, "train": train_m, "heldout": held_m, "improved": improved,
+                      "seconds": round(time.perf_counter() - t0, 3)}
+            state["history"].append(record)
+            state["epoch"] = epoch + 1
+            state["step"] = 0
+            if dist.is_main:
+                if improved:
+                    meta = _meta(base_meta, state, finished=False)
+                    save_autoencoder(output, model, meta)
+                _save_resume(rpath, model, opt, state, fingerprint)
+            dist.barrier()
+            emit("epoch", **record, best_epoch=state["best_epoch"])
+            if held_m is not None and cfg.patience > 0 and state["bad_epochs"] >= cfg.patience:
+                stopped_early = True
+                break
+            if state["epoch"] < cfg.epochs and _stop_requested(stop, dist):
+                raise interrupted(state["epoch"], 0, None)
+        stop.pending = None  # a signal during the last epoch: the run is complete, finish it
 
     epochs_run = state["epoch"]
     meta: dict[str, Any] = {}
@@ -273,6 +302,14 @@ def train_autoencoder(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene]
                        heldout=state["best_metrics"]["heldout"], history=state["history"],
                        samples_per_s=samples / train_time if train_time else 0.0, world_size=dist.world,
                        resumed_from_epoch=resumed_from, meta=meta)
+
+
+def _stop_requested(stop: "signals.Stop", dist: Dist) -> bool:
+    """Whether any rank received a stop signal (all ranks must stop at the same step)."""
+    flag = stop.pending is not None
+    if dist.active:
+        flag = bool(dist.all_reduce_sum(torch.tensor([float(flag)], device=dist.device)).item() > 0)
+    return flag
 
 
 def _meta(base: dict[str, Any], state: dict[str, Any], finished: bool) -> dict[str, Any]:

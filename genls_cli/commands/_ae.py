@@ -58,6 +58,14 @@ def quiet_on_other_ranks() -> Iterator[None]:
         raise
 
 
+def check_ae_outputs(files: list[Path], dirs: list[Path], scenes) -> None:
+    """The outputs of a training command must not be, or lie in, the feature folders it reads."""
+    from genls_cli.outputs import check_outputs
+
+    check_outputs(files=files, dirs=dirs, reads=[f.path for s in scenes for f in s.files],
+                  protect=[s.path for s in scenes])
+
+
 def fmt(m: dict | None, key: str, spec: str) -> str:
     return "-" if not m else format(m[key], spec)
 
@@ -94,7 +102,9 @@ class TrainProgress:
             self.task = self.bar.add_task(self.label, total=total, status="")
             console().print(f"{self.label}: {kw['train_rows']} training and {kw['val_rows']} held-out features, "
                             f"{kw['steps']} steps per epoch, {kw['params']} parameters, {kw['world']} process(es)"
-                            + (", resuming after epoch %d" % kw["start_epoch"] if kw["start_epoch"] else ""),
+                            + (f", resuming at epoch {kw['start_epoch'] + 1} step {kw['start_step']}"
+                               if kw.get("start_step") else
+                               f", resuming after epoch {kw['start_epoch']}" if kw["start_epoch"] else ""),
                             markup=False)
         elif event == "step":
             if kw["step"] % 20 == 0 or kw["step"] == kw["steps"] - 1:

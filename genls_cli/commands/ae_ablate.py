@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
-                                    LossOpt, LrOpt, NormOpt, PatienceOpt, TrainProgress, ValOpt,
+                                    LossOpt, LrOpt, check_ae_outputs, NormOpt, PatienceOpt, TrainProgress, ValOpt,
                                     quiet_on_other_ranks, world_size)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
@@ -63,6 +63,9 @@ def ae_ablate(
         train = scan_scenes(feature_dirs, feature_dim, "training")
         val = scan_scenes(val_scenes, feature_dim, "held-out")
         check_disjoint(train, val)
+        check_ae_outputs([output / f"ae_k{k}.safetensors" for k in ks]
+                         + [output / f"ae_k{k}.safetensors.resume" for k in ks]
+                         + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")], [output], [*train, *val])
         from genls_cli.ae.ablate import run_ablation
         from genls_cli.ae.distributed import init_distributed
 

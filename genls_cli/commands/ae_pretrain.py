@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
-                                    LossOpt, LrOpt, NormOpt, PatienceOpt, TrainProgress, ValOpt, fmt,
+                                    LossOpt, LrOpt, check_ae_outputs, NormOpt, PatienceOpt, TrainProgress, ValOpt, fmt,
                                     quiet_on_other_ranks, world_size)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
@@ -46,7 +46,6 @@ def ae_pretrain(
     """
     from genls_cli.ae.config import TrainConfig, parse_dims
     from genls_cli.ae.data import check_disjoint, scan_scenes
-    from genls_cli.formats.atomic import check_writable
 
     with quiet_on_other_ranks():
         cfg = TrainConfig(latent_dim=latent_dim, encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
@@ -57,9 +56,10 @@ def ae_pretrain(
         train = scan_scenes(feature_dirs, feature_dim, "training")
         val = scan_scenes(val_scenes or [], feature_dim, "held-out")
         check_disjoint(train, val)
-        check_writable(output)
         from genls_cli.ae.distributed import init_distributed
         from genls_cli.ae.train import resume_path, train_autoencoder
+
+        check_ae_outputs([output, resume_path(output)], [], [*train, *val])
 
         dist = init_distributed(device)
         try:

@@ -40,6 +40,12 @@ def demo(
     from rich.table import Table
 
     from genls_cli.demo import DemoConfig, run_demo
+    from genls_cli.errors import GenlsError
+    from genls_cli.outputs import check_outputs
+
+    check_outputs(dirs=[out_dir], reads=[sam_checkpoint])
+    if overwrite and sam_checkpoint is not None and out_dir.resolve() in sam_checkpoint.resolve().parents:
+        raise GenlsError(f"{out_dir}: holds --sam-checkpoint {sam_checkpoint}; --overwrite would delete it")
 
     cfg = DemoConfig(out_dir=out_dir, quick=quick, seed=seed, device=device, sam_checkpoint=sam_checkpoint,
                      sam_model=sam_model, clip_model=clip_model, clip_pretrained=clip_pretrained, verbose=verbose)

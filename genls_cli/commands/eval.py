@@ -94,7 +94,7 @@ def evaluate(
     import time
 
     from genls_cli.errors import GenlsError, require_dir, require_file
-    from genls_cli.formats.atomic import check_writable
+    from genls_cli.outputs import check_outputs
     from genls_cli.formats.ply import LEVELS, read_ply
 
     start = time.perf_counter()
@@ -112,10 +112,9 @@ def evaluate(
     scene_dir = require_dir(scene, "scene directory")
     label_dir = labels or scene_dir / ("label" if protocol == "lerf" else "segmentations")
     require_dir(label_dir, "label directory")
-    if csv_path is not None:
-        check_writable(csv_path)
     if save_vis is not None and save_vis.exists() and not save_vis.is_dir():
         raise GenlsError(f"--save-vis {save_vis}: exists and is not a directory")
+    check_outputs(files=[csv_path], dirs=[save_vis], reads=[scene_ply, ae], protect=[label_dir])
 
     cloud = read_ply(scene_ply)
     if not cloud.lang:

@@ -71,9 +71,9 @@ def fit_lang(
     cfg = LangConfig(method=method, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,
                      min_coverage=min_coverage, prune_unseen=prune_unseen, seed=seed, backend=backend)
     cfg.check()
-    from genls_cli.formats.atomic import check_writable
+    from genls_cli.outputs import check_outputs
 
-    check_writable(output)
+    check_outputs(files=[output], reads=[scene_ply, ae])
 
     import torch
 

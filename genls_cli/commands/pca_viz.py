@@ -88,6 +88,11 @@ def pca_viz(
         levels = (level,)
     else:
         levels = cloud.levels
+    from genls_cli.outputs import check_outputs
+
+    check_outputs(files=[output / f"pca_{lv}.ply" for lv in levels],
+                  dirs=[output, *([output / lv for lv in levels] if scene is not None else [])],
+                  reads=[scene_ply, ae])
 
     import cv2
     import numpy as np
@@ -95,7 +100,7 @@ def pca_viz(
 
     from genls_cli.device import resolve_device
     from genls_cli.fitting.gaussians import Gaussians
-    from genls_cli.formats.atomic import write_bytes_atomic
+    from genls_cli.formats.atomic import StagedFiles
     from genls_cli.formats.ply import write_ply
     from genls_cli.viz.pca import colored_cloud, pca_colors, render_colors
 
@@ -121,36 +126,37 @@ def pca_viz(
         names = [v.strip() for v in views.split(",") if v.strip()]
         cams = list(sc.cameras) if names in ([], ["all"]) else [sc.camera(n) for n in names]
 
-    output.mkdir(parents=True, exist_ok=True)
     g = Gaussians.from_cloud(cloud, dev)
     result = {"ply": str(scene_ply), "space": space, "device": dev, "gaussians": cloud.num, "levels": {}}
-    for lv in levels:
-        with progress(transient=True) as bar:
-            task = bar.add_task(f"pca {lv} ({space})", total=cloud.num, status="")
-            with torch.no_grad():
-                colors, pca, used = pca_colors(g.lang[lv], space, model, sample, seed, batch_size, lo, hi,
-                                               lambda done, total: bar.update(task, completed=done, status=""))
-        col = colors.cpu().numpy()
-        ply_out = output / f"pca_{lv}.ply"
-        write_ply(ply_out, colored_cloud(cloud, col))
-        pngs = []
-        for cam in cams:
-            with torch.no_grad():
-                img = render_colors(g, colors, cam, bg, backend)
-            ok, buf = cv2.imencode(".png", cv2.cvtColor(np.round(img * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise GenlsError(f"could not encode the render of {cam.name}")
-            png = output / lv / f"{cam.stem}.png"
-            png.parent.mkdir(parents=True, exist_ok=True)
-            write_bytes_atomic(png, buf.tobytes())
-            pngs.append(str(png))
-        result["levels"][lv] = {"ply": str(ply_out), "pngs": pngs, "fitted_on": used,
-                                "explained_variance": [round(v, 6) for v in pca.explained],
-                                "percentiles": {"low": lo, "high": hi, "low_values": pca.lo.tolist(),
-                                                "high_values": pca.hi.tolist()}}
-        ev = ", ".join(f"{100 * v:.1f}%" for v in pca.explained)
-        log(f"level {lv}: PCA on {used} of {cloud.num} Gaussians explains {ev}; wrote {ply_out}"
-            + (f" and {len(pngs)} PNGs in {output / lv}" if pngs else ""))
+    with StagedFiles() as staged:  # every level's files appear at the end, or none
+        for lv in levels:
+            with progress(transient=True) as bar:
+                task = bar.add_task(f"pca {lv} ({space})", total=cloud.num, status="")
+                with torch.no_grad():
+                    colors, pca, used = pca_colors(g.lang[lv], space, model, sample, seed, batch_size, lo, hi,
+                                                   lambda done, total: bar.update(task, completed=done, status=""))
+            col = colors.cpu().numpy()
+            ply_out = output / f"pca_{lv}.ply"
+            write_ply(staged.path(ply_out), colored_cloud(cloud, col))
+            pngs = []
+            for cam in cams:
+                with torch.no_grad():
+                    img = render_colors(g, colors, cam, bg, backend)
+                ok, buf = cv2.imencode(".png", cv2.cvtColor(np.round(img * 255).astype(np.uint8),
+                                                            cv2.COLOR_RGB2BGR))
+                if not ok:
+                    raise GenlsError(f"could not encode the render of {cam.name}")
+                png = output / lv / f"{cam.stem}.png"
+                staged.path(png).write_bytes(buf.tobytes())
+                pngs.append(str(png))
+            result["levels"][lv] = {"ply": str(ply_out), "pngs": pngs, "fitted_on": used,
+                                    "explained_variance": [round(v, 6) for v in pca.explained],
+                                    "percentiles": {"low": lo, "high": hi, "low_values": pca.lo.tolist(),
+                                                    "high_values": pca.hi.tolist()}}
+            ev = ", ".join(f"{100 * v:.1f}%" for v in pca.explained)
+            log(f"level {lv}: PCA on {used} of {cloud.num} Gaussians explains {ev}; wrote {ply_out}"
+                + (f" and {len(pngs)} PNGs in {output / lv}" if pngs else ""))
+        staged.commit()
     result["seconds"] = round(time.perf_counter() - start, 2)
     if json_out:
         emit_json(result)

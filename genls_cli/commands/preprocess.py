@@ -113,6 +113,11 @@ def preprocess(
     check_checkpoint(sam_model, sam_checkpoint)
     scene = load_scene(root, resolution)
     cameras = select_cameras(scene.cameras, images, shard_ij)
+    from genls_cli.formats.features import feature_path
+    from genls_cli.outputs import check_outputs
+
+    check_outputs(files=[feature_path(root, c.stem) for c in cameras], reads=[c.image_path for c in scene.cameras],
+                  own=[root / FEATURE_DIR])
     todo, skipped = split_done(root, cameras, overwrite)
     summary = Summary(selected=len(cameras), skipped=[c.name for c in skipped])
     if skipped:
@@ -138,14 +143,22 @@ def preprocess(
         pre = Preprocessor(sam, clip, gen, filt, device=dev, clip_batch_size=clip_batch_size)
         info.update(device=dev, sam={"model": sam_model, "checkpoint": str(sam_checkpoint) if sam_checkpoint else None},
                     clip=clip.describe(), generator=gen.as_dict(), filter=filt.as_dict())
-        with progress() as bar:
-            task = bar.add_task("preprocess", total=len(todo), status="")
-            for event in run_images(root, todo, pre):
-                summary.add(event)
-                if event.error:
-                    log(f"failed: {event.error}")
-                elapsed = max(1e-9, sum(sum(d["seconds"].values()) for d in summary.done))
-                bar.update(task, advance=1, status=f"{summary.masks_done / elapsed:.1f} masks/s")
+        try:
+            with progress() as bar:
+                task = bar.add_task("preprocess", total=len(todo), status="")
+                for event in run_images(root, todo, pre):
+                    summary.add(event)
+                    if event.error:
+                        log(f"failed: {event.error}")
+                    elapsed = max(1e-9, sum(sum(d["seconds"].values()) for d in summary.done))
+                    bar.update(task, advance=1, status=f"{summary.masks_done / elapsed:.1f} masks/s")
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the finished images' files are complete
+            from genls_cli import signals
+            from genls_cli.errors import Interrupted
+
+            raise Interrupted(f"{signals.stopped_by()} after {len(summary.done)} of {len(todo)} images: their "
+                              f"features are in {root / FEATURE_DIR}; run the same command again to do the rest"
+                              ) from None
 
     doc = summary.to_json(**info)
     if json_out:
@@ -195,6 +208,11 @@ def _import(root: Path, src: Path, resolution: int | None, images: str | None, o
         import fnmatch
 
         stems = [s for s in langsplat_stems(src) if fnmatch.fnmatchcase(s, images)]
+    from genls_cli.formats.features import FEATURE_DIR, feature_path
+    from genls_cli.outputs import check_outputs
+
+    check_outputs(files=[feature_path(root, s) for s in (stems if stems is not None else langsplat_stems(src))],
+                  reads=[src / f"{s}_{k}.npy" for s in langsplat_stems(src) for k in "fs"], own=[root / FEATURE_DIR])
     imported, skipped = import_scene(root, src, sizes, overwrite, stems)
     if json_out:
         emit_json({"imported": imported, "skipped": skipped, "output": str(root / "language_features")})

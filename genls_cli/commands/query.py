@@ -91,10 +91,13 @@ def query(
     if not all_texts:
         raise GenlsError("no query text given: pass TEXT arguments" + ("" if queries_given else " or --stdin"))
     all_texts = clean_queries(all_texts)
-    if output is not None:
-        from genls_cli.formats.atomic import check_writable
+    from genls_cli.outputs import check_outputs
 
-        check_writable(output)
+    folder = None
+    if scene is not None:
+        folder = out_dir if out_dir is not None else Path(f"query_{scene_lang.stem}")
+    check_outputs(files=_ply_paths(output, all_texts) if output is not None else [], dirs=[folder],
+                  reads=[scene_lang, ae])
 
     from genls_cli.device import resolve_device
     from genls_cli.models.clip import load_clip
@@ -120,12 +123,22 @@ def query(
         emit_json(doc)
 
 
+def _ply_paths(output: Path, texts: list[str]) -> list[Path]:
+    """The PLY of each query: OUTPUT for one query, OUTPUT_<query>.ply for several."""
+    from genls_cli.query.outputs import slug
+
+    if len(texts) == 1:
+        return [output]
+    taken: set[str] = set()
+    suffix = output.suffix or ".ply"
+    return [output.with_name(f"{output.stem}_{slug(t, taken)}{suffix}") for t in texts]
+
+
 def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Path | None) -> list[dict]:
     import time
 
     from genls_cli.formats.ply import write_ply
     from genls_cli.query.gaussians import gaussian_relevancy, select
-    from genls_cli.query.outputs import slug
 
     t0 = time.perf_counter()
     cache = None
@@ -140,12 +153,11 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     t2 = time.perf_counter()
     means = field.cloud.means
     out = []
-    taken: set[str] = set()
-    for sel in sels:
+    paths = _ply_paths(output, queries.texts) if output is not None else []
+    for qi, sel in enumerate(sels):
         s = sel.summary(means)
         if output is not None:
-            suffix = output.suffix or ".ply"
-            path = output if len(sels) == 1 else output.with_name(f"{output.stem}_{slug(sel.text, taken)}{suffix}")
+            path = paths[qi]
             if len(sel.index):
                 sub = field.cloud.subset(sel.index)
                 sub.meta = {**sub.meta, "query": sel.text.replace("\n", " "), "query_level": sel.level}

@@ -46,7 +46,10 @@ def synth(
 
     from genls_cli.synth.writer import check_out_dir, generate, get_preset
 
+    from genls_cli.outputs import check_outputs
+
     spec = get_preset(preset)  # fail before any work on a bad preset or folder
+    check_outputs(dirs=[out_dir])
     check_out_dir(out_dir, overwrite)
     start = time.perf_counter()
     with progress(transient=True) as bar:

@@ -244,18 +244,23 @@ def _config_dict(cfg: RGBConfig) -> dict:
 def train(trainer: RGBTrainer, until: int, on_step: Callable[[int, dict], None] | None = None,
           test_every: int = 0, on_eval: Callable[[int, dict], None] | None = None,
           save_every: int = 0, checkpoint: Path | None = None) -> float:
-    """Run iterations up to ``until``; returns the seconds spent. KeyboardInterrupt propagates
-    after the caller-visible state is consistent (between iterations)."""
+    """Run iterations up to ``until``; returns the seconds spent. A stop signal (Ctrl-C, SIGTERM)
+    takes effect between iterations (genls_cli.signals.deferred): KeyboardInterrupt propagates with
+    the trainer in the state an uninterrupted run passes through, ready to checkpoint."""
+    from genls_cli import signals
+
     start = time.perf_counter()
     def report(it: int) -> None:
         if test_every and it % test_every == 0 and trainer.test_cams and on_eval:
             on_eval(it, trainer.evaluate())
 
-    while trainer.iteration < until:
-        info = trainer.step(report)
-        it = trainer.iteration
-        if on_step:
-            on_step(it, info)
-        if save_every and checkpoint is not None and it % save_every == 0:
-            trainer.save_checkpoint(checkpoint)
+    with signals.deferred() as stop:
+        while trainer.iteration < until:
+            info = trainer.step(report)
+            it = trainer.iteration
+            if on_step:
+                on_step(it, info)
+            if save_every and checkpoint is not None and it % save_every == 0:
+                trainer.save_checkpoint(checkpoint)
+            stop.check()
     return time.perf_counter() - start

@@ -1,32 +1,124 @@
-"""Atomic writes: a temp file beside the target, renamed over it only once complete."""
+"""Atomic writes: a temp file beside the target, renamed over it only once complete.
+
+The temp file is ``.<name>.genls-partial-<host>-<pid>[suffix]``: a write killed with SIGKILL leaves
+it behind (the previous output stays intact); the name says what it is, and the next atomic write
+to the same target removes those of this host whose process is gone (docs/design.md, "Errors,
+outputs and signals"). Output directories are created only when the first file is written, so a
+command that fails before writing leaves the output side as it was.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import re
+import socket
 from pathlib import Path
 from typing import Iterator
 
 from genls_cli.errors import GenlsError
 
+PARTIAL = ".genls-partial-"
 
-def check_writable(path: str | Path) -> Path:
-    """Fail early (before any work) if ``path`` cannot be written."""
+
+def _host() -> str:
+    return re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname().split(".")[0]) or "host"
+
+
+def partial_path(path: str | Path, suffix: str | None = None, pid: int | None = None) -> Path:
+    """The temp file an atomic write of ``path`` uses in process ``pid`` (default: this one)."""
+    p = Path(path)
+    return p.with_name(f".{p.name}{PARTIAL}{_host()}-{os.getpid() if pid is None else pid}{suffix or ''}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_stale_partials(path: str | Path) -> list[Path]:
+    """Remove the temp files of earlier atomic writes of ``path`` on this host whose process is
+    gone (killed mid-write); returns them. Temp files of running processes are left alone."""
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
+    pattern = re.compile(re.escape(f".{p.name}{PARTIAL}{_host()}-") + r"(\d+)(\.[A-Za-z0-9]+)?$")
+    removed = []
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return removed
+    for e in entries:
+        m = pattern.match(e.name)
+        if m and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1))):
+            with contextlib.suppress(OSError):
+                os.unlink(e.path)
+                removed.append(Path(e.path))
+    return removed
+
+
+def _existing_ancestor(p: Path) -> Path:
+    q = p.absolute().parent
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    return q
+
+
+def check_writable(path: str | Path) -> Path:
+    """Fail early (before any work) if the file ``path`` cannot be written. Creates nothing."""
+    p = Path(path)
     if p.is_dir():
         raise GenlsError(f"{p}: is a directory, expected an output file path")
-    if not parent.exists():
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise GenlsError(f"{p}: cannot create output directory ({e.strerror})") from None
-    if not parent.is_dir():
-        raise GenlsError(f"{p}: cannot write here, {parent} is not a directory")
-    if not os.access(parent, os.W_OK):
-        raise GenlsError(f"{p}: output directory is not writable")
+    check_dir_writable(p.parent if str(p.parent) else Path("."), what=str(p))
     return p
+
+
+def check_dir_writable(folder: str | Path, what: str | None = None) -> Path:
+    """Fail early if files cannot be written into ``folder`` (created later if absent)."""
+    d = Path(folder)
+    name = what or str(d)
+    if d.exists() and not d.is_dir():
+        raise GenlsError(f"{name}: cannot write here, {d} is not a directory")
+    base = d if d.is_dir() else _existing_ancestor(d / "x")
+    if not base.is_dir():
+        raise GenlsError(f"{name}: cannot write here, {base} is not a directory")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise GenlsError(f"{name}: {'output directory' if base == d else base} is not writable")
+    return d
+
+
+def make_parents(p: Path) -> list[Path]:
+    """Create ``p``'s missing parent directories; returns those created, outermost first."""
+    parent = p.parent if str(p.parent) else Path(".")
+    missing = []
+    q = parent
+    while not q.exists() and q != q.parent:
+        missing.append(q)
+        q = q.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise GenlsError(f"{p}: cannot create output directory ({e.strerror})") from None
+    return missing[::-1]
+
+
+def remove_dirs(created: list[Path]) -> None:
+    """Remove directories :func:`make_parents` created, innermost first, if they are still empty."""
+    for d in reversed(created):
+        with contextlib.suppress(OSError):
+            d.rmdir()
+
+
+def _fresh_partial(p: Path, suffix: str | None) -> Path:
+    remove_stale_partials(p)
+    tmp = partial_path(p, suffix)
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()  # left by a dead process whose pid this one now has
+    return tmp
 
 
 @contextlib.contextmanager
@@ -34,25 +126,69 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path in the target's directory; rename it to ``path`` on success.
 
     On any exception the temporary file is removed and ``path`` is left untouched.
-    ``suffix`` keeps an extension that a writer insists on (``np.savez`` appends ``.npz``).
+    ``suffix`` keeps an extension that a writer insists on (cv2.imwrite picks the format by it).
     """
     p = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=suffix or ".tmp", dir=p.parent or ".")
-    os.close(fd)
-    tmp_path = Path(tmp)
+    created = make_parents(p)
+    tmp = _fresh_partial(p, suffix)
     try:
-        yield tmp_path
-        os.replace(tmp_path, p)
+        yield tmp
+        os.replace(tmp, p)
     except BaseException:
         with contextlib.suppress(OSError):
-            tmp_path.unlink()
+            tmp.unlink()
+        remove_dirs(created)
         raise
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+@contextlib.contextmanager
+def atomic_file(path: str | Path) -> Iterator:
+    """An open binary file that becomes ``path`` once the block completes (see atomic_path)."""
     with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+        with open(tmp, "wb") as f:
+            yield f
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    with atomic_file(path) as f:
+        f.write(data)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+class StagedFiles:
+    """Several outputs that appear together or not at all (as far as the file system allows).
+
+    ``path(target)`` gives the temp file to write ``target``'s content to; ``commit()`` renames
+    every temp file over its target once all are written; leaving the ``with`` block without
+    committing (an error, an interrupt) removes the temp files and leaves every target as it was.
+    """
+
+    def __init__(self) -> None:
+        self._stack = contextlib.ExitStack()
+        self._pending: list[tuple[Path, Path]] = []
+        self._created: list[Path] = []
+
+    def __enter__(self) -> "StagedFiles":
+        return self
+
+    def path(self, target: str | Path, suffix: str | None = None) -> Path:
+        p = check_writable(target)
+        self._created += make_parents(p)
+        tmp = _fresh_partial(p, suffix)
+        self._pending.append((tmp, p))
+        return tmp
+
+    def commit(self) -> None:
+        for tmp, p in self._pending:
+            os.replace(tmp, p)
+        self._pending, self._created = [], []
+
+    def __exit__(self, *exc) -> None:
+        for tmp, _ in self._pending:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        remove_dirs(self._created)
+        self._pending, self._created = [], []

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from genls_cli.errors import GenlsError, require_dir, require_file
-from genls_cli.formats.atomic import atomic_path
+from genls_cli.formats.atomic import atomic_file
 
 FEATURE_LEVELS = ("default", "s", "m", "l")
 FEATURE_DIR = "language_features"
@@ -94,8 +94,8 @@ def feature_path(scene_dir: str | Path, stem: str) -> Path:
 
 def write_features(path: str | Path, feats: ImageFeatures) -> None:
     """Write atomically; an interrupted run never leaves a truncated NPZ."""
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez_compressed(tmp, features=feats.features.astype(np.float16),
+    with atomic_file(path) as f:  # a file object: the temp name must not end in .npz (globbed)
+        np.savez_compressed(f, features=feats.features.astype(np.float16),
                             seg_maps=feats.seg_maps.astype(np.int32))
 
 
@@ -152,13 +152,14 @@ def import_langsplat(f_path: str | Path, s_path: str | Path) -> ImageFeatures:
     return make_features(features, seg)
 
 
-def export_langsplat(feats: ImageFeatures, out_dir: str | Path, stem: str) -> tuple[Path, Path]:
+def export_langsplat(feats: ImageFeatures, out_dir: str | Path, stem: str, staged=None) -> tuple[Path, Path]:
+    """Write ``<stem>_f.npy`` and ``<stem>_s.npy``; through ``staged`` (formats.atomic.StagedFiles)
+    they appear only when the caller commits."""
     out = Path(out_dir)
     f_path, s_path = out / f"{stem}_f.npy", out / f"{stem}_s.npy"
-    with atomic_path(f_path, suffix=".npy") as tmp:
-        np.save(tmp, feats.features.astype(np.float32))
-    with atomic_path(s_path, suffix=".npy") as tmp:
-        np.save(tmp, feats.seg_maps.astype(np.float32))
+    for path, array in ((f_path, feats.features), (s_path, feats.seg_maps)):
+        with atomic_file(staged.path(path) if staged is not None else path) as f:
+            np.save(f, array.astype(np.float32))
     return f_path, s_path
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from genls_cli.errors import GenlsError, require_dir
+from genls_cli.formats.atomic import StagedFiles
 from genls_cli.formats.features import (export_langsplat, feature_path, import_langsplat, is_valid_feature_file,
                                         langsplat_stems, list_feature_files, read_features, write_features)
 
@@ -19,11 +20,15 @@ def export_scene(scene_dir: str | Path, out_dir: str | Path, stems: list[str] | 
     if not files:
         raise GenlsError(f"{root}: no language_features/*.npz to export (run genls preprocess first)")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from genls_cli.outputs import check_outputs
+
+    check_outputs(files=[out / f"{f.stem}_{k}.npy" for f in files for k in "fs"], dirs=[out], reads=files)
     done = []
-    for f in files:
-        export_langsplat(read_features(f), out, f.stem)
-        done.append(f.stem)
+    with StagedFiles() as staged:  # all pairs appear at the end, or none
+        for f in files:
+            export_langsplat(read_features(f), out, f.stem, staged)
+            done.append(f.stem)
+        staged.commit()
     return done
 
 
@@ -42,21 +47,23 @@ def import_scene(scene_dir: str | Path, src_dir: str | Path, sizes: dict[str, tu
     if not all_stems:
         raise GenlsError(f"{src}: no LangSplat feature pairs (<stem>_f.npy with <stem>_s.npy)")
     imported, skipped = [], []
-    for stem in all_stems:
-        target = feature_path(scene_dir, stem)
-        if not overwrite and target.exists() and is_valid_feature_file(target):
-            skipped.append(stem)
-            continue
-        feats = import_langsplat(src / f"{stem}_f.npy", src / f"{stem}_s.npy")
-        if sizes is not None:
-            if stem not in sizes:
-                raise GenlsError(f"{src / (stem + '_f.npy')}: no image of the scene has the stem {stem!r}")
-            w, h = sizes[stem]
-            if feats.size != (h, w):
-                raise GenlsError(
-                    f"{src / (stem + '_s.npy')}: segmentation maps are {feats.size[1]}x{feats.size[0]} but the "
-                    f"image is used at {w}x{h}; preprocess at the same --resolution"
-                )
-        write_features(target, feats)
-        imported.append(stem)
+    with StagedFiles() as staged:  # every file is checked before the first one appears
+        for stem in all_stems:
+            target = feature_path(scene_dir, stem)
+            if not overwrite and target.exists() and is_valid_feature_file(target):
+                skipped.append(stem)
+                continue
+            feats = import_langsplat(src / f"{stem}_f.npy", src / f"{stem}_s.npy")
+            if sizes is not None:
+                if stem not in sizes:
+                    raise GenlsError(f"{src / (stem + '_f.npy')}: no image of the scene has the stem {stem!r}")
+                w, h = sizes[stem]
+                if feats.size != (h, w):
+                    raise GenlsError(
+                        f"{src / (stem + '_s.npy')}: segmentation maps are {feats.size[1]}x{feats.size[0]} but "
+                        f"the image is used at {w}x{h}; preprocess at the same --resolution"
+                    )
+            write_features(staged.path(target), feats)
+            imported.append(stem)
+        staged.commit()
     return imported, skipped

@@ -153,7 +153,9 @@ def find_colmap_model(root: Path) -> Path | None:
 # ---------------------------------------------------------------------------- COLMAP
 
 def load_colmap(root: Path, sparse: Path, resolution: int | None, images: str = "images") -> Scene:
-    import pycolmap
+    from genls_cli.signals import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     image_dir = root / images
     if not image_dir.is_dir():
