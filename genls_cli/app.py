@@ -105,10 +105,24 @@ def _run(argv: list[str] | None) -> None:
         _fail(f"{where}{e.strerror or e}", 2)
     except KeyboardInterrupt:
         _fail(signals.stopped_by(), signals.exit_code())
+    except Exception as e:  # e.g. an ImportError when the signal came during an import
+        if not _caused_by_interrupt(e):
+            raise
+        _fail(signals.stopped_by(), signals.exit_code())
     if rv == 130:  # typer turns a bare KeyboardInterrupt into exit code 130, whatever the signal
         _fail(signals.stopped_by(), signals.exit_code())
     if isinstance(rv, int) and rv:
         sys.exit(rv)
+
+
+def _caused_by_interrupt(e: BaseException | None) -> bool:
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def _fail(message: str, code: int) -> None:

@@ -194,9 +194,13 @@ def test_ctrl_c_saves_a_checkpoint_and_a_ply_then_resumes(tiny_scene, tmp_path):
                 "from genls_cli.app import main; main()")
     proc = subprocess.Popen([sys.executable, "-c", env_code, str(tiny_scene), str(out)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(6)
+    seen = ""
+    while "fit-rgb:" not in seen and proc.poll() is None:  # training starts after this line
+        seen += proc.stderr.readline()
+    time.sleep(1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
+    err = seen + err
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "--resume" in err
     ckpt = tmp_path / "scene.ply.ckpt.safetensors"

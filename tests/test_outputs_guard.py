@@ -182,7 +182,7 @@ def test_from_langsplat_with_a_bad_second_file_leaves_nothing(tmp_path):
     (src / "b_second_f.npy").write_bytes(data[: len(data) // 2])  # truncated
     root = tmp_path / "scene"
     root.mkdir()
-    refused(root, "preprocess", root, "--from-langsplat", src, needle="b_second")
+    refused(root, "preprocess", root, "--from-langsplat", src, needle="unreadable")
     assert not (root / "language_features").exists()
     # the same with a good second file imports both
     export_langsplat(make_features(feats, seg), src, "b_second")

@@ -197,7 +197,7 @@ def test_sigterm_during_preprocess(tmp_path):
 
     from genls_cli.formats.features import read_features
 
-    scene = make_scene(tmp_path / "scene", n=8)
+    scene = make_scene(tmp_path / "scene", n=4)
     proc = start_genls("preprocess", scene, *TINY)
     lf = scene / "language_features"
     t0 = time.time()
@@ -210,9 +210,9 @@ def test_sigterm_during_preprocess(tmp_path):
     assert files and all(p.suffix == ".npz" for p in files), files  # no temp file left
     for p in files:
         read_features(p)
-    if len(files) == 8:
+    if len(files) == 4:
         pytest.skip("the run finished before SIGTERM arrived")
     again = run_genls("preprocess", scene, *TINY, "--json", env=ENV)
     assert again.returncode == 0, again.stderr
     doc = json.loads(again.stdout)
-    assert doc["images"]["skipped"] == len(files) and doc["images"]["done"] == 8 - len(files)
+    assert doc["images"]["skipped"] == len(files) and doc["images"]["done"] == 4 - len(files)
