@@ -9,7 +9,7 @@ import typer
 
 from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
                                     LossOpt, LrOpt, NormOpt, PatienceOpt, SharedParentOpt, TrainProgress, ValOpt,
-                                    quiet_on_other_ranks, rank, world_size)
+                                    check_ae_outputs, quiet_on_other_ranks, rank, world_size)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
 
@@ -65,6 +65,9 @@ def ae_ablate(
         if rank() == 0:
             for line in describe_split(train, val):
                 console().print(line, markup=False, highlight=False)
+        check_ae_outputs([output / f"ae_k{k}.safetensors" for k in ks]
+                         + [output / f"ae_k{k}.safetensors.resume" for k in ks]
+                         + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")], [output], [*train, *val])
         from genls_cli.ae.ablate import run_ablation
         from genls_cli.ae.distributed import init_distributed
 

@@ -9,7 +9,7 @@ import typer
 
 from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
                                     LossOpt, LrOpt, NormOpt, PatienceOpt, SharedParentOpt, TrainProgress, ValOpt, fmt,
-                                    quiet_on_other_ranks, rank, world_size)
+                                    check_ae_outputs, quiet_on_other_ranks, rank, world_size)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
 
@@ -47,7 +47,6 @@ def ae_pretrain(
     """
     from genls_cli.ae.config import TrainConfig, parse_dims
     from genls_cli.ae.data import describe_split, split_scenes
-    from genls_cli.formats.atomic import check_writable
 
     with quiet_on_other_ranks():
         cfg = TrainConfig(latent_dim=latent_dim, encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
@@ -56,12 +55,13 @@ def ae_pretrain(
                           seed=seed, buffer_rows=buffer_rows, feature_dim=feature_dim)
         cfg.check(world_size())
         train, val = split_scenes(feature_dirs, val_scenes or [], feature_dim, allow_shared_parent)
-        check_writable(output)
         if rank() == 0:
             for line in describe_split(train, val):
                 console().print(line, markup=False, highlight=False)
         from genls_cli.ae.distributed import init_distributed
         from genls_cli.ae.train import resume_path, train_autoencoder
+
+        check_ae_outputs([output, resume_path(output)], [], [*train, *val])
 
         dist = init_distributed(device)
         try:

@@ -52,11 +52,13 @@ def synth(
 
     from genls_cli.synth.writer import check_out_dir, generate, get_preset
 
+    from genls_cli.outputs import check_outputs
     from genls_cli.synth.dialects import check_format
 
     spec = get_preset(preset)  # fail before any work on a bad preset, format or folder
     if format is not None:
         check_format(format)
+    check_outputs(dirs=[out_dir])
     check_out_dir(out_dir, overwrite)
     start = time.perf_counter()
     with progress(transient=True) as bar:

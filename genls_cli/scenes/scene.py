@@ -206,7 +206,9 @@ def downscaled_intrinsics(path: Path, K: np.ndarray, size: tuple[int, int], fact
 
 def load_colmap(root: Path, sparse: Path, resolution: int | None, images: str = "images",
                 background=(0.0, 0.0, 0.0), warn: Warn = stderr_warning) -> Scene:
-    import pycolmap
+    from genls_cli.signals import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     image_dir = root / images
     if not image_dir.is_dir():

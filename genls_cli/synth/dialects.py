@@ -67,9 +67,9 @@ def write_dialect(root: Path, fmt: str, test_names: set[str]) -> dict[str, str]:
 # ---------------------------------------------------------------------------- shared
 
 def _model(root: Path):
-    import pycolmap
+    from genls_cli.signals import import_pycolmap
 
-    return pycolmap.Reconstruction(str(root / "sparse" / "0"))
+    return import_pycolmap().Reconstruction(str(root / "sparse" / "0"))
 
 
 def _images(rec) -> list:
