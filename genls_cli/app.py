@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
+import click
 import typer
 
 from genls_cli import __version__
@@ -66,14 +67,14 @@ def main(argv: list[str] | None = None) -> None:
     non-zero exit, never a traceback or a usage box."""
     try:
         rv = app(prog_name="genls", args=argv, standalone_mode=False)
-    except typer.TyperException as e:  # click's usage errors, as vendored by typer
+    except click.ClickException as e:  # usage errors: unknown flag, bad value, missing argument
         ctx = getattr(e, "ctx", None)
         if type(e).__name__ == "NoArgsIsHelpError":  # `genls` or `genls CMD` alone: the help was shown
             sys.exit(2)
         where = f"{ctx.command_path}: " if ctx is not None else ""
         hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
         _fail(f"{where}{e.format_message()}{hint}", getattr(e, "exit_code", 2))
-    except typer.Abort:
+    except click.exceptions.Abort:
         _fail("interrupted", 130)
     except GenlsError as e:
         _fail(str(e), e.exit_code)
