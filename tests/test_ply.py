@@ -101,6 +101,7 @@ def test_reads_ascii_ply(tmp_path):
     names = threedgs_names(0)
     elements = np.zeros(3, dtype=[(name, "f4") for name in names])
     elements["x"] = [1, 2, 3]
+    elements["rot_0"] = 1  # a valid rotation: the reader refuses zero quaternions
     path = tmp_path / "ascii.ply"
     PlyData([PlyElement.describe(elements, "vertex")], text=True).write(str(path))
     np.testing.assert_array_equal(read_ply(path).means[:, 0], [1, 2, 3])

@@ -2,7 +2,8 @@
 
 A scene is a directory of per-image feature files: genls ``<stem>.npz`` (``features`` (M, D)
 float16) or LangSplat ``<stem>_f.npy`` (M, D) float32, given as the scene root or its
-``language_features/`` folder. Scanning reads only the array headers; rows are read file by file
+``language_features/`` folder. Scanning reads only the array headers (checked against the files'
+sizes before anything is allocated: :mod:`genls_cli.formats.arrays`); rows are read file by file
 when needed, so any number of scenes can be used without holding them in memory.
 
 Every row is used as stored: nothing is de-duplicated (LangSplat's ``default`` level repeats the
@@ -17,7 +18,6 @@ one file (float16, so 1 KiB per 512-d row) and a shuffled copy of it while it is
 
 from __future__ import annotations
 
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -25,7 +25,8 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from genls_cli.errors import GenlsError, require_dir
-from genls_cli.formats.features import FEATURE_DIR
+from genls_cli.formats.arrays import load_npy, load_npz, npy_file_header, npz_headers
+from genls_cli.formats.features import FEATURE_DIR, FILE_ARRAYS
 
 
 @dataclass(frozen=True)
@@ -78,45 +79,13 @@ def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
     return scene
 
 
-def _header(fh) -> tuple[tuple[int, ...], np.dtype]:
-    version = np.lib.format.read_magic(fh)
-    if version == (1, 0):
-        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
-    else:
-        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
-    return shape, dtype
-
-
 def _scan_npz(p: Path) -> FeatureFile:
-    try:
-        with zipfile.ZipFile(p) as zf:
-            names = set(zf.namelist())
-            if "features.npy" not in names or "seg_maps.npy" not in names:
-                raise GenlsError(f"{p}: not a genls feature file (needs 'features' and 'seg_maps')")
-            with zf.open("features.npy") as fh:
-                shape, dtype = _header(fh)
-    except GenlsError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-        raise GenlsError(f"{p}: unreadable feature file ({e})") from None
-    return _file(p, "npz", shape, dtype)
+    heads = npz_headers(p, FILE_ARRAYS)
+    return FeatureFile(p, "npz", *heads["features"].shape)
 
 
 def _scan_npy(p: Path) -> FeatureFile:
-    try:
-        with open(p, "rb") as fh:
-            shape, dtype = _header(fh)
-    except (OSError, ValueError, EOFError) as e:
-        raise GenlsError(f"{p}: unreadable LangSplat feature file ({e})") from None
-    return _file(p, "langsplat", shape, dtype)
-
-
-def _file(p: Path, kind: str, shape, dtype) -> FeatureFile:
-    if len(shape) != 2:
-        raise GenlsError(f"{p}: features have shape {tuple(shape)}, expected (M, D)")
-    if np.dtype(dtype).kind != "f":
-        raise GenlsError(f"{p}: features have dtype {np.dtype(dtype)}, expected floats")
-    return FeatureFile(p, kind, int(shape[0]), int(shape[1]))
+    return FeatureFile(p, "langsplat", *npy_file_header(p, FILE_ARRAYS["features"], "features").shape)
 
 
 def scan_scenes(paths: Sequence[str | Path], feature_dim: int = 512, what: str = "training") -> list[Scene]:
@@ -143,14 +112,10 @@ def check_disjoint(train: Sequence[Scene], val: Sequence[Scene]) -> None:
 
 def read_rows(f: FeatureFile, feature_dim: int = 512) -> np.ndarray:
     """All rows of one file: (rows, D) float16, unit length. Bad rows are an error."""
-    try:
-        if f.kind == "npz":
-            with np.load(f.path, allow_pickle=False) as z:
-                arr = z["features"]
-        else:
-            arr = np.load(f.path, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-        raise GenlsError(f"{f.path}: unreadable feature file ({e})") from None
+    if f.kind == "npz":
+        arr = load_npz(f.path, {"features": FILE_ARRAYS["features"]})["features"]
+    else:
+        arr = load_npy(f.path, FILE_ARRAYS["features"], "features")
     if arr.ndim != 2 or arr.shape != (f.rows, feature_dim):
         raise GenlsError(f"{f.path}: features have shape {arr.shape}, expected ({f.rows}, {feature_dim}) "
                          "(file changed since it was scanned?)")

@@ -13,17 +13,24 @@ convert both ways, so scenes preprocessed by LangSplat (and its successors) work
 
 from __future__ import annotations
 
-import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from genls_cli.errors import GenlsError, require_dir, require_file
+from genls_cli.formats.arrays import ArraySpec, load_npy, load_npz
 from genls_cli.formats.atomic import atomic_path
 
 FEATURE_LEVELS = ("default", "s", "m", "l")
 FEATURE_DIR = "language_features"
+UNIT_TOLERANCE = 0.01  # |L2 norm - 1| allowed for a stored feature (float16 rounding is < 0.0005)
+MAX_FEATURE_DIM = 8192  # CLIP widths are 512-1280
+MAX_IMAGE_SIDE = 32768  # pixels, per side of a segmentation map
+FILE_ARRAYS = {  # the arrays of a feature file, as read
+    "features": ArraySpec("f", 2, (None, MAX_FEATURE_DIM)),
+    "seg_maps": ArraySpec("iu", 3, (None, MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)),
+}
 
 
 @dataclass
@@ -68,8 +75,9 @@ def validate(features: np.ndarray, seg_maps: np.ndarray) -> str | None:
         return f"seg_maps has an empty image size {seg_maps.shape[1:]}"
     if seg_maps.dtype.kind not in "iu":
         return f"seg_maps has dtype {seg_maps.dtype}, expected integers"
-    if not np.isfinite(features.astype(np.float32)).all():
-        return "features contains NaN or inf"
+    finite = np.isfinite(features.astype(np.float32)).all(axis=1)
+    if not finite.all():
+        return f"features row {np.flatnonzero(~finite)[0]} contains NaN or inf"
     if seg_maps.size:
         lo, hi = int(seg_maps.min()), int(seg_maps.max())
         if lo < -1 or hi >= features.shape[0]:
@@ -100,20 +108,27 @@ def write_features(path: str | Path, feats: ImageFeatures) -> None:
 
 
 def read_features(path: str | Path) -> ImageFeatures:
+    """Read a genls feature file. Sizes are checked from the array headers before anything is
+    read (see :mod:`genls_cli.formats.arrays`), then dtypes, values and unit length."""
     p = require_file(path, "feature file")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            if "features" not in z or "seg_maps" not in z:
-                raise GenlsError(f"{p}: not a genls feature file (needs 'features' and 'seg_maps')")
-            features, seg_maps = z["features"], z["seg_maps"]
-    except GenlsError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-        raise GenlsError(f"{p}: unreadable feature file ({e})") from None
-    problem = validate(features, seg_maps)
+    arrays = load_npz(p, FILE_ARRAYS)
+    features, seg_maps = arrays["features"], arrays["seg_maps"]
+    problem = validate(features, seg_maps) or unit_rows_problem(features)
     if problem:
         raise GenlsError(f"{p}: {problem}")
     return ImageFeatures(features, seg_maps.astype(np.int32, copy=False))
+
+
+def unit_rows_problem(features: np.ndarray) -> str | None:
+    """What is wrong when a row of ``features`` is not a unit vector (within UNIT_TOLERANCE)."""
+    if not len(features):
+        return None
+    norm = np.linalg.norm(features.astype(np.float32), axis=1)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > UNIT_TOLERANCE)
+    if len(bad):
+        return (f"features row {bad[0]} has L2 norm {norm[bad[0]]:.4g} ({len(bad)} such rows); feature "
+                f"files hold unit vectors (|norm - 1| <= {UNIT_TOLERANCE})")
+    return None
 
 
 def is_valid_feature_file(path: str | Path) -> bool:
@@ -137,11 +152,8 @@ def list_feature_files(directory: str | Path) -> list[Path]:
 def import_langsplat(f_path: str | Path, s_path: str | Path) -> ImageFeatures:
     """Read LangSplat's ``<stem>_f.npy`` and ``<stem>_s.npy`` pair."""
     fp, sp = require_file(f_path, "LangSplat feature file"), require_file(s_path, "LangSplat segmentation file")
-    try:
-        features = np.load(fp, allow_pickle=False)
-        seg = np.load(sp, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
-        raise GenlsError(f"{fp.parent}: unreadable LangSplat files ({e})") from None
+    features = load_npy(fp, FILE_ARRAYS["features"], "features")
+    seg = load_npy(sp, replace(FILE_ARRAYS["seg_maps"], kinds="fiu"), "segmentation maps")
     if seg.ndim == 3 and seg.shape[0] == 4 and seg.dtype.kind == "f":
         if not np.isfinite(seg).all() or not np.array_equal(seg, np.round(seg)):
             raise GenlsError(f"{sp}: segmentation map holds non-integer values")

@@ -13,6 +13,7 @@ comments at all, since some viewers (SIBR) reject header comments.
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,16 @@ from genls_cli.formats.atomic import atomic_path
 LEVELS = ("s", "m", "l")
 SH_C0 = 0.28209479177387814
 F_REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
-MAX_HEADER_BYTES = 10_000  # the antimatter15 viewer reads only the first 10 KB
+MAX_HEADER_BYTES = 10_000  # the antimatter15 viewer reads only the first 10 KB (what genls writes)
+MAX_READ_HEADER_BYTES = 1 << 20  # what genls reads: a header longer than 1 MiB is not a Gaussian PLY
+# Value bounds of the reader (docs/design.md, "Errors, outputs and signals"): a log scale above
+# log(float32 max) = 88.72 is an infinite scale once activated; a quaternion must have a norm
+# whose square is a normal float32, as the rasterizer normalises it in float32.
+MAX_LOG_SCALE = float(np.log(np.finfo(np.float32).max))
+QUAT_NORM_RANGE = (1e-18, 1e18)
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+              "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+              "double": 8, "float64": 8}
 _LANG_RE = re.compile(r"^lang_([a-z]+)_(\d+)$")
 _META_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -136,20 +146,103 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
         meta["lang_dim"] = str(cloud.lang_dim)
         meta["levels"] = ",".join(cloud.levels)
         for key, value in meta.items():
-            value = str(value)
-            if not _META_KEY_RE.match(key) or "\n" in value or "\r" in value:
-                raise ValueError(f"metadata {key!r}={value!r} cannot be stored in a PLY comment")
-            lines.append(f"comment genls {key}={value}")
+            if not _META_KEY_RE.match(key):
+                raise ValueError(f"metadata key {key!r} cannot be stored in a PLY comment")
+            lines.append(f"comment genls {key}={encode_meta_value(str(value))}")
     lines.append(f"element vertex {n}")
     lines += [f"property float {name}" for name in names]
     lines.append("end_header")
     header = ("\n".join(lines) + "\n").encode("ascii")
     if len(header) > MAX_HEADER_BYTES:
-        raise ValueError(f"PLY header would be {len(header)} bytes (> {MAX_HEADER_BYTES})")
+        raise GenlsError(f"{path}: its PLY header would be {len(header)} bytes, over the {MAX_HEADER_BYTES} "
+                         "that viewers read (metadata too long)")
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(header)
             f.write(data.astype("<f4", copy=False).tobytes())
+
+
+def encode_meta_value(value: str) -> str:
+    """A metadata value as it is written after ``key=`` in an ASCII PLY comment: as is when it is
+    printable ASCII without surrounding blanks and does not start with a double quote, else as a
+    JSON string (``"th\\u00e9i\\u00e8re"``). :func:`decode_meta_value` inverts it exactly."""
+    plain = value.isascii() and value.isprintable() and value == value.strip() and not value.startswith('"')
+    return value if plain else json.dumps(value, ensure_ascii=True)
+
+
+def decode_meta_value(text: str) -> str:
+    """Inverse of :func:`encode_meta_value` (a value in double quotes is a JSON string)."""
+    if text.startswith('"'):
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            return text
+        if isinstance(value, str):
+            return value
+    return text
+
+
+def check_declared_sizes(p: Path) -> None:
+    """Refuse a PLY whose header declares more data than the file holds, before plyfile reads it
+    (it would allocate what the header declares): the element counts times the smallest row
+    each can have (a list counts only its length field; an ASCII value at least 2 characters)
+    must fit in the bytes after ``end_header``."""
+    with open(p, "rb") as f:
+        head = f.read(MAX_READ_HEADER_BYTES)
+    at = head.find(b"end_header")
+    if at < 0:
+        if p.stat().st_size > MAX_READ_HEADER_BYTES and head.startswith(b"ply"):
+            raise GenlsError(f"{p}: no end_header in the first {MAX_READ_HEADER_BYTES} bytes")
+        return  # not a PLY at all: plyfile says what is wrong
+    nl = head.find(b"\n", at)
+    if nl < 0:
+        return
+    binary, elements = True, []
+    for raw in head[:at].split(b"\n"):
+        words = raw.decode("ascii", "replace").split()
+        if len(words) >= 2 and words[0] == "format":
+            binary = words[1] != "ascii"
+        elif len(words) >= 3 and words[0] == "element":
+            if not words[2].isdigit():
+                return  # malformed: plyfile says what is wrong
+            elements.append([words[1], int(words[2]), 0])
+        elif len(words) >= 3 and words[0] == "property" and elements:
+            kind = words[2] if words[1] == "list" else words[1]
+            elements[-1][2] += _PLY_SIZES.get(kind, 1) if binary else 2
+    need = sum(count * row for _, count, row in elements)
+    have = p.stat().st_size - (nl + 1)
+    if need > have:
+        what = ", ".join(f"{count} {name} elements of {row} bytes" for name, count, row in elements if count)
+        raise GenlsError(f"{p}: the header declares {what} ({need} bytes at least) but {have} bytes follow "
+                         "it (a truncated file or a forged element count)")
+
+
+def check_values(p: Path, data: np.ndarray, names: list[str]) -> None:
+    """Refuse values the float32 pipeline cannot use, naming the first bad vertex and property:
+    NaN or inf anywhere, a log scale whose exp overflows (> MAX_LOG_SCALE), a quaternion whose
+    norm is outside QUAT_NORM_RANGE."""
+    bad: list[tuple[int, str, str]] = []
+    for name in names:
+        col = np.asarray(data[name], np.float32)
+        wrong = ~np.isfinite(col)
+        why = "is not finite (NaN or inf)"
+        if name.startswith("scale_") and not wrong.any():
+            wrong = col > MAX_LOG_SCALE
+            why = f"is a log scale whose exp overflows float32 (log scales must be <= {MAX_LOG_SCALE:.2f})"
+        if wrong.any():
+            r = int(np.argmax(wrong))
+            bad.append((r, name, f"{name} = {col[r]:g} {why}"))
+    if bad:
+        r, _, msg = min(bad)
+        raise GenlsError(f"{p}: vertex {r}: {msg}")
+    rot = np.stack([np.asarray(data[f"rot_{i}"], np.float64) for i in range(4)], 1)
+    norm = np.linalg.norm(rot, axis=1)
+    lo, hi = QUAT_NORM_RANGE
+    wrong = (norm < lo) | (norm > hi)
+    if wrong.any():
+        r = int(np.argmax(wrong))
+        raise GenlsError(f"{p}: vertex {r}: the quaternion rot_0..rot_3 has norm {norm[r]:g}; a rotation "
+                         f"needs a norm in [{lo:g}, {hi:g}]")
 
 
 def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
@@ -160,6 +253,7 @@ def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
     from plyfile import PlyData
 
     p = require_file(path, "PLY file")
+    check_declared_sizes(p)
     try:
         ply = PlyData.read(str(p))
         vertex = ply["vertex"]
@@ -232,12 +326,13 @@ def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
         parts = comment.split(None, 1)
         if len(parts) == 2 and parts[0] == "genls" and "=" in parts[1]:
             key, value = parts[1].split("=", 1)
-            meta[key.strip()] = value.strip()
+            meta[key.strip()] = decode_meta_value(value.strip())
     if lang and "lang_dim" in meta and meta["lang_dim"] != str(next(iter(dims))):
         raise GenlsError(
             f"{p}: header says lang_dim={meta['lang_dim']} but the file has {next(iter(dims))} latent channels"
         )
 
+    check_values(p, data, names)
     cloud = GaussianCloud(
         means=cols(["x", "y", "z"]),
         sh=sh,
@@ -247,9 +342,4 @@ def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
         lang=lang,
         meta=meta,
     )
-    for name, arr in [("x/y/z", cloud.means), ("opacity", cloud.opacity_logits),
-                      ("scale", cloud.log_scales), ("rot", cloud.quats), ("f_dc/f_rest", cloud.sh),
-                      *[(f"lang_{lv}", v) for lv, v in lang.items()]]:
-        if not np.isfinite(arr).all():
-            raise GenlsError(f"{p}: non-finite values (NaN or inf) in {name}")
     return cloud
