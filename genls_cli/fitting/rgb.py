@@ -24,7 +24,7 @@ from genls_cli import __version__
 from genls_cli.errors import GenlsError
 from genls_cli.fitting import densify as D
 from genls_cli.fitting.adam import Adam
-from genls_cli.fitting.gaussians import PARAMS, init_from_points
+from genls_cli.fitting.gaussians import PARAMS, Gaussians, init_from_points
 from genls_cli.fitting.metrics import psnr, ssim
 from genls_cli.scenes import Camera, Scene
 
@@ -208,32 +208,84 @@ class RGBTrainer:
             save_file(self.state_tensors(), str(tmp), metadata=meta)
 
     def load_checkpoint(self, path: Path) -> None:
-        from safetensors import SafetensorError, safe_open
+        """Continue from a checkpoint. Its header is checked first (against the file's size, and
+        every tensor's shape against this run's layout with the checkpoint's Gaussian count), then
+        the values: a problem is one GenlsError naming the file and the tensor."""
+        from genls_cli.formats.ply import check_cloud_values
+        from genls_cli.formats.tensorfile import TensorInfo, dtype_name, load_tensors, read_header
 
         try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except (SafetensorError, OSError, ValueError) as e:
+            infos, meta = read_header(path)
+        except (ValueError, OSError) as e:
             raise GenlsError(f"{path}: not a readable checkpoint ({e})") from None
         if meta.get("kind") != "genls fit-rgb checkpoint":
             raise GenlsError(f"{path}: not a genls fit-rgb checkpoint")
-        if int(meta.get("cameras", -1)) != len(self.train_cams):
+        if _meta_int(path, meta, "cameras") != len(self.train_cams):
             raise GenlsError(f"{path}: checkpoint was made with {meta.get('cameras')} training images, "
                              f"the scene has {len(self.train_cams)}")
+        iteration, active_sh = _meta_int(path, meta, "iteration"), _meta_int(path, meta, "active_sh")
+        if not 0 <= active_sh <= self.cfg.sh_degree:
+            raise GenlsError(f"{path}: active SH degree {active_sh} is outside 0..{self.cfg.sh_degree} (--sh-degree)")
+        if "param.means" not in infos:
+            raise GenlsError(f"{path}: checkpoint has no tensor param.means")
+        count = infos["param.means"].shape[0] if infos["param.means"].shape else -1
+        per_gaussian = ("param.", "adam.m.", "adam.v.", "stats.")
+        for name, t in self.state_tensors().items():
+            got = infos.get(name)
+            if got is None:
+                raise GenlsError(f"{path}: checkpoint has no tensor {name}")
+            if name == "order":  # the cameras left in this epoch
+                need = f"({len(self.train_cams)} or fewer,) I64"
+                ok = got.dtype == "I64" and len(got.shape) == 1 and got.shape[0] <= len(self.train_cams)
+            else:
+                shape = (count, *t.shape[1:]) if name.startswith(per_gaussian) else tuple(t.shape)
+                need = TensorInfo(dtype_name(t.dtype), shape).describe()
+                ok = got.describe() == need
+            if not ok:
+                hint = f" (SH degree {self.cfg.sh_degree}: another --sh-degree?)" if name.endswith("sh_rest") else ""
+                raise GenlsError(f"{path}: tensor {name} is {got.describe()}, expected {need}{hint}")
+        try:
+            tensors = load_tensors(path, list(self.state_tensors()))
+        except ValueError as e:
+            raise GenlsError(f"{path}: unreadable checkpoint tensors ({e})") from None
+        for name, t in tensors.items():
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                row = int((~torch.isfinite(t.reshape(len(t), -1))).any(1).nonzero()[0, 0]) if t.ndim else 0
+                raise GenlsError(f"{path}: tensor {name} holds NaN or inf (first at row {row})")
+        try:
+            probe = Gaussians(*(tensors[f"param.{k}"] for k in PARAMS))
+            check_cloud_values(path, probe.to_cloud())  # what read_ply refuses, refused here too
+        except ValueError as e:  # GaussianCloud's own shape check
+            raise GenlsError(f"{path}: the checkpoint's Gaussians are inconsistent ({e})") from None
+        order = tensors["order"]
+        if len(order) and not bool(((order >= 0) & (order < len(self.train_cams))).all()):
+            raise GenlsError(f"{path}: tensor order names a camera outside 0..{len(self.train_cams) - 1}")
+        rng_before = self.generator.get_state()
+        try:
+            self.generator.set_state(tensors["rng"])
+        except RuntimeError as e:
+            self.generator.set_state(rng_before)
+            raise GenlsError(f"{path}: tensor rng is not a random generator state ({e})") from None
         for k in PARAMS:
             setattr(self.gaussians, k, tensors[f"param.{k}"].to(self.device))
         self.opt.load_state_tensors(tensors, self.device)
         self.stats = D.DensifyStats(*(tensors[f"stats.{n}"].to(self.device) for n in ("grad_accum", "denom", "max_radii")))
-        self.generator.set_state(tensors["rng"])
-        self.order = tensors["order"].tolist()
-        self.iteration = int(meta["iteration"])
-        self.active_sh = int(meta["active_sh"])
+        self.order = order.tolist()
+        self.iteration = iteration
+        self.active_sh = active_sh
         self._enable_grads()
 
     def cloud(self):
         meta = {"genls_version": __version__}
         return self.gaussians.to_cloud(meta)
+
+
+def _meta_int(path: Path, meta: dict[str, str], key: str) -> int:
+    """A non-negative integer of a checkpoint's metadata."""
+    value = meta.get(key)
+    if value is None or not value.strip().isdigit():
+        raise GenlsError(f"{path}: checkpoint metadata {key}={value!r} is not a non-negative integer")
+    return int(value)
 
 
 def _config_dict(cfg: RGBConfig) -> dict:

@@ -129,8 +129,8 @@ def property_names(sh_degree: int, levels: tuple[str, ...] = (), lang_dim: int =
     return names
 
 
-def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
-    """Write ``cloud`` atomically as a binary little-endian Gaussian PLY."""
+def vertex_table(cloud: GaussianCloud) -> tuple[list[str], np.ndarray]:
+    """(property names, (N, P) float32 rows): the vertex data as a PLY stores it."""
     n = cloud.num
     names = property_names(cloud.sh_degree, cloud.levels, cloud.lang_dim)
     columns = [cloud.means, np.zeros((n, 3), np.float32), cloud.sh[:, 0, :]]
@@ -139,6 +139,12 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
     columns += [cloud.lang[level] for level in cloud.levels]
     data = np.ascontiguousarray(np.concatenate([np.asarray(c, np.float32) for c in columns], 1))
     assert data.shape[1] == len(names)
+    return names, data
+
+
+def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
+    """Write ``cloud`` atomically as a binary little-endian Gaussian PLY."""
+    names, data = vertex_table(cloud)
 
     lines = ["ply", "format binary_little_endian 1.0"]
     if cloud.lang:
@@ -149,7 +155,7 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
             if not _META_KEY_RE.match(key):
                 raise ValueError(f"metadata key {key!r} cannot be stored in a PLY comment")
             lines.append(f"comment genls {key}={encode_meta_value(str(value))}")
-    lines.append(f"element vertex {n}")
+    lines.append(f"element vertex {len(data)}")
     lines += [f"property float {name}" for name in names]
     lines.append("end_header")
     header = ("\n".join(lines) + "\n").encode("ascii")
@@ -217,10 +223,10 @@ def check_declared_sizes(p: Path) -> None:
                          "it (a truncated file or a forged element count)")
 
 
-def check_values(p: Path, data: np.ndarray, names: list[str]) -> None:
-    """Refuse values the float32 pipeline cannot use, naming the first bad vertex and property:
+def check_values(p: Path, data, names: list[str], row: str = "vertex") -> None:
+    """Refuse values the float32 pipeline cannot use, naming the first bad ``row`` and property:
     NaN or inf anywhere, a log scale whose exp overflows (> MAX_LOG_SCALE), a quaternion whose
-    norm is outside QUAT_NORM_RANGE."""
+    norm is outside QUAT_NORM_RANGE. ``data[name]`` is the column of property ``name``."""
     bad: list[tuple[int, str, str]] = []
     for name in names:
         col = np.asarray(data[name], np.float32)
@@ -234,15 +240,21 @@ def check_values(p: Path, data: np.ndarray, names: list[str]) -> None:
             bad.append((r, name, f"{name} = {col[r]:g} {why}"))
     if bad:
         r, _, msg = min(bad)
-        raise GenlsError(f"{p}: vertex {r}: {msg}")
+        raise GenlsError(f"{p}: {row} {r}: {msg}")
     rot = np.stack([np.asarray(data[f"rot_{i}"], np.float64) for i in range(4)], 1)
     norm = np.linalg.norm(rot, axis=1)
     lo, hi = QUAT_NORM_RANGE
     wrong = (norm < lo) | (norm > hi)
     if wrong.any():
         r = int(np.argmax(wrong))
-        raise GenlsError(f"{p}: vertex {r}: the quaternion rot_0..rot_3 has norm {norm[r]:g}; a rotation "
+        raise GenlsError(f"{p}: {row} {r}: the quaternion rot_0..rot_3 has norm {norm[r]:g}; a rotation "
                          f"needs a norm in [{lo:g}, {hi:g}]")
+
+
+def check_cloud_values(p: Path, cloud: GaussianCloud, row: str = "Gaussian") -> None:
+    """:func:`check_values` for Gaussians not read from a PLY (a checkpoint's)."""
+    names, data = vertex_table(cloud)
+    check_values(p, {name: data[:, i] for i, name in enumerate(names)}, names, row)
 
 
 def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:

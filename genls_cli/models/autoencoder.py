@@ -16,7 +16,11 @@ state dict and are saved with the weights. ``norm="none"`` leaves plain Linear +
 Checkpoint (DESIGN.md section 4): a safetensors file whose tensors are the state dict (float32;
 BatchNorm's counters int64) and whose header metadata holds ``format = genls-autoencoder``,
 ``format_version`` and ``genls`` = a JSON document (architecture, normalisation, loss, training
-data, held-out metrics, genls version, weights sha256). Nothing is ever unpickled.
+data, held-out metrics, genls version, weights sha256). Nothing is ever unpickled. Loading reads
+the header alone first, checked against the file's size; the architecture it records is built
+on the meta device (no memory) and its state-dict shapes compared with the header's before a
+weight is read or a real module built, so a header cannot make genls allocate more than the
+file holds.
 
 Weights digest (:func:`weights_sha256`): sha256 over the tensors in sorted name order; for each
 one the UTF-8 name, NUL, the dtype name (``float32``), NUL, the shape as comma-separated
@@ -39,8 +43,9 @@ from torch import nn
 
 from genls_cli import __version__
 from genls_cli.errors import GenlsError, require_file
+from genls_cli.formats.tensorfile import TensorInfo, dtype_name, load_tensors, read_header
 from genls_cli.models.autoencoder_spec import (DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM,
-                                              NORMS)
+                                              MAX_WIDTH, NORMS)
 
 FORMAT = "genls-autoencoder"
 FORMAT_VERSION = 1
@@ -59,9 +64,9 @@ class LanguageAutoencoder(nn.Module):
                  decoder_dims: Sequence[int] = DEFAULT_DECODER_DIMS, norm: str = "layer") -> None:
         super().__init__()
         dims = [in_dim, latent_dim, *encoder_dims, *decoder_dims]
-        if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or d < 1 for d in dims):
-            raise GenlsError(f"autoencoder widths must be positive integers, got in {in_dim}, latent "
-                             f"{latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}")
+        if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or not 1 <= d <= MAX_WIDTH for d in dims):
+            raise GenlsError(f"autoencoder widths must be positive integers up to {MAX_WIDTH}, got in {in_dim}, "
+                             f"latent {latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}")
         if norm not in NORMS:
             raise GenlsError(f"autoencoder norm {norm!r}: expected one of {', '.join(NORMS)}")
         self.in_dim = int(in_dim)
@@ -106,15 +111,19 @@ def _mlp(widths: list[int], norm: str) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def build_autoencoder(config: Mapping[str, Any]) -> LanguageAutoencoder:
-    """Rebuild the module from :meth:`LanguageAutoencoder.config` output."""
+def build_autoencoder(config: Mapping[str, Any], device: str | torch.device | None = None) -> LanguageAutoencoder:
+    """Rebuild the module from :meth:`LanguageAutoencoder.config` output. On ``device="meta"``
+    it allocates nothing: its state dict gives the shapes the architecture needs."""
     try:
-        return LanguageAutoencoder(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
-                                   encoder_dims=[int(d) for d in config["encoder_dims"]],
-                                   decoder_dims=[int(d) for d in config["decoder_dims"]],
-                                   norm=str(config.get("norm", "layer")))
-    except (KeyError, TypeError, ValueError) as e:
+        args = dict(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
+                    encoder_dims=[int(d) for d in config["encoder_dims"]],
+                    decoder_dims=[int(d) for d in config["decoder_dims"]], norm=str(config.get("norm", "layer")))
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None
+    if device is None:
+        return LanguageAutoencoder(**args)
+    with torch.device(device):
+        return LanguageAutoencoder(**args)
 
 
 # --------------------------------------------------------------------------- weights digest
@@ -186,16 +195,18 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
 
     Every way the file can fail to be a genls autoencoder raises a one-line GenlsError.
     """
-    from safetensors import safe_open
+    p, _, meta = _checkpoint_header(path)
+    return _read_tensors(p), meta
 
+
+def _checkpoint_header(path: str | Path) -> tuple[Path, dict[str, TensorInfo], dict[str, Any]]:
+    """(path, tensor shapes, metadata) of a genls autoencoder, from its header alone (checked
+    against the file's size: :mod:`genls_cli.formats.tensorfile`)."""
     p = require_file(path, "autoencoder")
     try:
-        with safe_open(str(p), framework="pt", device="cpu") as f:
-            header = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises its own error type for any malformed file
-        raise GenlsError(f"{p}: {_what_is_it(p)}, not a genls autoencoder (.safetensors): "
-                         f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        infos, header = read_header(p)
+    except (ValueError, OSError) as e:
+        raise GenlsError(f"{p}: {_what_is_it(p)}, not a genls autoencoder (.safetensors): {e}") from None
     if header.get("format") != FORMAT or "genls" not in header:
         raise GenlsError(f"{p}: a safetensors file but not a genls autoencoder (no '{FORMAT}' metadata)")
     try:
@@ -211,7 +222,14 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
         raise GenlsError(f"{p}: genls autoencoder metadata is not valid JSON ({e})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("architecture"), dict):
         raise GenlsError(f"{p}: genls autoencoder metadata has no architecture")
-    return tensors, meta
+    return p, infos, meta
+
+
+def _read_tensors(p: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_tensors(p)
+    except ValueError as e:
+        raise GenlsError(f"{p}: unreadable autoencoder weights ({e})") from None
 
 
 def _what_is_it(p: Path) -> str:
@@ -232,22 +250,29 @@ def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tu
     Rejects, with a one-line GenlsError, anything that is not a genls autoencoder, weights that
     do not fit the recorded architecture, and weights whose digest differs from the recorded one.
     """
-    p = Path(path)
-    tensors, meta = read_checkpoint(p)
-    model = build_autoencoder(meta["architecture"])
-    expected = model.state_dict()
-    if set(tensors) != set(expected):
-        missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+    p, infos, meta = _checkpoint_header(path)
+    try:
+        skeleton = build_autoencoder(meta["architecture"], device="meta")  # shapes only, no memory
+    except GenlsError as e:
+        raise GenlsError(f"{p}: {e}") from None
+    expected = {k: TensorInfo(dtype_name(t.dtype), tuple(t.shape)) for k, t in skeleton.state_dict().items()}
+    if set(infos) != set(expected):
+        missing, extra = sorted(set(expected) - set(infos)), sorted(set(infos) - set(expected))
         raise GenlsError(f"{p}: weights do not fit the recorded architecture "
                          f"(missing {missing[:3]}, unexpected {extra[:3]})")
-    for name, t in expected.items():
-        if tensors[name].shape != t.shape or tensors[name].dtype != t.dtype:
-            raise GenlsError(f"{p}: tensor {name} is {tuple(tensors[name].shape)} {tensors[name].dtype}, "
-                             f"the architecture needs {tuple(t.shape)} {t.dtype}")
+    for name, need in expected.items():
+        if infos[name] != need:
+            raise GenlsError(f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture "
+                             f"needs {need.describe()}")
+    tensors = _read_tensors(p)
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise GenlsError(f"{p}: tensor {name} holds NaN or inf weights")
     sha = weights_sha256(tensors)
     if meta.get("weights_sha256") != sha:
         raise GenlsError(f"{p}: weights sha256 {sha[:12]}… does not match the recorded "
                          f"{str(meta.get('weights_sha256'))[:12]}… (file modified or corrupt)")
+    model = build_autoencoder(meta["architecture"])
     model.load_state_dict(tensors, strict=True)
     model.eval()
     return model.to(device), meta

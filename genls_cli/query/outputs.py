@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import re
+import unicodedata
 from pathlib import Path
 
 import numpy as np
@@ -63,9 +63,19 @@ def write_png(path: Path, img: np.ndarray) -> None:
             raise GenlsError(f"{path}: could not write image")
 
 
+SLUG_BYTES = 120  # UTF-8 bytes of a query's part of a file name (file systems allow 255 per name)
+
+
 def slug(text: str, taken: set[str] | None = None) -> str:
-    """A file-name-safe version of a query ('red teapot' -> 'red_teapot'), unique within ``taken``."""
-    s = re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_").lower()[:60] or "query"
+    """A file-name version of a query, unique within ``taken``: letters, marks and digits of any
+    script are kept (NFC, lower case: 'Théière' -> 'théière', '赤いポット' as is); every run of
+    other characters (spaces, punctuation, '/', controls) becomes '_'; at most SLUG_BYTES bytes."""
+    s = unicodedata.normalize("NFC", text).lower()
+    s = "".join(c if unicodedata.category(c)[0] in "LMN" else " " for c in s)
+    s = "_".join(s.split())
+    while len(s.encode("utf-8")) > SLUG_BYTES:
+        s = s[:-1]
+    s = s.strip("_") or "query"
     if taken is not None:
         base, i = s, 2
         while s in taken:
