@@ -3,6 +3,7 @@
 genls writes ``language_features/<image stem>.npz`` holding
 
 * ``features``: (M, D) float16, L2-normalised CLIP features, one row per mask (D = 512 for CLIP);
+  the reader refuses non-float features and rows whose norm is off 1 by more than UNIT_TOLERANCE;
 * ``seg_maps``: (4, H, W) int32, one map per level in the order default, s, m, l; each pixel is
   -1 (no mask) or a row of ``features``.
 

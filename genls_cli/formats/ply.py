@@ -8,7 +8,13 @@ One ``vertex`` element, float32 properties in 3DGS order::
 logit, scales as logs, rotations as wxyz quaternions. Language latents follow as
 ``lang_<level>_<i>`` (level s, m or l; i in 0..k-1). Metadata lives in ``comment genls key=value``
 header lines, written only when the file carries latents: a plain 3DGS scene is written with no
-comments at all, since some viewers (SIBR) reject header comments.
+comments at all, since some viewers (SIBR) reject header comments. Headers are ASCII: a value
+that is not plain printable ASCII (a query in any script) is written as a JSON string with
+``\u`` escapes and decoded on reading (:func:`encode_meta_value`).
+
+The reader checks before it allocates and where it reads: the element counts of the header
+against the bytes after it, then every value (see :func:`check_values`), naming the file, the
+vertex and the property (docs/design.md, "Errors, outputs and signals").
 """
 
 from __future__ import annotations
