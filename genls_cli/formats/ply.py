@@ -10,7 +10,7 @@ logit, scales as logs, rotations as wxyz quaternions. Language latents follow as
 header lines, written only when the file carries latents: a plain 3DGS scene is written with no
 comments at all, since some viewers (SIBR) reject header comments. Headers are ASCII: a value
 that is not plain printable ASCII (a query in any script) is written as a JSON string with
-``\u`` escapes and decoded on reading (:func:`encode_meta_value`).
+``\\u`` escapes and decoded on reading (:func:`encode_meta_value`).
 
 The reader checks before it allocates and where it reads: the element counts of the header
 against the bytes after it, then every value (see :func:`check_values`), naming the file, the
