@@ -28,6 +28,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("query", "query", "query"),
     ("eval", "eval", "evaluate"),
     ("pca-viz", "pca_viz", "pca_viz"),
+    ("view", "view", "view"),
     ("demo", "demo", "demo"),
 ]
 

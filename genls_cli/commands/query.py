@@ -109,8 +109,9 @@ def query(
                      device=dev)
     queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev)
 
-    doc: dict = {"ply": str(scene_lang), "queries": all_texts, "threshold": threshold, "levels": list(lv),
-                 "negatives": queries.negative_texts, "compete": compete}
+    from genls_cli.query.gaussians import query_doc
+
+    doc: dict = query_doc(scene_lang, queries, threshold, lv)
     if scene is None or output is not None:
         doc["gaussians"] = _query_3d(field, queries, lv, threshold, exact, output)
     if scene is not None:
@@ -123,9 +124,7 @@ def query(
 def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Path | None) -> list[dict]:
     import time
 
-    from genls_cli.formats.ply import write_ply
-    from genls_cli.query.gaussians import gaussian_relevancy, select
-    from genls_cli.query.outputs import slug
+    from genls_cli.query.gaussians import gaussian_relevancy, select, write_selections
 
     t0 = time.perf_counter()
     cache = None
@@ -138,22 +137,8 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     rel = gaussian_relevancy(field, queries, levels, exact=exact, cache=cache, threshold=threshold, info=info)
     sels = select(rel, queries.texts, threshold)
     t2 = time.perf_counter()
-    means = field.cloud.means
-    out = []
-    taken: set[str] = set()
-    for sel in sels:
-        s = sel.summary(means)
-        if output is not None:
-            suffix = output.suffix or ".ply"
-            path = output if len(sels) == 1 else output.with_name(f"{output.stem}_{slug(sel.text, taken)}{suffix}")
-            if len(sel.index):
-                sub = field.cloud.subset(sel.index)
-                sub.meta = {**sub.meta, "query": sel.text.replace("\n", " "), "query_level": sel.level}
-                write_ply(path, sub)
-                s["output"] = str(path)
-            else:
-                s["output"] = None
-        out.append(s)
+    out = write_selections(field, sels, output)
+    for sel, s in zip(sels, out):
         log(f"{sel.text!r}: {s['count']} Gaussians at level {sel.level} (max {sel.max_score:.3f})")
     redone = sum(v["decoded_exactly"] for v in info.values())
     if exact:

@@ -84,3 +84,37 @@ def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> 
         out.append(Selection(text, best, idx.cpu().numpy(), float(r.max()) if len(r) else 0.0,
                              float(sel.mean()) if len(sel) else 0.0, per))
     return out
+
+
+def query_doc(ply, queries: Queries, threshold: float, levels: tuple[str, ...]) -> dict:
+    """The head of ``genls query``'s JSON document (the results follow under "gaussians" / "views")."""
+    return {"ply": str(ply), "queries": list(queries.texts), "threshold": threshold, "levels": list(levels),
+            "negatives": queries.negative_texts, "compete": queries.compete}
+
+
+def write_selections(field: LangField, sels: list[Selection], output=None) -> list[dict]:
+    """The summaries of ``sels`` (``genls query``'s "gaussians" entries) and, with ``output``, the
+    selected Gaussians as PLYs: ``output`` itself for one query, ``OUTPUT_<query slug>.ply`` per
+    query for several (with the query and its level in the PLY's metadata). An empty selection
+    writes nothing and its "output" is null."""
+    from pathlib import Path
+
+    from genls_cli.formats.ply import write_ply
+    from genls_cli.query.outputs import slug
+
+    out, taken = [], set()
+    for sel in sels:
+        s = sel.summary(field.cloud.means)
+        if output is not None:
+            output = Path(output)
+            suffix = output.suffix or ".ply"
+            path = output if len(sels) == 1 else output.with_name(f"{output.stem}_{slug(sel.text, taken)}{suffix}")
+            if len(sel.index):
+                sub = field.cloud.subset(sel.index)
+                sub.meta = {**sub.meta, "query": sel.text.replace("\n", " "), "query_level": sel.level}
+                write_ply(path, sub)
+                s["output"] = str(path)
+            else:
+                s["output"] = None
+        out.append(s)
+    return out

@@ -1,0 +1,88 @@
+"""``genls view``: a local web viewer of a Gaussian PLY, with live text queries of its language field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, List, Optional
+
+import typer
+
+from genls_cli.commands._common import DeviceOpt, SeedOpt, log
+
+_MODEL = "Models"
+_QUERY = "Queries"
+
+
+def view(
+    scene_ply: Annotated[Path, typer.Argument(help="A 3DGS PLY (fit-rgb, 3DGS) or a language field (fit-lang).",
+                                              show_default=False)],
+    ae: Annotated[Optional[Path], typer.Option("--ae", show_default=False, rich_help_panel=_MODEL,
+                                               help="The field's autoencoder: enables text queries.")] = None,
+    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="Port to listen on (0: any free one).")] = 8080,
+    host: Annotated[str, typer.Option("--host", help="Address to listen on (0.0.0.0: every interface).")] = "127.0.0.1",
+    scene: Annotated[Optional[Path], typer.Option("--scene", show_default=False,
+                                                  help="Scene folder: show its cameras and start at one.")] = None,
+    view_name: Annotated[Optional[str], typer.Option("--view", show_default=False,
+                                                     help="Start at this camera of --scene (default: its first).")] = None,
+    max_splats: Annotated[int, typer.Option("--max-splats", min=1,
+                                            help="Gaussians sent to the browser (a fixed-seed subsample); "
+                                                 "queries always use all.")] = 200_000,
+    threshold: Annotated[float, typer.Option("--threshold", min=0.0, max=1.0, rich_help_panel=_QUERY,
+                                             help="Initial selection threshold.")] = 0.5,
+    compete: Annotated[bool, typer.Option("--compete", rich_help_panel=_QUERY,
+                                          help="The queries are negatives of each other (as genls query --compete).")] = False,
+    negative: Annotated[Optional[List[str]], typer.Option("--negative", show_default=False, rich_help_panel=_QUERY,
+                                                          help="An extra negative phrase (repeatable).")] = None,
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder the Export button writes into.")] = Path("view_export"),
+    open_browser: Annotated[bool, typer.Option("--open", help="Open the URL in a web browser.")] = False,
+    clip_model: Annotated[str, typer.Option("--clip-model", rich_help_panel=_MODEL, help="OpenCLIP text model.")] = "ViT-B-16",
+    clip_pretrained: Annotated[str, typer.Option(
+        "--clip-pretrained", rich_help_panel=_MODEL,
+        help="OpenCLIP tag or a local weights file (none: random weights, for tests).")] = "laion2b_s34b_b88k",
+    force: Annotated[bool, typer.Option("--force", help="Continue when the autoencoder's sha256 differs "
+                                                        "from the one the PLY records.")] = False,
+    device: DeviceOpt = "auto",
+    seed: SeedOpt = 0,
+) -> None:
+    """Explore a Gaussian scene in the browser, and query its language field with text.
+
+    Prints the viewer's URL and serves until Ctrl-C. The browser gets at most --max-splats
+    Gaussians (SH DC colours); with --ae, a text box takes comma-separated queries, answered
+    over every Gaussian as `genls query` does, and shown as a relevancy heatmap, a selection or
+    the field's PCA colours. Export writes the selection (PLY) and the query's JSON into -o.
+
+    Example: genls view scene_lang.ply --ae ae.safetensors --scene scenes/demo
+    """
+    from genls_cli.errors import GenlsError, require_dir
+
+    if view_name is not None and scene is None:
+        raise GenlsError("--view needs --scene SCENE_DIR (the cameras)")
+    if output.exists() and not output.is_dir():
+        raise GenlsError(f"{output}: exists and is not a directory")
+    if scene is not None:
+        require_dir(scene, "scene directory")
+
+    from genls_cli.device import resolve_device
+    from genls_cli.viewer.server import check_port, serve
+    from genls_cli.viewer.session import open_session
+
+    if port != 0:
+        check_port(host, port)  # before minutes of loading
+    pretrained = None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained
+    session = open_session(scene_ply, ae, clip_model, pretrained, resolve_device(device), max_splats, seed,
+                           compete, negative or (), force, warn=lambda m: log(f"warning: {m}"))
+    sc = None
+    if scene is not None:
+        from genls_cli.scenes import load_scene
+
+        sc = load_scene(scene)
+        if view_name is not None:
+            sc.camera(view_name)  # an unknown name is an error now, not in the server
+    log(f"{scene_ply}: {session.cloud.num:,} Gaussians, {session.splats.num:,} sent to the browser"
+        + ("" if session.can_query else " (RGB only: no --ae)" if session.cloud.lang else " (RGB only)"))
+
+    def announce(url: str) -> None:
+        print(url, flush=True)  # the result, on stdout; what to do with it, on stderr
+        log(f"genls view: serving on {url} (Ctrl-C to stop)")
+
+    serve(session, host, port, sc, view_name, threshold, output, open_browser, on_url=announce, log=log)
