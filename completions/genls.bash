@@ -6,46 +6,49 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb pca-viz preprocess query synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb pca-viz preprocess query synth view --help --version" -- "$cur"))
         return
     fi
     local opts=""
     case "$cmd" in
         ae-ablate)
-            opts="--help -h"
+            opts="--output -o --dims --val-scenes --val --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --help -h"
             ;;
         ae-eval)
-            opts="--help -h"
+            opts="--batch-size --device --json --help -h"
             ;;
         ae-info)
-            opts="--help -h"
+            opts="--json --help -h"
             ;;
         ae-pretrain)
-            opts="--help -h"
+            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --patience --buffer-rows --feature-dim --resume --device --seed --json --help -h"
             ;;
         demo)
-            opts="--help -h"
+            opts="--quick --overwrite --sam-checkpoint --sam-model --clip-model --clip-pretrained --verbose -v --device --seed --json --help -h"
             ;;
         eval)
-            opts="--help -h"
+            opts="--scene --ae --protocol --labels --levels --resolution -r --name --skip-missing --force --compete --clip-model --clip-pretrained --mean-filter --smooth-filter --mask-threshold --threshold --stability --min-area --max-area --csv --save-vis --batch-size --backend --device --json --help -h"
             ;;
         fit-lang)
-            opts="--help -h"
+            opts="--ae --output -o --method --iterations --levels --min-coverage --lr --cos-weight --resolution -r --eval --no-eval --prune-unseen --backend --device --seed --json --help -h"
             ;;
         fit-rgb)
-            opts="--help -h"
+            opts="--output -o --iterations --sh-degree --resolution -r --lambda-dssim --random-background --background --densify-from --densify-until --densify-interval --densify-grad-threshold --opacity-reset-interval --eval --test-every --save-every --checkpoint --resume --save-renders --backend --device --seed --json --help -h"
             ;;
         pca-viz)
-            opts="--help -h"
+            opts="--output -o --ae --space --level --scene --views --resolution -r --sample --percentiles --background --batch-size --force --backend --device --seed --json --help -h"
             ;;
         preprocess)
-            opts="--help -h"
+            opts="--sam-checkpoint --sam-model --clip-model --clip-pretrained --clip-precision --clip-batch-size --points-per-side --points-per-batch --pred-iou-thresh --stability-score-thresh --stability-score-offset --box-nms-thresh --crop-n-layers --crop-nms-thresh --crop-overlap-ratio --crop-n-points-downscale-factor --min-mask-region-area --nms-iou-thr --nms-score-thr --nms-inner-thr --resolution -r --images --shard --overwrite --from-langsplat --to-langsplat --device --json --help -h"
             ;;
         query)
-            opts="--help -h"
+            opts="--ae --clip-model --clip-pretrained --threshold --levels --negative --compete --exact --output -o --scene --views --out-dir --resolution -r --stdin --force --backend --device --json --help -h"
             ;;
         synth)
-            opts="--help -h"
+            opts="--preset -p --seed --overwrite --plant-features --clip-model --clip-pretrained --json --help -h"
+            ;;
+        view)
+            opts="--ae --port --host --scene --view --max-splats --threshold --compete --negative --output -o --open --clip-model --clip-pretrained --force --device --seed --json --help -h"
             ;;
     esac
     if [[ "$cur" == -* ]]; then

@@ -7,7 +7,7 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, SeedOpt, log
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, emit_json, log
 
 _MODEL = "Models"
 _QUERY = "Queries"
@@ -43,10 +43,11 @@ def view(
                                                         "from the one the PLY records.")] = False,
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
+    json_out: JsonOpt = False,
 ) -> None:
     """Explore a Gaussian scene in the browser, and query its language field with text.
 
-    Prints the viewer's URL and serves until Ctrl-C. The browser gets at most --max-splats
+    Prints the viewer's URL (--json: a JSON document with it) and serves until Ctrl-C or SIGTERM. The browser gets at most --max-splats
     Gaussians (SH DC colours); with --ae, a text box takes comma-separated queries, answered
     over every Gaussian as `genls query` does, and shown as a relevancy heatmap, a selection or
     the field's PCA colours. Export writes the selection (PLY) and the query's JSON into -o.
@@ -63,9 +64,10 @@ def view(
         require_dir(scene, "scene directory")
 
     from genls_cli.device import resolve_device
-    from genls_cli.viewer.server import check_port, serve
+    from genls_cli.viewer.server import check_port, require_viser, serve
     from genls_cli.viewer.session import open_session
 
+    require_viser()
     if port != 0:
         check_port(host, port)  # before minutes of loading
     pretrained = None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained
@@ -82,7 +84,11 @@ def view(
         + ("" if session.can_query else " (RGB only: no --ae)" if session.cloud.lang else " (RGB only)"))
 
     def announce(url: str) -> None:
-        print(url, flush=True)  # the result, on stdout; what to do with it, on stderr
+        if json_out:
+            emit_json({"url": url, "ply": str(scene_ply), "gaussians": session.cloud.num,
+                       "shown": session.splats.num, "queries": session.can_query})
+        else:
+            print(url, flush=True)  # the result, on stdout; what to do with it, on stderr
         log(f"genls view: serving on {url} (Ctrl-C to stop)")
 
     serve(session, host, port, sc, view_name, threshold, output, open_browser, on_url=announce, log=log)

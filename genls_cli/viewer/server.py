@@ -32,6 +32,14 @@ SPLATS = "/gaussians"
 FRUSTUM_SCALE = 0.05  # frustum depth as a fraction of the scene's camera extent
 
 
+def require_viser() -> None:
+    """viser is the optional ``view`` extra: without it, one line saying how to install it."""
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        raise GenlsError("genls view needs viser: pip install 'genls[view]' (or pip install viser)") from None
+
+
 def check_port(host: str, port: int) -> None:
     """One clean line when ``host:port`` cannot be bound (viser itself would silently move to
     the next free port, and the printed URL would be wrong)."""
