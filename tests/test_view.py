@@ -171,7 +171,6 @@ def test_query_handler_selects_as_exact_decoding(session):
 
 def test_colours_of_each_mode_for_the_displayed_subsample(session):
     from genls_cli.query.outputs import heatmap_rgb
-    from genls_cli.viz.pca import fit_pca
 
     r = session.query("white teapot, toy blocks", "auto", 0.5)
     sp = session.splats
@@ -202,7 +201,6 @@ def test_colours_of_each_mode_for_the_displayed_subsample(session):
     ref = np.clip((proj - lo) / (hi - lo), 0, 1)
     got = session.colors("pca", 0)
     assert np.percentile(np.abs(got - ref), 99) < 0.02
-    del fit_pca
 
 
 def test_export_writes_what_genls_query_writes(session, lang_world, tmp_path):
