@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb pca-viz preprocess query synth --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb pca-viz preprocess query synth view --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -53,6 +53,9 @@ _genls() {
             ;;
         synth)
             opts="--preset -p --seed --format --overwrite --plant-features --clip-model --clip-pretrained --json --help -h"
+            ;;
+        view)
+            opts="--ae --port --host --scene --view --max-splats --threshold --compete --negative --output -o --open --clip-model --clip-pretrained --force --device --seed --json --help -h"
             ;;
     esac
     if [[ "$cur" == -* ]]; then

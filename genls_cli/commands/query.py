@@ -94,11 +94,12 @@ def query(
         raise GenlsError("no query text given: pass TEXT arguments" + ("" if queries_given else " or --stdin"))
     all_texts = clean_queries(all_texts)
     from genls_cli.outputs import check_outputs
+    from genls_cli.query.gaussians import selection_paths
 
     folder = None
     if scene is not None:
         folder = out_dir if out_dir is not None else Path(f"query_{scene_lang.stem}")
-    check_outputs(files=_ply_paths(output, all_texts) if output is not None else [], dirs=[folder],
+    check_outputs(files=selection_paths(output, all_texts) if output is not None else [], dirs=[folder],
                   reads=[scene_lang, ae])
 
     from genls_cli.device import resolve_device
@@ -117,8 +118,9 @@ def query(
     queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev,
                              text_dtype=rules.text_dtype)
 
-    doc: dict = {"ply": str(scene_lang), "queries": all_texts, "threshold": threshold, "levels": list(lv),
-                 "negatives": queries.negative_texts, "compete": compete, "maps": rules.name}
+    from genls_cli.query.gaussians import query_doc
+
+    doc: dict = query_doc(scene_lang, queries, threshold, lv, rules.name)
     if scene is None or output is not None:
         doc["gaussians"] = _query_3d(field, queries, lv, threshold, exact, output)
     if scene is not None:
@@ -128,22 +130,10 @@ def query(
         emit_json(doc)
 
 
-def _ply_paths(output: Path, texts: list[str]) -> list[Path]:
-    """The PLY of each query: OUTPUT for one query, OUTPUT_<query>.ply for several."""
-    from genls_cli.query.outputs import slug
-
-    if len(texts) == 1:
-        return [output]
-    taken: set[str] = set()
-    suffix = output.suffix or ".ply"
-    return [output.with_name(f"{output.stem}_{slug(t, taken)}{suffix}") for t in texts]
-
-
 def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Path | None) -> list[dict]:
     import time
 
-    from genls_cli.formats.ply import write_ply
-    from genls_cli.query.gaussians import gaussian_relevancy, select
+    from genls_cli.query.gaussians import gaussian_relevancy, select, write_selections
 
     t0 = time.perf_counter()
     cache = None
@@ -156,21 +146,8 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     rel = gaussian_relevancy(field, queries, levels, exact=exact, cache=cache, threshold=threshold, info=info)
     sels = select(rel, queries.texts, threshold)
     t2 = time.perf_counter()
-    means = field.cloud.means
-    out = []
-    paths = _ply_paths(output, queries.texts) if output is not None else []
-    for qi, sel in enumerate(sels):
-        s = sel.summary(means)
-        if output is not None:
-            path = paths[qi]
-            if len(sel.index):
-                sub = field.cloud.subset(sel.index)
-                sub.meta = {**sub.meta, "query": sel.text.replace("\n", " "), "query_level": sel.level}
-                write_ply(path, sub)
-                s["output"] = str(path)
-            else:
-                s["output"] = None
-        out.append(s)
+    out = write_selections(field, sels, output)
+    for sel, s in zip(sels, out):
         log(f"{sel.text!r}: {s['count']} Gaussians at level {sel.level} (max {sel.max_score:.3f})")
     redone = sum(v["decoded_exactly"] for v in info.values())
     if exact:

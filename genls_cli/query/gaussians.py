@@ -84,3 +84,47 @@ def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> 
         out.append(Selection(text, best, idx.cpu().numpy(), float(r.max()) if len(r) else 0.0,
                              float(sel.mean()) if len(sel) else 0.0, per))
     return out
+
+
+def query_doc(ply, queries: Queries, threshold: float, levels: tuple[str, ...], maps: str = "genls") -> dict:
+    """The head of ``genls query``'s JSON document (the results follow under "gaussians" / "views")."""
+    return {"ply": str(ply), "queries": list(queries.texts), "threshold": threshold, "levels": list(levels),
+            "negatives": queries.negative_texts, "compete": queries.compete, "maps": maps}
+
+
+def selection_paths(output, texts: list[str]) -> list:
+    """The PLY of each query's selection: ``output`` for one query, ``OUTPUT_<query slug>.ply``
+    per query for several."""
+    from pathlib import Path
+
+    from genls_cli.query.outputs import slug
+
+    output = Path(output)
+    if len(texts) == 1:
+        return [output]
+    taken: set[str] = set()
+    suffix = output.suffix or ".ply"
+    return [output.with_name(f"{output.stem}_{slug(t, taken)}{suffix}") for t in texts]
+
+
+def write_selections(field: LangField, sels: list[Selection], output=None) -> list[dict]:
+    """The summaries of ``sels`` (``genls query``'s "gaussians" entries) and, with ``output``, the
+    selected Gaussians as PLYs: ``output`` itself for one query, ``OUTPUT_<query slug>.ply`` per
+    query for several (with the query and its level in the PLY's metadata). An empty selection
+    writes nothing and its "output" is null."""
+    from genls_cli.formats.ply import write_ply
+
+    out = []
+    paths = selection_paths(output, [sel.text for sel in sels]) if output is not None else []
+    for qi, sel in enumerate(sels):
+        s = sel.summary(field.cloud.means)
+        if output is not None:
+            if len(sel.index):
+                sub = field.cloud.subset(sel.index)
+                sub.meta = {**sub.meta, "query": sel.text.replace("\n", " "), "query_level": sel.level}
+                write_ply(paths[qi], sub)
+                s["output"] = str(paths[qi])
+            else:
+                s["output"] = None
+        out.append(s)
+    return out
