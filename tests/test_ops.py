@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from genls_cli.ops import RasterOutput, kernels, rasterize, torch_backend
+from genls_cli.ops import RasterOutput, check_inputs, kernels, rasterize, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.ops import constants as C
 from genls_cli.ops.scenes import garden_scene, random_scene
@@ -243,11 +243,14 @@ def test_zero_gaussians(backend):
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_cpu)])
 def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
+    """Shape, device and dtype errors are caught by every rasterize call; value errors (NaN, inf,
+    focal lengths, zero quaternions) by check_inputs, which reads every element and so runs once
+    where the inputs enter, not per render."""
     viewmat, K = camera(10, 10)
     means, quats, scales, opac, feats = random_scene(n=5, channels=3, mix=False)
     good = dict(means=means, quats=quats, scales=scales, opacities=opac, features=feats, viewmat=viewmat, K=K,
                 width=10, height=10)
-    cases = [
+    shape_cases = [
         (dict(quats=quats[:4]), "quats"),
         (dict(scales=scales[:, :2]), "scales"),
         (dict(features=feats[:, :0]), "C = 0"),
@@ -255,17 +258,32 @@ def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
         (dict(width=0), "width"),
         (dict(height=0), "height"),
         (dict(viewmat=viewmat[:3]), "viewmat"),
+        (dict(background=torch.zeros(2)), "background"),
+        (dict(opacities=opac.double()), "opacities has dtype"),
+    ]
+    value_cases = [
         (dict(means=means.clone().index_fill_(0, torch.tensor([1]), float("nan"))), "means"),
         (dict(opacities=opac.clone().fill_(float("inf"))), "opacities"),
+        (dict(features=feats.clone().index_fill_(1, torch.tensor([2]), float("-inf"))), "features"),
         (dict(quats=torch.zeros_like(quats)), "zero quaternion"),
-        (dict(background=torch.zeros(2)), "background"),
+        (dict(K=K * torch.tensor([[0.0], [1.0], [1.0]])), "focal"),
+        (dict(viewmat=viewmat.clone().fill_(float("nan"))), "viewmat"),
     ]
-    for change, needle in cases:
-        args = {**good, **change}
+
+    def call(fn, change, **kw):
+        a = {**good, **change}
+        return fn(a["means"], a["quats"], a["scales"], a["opacities"], a["features"], a["viewmat"], a["K"],
+                  a["width"], a["height"], background=a.get("background"), **kw)
+
+    for change, needle in shape_cases:
         with pytest.raises(ValueError, match=needle):
-            rasterize(args["means"], args["quats"], args["scales"], args["opacities"], args["features"],
-                      args["viewmat"], args["K"], args["width"], args["height"],
-                      background=args.get("background"), backend=backend)
+            call(rasterize, change, backend=backend)
+        with pytest.raises(ValueError, match=needle):
+            call(check_inputs, change)
+    for change, needle in value_cases:
+        with pytest.raises(ValueError, match=needle):
+            call(check_inputs, change)
+    check_inputs(**good)  # the good inputs pass
     with pytest.raises(ValueError, match="backend"):
         rasterize(means, quats, scales, opac, feats, viewmat, K, 10, 10, backend="metal")
 

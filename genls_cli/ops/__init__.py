@@ -3,12 +3,16 @@
 ``rasterize(means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
 backend="auto")`` renders (N, C) features, any C >= 1, in one pass:
 
-* ``torch``: pure PyTorch, autograd, the readable specification (DESIGN.md §5);
+* ``torch``: pure PyTorch, autograd, the readable specification (docs/design.md, "Rasterizer numerics");
 * ``cpu``: C++/OpenMP kernels with explicit backward (built once with ninja, cached);
 * ``cuda``: CUDA kernels with the same constants header.
 
 ``auto`` picks cuda for CUDA tensors, the CPU kernel for CPU float32 tensors, and the torch
 backend otherwise (with one warning when a kernel was wanted but could not be built).
+
+``rasterize`` checks shapes, devices and dtypes on every call; ``check_inputs`` (same arguments)
+also checks the values (NaN/inf, focal lengths, zero quaternions) and is meant for the boundary
+where inputs enter, once, because it reads every element.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from genls_cli.ops import kernels, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels
 from genls_cli.ops.sh import eval_sh
 
-__all__ = ["RasterOutput", "rasterize", "rasterize_batch", "eval_sh", "available_backends", "BACKENDS"]
+__all__ = ["RasterOutput", "rasterize", "check_inputs", "eval_sh", "BACKENDS"]
 
 BACKENDS = ("auto", "torch", "cpu", "cuda")
 
@@ -48,16 +52,9 @@ def _warn_once(key: str, message: str) -> None:
         warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
-def available_backends() -> list[str]:
-    out = ["torch"]
-    if load_cpu_kernels() is not None:
-        out.append("cpu")
-    if torch.cuda.is_available() and load_cuda_kernels() is not None:
-        out.append("cuda")
-    return out
-
-
-def _check_inputs(means, quats, scales, opacities, features, viewmat, K, width, height, background):
+def _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background) -> None:
+    """Types, shapes, devices and dtypes: metadata only, so every ``rasterize`` call can afford it
+    (no host synchronisation, no pass over the data)."""
     tensors = {"means": means, "quats": quats, "scales": scales, "opacities": opacities,
                "features": features, "viewmat": viewmat, "K": K}
     for name, t in tensors.items():
@@ -94,11 +91,26 @@ def _check_inputs(means, quats, scales, opacities, features, viewmat, K, width, 
             raise ValueError(f"{name} is on {t.device} but means is on {dev}")
         if name not in ("viewmat", "K") and t.dtype != dtype:
             raise ValueError(f"{name} has dtype {t.dtype} but means has {dtype}")
+
+
+def check_inputs(means, quats, scales, opacities, features, viewmat, K, width, height, background=None) -> None:
+    """Everything ``rasterize`` checks (shapes, devices, dtypes), and the values: no NaN or inf,
+    positive focal lengths, no zero quaternion. Raises ValueError naming the argument.
+
+    The value checks read every element and synchronise with the GPU, so ``rasterize`` does not
+    run them (gsplat checks only shapes in its hot path too): call this once where the inputs
+    enter, e.g. after loading a scene, not once per render."""
+    _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background)
+    named = {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "features": features,
+             "viewmat": viewmat, "K": K}
+    if background is not None:
+        named["background"] = background
+    for name, t in named.items():
         if not _all_finite(t):
             raise ValueError(f"{name} contains NaN or inf")
     if float(K[0, 0]) <= 0 or float(K[1, 1]) <= 0:
         raise ValueError("K must have positive focal lengths")
-    if n and bool((quats.norm(dim=1) == 0).any()):
+    if means.shape[0] and bool((quats.norm(dim=1) == 0).any()):
         raise ValueError("quats contains a zero quaternion")
 
 
@@ -139,8 +151,10 @@ def rasterize(means, quats, scales, opacities, features, viewmat, K, width, heig
     means (N, 3); quats (N, 4) wxyz, normalised inside; scales (N, 3) linear; opacities (N,) in
     [0, 1]; viewmat (4, 4) world-to-camera (OpenCV axes); K (3, 3) pixels; background None or (C,).
     Differentiable in means, quats, scales, opacities, features and background.
+
+    Checks shapes, devices and dtypes only; :func:`check_inputs` checks the values too.
     """
-    _check_inputs(means, quats, scales, opacities, features, viewmat, K, width, height, background)
+    _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background)
     name, mod = _choose_backend(backend, means.device, means.dtype)
     if name == "torch":
         proj = torch_backend.project(means, quats, scales, opacities, viewmat.to(means.dtype), K.to(means.dtype),
@@ -156,15 +170,6 @@ def rasterize(means, quats, scales, opacities, features, viewmat, K, width, heig
     image, alpha = kernels.rasterize_pixels(mod, means2d, conics, opac, c(features), bg, radii, depths,
                                             width, height)
     return RasterOutput(image, alpha, radii, means2d, depths, conics, opac, name)
-
-
-def rasterize_batch(means, quats, scales, opacities, features, viewmats, Ks, width, height, background=None,
-                    backend: str = "auto", antialias: bool = False) -> list[RasterOutput]:
-    """``rasterize`` for each of B cameras (viewmats (B, 4, 4), Ks (B, 3, 3))."""
-    if viewmats.ndim != 3 or Ks.ndim != 3 or viewmats.shape[0] != Ks.shape[0]:
-        raise ValueError(f"viewmats (B, 4, 4) and Ks (B, 3, 3) expected, got {tuple(viewmats.shape)}, {tuple(Ks.shape)}")
-    return [rasterize(means, quats, scales, opacities, features, viewmats[b], Ks[b], width, height,
-                      background, backend, antialias) for b in range(viewmats.shape[0])]
 
 
 def _all_finite(t: torch.Tensor) -> bool:

@@ -14,7 +14,6 @@ operations, and transmittance is accumulated in float64.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -246,14 +245,3 @@ def rasterize_pixels(means2d, conics, opacities, features, background, radii, de
         image = image + t_final[:, None] * background[None, :]
     return image.reshape(height, width, ch), (1 - t_final).reshape(height, width, 1)
 
-
-def rasterize(means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
-              antialias=False):
-    proj = project(means, quats, scales, opacities, viewmat, K, width, height, antialias)
-    image, alpha = rasterize_pixels(proj.means2d, proj.conics, proj.opacities, features, background,
-                                    proj.radii, proj.depths, width, height)
-    return proj, image, alpha
-
-
-def num_tiles(width: int, height: int) -> int:
-    return math.ceil(width / C.TILE_SIZE) * math.ceil(height / C.TILE_SIZE)

@@ -163,6 +163,12 @@ def make_camera(
     if w < 1 or h < 1:
         raise GenlsError(f"{image_path}: camera size {w}x{h} is not positive")
     K_src = np.asarray(K, np.float64)
+    # the rasterizer checks only shapes per render (genls_cli.ops.check_inputs): a camera's values
+    # are checked here, where it enters
+    if not np.isfinite(K_src).all() or K_src[0, 0] <= 0 or K_src[1, 1] <= 0:
+        raise GenlsError(f"{image_path}: camera intrinsics must be finite with positive focal lengths")
+    if not np.isfinite(np.asarray(viewmat, np.float64)).all():
+        raise GenlsError(f"{image_path}: camera pose contains NaN or inf")
     K_use = K_src
     if distortion is not None:
         K_use, _ = cv2.getOptimalNewCameraMatrix(K_src, distortion, (w, h), 0.0, (w, h))
