@@ -26,10 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def garden(channels: int):
-    from genls_cli.ops.scenes import garden_scene
+GARDEN = ROOT / "tests" / "data" / "test_garden.npz"
 
-    scene, viewmat, K, w, h = garden_scene(channels=channels)
+
+def garden(channels: int):
+    from genls_cli.selfcheck.scenes import garden_npz
+
+    scene, viewmat, K, w, h = garden_npz(GARDEN, channels=channels)
     return tuple(scene), viewmat, K, w, h
 
 

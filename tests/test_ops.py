@@ -11,8 +11,8 @@ import torch
 from genls_cli.ops import RasterOutput, check_inputs, kernels, rasterize, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.ops import constants as C
-from genls_cli.ops.scenes import garden_scene, random_scene
-from genls_cli.ops.scenes import test_camera as camera
+from genls_cli.selfcheck.scenes import garden_npz, random_scene
+from genls_cli.selfcheck.scenes import test_camera as camera
 
 CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")
@@ -108,7 +108,7 @@ def test_cpu_matches_torch_antialiased_no_background(antialias):
 
 @needs_cpu
 def test_garden_stagewise_exact_and_end_to_end(garden_path):
-    scene, viewmat, K, width, height = garden_scene(garden_path, scale=0.25)
+    scene, viewmat, K, width, height = garden_npz(garden_path, scale=0.25)
     assert scene[0].shape[0] == 111_785
     means, quats, scales, opac, feats = scene
     # Stage 1, projection: both backends from the same inputs.
@@ -324,7 +324,7 @@ def test_genls_exp_is_accurate():
 # (same header, same float rounding: identical projected inputs give identical skip/stop
 # decisions). The same checks run on the CUDA sources compiled for the host against an
 # emulation of the CUDA runtime (tests/cuda_emu), so the kernels' logic is tested where there is
-# no GPU; the real CUDA runs need a GPU, or `python -m genls_cli.ops.selftest` on a GPU machine.
+# no GPU; the real CUDA runs need a GPU, or `python -m genls_cli.selfcheck` on a GPU machine.
 
 KERNEL_FUNCTIONS = ("project_forward", "project_backward", "bin_tiles", "rasterize_forward", "rasterize_backward")
 has_gpu = torch.cuda.is_available()
@@ -495,7 +495,7 @@ def test_cuda_interface_empty_view_and_zero_gaussians(kind):
 def test_cuda_garden_stagewise_exact_and_end_to_end(garden_path):
     mod = load_cuda_kernels(required=True)
     for channels in (3, 48):
-        scene, viewmat, K, width, height = garden_scene(garden_path, channels=channels)
+        scene, viewmat, K, width, height = garden_npz(garden_path, channels=channels)
         means, quats, scales, opac, feats = scene
         ref = torch_backend.project(means, quats, scales, opac, viewmat, K, width, height)
         cuda = lambda t: t.detach().contiguous().cuda()  # noqa: E731
