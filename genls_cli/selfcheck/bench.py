@@ -79,6 +79,8 @@ def time_impl(impl: Impl, scene, viewmat, K, width, height, reps: int, budget_s:
     row["fwd_bwd_ms"], row["fwd_bwd_runs"] = time_ms(fwd_bwd, cuda, 1, reps, budget_s)
     row["peak_mb"] = None
     if cuda:
+        for t in ins:
+            t.grad = None
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
@@ -93,11 +95,15 @@ def time_impl(impl: Impl, scene, viewmat, K, width, height, reps: int, budget_s:
     return row, image, alpha
 
 
+AGREE_FRACTION = 0.999  # images agree when this share of pixels is within the tolerance in every channel
+
+
 def agreement(a_img, a_alpha, b_img, b_alpha, tol: float) -> dict:
+    """How far two renderings are apart; ``agree`` as defined by AGREE_FRACTION."""
     d = (a_img - b_img).abs()
-    return {"image_max_abs_diff": float(d.max()) if d.numel() else 0.0,
-            "alpha_max_abs_diff": float((a_alpha - b_alpha).abs().max()) if d.numel() else 0.0,
-            "tolerance": tol, "pixels_within_tolerance": float((d.amax(-1) <= tol).float().mean()) if d.numel() else 1.0}
+    within = float((d.amax(-1) <= tol).float().mean())
+    return {"image_max_abs_diff": float(d.max()), "alpha_max_abs_diff": float((a_alpha - b_alpha).abs().max()),
+            "tolerance": tol, "pixels_within_tolerance": within, "agree": within >= AGREE_FRACTION}
 
 
 def run_case(case: Case, genls: Impl, baseline: Impl | None, baseline_skip: str | None, reps: int,
@@ -133,5 +139,5 @@ def table(rows: list[dict]) -> str:
             lines.append(f"{left}  skipped: {b['skipped']}")
             continue
         lines.append(f"{left}  {b['impl']:<14}{b['fwd_ms']:>9.2f}{b['fwd_bwd_ms']:>9.2f}{mb(b['peak_mb']):>9}"
-                     f"{r['ratio_fwd']:>9.2f}{r['ratio_fwd_bwd']:>10.2f}{r['agreement']['image_max_abs_diff']:>9.1e}")
+                     f"{r['ratio_fwd']:>9.3g}{r['ratio_fwd_bwd']:>10.3g}{r['agreement']['image_max_abs_diff']:>9.1e}")
     return "\n".join(lines)

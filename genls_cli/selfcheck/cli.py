@@ -266,6 +266,9 @@ def benchmark(run: Run) -> None:
         wait_for_gsplat(run)
         genls = bench.genls_impl("cuda", "cuda")
         baseline = None if run.gsplat_skip else bench.gsplat_impl(run.env["gsplat"])
+        # gsplat's alpha cap 0.999 (genls 0.99) and fast-math exp move a few pixels by ~1e-3 (genls's
+        # torch reference with the cap at 0.999 differs from itself at 0.99 by at most 1.4e-3 on the
+        # random scene): 1e-2 separates those from a convention error, which moves whole regions
         skip, tol = run.gsplat_skip, 1e-2
     else:
         genls = bench.genls_impl("cpu", "cpu")
@@ -280,11 +283,20 @@ def benchmark(run: Run) -> None:
             g = row["genls"]
             detail = f"{row['size']} {g['impl']} fwd {g['fwd_ms']:.2f} ms, fwd+bwd {g['fwd_bwd_ms']:.2f} ms"
             if "ratio_fwd" in row:
-                detail += (f"; x{row['ratio_fwd']:.2f} / x{row['ratio_fwd_bwd']:.2f} of {row['baseline']['impl']}, "
+                detail += (f"; x{row['ratio_fwd']:.3g} / x{row['ratio_fwd_bwd']:.3g} of {row['baseline']['impl']}, "
                            f"max|d| {row['agreement']['image_max_abs_diff']:.1e}")
             return detail
 
-        run.report.check(f"bench {case.name} C={case.channels}", one)
+        if run.report.check(f"bench {case.name} C={case.channels}", one) and "agreement" in run.bench_rows[-1]:
+            run.report.check(f"image agreement {case.name} C={case.channels}", _agrees, run.bench_rows[-1])
+
+
+def _agrees(row: dict) -> str:
+    a = row["agreement"]
+    detail = (f"{a['pixels_within_tolerance']:.6f} of pixels within {a['tolerance']:g} of {row['baseline']['impl']}, "
+              f"max |d| {a['image_max_abs_diff']:.1e} (alpha {a['alpha_max_abs_diff']:.1e})")
+    assert a["agree"], detail
+    return detail
 
 
 def finish(run: Run, t_start: float) -> int:
