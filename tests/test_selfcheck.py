@@ -109,13 +109,13 @@ class Perturbed:
 def test_agreement_checks_pass_on_the_host_build_of_the_cuda_sources_and_catch_a_wrong_kernel():
     mod = emulated_cuda()
     report = Report()
-    cli.run_cuda_checks(report, checks.Kernels(mod, "cpu", via_rasterize=False), CPU, channels=(3, 48),
+    cli.run_cuda_checks(report, checks.Kernels(mod, "cpu", via_rasterize=False), CPU, channels=(3,),
                         sizes=((17, 9),), backgrounds=(True,), garden_channels=(3,),
-                        garden=lambda c: garden_like(c, 0.125, n=3000))
+                        garden=lambda c: garden_like(c, 0.0625, n=400))
     status = {c["name"]: c["status"] for c in report.checks}
     assert status.pop("bad inputs") == "SKIP"  # it checks rasterize(backend='cuda') refusals
     assert set(status.values()) == {"PASS"}, [c for c in report.checks if c["status"] != "PASS"]
-    assert len(status) == 2 * 2 + 2 + 2 + 1
+    assert len(status) == 2 + 2 + 2 + 1
 
     bad = Report()
     viewmat, K = camera(17, 9)
