@@ -218,6 +218,21 @@ def test_bad_scenes(tmp_path):
         load_scene(tmp_path / "mixed").cameras[0].load_image()
 
 
+@pytest.mark.parametrize("fl_x,c2w_value,needle", [(0.0, 5.0, "positive focal"), (-3.0, 5.0, "positive focal"),
+                                                     (float("nan"), 5.0, "finite"), (35.0, float("inf"), "NaN or inf")])
+def test_bad_camera_values_are_named(tmp_path, fl_x, c2w_value, needle):
+    """The rasterizer checks only shapes per render: a camera's values are checked where it is read."""
+    c2w = np.eye(4)
+    c2w[2, 3] = c2w_value
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), np.zeros((30, 40, 3), np.uint8))
+    doc = {"fl_x": fl_x, "fl_y": 35.0, "cx": 20.0, "cy": 15.0, "w": 40, "h": 30,
+           "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}]}
+    (tmp_path / "transforms.json").write_text(json.dumps(doc))
+    with pytest.raises(GenlsError, match=needle):
+        load_scene(tmp_path)
+
+
 def test_check_same_size_names_the_odd_image(tmp_path):
     write_colmap(tmp_path, n_images=2)
     scene = load_scene(tmp_path)

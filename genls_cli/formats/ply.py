@@ -252,7 +252,4 @@ def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
                       *[(f"lang_{lv}", v) for lv, v in lang.items()]]:
         if not np.isfinite(arr).all():
             raise GenlsError(f"{p}: non-finite values (NaN or inf) in {name}")
-    zero = np.flatnonzero(~cloud.quats.any(axis=1))
-    if zero.size:  # a rotation of zero length: the rasterizer checks only shapes per render
-        raise GenlsError(f"{p}: zero quaternion (rot_0..rot_3 all 0) at vertex {int(zero[0])}")
     return cloud
