@@ -38,8 +38,6 @@ def garden(channels: int):
 
 def time_backend(backend: str, channels: int, repeats: int) -> dict:
     """Runs in its own process so that ru_maxrss is this backend's peak."""
-    import torch
-
     from genls_cli.ops import rasterize
 
     scene, viewmat, K, w, h = garden(channels)

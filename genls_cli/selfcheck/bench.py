@@ -89,10 +89,7 @@ def time_impl(impl: Impl, scene, viewmat, K, width, height, reps: int, budget_s:
         row["peak_mb"] = round((torch.cuda.max_memory_allocated() - base) / 2 ** 20, 1)
     for k in ("fwd_ms", "fwd_bwd_ms"):
         row[k] = round(row[k], 3)
-    del ins, w
-    if cuda:
-        torch.cuda.empty_cache()
-    return row, image, alpha
+    return row, image, alpha  # the inputs and gradients are freed with this frame
 
 
 AGREE_FRACTION = 0.999  # images agree when this share of pixels is within the tolerance in every channel
@@ -113,16 +110,24 @@ def run_case(case: Case, genls: Impl, baseline: Impl | None, baseline_skip: str 
     row = {"case": case.name, "channels": case.channels, "gaussians": int(scene[0].shape[0]),
            "size": f"{width}x{height}"}
     timing, img, alpha = time_impl(genls, scene, viewmat, K, width, height, reps, budget_s)
+    _release(genls)
     row["genls"] = {"impl": genls.name, "device": genls.device, **timing}
     if baseline is None:
         row["baseline"] = {"skipped": baseline_skip}
         return row
     timing, b_img, b_alpha = time_impl(baseline, scene, viewmat, K, width, height, reps, budget_s)
+    _release(baseline)
     row["baseline"] = {"impl": baseline.name, "device": baseline.device, **timing}
     row["ratio_fwd"] = round(row["genls"]["fwd_ms"] / row["baseline"]["fwd_ms"], 3)
     row["ratio_fwd_bwd"] = round(row["genls"]["fwd_bwd_ms"] / row["baseline"]["fwd_bwd_ms"], 3)
     row["agreement"] = agreement(img, alpha, b_img, b_alpha, tol)
     return row
+
+
+def _release(impl: Impl) -> None:
+    """Give the cached GPU blocks of one implementation back before the next one is measured."""
+    if impl.device == "cuda":
+        torch.cuda.empty_cache()
 
 
 def table(rows: list[dict]) -> str:
