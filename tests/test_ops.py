@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from genls_cli.ops import RasterOutput, kernels, rasterize, torch_backend
+from genls_cli.ops import RasterOutput, check_inputs, kernels, rasterize, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.ops import constants as C
-from genls_cli.ops.scenes import garden_scene, random_scene
-from genls_cli.ops.scenes import test_camera as camera
+from genls_cli.selfcheck.scenes import garden_npz, random_scene
+from genls_cli.selfcheck.scenes import test_camera as camera
 
 CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")
@@ -108,7 +108,7 @@ def test_cpu_matches_torch_antialiased_no_background(antialias):
 
 @needs_cpu
 def test_garden_stagewise_exact_and_end_to_end(garden_path):
-    scene, viewmat, K, width, height = garden_scene(garden_path, scale=0.25)
+    scene, viewmat, K, width, height = garden_npz(garden_path, scale=0.25)
     assert scene[0].shape[0] == 111_785
     means, quats, scales, opac, feats = scene
     # Stage 1, projection: both backends from the same inputs.
@@ -243,11 +243,14 @@ def test_zero_gaussians(backend):
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_cpu)])
 def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
+    """Shape, device and dtype errors are caught by every rasterize call; value errors (NaN, inf,
+    focal lengths, zero quaternions) by check_inputs, which reads every element and so runs once
+    where the inputs enter, not per render."""
     viewmat, K = camera(10, 10)
     means, quats, scales, opac, feats = random_scene(n=5, channels=3, mix=False)
     good = dict(means=means, quats=quats, scales=scales, opacities=opac, features=feats, viewmat=viewmat, K=K,
                 width=10, height=10)
-    cases = [
+    shape_cases = [
         (dict(quats=quats[:4]), "quats"),
         (dict(scales=scales[:, :2]), "scales"),
         (dict(features=feats[:, :0]), "C = 0"),
@@ -255,17 +258,32 @@ def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
         (dict(width=0), "width"),
         (dict(height=0), "height"),
         (dict(viewmat=viewmat[:3]), "viewmat"),
+        (dict(background=torch.zeros(2)), "background"),
+        (dict(opacities=opac.double()), "opacities has dtype"),
+    ]
+    value_cases = [
         (dict(means=means.clone().index_fill_(0, torch.tensor([1]), float("nan"))), "means"),
         (dict(opacities=opac.clone().fill_(float("inf"))), "opacities"),
+        (dict(features=feats.clone().index_fill_(1, torch.tensor([2]), float("-inf"))), "features"),
         (dict(quats=torch.zeros_like(quats)), "zero quaternion"),
-        (dict(background=torch.zeros(2)), "background"),
+        (dict(K=K * torch.tensor([[0.0], [1.0], [1.0]])), "focal"),
+        (dict(viewmat=viewmat.clone().fill_(float("nan"))), "viewmat"),
     ]
-    for change, needle in cases:
-        args = {**good, **change}
+
+    def call(fn, change, **kw):
+        a = {**good, **change}
+        return fn(a["means"], a["quats"], a["scales"], a["opacities"], a["features"], a["viewmat"], a["K"],
+                  a["width"], a["height"], background=a.get("background"), **kw)
+
+    for change, needle in shape_cases:
         with pytest.raises(ValueError, match=needle):
-            rasterize(args["means"], args["quats"], args["scales"], args["opacities"], args["features"],
-                      args["viewmat"], args["K"], args["width"], args["height"],
-                      background=args.get("background"), backend=backend)
+            call(rasterize, change, backend=backend)
+        with pytest.raises(ValueError, match=needle):
+            call(check_inputs, change)
+    for change, needle in value_cases:
+        with pytest.raises(ValueError, match=needle):
+            call(check_inputs, change)
+    check_inputs(**good)  # the good inputs pass
     with pytest.raises(ValueError, match="backend"):
         rasterize(means, quats, scales, opac, feats, viewmat, K, 10, 10, backend="metal")
 
@@ -306,7 +324,7 @@ def test_genls_exp_is_accurate():
 # (same header, same float rounding: identical projected inputs give identical skip/stop
 # decisions). The same checks run on the CUDA sources compiled for the host against an
 # emulation of the CUDA runtime (tests/cuda_emu), so the kernels' logic is tested where there is
-# no GPU; the real CUDA runs need a GPU, or `python -m genls_cli.ops.selftest` on a GPU machine.
+# no GPU; the real CUDA runs need a GPU, or `python -m genls_cli.selfcheck` on a GPU machine.
 
 KERNEL_FUNCTIONS = ("project_forward", "project_backward", "bin_tiles", "rasterize_forward", "rasterize_backward")
 has_gpu = torch.cuda.is_available()
@@ -477,7 +495,7 @@ def test_cuda_interface_empty_view_and_zero_gaussians(kind):
 def test_cuda_garden_stagewise_exact_and_end_to_end(garden_path):
     mod = load_cuda_kernels(required=True)
     for channels in (3, 48):
-        scene, viewmat, K, width, height = garden_scene(garden_path, channels=channels)
+        scene, viewmat, K, width, height = garden_npz(garden_path, channels=channels)
         means, quats, scales, opac, feats = scene
         ref = torch_backend.project(means, quats, scales, opac, viewmat, K, width, height)
         cuda = lambda t: t.detach().contiguous().cuda()  # noqa: E731

@@ -277,8 +277,13 @@ def make_camera(
     if w < 1 or h < 1:
         raise GenlsError(f"{image_path}: camera size {w}x{h} is not positive")
     K_src = np.asarray(K, np.float64)
-    if not np.all(np.isfinite(K_src)) or K_src[0, 0] <= 0 or K_src[1, 1] <= 0:
-        raise GenlsError(f"{image_path}: focal lengths must be positive and finite (fx {K_src[0, 0]}, fy {K_src[1, 1]})")
+    # the rasterizer checks only shapes per render (genls_cli.ops.check_inputs): a camera's values
+    # are checked here, where it enters
+    if not np.isfinite(K_src).all() or K_src[0, 0] <= 0 or K_src[1, 1] <= 0:
+        raise GenlsError(f"{image_path}: camera intrinsics must be finite with positive focal lengths "
+                         f"(fx {K_src[0, 0]}, fy {K_src[1, 1]})")
+    if not np.isfinite(np.asarray(viewmat, np.float64)).all():
+        raise GenlsError(f"{image_path}: camera pose contains NaN or inf")
     K_use = K_src
     if fisheye:
         distortion = np.zeros(4) if distortion is None else np.asarray(distortion, np.float64)
