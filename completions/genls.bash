@@ -13,42 +13,77 @@ _genls() {
     case "$cmd" in
         ae-ablate)
             opts="--output -o --dims --val-scenes --val --allow-shared-parent --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --help -h"
+            case "$prev" in
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         ae-eval)
             opts="--batch-size --device --json --help -h"
+            case "$prev" in
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         ae-info)
             opts="--json --help -h"
             ;;
         ae-pretrain)
             opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --resume --device --seed --json --help -h"
+            case "$prev" in
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         demo)
             opts="--quick --overwrite --sam-checkpoint --sam-model --clip-model --clip-pretrained --verbose -v --device --seed --json --help -h"
+            case "$prev" in
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         eval)
             opts="--scene --ae --protocol --labels --levels --resolution -r --name --skip-missing --force --compete --maps --clip-model --clip-pretrained --mean-filter --smooth-filter --mask-threshold --threshold --stability --min-area --max-area --csv --save-vis --batch-size --backend --device --json --help -h"
             case "$prev" in
                 --protocol) COMPREPLY=($(compgen -W "lerf 3dovs" -- "$cur")); return ;;
                 --maps) COMPREPLY=($(compgen -W "genls langsplat" -- "$cur")); return ;;
+                --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
             ;;
         fit-lang)
             opts="--ae --output -o --method --iterations --levels --min-coverage --lr --cos-weight --resolution -r --eval --no-eval --prune-unseen --backend --device --seed --json --help -h"
+            case "$prev" in
+                --method) COMPREPLY=($(compgen -W "lift gradient lift+gradient" -- "$cur")); return ;;
+                --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         fit-rgb)
             opts="--output -o --iterations --sh-degree --resolution -r --lambda-dssim --random-background --background --densify-from --densify-until --densify-interval --densify-grad-threshold --opacity-reset-interval --eval --test-every --save-every --checkpoint --resume --save-renders --backend --device --seed --json --help -h"
+            case "$prev" in
+                --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         pca-viz)
             opts="--output -o --ae --space --level --scene --views --resolution -r --sample --percentiles --background --batch-size --force --backend --device --seed --json --help -h"
+            case "$prev" in
+                --space) COMPREPLY=($(compgen -W "decoded latent" -- "$cur")); return ;;
+                --level) COMPREPLY=($(compgen -W "s m l" -- "$cur")); return ;;
+                --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         preprocess)
             opts="--sam-checkpoint --sam-model --clip-model --clip-pretrained --clip-precision --clip-batch-size --points-per-side --points-per-batch --pred-iou-thresh --stability-score-thresh --stability-score-offset --box-nms-thresh --crop-n-layers --crop-nms-thresh --crop-overlap-ratio --crop-n-points-downscale-factor --min-mask-region-area --nms-iou-thr --nms-score-thr --nms-inner-thr --resolution -r --images --shard --overwrite --from-langsplat --to-langsplat --device --json --help -h"
+            case "$prev" in
+                --clip-precision) COMPREPLY=($(compgen -W "auto fp16 fp32" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
         query)
             opts="--ae --clip-model --clip-pretrained --threshold --levels --negative --compete --exact --maps --output -o --scene --views --out-dir --resolution -r --stdin --force --backend --device --json --help -h"
             case "$prev" in
                 --maps) COMPREPLY=($(compgen -W "genls langsplat" -- "$cur")); return ;;
+                --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
             ;;
         synth)
@@ -56,6 +91,9 @@ _genls() {
             ;;
         view)
             opts="--ae --port --host --scene --view --max-splats --threshold --compete --negative --output -o --open --clip-model --clip-pretrained --force --device --seed --json --help -h"
+            case "$prev" in
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
             ;;
     esac
     if [[ "$cur" == -* ]]; then

@@ -2,20 +2,11 @@
 
 from __future__ import annotations
 
-from enum import Enum
 from typing import Sequence
 
 from genls_cli.errors import GenlsError
 
 LEVELS = ("s", "m", "l")  # the language levels, as in formats/ply.py
-
-
-class Maps(str, Enum):
-    """``--maps``: the rules that make relevancy maps from a rendered language field: genls's, or
-    LangSplat's evaluation to the letter (genls_cli.query.relevancy.MapRules)."""
-
-    genls = "genls"
-    langsplat = "langsplat"
 
 
 def parse_levels(text: str) -> tuple[str, ...]:
@@ -26,6 +17,12 @@ def parse_levels(text: str) -> tuple[str, ...]:
         what = f"unknown level {bad[0]!r}" if bad else "expected distinct levels"
         raise GenlsError(f"--levels {text}: {what}; choose among s, m, l (e.g. s,m,l)")
     return tuple(lv for lv in LEVELS if lv in items)
+
+
+def parse_views(text: str | None) -> list[str] | None:
+    """--views: a comma list of image names or stems; None (every view) for all, ALL or nothing."""
+    names = [v.strip() for v in str(text or "").split(",") if v.strip()]
+    return None if not names or [n.lower() for n in names] == ["all"] else names
 
 
 def clean_queries(texts: Sequence[str]) -> list[str]:

@@ -4,15 +4,37 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Any
+from typing import Annotated, Any, Optional
 
 import typer
-from typing import Annotated
 
-from genls_cli.lang_options import Maps
+from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space  # noqa: F401
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
+
+
+BACKENDS = tuple(b.value for b in Backend)
 
 # Options with the same name and meaning on every command.
-DeviceOpt = Annotated[str, typer.Option("--device", help="auto (cuda when available), cpu or cuda.")]
+DeviceOpt = Annotated[Device, typer.Option("--device", case_sensitive=False,
+                                           help="Where to compute: auto is cuda when a GPU is usable, else cpu.")]
+BackendOpt = Annotated[Backend, typer.Option("--backend", case_sensitive=False,
+                                             help="Rasterizer: auto (cuda for CUDA tensors, else the C++ kernel), "
+                                                  "torch (the reference), cpu or cuda.")]
+ClipModelOpt = Annotated[str, typer.Option("--clip-model", rich_help_panel="Models", help="OpenCLIP model name.")]
+ClipPretrainedOpt = Annotated[str, typer.Option(
+    "--clip-pretrained", rich_help_panel="Models",
+    help="OpenCLIP tag (from the Hugging Face hub or its cache) or a local weights file; "
+         "none: random weights (tests only).")]
+ClipPrecisionOpt = Annotated[ClipPrecision, typer.Option("--clip-precision", case_sensitive=False, rich_help_panel="Models",
+                                                         help="auto: fp16 on CUDA, fp32 on CPU.")]
+ResolutionOpt = Annotated[Optional[int], typer.Option(
+    "--resolution", "-r", show_default=False,
+    help="Image size as in 3DGS: 1, 2, 4, 8 divide it, other values are a target width "
+         "(default: LangSplat's rule, height at most 1080).")]
+LevelsOpt = Annotated[Optional[str], typer.Option("--levels", show_default=False,
+                                                  help="Comma list of levels among s, m, l (default: all in the PLY).")]
+ViewsOpt = Annotated[Optional[str], typer.Option("--views", show_default=False,
+                                                 help="Comma list of image names or stems, or all (needs --scene).")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, same output on the same backend.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document with the results on stdout.")]
 MapsOpt = Annotated[Maps, typer.Option(
@@ -21,9 +43,6 @@ MapsOpt = Annotated[Maps, typer.Option(
          "each rendered latent is normalised before decoding, text embeddings are normalised in float32. "
          "langsplat: LangSplat's evaluation as published (every pixel scored, latents decoded as rendered, "
          "in float32; CLIP text tower in fp16, embeddings normalised in fp16).")]
-
-
-BACKENDS = ("auto", "torch", "cpu", "cuda")
 
 
 def check_backend(backend: str) -> str:

@@ -7,7 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json, log
+from genls_cli.commands._common import (ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL, DeviceOpt,
+                                        JsonOpt, SeedOpt, console, emit_json, log)
 
 
 def demo(
@@ -19,10 +20,8 @@ def demo(
         "--sam-checkpoint", show_default=False,
         help="Real SAM weights (with --clip-pretrained): run genls preprocess instead of planting features.")] = None,
     sam_model: Annotated[str, typer.Option("--sam-model", help="vit_h, vit_l or vit_b, matching --sam-checkpoint.")] = "vit_h",
-    clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model for the real preprocess.")] = "ViT-B-16",
-    clip_pretrained: Annotated[Optional[str], typer.Option(
-        "--clip-pretrained", show_default=False,
-        help="Real CLIP weights (tag or file, with --sam-checkpoint).")] = None,
+    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
+    clip_pretrained: ClipPretrainedOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Show every stage's own progress and logs.")] = False,
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,

@@ -2,26 +2,21 @@
 
 from __future__ import annotations
 
-from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import (DeviceOpt, JsonOpt, MapsOpt, check_backend, console, emit_json, log,
+from genls_cli.commands._common import (BackendOpt, ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
+                                        DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, LevelsOpt, Maps, MapsOpt,
+                                        Protocol, ResolutionOpt, check_backend, console, emit_json, log,
                                         progress)
-from genls_cli.lang_options import Maps
 
 _IN = "Inputs"
 _CLIP = "CLIP"
 _LERF = "LERF-OVS protocol (LangSplat's constants)"
 _OVS = "3D-OVS protocol (Occam's LGS dynamic threshold)"
 _OUT = "Output"
-
-
-class Benchmark(str, Enum):
-    lerf = "lerf"
-    ovs = "3dovs"
 
 
 def evaluate(
@@ -32,18 +27,15 @@ def evaluate(
                                         rich_help_panel=_IN)],
     ae: Annotated[Path, typer.Option("--ae", help="The autoencoder the latents were fitted with (.safetensors).",
                                      show_default=False, rich_help_panel=_IN)],
-    benchmark: Annotated[Benchmark, typer.Option(
+    benchmark: Annotated[Protocol, typer.Option(
         "--protocol", case_sensitive=False, rich_help_panel=_IN,
         help="lerf (LERF-OVS: label/<scene>/frame_*.json) or 3dovs (segmentations/<view>/<class>.png).")
-    ] = Benchmark.lerf,
+    ] = Protocol.lerf,
     labels: Annotated[Optional[Path], typer.Option(
         "--labels", show_default=False, rich_help_panel=_IN,
         help="Label folder (default: SCENE/label for lerf, SCENE/segmentations for 3dovs).")] = None,
-    levels: Annotated[Optional[str], typer.Option("--levels", show_default=False, rich_help_panel=_IN,
-                                                  help="Levels to score, e.g. s,m,l (default: all in the PLY).")] = None,
-    resolution: Annotated[Optional[int], typer.Option(
-        "--resolution", "-r", show_default=False, rich_help_panel=_IN,
-        help="Render size as in fit-rgb: 1, 2, 4, 8 divide; other values are a width. Default: height capped at 1080.")] = None,
+    levels: LevelsOpt = None,
+    resolution: ResolutionOpt = None,
     name: Annotated[Optional[str], typer.Option("--name", show_default=False, rich_help_panel=_IN,
                                                 help="Scene name in tables and JSON (default: the --scene folder name).")] = None,
     skip_missing: Annotated[bool, typer.Option("--skip-missing", rich_help_panel=_IN,
@@ -56,11 +48,8 @@ def evaluate(
         help="Score each label against the frame's other labels too, not only the canonical phrases "
              "(genls query --compete; not LangSplat's protocol: for encoders that do not separate the names).")] = False,
     maps: MapsOpt = Maps.genls,
-    clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model name.",
-                                            rich_help_panel=_CLIP)] = "ViT-B-16",
-    clip_pretrained: Annotated[str, typer.Option(
-        "--clip-pretrained", help="OpenCLIP tag or a local weights file ('none': random weights, tests only).",
-        rich_help_panel=_CLIP)] = "laion2b_s34b_b88k",
+    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
+    clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
     mean_filter: Annotated[int, typer.Option(
         "--mean-filter", min=1, rich_help_panel=_LERF,
         help="Side of the mean filter on relevancy, pixels (30, set for ~1000 px wide images).")] = 30,
@@ -87,7 +76,7 @@ def evaluate(
         help="Write per-frame heatmap, mask and localization PNGs to this folder.")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1, rich_help_panel=_OUT,
                                             help="Latents decoded per step.")] = 1 << 18,
-    backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto, torch, cpu or cuda.")] = "auto",
+    backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     json_out: JsonOpt = False,
 ) -> None:
@@ -108,7 +97,7 @@ def evaluate(
     from genls_cli.formats.ply import LEVELS, read_ply
 
     start = time.perf_counter()
-    protocol = Benchmark(benchmark).value
+    protocol = benchmark.value
     check_backend(backend)
     if smooth_filter and smooth_filter % 2 == 0:
         raise GenlsError(f"--smooth-filter {smooth_filter}: expected an odd size (or 0 to turn it off)")
@@ -160,7 +149,7 @@ def evaluate(
     from genls_cli.evaluation.scorer import FieldScorer
     from genls_cli.evaluation.frames import match_frames
     from genls_cli.evaluation.report import skipped_lines, summary_table, write_csv
-    from genls_cli.evaluation.run import Protocol, evaluate_lerf, evaluate_ovs
+    from genls_cli.evaluation.run import Protocol as Settings, evaluate_lerf, evaluate_ovs
     from genls_cli.models.clip import load_clip
     from genls_cli.query.field import load_field
     from genls_cli.query.relevancy import MapRules
@@ -181,7 +170,7 @@ def evaluate(
         raise GenlsError(f"--clip-model {clip_model} embeds to {clip.dim} dims but {ae} decodes to {model.in_dim}")
     g = field.gaussians
     scorer = FieldScorer(field, clip, chosen, backend=backend, compete=compete, batch_size=batch_size, rules=rules)
-    proto = Protocol(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
+    proto = Settings(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
                      ovs_threshold=threshold, stability=stability, min_area=min_area, max_area=max_area)
     log(f"eval {protocol}: {len(names)} labelled views, {g.num} Gaussians, levels {','.join(chosen)}, "
         f"{rules.name} maps, device {dev}")

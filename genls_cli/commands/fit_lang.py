@@ -7,7 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, check_backend, emit_json, log, progress
+from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, LevelsOpt, Method, ResolutionOpt,
+                                        SeedOpt, check_backend, emit_json, log, progress)
 
 _FIT = "Fitting"
 _IO = "Views and output"
@@ -22,14 +23,14 @@ def fit_lang(
                                      help="The pretrained autoencoder (genls ae-pretrain) whose latents are fitted.")],
     output: Annotated[Path, typer.Option("--output", "-o", show_default=False,
                                          help="Output PLY: the scene plus lang_<level>_<i> latents.")],
-    method: Annotated[str, typer.Option(
-        "--method", rich_help_panel=_FIT,
+    method: Annotated[Method, typer.Option(
+        "--method", rich_help_panel=_FIT, case_sensitive=False,
         help="lift: training-free weighted averaging (one pass per view); gradient: LangSplat's Adam fit; "
              "lift+gradient: lift, then refine.")] = "lift",
     iterations: Annotated[Optional[int], typer.Option(
         "--iterations", min=0, show_default=False, rich_help_panel=_FIT,
         help="Gradient iterations (default: 30000 for gradient, 200 for lift+gradient; unused by lift).")] = None,
-    levels: Annotated[str, typer.Option("--levels", rich_help_panel=_FIT, help="Levels to fit, among s, m, l.")] = "s,m,l",
+    levels: LevelsOpt = None,
     min_coverage: Annotated[float, typer.Option(
         "--min-coverage", rich_help_panel=_FIT,
         help="Share of a Gaussian's rendering weight that must fall on mask-covered pixels for it to carry "
@@ -37,16 +38,14 @@ def fit_lang(
     lr: Annotated[float, typer.Option("--lr", rich_help_panel=_FIT, help="Adam learning rate (gradient).")] = 0.0025,
     cos_weight: Annotated[float, typer.Option("--cos-weight", rich_help_panel=_FIT,
                                               help="γ in the loss L1 + γ (1 - cos) (gradient).")] = 0.1,
-    resolution: Annotated[Optional[int], typer.Option(
-        "--resolution", "-r", show_default=False, rich_help_panel=_IO,
-        help="1, 2, 4, 8 divide the image size; other values are a target width. Default: height capped at 1080.")] = None,
+    resolution: ResolutionOpt = None,
     eval: Annotated[bool, typer.Option(
         "--eval/--no-eval", rich_help_panel=_IO,
         help="Hold out every 8th view (3DGS's rule) and report the fit error there; --no-eval fits every view.")] = True,
     prune_unseen: Annotated[bool, typer.Option(
         "--prune-unseen", rich_help_panel=_IO,
         help="Drop Gaussians that no training view renders (they keep zero latents otherwise).")] = False,
-    backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto, torch, cpu or cuda.")] = "auto",
+    backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
@@ -58,17 +57,15 @@ def fit_lang(
 
     Example: genls fit-lang scenes/demo demo.ply --ae ae.safetensors -o demo_lang.ply --json
     """
-    from genls_cli.errors import GenlsError, require_dir
+    from genls_cli.errors import require_dir
     from genls_cli.lang_options import parse_levels
 
     require_dir(scene_dir, "scene directory")
-    if method not in ("lift", "gradient", "lift+gradient"):
-        raise GenlsError(f"--method {method}: expected lift, gradient or lift+gradient")
-    lv = parse_levels(levels)
+    lv = parse_levels(levels or "s,m,l")
     check_backend(backend)
     from genls_cli.fitting.lang import LangConfig
 
-    cfg = LangConfig(method=method, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,
+    cfg = LangConfig(method=method.value, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,
                      min_coverage=min_coverage, prune_unseen=prune_unseen, seed=seed, backend=backend)
     cfg.check()
     from genls_cli.outputs import check_outputs

@@ -7,8 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import (DeviceOpt, JsonOpt, SeedOpt, check_backend, emit_json,
-                                          log, parse_background, progress)
+from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, ResolutionOpt, SeedOpt, check_backend,
+                                        emit_json, log, parse_background, progress)
 
 _TRAIN = "Training (3DGS defaults)"
 _DENSE = "Densification"
@@ -23,9 +23,7 @@ def fit_rgb(
     iterations: Annotated[int, typer.Option("--iterations", min=1, rich_help_panel=_TRAIN)] = 30_000,
     sh_degree: Annotated[int, typer.Option("--sh-degree", min=0, max=3, rich_help_panel=_TRAIN,
                                            help="Largest SH degree, reached one step per 1000 iterations.")] = 3,
-    resolution: Annotated[Optional[int], typer.Option(
-        "--resolution", "-r", show_default=False, rich_help_panel=_TRAIN,
-        help="1, 2, 4, 8 divide the image size; other values are a target width. Default: height capped at 1080.")] = None,
+    resolution: ResolutionOpt = None,
     lambda_dssim: Annotated[float, typer.Option("--lambda-dssim", rich_help_panel=_TRAIN,
                                                 help="Weight of (1 - SSIM) in the loss.")] = 0.2,
     random_background: Annotated[bool, typer.Option("--random-background", rich_help_panel=_TRAIN,
@@ -57,7 +55,7 @@ def fit_rgb(
     save_renders: Annotated[Optional[Path], typer.Option(
         "--save-renders", show_default=False, rich_help_panel=_IO,
         help="Write PNG renders of the test views (all views without --eval) to this folder.")] = None,
-    backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto, torch, cpu or cuda.")] = "auto",
+    backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,

@@ -7,8 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import (DeviceOpt, JsonOpt, SeedOpt, check_backend, emit_json,
-                                          log, parse_background, progress)
+from genls_cli.lang_options import parse_views
+from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, Level, ResolutionOpt, SeedOpt, Space,
+                                        ViewsOpt, check_backend, emit_json, log, parse_background, progress)
 
 
 def pca_viz(
@@ -17,16 +18,14 @@ def pca_viz(
     output: Annotated[Path, typer.Option("--output", "-o", help="Output folder (created).", show_default=False)],
     ae: Annotated[Optional[Path], typer.Option("--ae", show_default=False,
                                                help="The autoencoder of the latents (needed for --space decoded).")] = None,
-    space: Annotated[str, typer.Option("--space", help="decoded (the 512-d CLIP features the latents stand for) "
+    space: Annotated[Space, typer.Option("--space", case_sensitive=False, help="decoded (the 512-d CLIP features the latents stand for) "
                                        "or latent (the stored k-d latents).")] = "decoded",
-    level: Annotated[Optional[str], typer.Option("--level", show_default=False,
+    level: Annotated[Optional[Level], typer.Option("--level", show_default=False, case_sensitive=False,
                                                  help="s, m or l (default: every level in the PLY).")] = None,
     scene: Annotated[Optional[Path], typer.Option("--scene", show_default=False,
                                                   help="Scene folder: also render a PNG per view.")] = None,
-    views: Annotated[str, typer.Option("--views", help="Comma list of image names or stems, or all.")] = "all",
-    resolution: Annotated[Optional[int], typer.Option(
-        "--resolution", "-r", show_default=False,
-        help="Render size as in fit-rgb: 1, 2, 4, 8 divide; other values are a width.")] = None,
+    views: ViewsOpt = None,
+    resolution: ResolutionOpt = None,
     sample: Annotated[int, typer.Option("--sample", min=2,
                                         help="Gaussians (drawn at random) the PCA is fitted on.")] = 200_000,
     percentiles: Annotated[str, typer.Option("--percentiles", help="Percentiles mapped to 0 and 1 per "
@@ -34,7 +33,7 @@ def pca_viz(
     background: Annotated[str, typer.Option("--background", help="Background colour R,G,B in [0, 1].")] = "0,0,0",
     batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Gaussians decoded per step.")] = 65_536,
     force: Annotated[bool, typer.Option("--force", help="Use --ae even when the PLY records a different one.")] = False,
-    backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto, torch, cpu or cuda.")] = "auto",
+    backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
@@ -58,8 +57,6 @@ def pca_viz(
 
     start = time.perf_counter()
     require_file(scene_ply, "PLY file")
-    if space not in ("decoded", "latent"):
-        raise GenlsError(f"--space {space}: expected decoded or latent")
     if space == "decoded" and ae is None:
         raise GenlsError("--space decoded needs --ae (or use --space latent)")
     if ae is not None:
@@ -72,7 +69,7 @@ def pca_viz(
     bg = parse_background(background)
     if scene is not None:
         require_dir(scene, "scene directory")
-    elif views.strip() not in ("", "all"):
+    elif parse_views(views) is not None:
         raise GenlsError(f"--views {views}: renders need --scene (the cameras)")
     if output.exists() and not output.is_dir():
         raise GenlsError(f"{output}: exists and is not a directory")
@@ -85,7 +82,7 @@ def pca_viz(
             raise GenlsError(f"--level {level}: expected s, m or l")
         if level not in cloud.lang:
             raise GenlsError(f"--level {level}: {scene_ply} has latents for {', '.join(cloud.levels)} only")
-        levels = (level,)
+        levels = (level.value,)
     else:
         levels = cloud.levels
     from genls_cli.outputs import check_outputs
@@ -123,8 +120,7 @@ def pca_viz(
         from genls_cli.scenes import load_scene
 
         sc = load_scene(scene, resolution)
-        names = [v.strip() for v in views.split(",") if v.strip()]
-        cams = list(sc.cameras) if names in ([], ["all"]) else [sc.camera(n) for n in names]
+        cams = sc.select(parse_views(views))
 
     g = Gaussians.from_cloud(cloud, dev)
     result = {"ply": str(scene_ply), "space": space, "device": dev, "gaussians": cloud.num, "levels": {}}

@@ -7,7 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, emit_json, log, progress
+from genls_cli.commands._common import (ClipModelOpt, ClipPrecisionOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
+                                        DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, ResolutionOpt, emit_json,
+                                        log, progress)
 
 _SAM = "SAM"
 _GEN = "SAM mask generator (LangSplat's settings)"
@@ -24,13 +26,9 @@ def preprocess(
         rich_help_panel=_SAM, show_default=False)] = None,
     sam_model: Annotated[str, typer.Option(
         "--sam-model", help="vit_h, vit_l or vit_b, matching --sam-checkpoint.", rich_help_panel=_SAM)] = "vit_h",
-    clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model name.",
-                                            rich_help_panel=_CLIP)] = "ViT-B-16",
-    clip_pretrained: Annotated[str, typer.Option(
-        "--clip-pretrained", help="OpenCLIP tag (from the Hugging Face hub or its cache) or a local weights file "
-        "(open_clip_pytorch_model.bin).", rich_help_panel=_CLIP)] = "laion2b_s34b_b88k",
-    clip_precision: Annotated[str, typer.Option(
-        "--clip-precision", help="auto (fp16 on CUDA, fp32 on CPU), fp16 or fp32.", rich_help_panel=_CLIP)] = "auto",
+    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
+    clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
+    clip_precision: ClipPrecisionOpt = "auto",
     clip_batch_size: Annotated[int, typer.Option("--clip-batch-size", help="Crops per CLIP forward pass.",
                                                  rich_help_panel=_CLIP, min=1)] = 64,
     points_per_side: Annotated[int, typer.Option("--points-per-side", rich_help_panel=_GEN, min=1,
@@ -63,10 +61,7 @@ def preprocess(
                                                  help="Drop masks whose stability x IoU is at most this.")] = 0.7,
     nms_inner_thr: Annotated[float, typer.Option("--nms-inner-thr", rich_help_panel=_FILTER,
                                                  help="LangSplat's inner_thr for masks inside larger ones.")] = 0.5,
-    resolution: Annotated[Optional[int], typer.Option(
-        "--resolution", "-r", rich_help_panel=_IO, show_default=False,
-        help="1, 2, 4, 8 divide the image size; other values are a target width. "
-             "Default: LangSplat's rule (height capped at 1080). Use the same value when fitting.")] = None,
+    resolution: ResolutionOpt = None,
     images: Annotated[Optional[str], typer.Option(
         "--images", rich_help_panel=_IO, show_default=False,
         help="Only images whose name or stem matches this glob, e.g. 'frame_00*'.")] = None,

@@ -7,8 +7,9 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, MapsOpt, check_backend, emit_json, log
-from genls_cli.lang_options import Maps
+from genls_cli.commands._common import (BackendOpt, ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
+                                        DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, LevelsOpt, Maps, MapsOpt,
+                                        ResolutionOpt, ViewsOpt, check_backend, emit_json, log)
 
 _REL = "Relevancy"
 _2D = "2D mode (rendered views)"
@@ -21,15 +22,11 @@ def query(
                                                          show_default=False)] = None,
     ae: Annotated[Path, typer.Option("--ae", show_default=False, rich_help_panel=_MODEL,
                                      help="The autoencoder the field was fitted with.")] = ...,
-    clip_model: Annotated[str, typer.Option("--clip-model", rich_help_panel=_MODEL,
-                                            help="OpenCLIP text model.")] = "ViT-B-16",
-    clip_pretrained: Annotated[str, typer.Option(
-        "--clip-pretrained", rich_help_panel=_MODEL,
-        help="OpenCLIP tag or a local weights file (none: random weights, for tests).")] = "laion2b_s34b_b88k",
+    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
+    clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
     threshold: Annotated[float, typer.Option("--threshold", rich_help_panel=_REL,
                                              help="Relevancy above which a Gaussian or pixel is selected.")] = 0.5,
-    levels: Annotated[Optional[str], typer.Option("--levels", show_default=False, rich_help_panel=_REL,
-                                                  help="Levels to query (default: all in the PLY).")] = None,
+    levels: LevelsOpt = None,
     negative: Annotated[Optional[List[str]], typer.Option(
         "--negative", show_default=False, rich_help_panel=_REL,
         help="An extra negative phrase besides object/things/stuff/texture (repeatable).")] = None,
@@ -47,18 +44,15 @@ def query(
         help="Write the selected Gaussians as a PLY (one query) or OUTPUT_<query>.ply per query.")] = None,
     scene: Annotated[Optional[Path], typer.Option("--scene", show_default=False, rich_help_panel=_2D,
                                                   help="Scene folder whose cameras to render (2D mode).")] = None,
-    views: Annotated[Optional[str], typer.Option("--views", show_default=False, rich_help_panel=_2D,
-                                                 help="Comma-separated view names or stems, or 'all' (default: all).")] = None,
+    views: ViewsOpt = None,
     out_dir: Annotated[Optional[Path], typer.Option(
         "--out-dir", show_default=False, rich_help_panel=_2D,
         help="Folder for heatmaps, masks and query.json (default: query_<PLY stem>).")] = None,
-    resolution: Annotated[Optional[int], typer.Option(
-        "--resolution", "-r", show_default=False, rich_help_panel=_2D,
-        help="Render size: 1, 2, 4, 8 divide the image size; other values are a target width.")] = None,
+    resolution: ResolutionOpt = None,
     stdin: Annotated[bool, typer.Option("--stdin", help="Read more queries from stdin, one per line.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Continue when the autoencoder's sha256 differs "
                                                         "from the one the PLY records.")] = False,
-    backend: Annotated[str, typer.Option("--backend", help="Rasterizer (2D): auto, torch, cpu or cuda.")] = "auto",
+    backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     json_out: JsonOpt = False,
 ) -> None:
@@ -113,8 +107,7 @@ def query(
     field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
     lv = field.check_levels(lv)
     rules = MapRules.of(maps)
-    clip = load_clip(clip_model, None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained,
-                     device=dev, precision=rules.clip_precision)
+    clip = load_clip(clip_model, clip_pretrained, device=dev, precision=rules.clip_precision)
     queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev,
                              text_dtype=rules.text_dtype)
 
@@ -168,16 +161,12 @@ def _query_2d(field, queries, levels, threshold: float, scene_dir: Path, views: 
     from genls_cli.errors import GenlsError
     from genls_cli.formats.atomic import atomic_path
     from genls_cli.query.maps import relevancy_maps, render_field
+    from genls_cli.lang_options import parse_views
     from genls_cli.query.outputs import heatmap_rgb, localize, slug, write_png
     from genls_cli.scenes import load_scene
 
     sc = load_scene(scene_dir, resolution)
-    names = None
-    if views is not None and views.strip().lower() != "all":
-        names = [v.strip() for v in views.split(",") if v.strip()]
-    if names is not None and not names:
-        raise GenlsError(f"--views {views!r}: expected view names, stems or 'all'")
-    cams = sc.select(names)
+    cams = sc.select(parse_views(views))
     folder = out_dir if out_dir is not None else Path(f"query_{ply.stem}")
     if folder.exists() and not folder.is_dir():
         raise GenlsError(f"{folder}: exists and is not a directory")

@@ -7,7 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import JsonOpt, SeedOpt, console, emit_json, progress
+from genls_cli.commands._common import (ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
+                                        DEFAULT_CLIP_PRETRAINED, JsonOpt, SeedOpt, console, emit_json,
+                                        progress)
 from genls_cli.synth.presets import PRESETS
 
 _PRESET_HELP = "; ".join(f"[bold]{p.name}[/bold] {p.summary()}" for p in PRESETS.values())
@@ -28,9 +30,8 @@ def synth(
     plant_features: Annotated[bool, typer.Option(
         "--plant-features", help="Also write language_features/: each mask's feature is the CLIP text embedding "
         "of its ground-truth name (planted features, for pipelines without SAM).")] = False,
-    clip_model: Annotated[str, typer.Option("--clip-model", help="OpenCLIP model for --plant-features.")] = "ViT-B-16",
-    clip_pretrained: Annotated[str, typer.Option(
-        "--clip-pretrained", help="OpenCLIP tag or weights file for --plant-features ('none': random weights).")] = "laion2b_s34b_b88k",
+    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
+    clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
     json_out: JsonOpt = False,
 ) -> None:
     """Generate a synthetic scene, rendered by an analytic ray caster.
@@ -74,8 +75,7 @@ def synth(
             from genls_cli.synth.planted import plant_features as plant
 
             bar.update(task, status="planting features")
-            pretrained = None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained
-            plant(out_dir, load_clip(clip_model, pretrained).encode_text)
+            plant(out_dir, load_clip(clip_model, clip_pretrained).encode_text)
     seconds = time.perf_counter() - start
     levels = manifest["levels"]
     if json_out:

@@ -7,7 +7,8 @@ from typing import Annotated, List, Optional
 
 import typer
 
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, emit_json, log
+from genls_cli.commands._common import (ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
+                                        DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, SeedOpt, emit_json, log)
 
 _MODEL = "Models"
 _QUERY = "Queries"
@@ -35,10 +36,8 @@ def view(
                                                           help="An extra negative phrase (repeatable).")] = None,
     output: Annotated[Path, typer.Option("--output", "-o", help="Folder the Export button writes into.")] = Path("view_export"),
     open_browser: Annotated[bool, typer.Option("--open", help="Open the URL in a web browser.")] = False,
-    clip_model: Annotated[str, typer.Option("--clip-model", rich_help_panel=_MODEL, help="OpenCLIP text model.")] = "ViT-B-16",
-    clip_pretrained: Annotated[str, typer.Option(
-        "--clip-pretrained", rich_help_panel=_MODEL,
-        help="OpenCLIP tag or a local weights file (none: random weights, for tests).")] = "laion2b_s34b_b88k",
+    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
+    clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
     force: Annotated[bool, typer.Option("--force", help="Continue when the autoencoder's sha256 differs "
                                                         "from the one the PLY records.")] = False,
     device: DeviceOpt = "auto",
@@ -70,8 +69,7 @@ def view(
     require_viser()
     if port != 0:
         check_port(host, port)  # before minutes of loading
-    pretrained = None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained
-    session = open_session(scene_ply, ae, clip_model, pretrained, resolve_device(device), max_splats, seed,
+    session = open_session(scene_ply, ae, clip_model, clip_pretrained, resolve_device(device), max_splats, seed,
                            compete, negative or (), force, warn=lambda m: log(f"warning: {m}"))
     sc = None
     if scene is not None:

@@ -48,11 +48,11 @@ from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
 from genls_cli.formats.ply import LEVELS
-from genls_cli.lang_options import parse_levels  # noqa: F401  (re-exported)
+from genls_cli.choices import Method
 from genls_cli.ops import rasterize
 from genls_cli.scenes import Camera
 
-METHODS = ("lift", "gradient", "lift+gradient")
+METHODS = tuple(m.value for m in Method)
 DEFAULT_ITERATIONS = {"gradient": 30_000, "lift+gradient": 200, "lift": 0}
 _EPS = 1e-9
 

@@ -23,7 +23,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from genls_cli.lang_options import Maps, clean_queries
+from genls_cli.choices import Maps
+from genls_cli.lang_options import clean_queries
 
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")

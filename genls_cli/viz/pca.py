@@ -27,9 +27,10 @@ import numpy as np
 import torch
 
 from genls_cli.errors import GenlsError
+from genls_cli.choices import Space
 from genls_cli.formats.ply import GaussianCloud, rgb_to_sh_dc
 
-SPACES = ("decoded", "latent")
+SPACES = tuple(s.value for s in Space)
 DEFAULT_SAMPLE = 200_000
 DEFAULT_BATCH = 65_536
 
