@@ -103,7 +103,12 @@ def query(
     if compete and len(all_texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     dev = resolve_device(device)
-    field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
+    sidecar = None
+    if scene is None:  # 3D: the means and latents from the PLY's memory-mapped sidecar
+        from genls_cli.query.cache import cache_dir
+
+        sidecar = cache_dir() / "ply"
+    field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"), sidecar=sidecar)
     lv = field.check_levels(lv)
     clip = load_clip(clip_model, None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained,
                      device=dev)
@@ -138,7 +143,7 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     rel = gaussian_relevancy(field, queries, levels, exact=exact, cache=cache, threshold=threshold, info=info)
     sels = select(rel, queries.texts, threshold)
     t2 = time.perf_counter()
-    means = field.cloud.means
+    means = field.means
     out = []
     taken: set[str] = set()
     for sel in sels:

@@ -16,8 +16,10 @@ decoding's**; only the reported scores of the other latents are approximate, by 
 bound (the benchmark measures the real error).
 
 The cache lives in ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``;
-``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY path, size, modification time,
-autoencoder sha256, levels, rank): a changed PLY or autoencoder gets a new one.
+``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY, autoencoder sha256, levels,
+rank), the PLY named by path, inode, size, mtime and ctime (see :mod:`genls_cli.formats.sidecar`,
+whose memory-mapped PLY sidecars ``genls query`` keeps in the ``ply`` subfolder): a changed PLY
+or autoencoder gets a new one.
 """
 
 from __future__ import annotations
@@ -109,9 +111,11 @@ def cache_dir() -> Path:
 
 
 def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
-    st = field.path.stat()
-    ident = (f"v{CACHE_VERSION}|{field.path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{field.ae_sha256}|"
-             f"{','.join(levels)}|{rank}")
+    """Names the PLY by :func:`genls_cli.formats.sidecar.stat_key` (path, inode, size, mtime and
+    ctime: content rewritten in place with its old size and mtime still changes ctime)."""
+    from genls_cli.formats.sidecar import stat_key
+
+    ident = f"v{CACHE_VERSION}|{stat_key(field.path)}|{field.ae_sha256}|{','.join(levels)}|{rank}"
     return hashlib.sha256(ident.encode()).hexdigest()[:32]
 
 
@@ -171,13 +175,13 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
-            feats = decode_map(field.ae, z[part]).float()
-            exact_c = (feats - mean) @ basis.T
+            x = decode_map(field.ae, z[part]).float() - mean
+            exact_c = x @ basis.T
             c = exact_c.half()
-            r = feats - mean - c.float() @ basis
-            r_in = r @ basis.T  # (the float16 rounding, inside the basis)
-            resid[s:s + len(part), 0] = (r - r_in @ basis).norm(dim=1)
-            resid[s:s + len(part), 1] = r_in.norm(dim=1)
+            # r = φ − μ − Bᵀc splits into r_⊥ = x − Bᵀ(Bx) (outside the basis) and r_∥ = Bx − c
+            # (the float16 rounding): two products with the basis instead of four
+            resid[s:s + len(part), 0] = torch.addmm(x, exact_c, basis, alpha=-1.0).norm(dim=1)
+            resid[s:s + len(part), 1] = (exact_c - c.float()).norm(dim=1)
             coeffs[s:s + len(part)] = c
             s += len(part)
     full = resid.norm(dim=1)

@@ -4,10 +4,10 @@ that decodes them, loaded together with the checks query, eval and pca-viz share
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 
 from genls_cli.errors import GenlsError
@@ -15,35 +15,57 @@ from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.formats.ply import LEVELS, GaussianCloud, read_ply
 
 
-@dataclass
 class LangField:
-    path: Path
-    cloud: GaussianCloud
-    gaussians: Gaussians  # float32 tensors on ``device``; ``lang`` = {level: (N, k)}
-    ae: torch.nn.Module  # LanguageAutoencoder in eval mode on ``device``
-    ae_path: Path
-    ae_sha256: str
-    sha_matches: bool | None  # None: the PLY records no autoencoder
-    device: str
+    """A language PLY and its autoencoder. ``cloud`` (all Gaussian parameters) and ``gaussians``
+    (tensors on ``device``) load on first use when the field came from a sidecar
+    (:mod:`genls_cli.formats.sidecar`): a 3D query reads only the means and latents."""
+
+    def __init__(self, path: Path, cloud: GaussianCloud | None, gaussians: Gaussians | None, ae: torch.nn.Module,
+                 ae_path: Path, ae_sha256: str, sha_matches: bool | None, device: str, sidecar=None) -> None:
+        self.path, self.ae, self.ae_path, self.ae_sha256 = path, ae, ae_path, ae_sha256
+        self.sha_matches, self.device, self.sidecar = sha_matches, device, sidecar
+        self._cloud, self._gaussians = cloud, gaussians
+        self._lang: dict[str, torch.Tensor] = {}
+
+    @property
+    def cloud(self) -> GaussianCloud:
+        if self._cloud is None:
+            self._cloud = read_ply(self.path)
+        return self._cloud
+
+    @property
+    def gaussians(self) -> Gaussians:  # float32 tensors on ``device``; ``lang`` = {level: (N, k)}
+        if self._gaussians is None:
+            self._gaussians = Gaussians.from_cloud(self.cloud, device=self.device)
+        return self._gaussians
 
     @property
     def levels(self) -> tuple[str, ...]:
-        return self.cloud.levels
+        return self.sidecar.levels if self._cloud is None and self.sidecar is not None else self.cloud.levels
 
     @property
     def latent_dim(self) -> int:
-        return self.cloud.lang_dim
+        return self.sidecar.lang_dim if self._cloud is None and self.sidecar is not None else self.cloud.lang_dim
 
     @property
     def num(self) -> int:
-        return self.cloud.num
+        return self.sidecar.num if self._cloud is None and self.sidecar is not None else self.cloud.num
+
+    @property
+    def means(self) -> np.ndarray:
+        """(N, 3) float32 Gaussian centres (read-only when from a sidecar)."""
+        return self.sidecar.means if self._cloud is None and self.sidecar is not None else self.cloud.means
 
     def latents(self, level: str) -> torch.Tensor:
-        return self.gaussians.lang[level]
+        if self._gaussians is not None or self.sidecar is None:
+            return self.gaussians.lang[level]
+        if level not in self._lang:
+            self._lang[level] = torch.from_numpy(np.array(self.sidecar.lang[level])).to(self.device)
+        return self._lang[level]
 
     def has_language(self, level: str) -> torch.Tensor:
         """(N,) bool: the Gaussian carries a latent at ``level`` (fit-lang writes zeros where not)."""
-        return self.gaussians.lang[level].abs().amax(dim=1) > 0
+        return self.latents(level).abs().amax(dim=1) > 0
 
     def check_levels(self, levels: tuple[str, ...] | None) -> tuple[str, ...]:
         if levels is None:
@@ -55,7 +77,7 @@ class LangField:
         return levels
 
 
-def check_field(path: Path, cloud: GaussianCloud, ae_latent_dim: int) -> None:
+def check_field(path: Path, cloud, ae_latent_dim: int) -> None:
     if not cloud.lang:
         raise GenlsError(f"{path}: the PLY has no language latents (no lang_<level>_<i> properties); "
                          "make them with `genls fit-lang`")
@@ -65,22 +87,31 @@ def check_field(path: Path, cloud: GaussianCloud, ae_latent_dim: int) -> None:
 
 
 def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool = False,
-               warn: Callable[[str], None] | None = None) -> LangField:
+               warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
     """Load a language PLY and its autoencoder.
 
     Errors (one line): a PLY without latents, a latent size that differs from the autoencoder's.
     When the autoencoder's weights sha256 differs from the ``ae_sha256`` the PLY records, the
     latents were made in another latent space: a GenlsError unless ``force``, in which case
     ``warn`` (default: warnings.warn) is told and loading continues.
+
+    ``sidecar``: a folder for the PLY's memory-mapped sidecar (:mod:`genls_cli.formats.sidecar`):
+    the means and latents come from it (built on the first call) and the full PLY is parsed
+    only if ``cloud`` or ``gaussians`` is used.
     """
     from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
 
     ply, ae = Path(ply), Path(ae)
-    cloud = read_ply(ply)
+    if sidecar is not None:
+        from genls_cli.formats.sidecar import load_sidecar
+
+        src, cloud = load_sidecar(ply, sidecar), None
+    else:
+        src = cloud = read_ply(ply)
     model, _ = load_autoencoder(ae, device=device)
-    check_field(ply, cloud, model.latent_dim)
+    check_field(ply, src, model.latent_dim)
     sha = autoencoder_sha256(ae, verify=False)  # load_autoencoder verified it
-    recorded = cloud.meta.get("ae_sha256")
+    recorded = src.meta.get("ae_sha256")
     matches = None if not recorded else recorded == sha
     say = warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=3))
     if matches is False:
@@ -91,8 +122,9 @@ def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool
         say(msg + "; continuing because of --force")
     elif matches is None:
         say(f"{ply}: records no autoencoder sha256; cannot check that {ae} is the one it was fitted with")
-    g = Gaussians.from_cloud(cloud, device=device)
-    for lv in cloud.levels:
+    for lv in src.levels:
         if lv not in LEVELS:
             raise GenlsError(f"{ply}: unknown level {lv}")
-    return LangField(ply, cloud, g, model, ae, sha, matches, device)
+    if cloud is None:
+        return LangField(ply, None, None, model, ae, sha, matches, device, src)
+    return LangField(ply, cloud, Gaussians.from_cloud(cloud, device=device), model, ae, sha, matches, device)
