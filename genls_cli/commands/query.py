@@ -132,15 +132,9 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     from genls_cli.query.gaussians import gaussian_relevancy, select
     from genls_cli.query.outputs import slug
 
-    t0 = time.perf_counter()
-    cache = None
-    if not exact:
-        from genls_cli.query.cache import get_cache
-
-        cache = get_cache(field, levels)
     t1 = time.perf_counter()
     info: dict = {}
-    rel = gaussian_relevancy(field, queries, levels, exact=exact, cache=cache, threshold=threshold, info=info)
+    rel = gaussian_relevancy(field, queries, levels, exact=exact, threshold=threshold, info=info)
     sels = select(rel, queries.texts, threshold)
     t2 = time.perf_counter()
     means = field.means
@@ -164,8 +158,10 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     if exact:
         how = f"exact decoding of {redone} latents"
     else:
-        how = (f"{'cached' if cache.stats.get('cached') else 'new'} feature cache ({t1 - t0:.2f} s), "
-               f"{redone} latents near the threshold decoded exactly")
+        cached = all(v["cached"] for v in info.values())
+        kinds = sorted({"grouped latents" if v["method"] == "groups" else "rank-128 features" for v in info.values()})
+        how = (f"{'cached' if cached else 'new'} feature cache ({' + '.join(kinds)}), {redone} of "
+               f"{sum(v['latents'] for v in info.values())} latents decoded exactly")
     log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
     return out
 

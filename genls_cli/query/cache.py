@@ -119,6 +119,59 @@ def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
     return hashlib.sha256(ident.encode()).hexdigest()[:32]
 
 
+def find_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK) -> FeatureCache | None:
+    """The field's rank-r feature cache when one is stored and loads, else None."""
+    path = cache_dir() / f"{cache_key(field, levels, rank)}.npz"
+    if path.is_file():
+        try:
+            return _load(path, levels, field.device)
+        except (OSError, ValueError, KeyError):
+            return None
+    return None
+
+
+def get_plan(field: LangField, level: str, use_cache: bool = True):
+    """The grouping of ``level``'s latents (:func:`genls_cli.query.groups.plan`): (rows of the
+    Gaussians with a latent, unit latents, assign, centres, radii, cached?), stored as
+    ``<key>.groups.npz`` next to the feature caches."""
+    from genls_cli.query.groups import GRID, MAX_RADIUS, MIN_GROUP, plan
+
+    z = field.latents(level)
+    idx = torch.nonzero(z.abs().amax(dim=1) > 0).flatten()
+    zl = z[idx].cpu()
+    path = cache_dir() / f"{cache_key(field, (level,), 0)}.groups.npz"
+    ident = np.array([GRID, MAX_RADIUS, MIN_GROUP, len(idx)], np.float64)
+    if use_cache and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                if np.array_equal(f["ident"], ident):
+                    assign = torch.from_numpy(f["assign"].astype(np.int64))
+                    centres, radii = torch.from_numpy(f["centres"]), torch.from_numpy(f["radii"])
+                    if (len(assign) == len(idx) and len(assign) and centres.ndim == 2 and centres.shape[1] == zl.shape[1]
+                            and len(radii) == len(centres) and int(assign.max()) < len(centres)):
+                        u = zl / zl.norm(dim=1, keepdim=True).clamp_min(1e-9)
+                        # the radii are re-measured: a damaged file can cost speed, never correctness
+                        keep = assign >= 0
+                        d = torch.zeros(len(u))
+                        d[keep] = (u[keep] - centres[assign[keep]]).norm(dim=1)
+                        radii = torch.maximum(radii, torch.zeros(len(centres)).scatter_reduce_(0, assign[keep], d[keep], "amax"))
+                        return idx, zl, (u, assign, centres, radii), True
+        except (OSError, ValueError, KeyError):
+            pass
+    grouping = plan(zl)
+    if use_cache:
+        from genls_cli.formats.atomic import atomic_path
+
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path, suffix=".npz") as tmp:
+                np.savez(tmp, ident=ident, assign=grouping[1].numpy().astype(np.int32),
+                         centres=grouping[2].numpy(), radii=grouping[3].numpy())
+        except OSError:
+            pass
+    return idx, zl, grouping, False
+
+
 def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True,
               seed: int = 0) -> FeatureCache:
     """The field's feature cache: loaded when present, else built (and saved)."""

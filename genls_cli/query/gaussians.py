@@ -9,31 +9,58 @@ import torch
 
 from genls_cli.query.field import LangField
 from genls_cli.query.maps import DECODE_BATCH, decode_map
+from genls_cli.query.groups import TOLERANCE
 from genls_cli.query.relevancy import Queries
 
 
 @torch.no_grad()
 def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ...] | None = None,
                        exact: bool = False, cache=None, threshold: float | None = None,
-                       batch_size: int = DECODE_BATCH, info: dict | None = None) -> dict[str, torch.Tensor]:
+                       batch_size: int = DECODE_BATCH, info: dict | None = None,
+                       tolerance: float = TOLERANCE) -> dict[str, torch.Tensor]:
     """{level: (N, Q)} relevancy of each Gaussian's latent; 0 for Gaussians without a latent there.
 
-    ``exact`` decodes every latent with the decoder (batched; nothing 512-d is kept). Otherwise
-    the field's feature cache is used (``cache`` to pass one already built; see
-    :mod:`genls_cli.query.cache`): scores within a proven bound of exact, and with a
-    ``threshold`` the undecided latents are decoded exactly, so ``> threshold`` is exact.
-    ``info`` (a dict) receives per-level counts of latents decoded at query time."""
+    ``exact`` decodes every latent with the decoder (batched; nothing 512-d is kept). Otherwise,
+    per level: ``cache`` when given (a :class:`genls_cli.query.cache.FeatureCache`), else a stored
+    feature cache of the field, else, when at least half of the level's latents fall in tight
+    groups, the grouped evaluation of :mod:`genls_cli.query.groups` (proven intervals, every
+    undecided latent decoded; the grouping is stored), else a feature cache built now (and
+    stored). Both keep ``> threshold`` (counts and selections) and each level's maximum exact;
+    grouped scores are within ``tolerance`` of exact, cached ones within the cache's proven bound.
+    ``info`` (a dict) receives per level the counts of latents decoded at query time, the
+    method ("groups" or "cache") and whether its stored data was reused ("cached")."""
     levels = field.check_levels(levels)
     if not exact:
-        from genls_cli.query.cache import get_cache, scores
+        from genls_cli.query.cache import find_cache, get_cache, get_plan, scores
+        from genls_cli.query.groups import MIN_COVERAGE
 
-        c = cache if cache is not None else get_cache(field, levels)
-        out = {}
+        out, rest, plans, spans = {}, [], {}, {}
+        stored = cache if cache is not None else find_cache(field, levels)
         for lv in levels:
-            out[lv], stats = scores(c, field, queries, lv, threshold)
+            if stored is not None:
+                rest.append(lv)
+                continue
+            idx, zl, grouping, cached = get_plan(field, lv)
+            if len(idx) and int((grouping[1] >= 0).sum()) < MIN_COVERAGE * len(idx):
+                rest.append(lv)
+                continue
+            plans[lv] = idx, zl, grouping
+            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], False)
             if info is not None:
-                info[lv] = stats
-        return out
+                info[lv] = {**stats, "method": "groups", "cached": cached}
+        # the best level (select's choice) must be exact decoding's: where a grouped level's
+        # maximum is not proven apart from every other level's, its possible maxima are decoded
+        for lv in _unsettled(spans, out, queries.num):
+            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], True)
+            if info is not None:
+                info[lv].update(decoded_exactly=stats["decoded_exactly"])
+        if rest:
+            c = stored if stored is not None else get_cache(field, tuple(rest))
+            for lv in rest:
+                out[lv], stats = scores(c, field, queries, lv, threshold)
+                if info is not None:
+                    info[lv] = {**stats, "method": "cache", "cached": bool(c.stats.get("cached"))}
+        return {lv: out[lv] for lv in levels}
     q = queries.to(field.device)
     out = {}
     for lv in levels:
@@ -47,6 +74,32 @@ def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ..
         if info is not None:
             info[lv] = {"latents": int(len(idx)), "decoded_exactly": int(len(idx))}
     return out
+
+
+def _grouped(field, queries, threshold, tolerance, plan, exact_max):
+    from genls_cli.query.groups import grouped_scores
+
+    idx, zl, grouping = plan
+    rel = torch.zeros(field.num, queries.num, dtype=torch.float32)
+    r, stats, span = grouped_scores(field.ae, zl, queries, threshold, tolerance, grouping, exact_max=exact_max)
+    rel[idx.cpu()] = r
+    return rel.to(field.device), stats, span
+
+
+def _unsettled(spans: dict, out: dict, nq: int) -> list[str]:
+    """Grouped levels whose maximum, for some query, is not proven above or below every other
+    level's by more than select's rounding (1e-6); other levels' maxima count as exact."""
+    todo = set()
+    for qi in range(nq):
+        iv = {lv: (float(s[0][qi]), float(s[1][qi])) for lv, s in spans.items() if s[0][qi] < s[1][qi]}
+        if not iv:
+            continue
+        allv = {lv: iv.get(lv, (float(out[lv][:, qi].max()),) * 2) for lv in out}
+        for lv in iv:
+            if any(not (allv[lv][0] > hi + 2e-6 or allv[lv][1] < lo - 2e-6)
+                   for o, (lo, hi) in allv.items() if o != lv):
+                todo.add(lv)
+    return sorted(todo)
 
 
 @dataclass
