@@ -1,0 +1,195 @@
+"""Fast 3D queries: the grouped evaluation's bound and selections against exact decoding, the
+careless shortcut it avoids, and the PLY sidecar's invalidation and repair."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from genls_cli.formats.ply import GaussianCloud, write_ply
+from genls_cli.formats.sidecar import load_sidecar
+from genls_cli.models.autoencoder import LanguageAutoencoder
+from genls_cli.query.groups import TOLERANCE, decoder_layers, group_latents, grouped_scores, linearise, plan
+from genls_cli.query.maps import decode_map
+from genls_cli.query.relevancy import queries_from_embeddings
+
+
+def tiny_decoder(seed: int = 0) -> LanguageAutoencoder:
+    torch.manual_seed(seed)
+    ae = LanguageAutoencoder(in_dim=64, latent_dim=8, encoder_dims=[32, 16], decoder_dims=[16, 32, 64])
+    return ae.eval()
+
+
+def clustered_latents(n_centres: int, per: int, spread: float, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    c = torch.nn.functional.normalize(torch.randn(n_centres, 8, generator=g), dim=1)
+    z = c.repeat_interleave(per, 0) + spread * torch.randn(n_centres * per, 8, generator=g)
+    return torch.nn.functional.normalize(z, dim=1)
+
+
+def exact_margins(ae, z, q):
+    f = decode_map(ae, z)
+    return q.margins_from_dots(f @ q.positives.T, f @ q.negatives.T)
+
+
+def queries(seed: int, compete: bool = False):
+    g = torch.Generator().manual_seed(seed)
+    return queries_from_embeddings(["a", "b", "c"], torch.randn(3, 64, generator=g), torch.randn(4, 64, generator=g),
+                                   compete=compete)
+
+
+def test_remainder_bound_holds_against_the_decoder():
+    """|t·f(u) − (t·f(v) + y_0·δ)| ≤ E_t and |f(u)| within E_f of the linear norm, for members
+    anywhere in the ball, including its rim, where neurons switch."""
+    ae = tiny_decoder()
+    layers = decoder_layers(ae)
+    g = torch.Generator().manual_seed(3)
+    centres = torch.nn.functional.normalize(torch.randn(40, 8, generator=g), dim=1)
+    T = torch.nn.functional.normalize(torch.randn(5, 64, generator=g), dim=1)
+    for rho in (1e-3, 1e-2, 5e-2):
+        radii = torch.full((40,), rho)
+        lin = linearise(layers, centres, radii, T)
+        for _ in range(5):
+            d = torch.randn(40, 8, generator=g)
+            d = d / d.norm(dim=1, keepdim=True) * rho * torch.rand(40, 1, generator=g).sqrt()
+            with torch.no_grad():
+                f = ae.decoder(centres + d).double()
+            pred = lin["base"] + torch.einsum("ck,ckt->ct", d, lin["grad"])
+            err = ((f @ T.double().T) - pred.double()).abs()
+            assert bool((err <= lin["err"].double() + 1e-5).all()), float((err - lin["err"]).max())
+            sq = lin["sq"] + 2 * (lin["lin"] * d).sum(1) + torch.einsum("ck,ckj,cj->c", d, lin["quad"], d)
+            nerr = (f.norm(dim=1) - sq.clamp_min(0).sqrt().double()).abs()
+            assert bool((nerr <= lin["norm_err"].double() + 1e-5).all())
+
+
+@pytest.mark.parametrize("compete", [False, True])
+def test_grouped_selection_equals_exact_and_scores_within_tolerance(compete):
+    ae = tiny_decoder(1)
+    z = torch.cat([clustered_latents(30, 40, 3e-5, 1), clustered_latents(200, 1, 0.0, 2)])  # grouped + alone
+    q = queries(4, compete)
+    tau = q.temperature
+    exact = torch.sigmoid(tau * exact_margins(ae, z, q))
+    for thr in (0.5, 0.3, 0.7):
+        thr_cut = float(np.median(exact.numpy()))  # a threshold right inside the scores too
+        for t in (thr, thr_cut):
+            rel, info, (mlo, mhi) = grouped_scores(ae, z, q, t)
+            assert info["grouped"] >= 1000 and 0 < info["decoded_exactly"] < len(z)
+            assert torch.equal(rel > t, exact > t)
+            assert float((rel - exact).abs().max()) <= TOLERANCE + 1e-6
+            mx = exact.max(0).values
+            assert bool((mlo <= mx + 1e-6).all() and (mx <= mhi + 1e-6).all())
+            rel, info, (mlo, mhi) = grouped_scores(ae, z, q, t, exact_max=True)
+            torch.testing.assert_close(rel.max(0).values, mx, atol=1e-6, rtol=0)
+
+
+def test_careless_shortcut_flips_a_selection_that_the_bound_keeps():
+    """A group whose centre scores above the threshold while some members score below it: the
+    centre's decision (the shortcut) selects them all; the bound decodes the straddling ones."""
+    ae = tiny_decoder(2)
+    q = queries(5)
+    tau = q.temperature
+    g = torch.Generator().manual_seed(7)
+    # find a centre near the decision boundary of query 0, then a tight group around it
+    cands = torch.nn.functional.normalize(torch.randn(4000, 8, generator=g), dim=1)
+    m = exact_margins(ae, cands, q)[:, 0]
+    v = cands[int(torch.argmin(m.abs()))]
+    z = torch.nn.functional.normalize(v + 1e-4 * torch.randn(64, 8, generator=g), dim=1)
+    exact = torch.sigmoid(tau * exact_margins(ae, z, q))
+    thr = float(exact[:, 0].median())  # a threshold through the group
+    assert (exact[:, 0] > thr).any() and (exact[:, 0] <= thr).any()  # the group straddles
+    # one group of all members (any grouping is valid: the bound uses the measured radius)
+    centre = z.mean(0, keepdim=True)
+    grouping = (z, torch.zeros(len(z), dtype=torch.long), centre, (z - centre).norm(dim=1).max().reshape(1))
+    careless, _, _ = grouped_scores(ae, z, q, thr, grouping=grouping, careless=True)
+    honest, info, _ = grouped_scores(ae, z, q, thr, grouping=grouping)
+    assert not torch.equal(careless[:, 0] > thr, exact[:, 0] > thr)  # the shortcut flips some
+    assert torch.equal(honest > thr, exact > thr)
+    assert 0 < info["decoded_exactly"] <= len(z)
+
+
+def test_grouping_measures_its_radii():
+    z = clustered_latents(5, 50, 1e-4, 9)
+    assign, centres, radii = group_latents(z)
+    keep = assign >= 0
+    d = (z[keep] - centres[assign[keep]]).norm(dim=1)
+    assert int(keep.sum()) > 100
+    assert bool((d <= radii[assign[keep]] + 1e-7).all())
+
+
+# ---------------------------------------------------------------------------- sidecar
+
+def small_cloud(n: int, seed: int) -> GaussianCloud:
+    rng = np.random.default_rng(seed)
+    lat = rng.standard_normal((n, 4)).astype(np.float32)
+    return GaussianCloud(means=rng.standard_normal((n, 3)).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32),
+                         opacity_logits=np.zeros(n, np.float32), log_scales=np.zeros((n, 3), np.float32),
+                         quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), lang={"s": lat, "m": -lat},
+                         meta={"ae_sha256": "x" * 64})
+
+
+def test_sidecar_serves_the_ply_arrays_and_is_rebuilt_when_content_changes(tmp_path):
+    ply, folder = tmp_path / "f.ply", tmp_path / "cache"
+    a = small_cloud(500, 0)
+    write_ply(ply, a)
+    first = load_sidecar(ply, folder)
+    again = load_sidecar(ply, folder)
+    assert not first.cached and again.cached
+    np.testing.assert_array_equal(again.means, a.means)
+    np.testing.assert_array_equal(again.lang["m"], a.lang["m"])
+    assert again.meta["ae_sha256"] == "x" * 64 and again.levels == ("s", "m")
+    # same size, one latent changed in place, mtime restored: must not serve the old latents
+    st = os.stat(ply)
+    b = small_cloud(500, 0)
+    b.lang["s"][123, 2] += 1.0
+    write_ply(tmp_path / "g.ply", b)
+    data = (tmp_path / "g.ply").read_bytes()
+    assert len(data) == st.st_size
+    with open(ply, "r+b") as f:  # in place: same inode
+        f.write(data)
+    os.utime(ply, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert os.stat(ply).st_mtime_ns == st.st_mtime_ns and os.stat(ply).st_ino == st.st_ino
+    fresh = load_sidecar(ply, folder)
+    assert not fresh.cached
+    np.testing.assert_array_equal(fresh.lang["s"], b.lang["s"])
+
+
+@pytest.mark.parametrize("damage", ["manifest", "array", "truncate"])
+def test_corrupt_sidecar_is_ignored_and_rebuilt(tmp_path, damage):
+    ply, folder = tmp_path / "f.ply", tmp_path / "cache"
+    a = small_cloud(300, 1)
+    write_ply(ply, a)
+    car = load_sidecar(ply, folder)
+    if damage == "manifest":
+        (car.folder / "manifest.json").write_text("{not json")
+    elif damage == "array":
+        (car.folder / "lang_s.npy").write_bytes(b"garbage")
+    else:
+        p = car.folder / "means.npy"
+        p.write_bytes(p.read_bytes()[:200])
+    again = load_sidecar(ply, folder)
+    assert not again.cached
+    np.testing.assert_array_equal(again.lang["s"], a.lang["s"])
+    assert load_sidecar(ply, folder).cached  # and stored whole again
+
+
+def test_field_from_sidecar_equals_field_from_ply(tmp_path):
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.query import load_field
+
+    ae = LanguageAutoencoder(in_dim=32, latent_dim=4, encoder_dims=[8], decoder_dims=[8])
+    ae_path = tmp_path / "ae.safetensors"
+    sha = save_autoencoder(ae_path, ae, {})
+    cloud = small_cloud(200, 2)
+    cloud.meta = {"ae_sha256": sha}
+    write_ply(tmp_path / "f.ply", cloud)
+    plain = load_field(tmp_path / "f.ply", ae_path)
+    fast = load_field(tmp_path / "f.ply", ae_path, sidecar=tmp_path / "cache")
+    assert fast._cloud is None and fast.levels == plain.levels and fast.num == plain.num
+    for lv in plain.levels:
+        assert torch.equal(fast.latents(lv), plain.latents(lv))
+        assert torch.equal(fast.has_language(lv), plain.has_language(lv))
+    np.testing.assert_array_equal(fast.means, plain.cloud.means)
+    assert fast.cloud.num == 200  # the full PLY on demand
