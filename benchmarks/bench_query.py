@@ -18,6 +18,14 @@ cached scores, and selections that differ (0 by construction; checked). Referenc
 decoding of all N x 3 latents, timed on the subset and scaled (measured in the same run).
 
     python benchmarks/bench_query.py [--gaussians 1000000] [--subset 100000] [-o bench_query.json]
+
+Whole processes (``--whole FIELD.ply --ae AE``): ``genls query FIELD "white teapot"`` run as a
+shell pipeline runs it, cold (fresh cache folder: no sidecar, no grouping, no feature cache)
+and warm, 3 times each (medians), for this tree and for every ``--baseline TREE`` (another
+checkout, e.g. ``git worktree add /tmp/base <commit>``), wall and CPU seconds, and the
+selection of each compared with ``--exact`` (decoding every latent)::
+
+    python benchmarks/bench_query.py --whole field.ply --ae ae.safetensors --baseline /tmp/base
 """
 
 from __future__ import annotations
@@ -174,8 +182,57 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
     return row
 
 
+def run_query(tree: Path, ply: Path, ae: Path, cache: Path, texts: list[str], exact: bool = False) -> dict:
+    import resource
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(tree), "GENLS_QUERY_CACHE": str(cache)}
+    cmd = [sys.executable, "-m", "genls_cli", "query", str(ply), *texts, "--ae", str(ae), "--clip-model", "genls-tiny",
+           "--clip-pretrained", "none"] + (["--exact"] if exact else [])
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tree)  # -m puts the cwd first
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr}")
+    doc = json.loads(proc.stdout)
+    return {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+            "selections": [(g["best_level"], g["count"]) for g in doc["gaussians"]],
+            "log": [line for line in proc.stderr.splitlines() if "3D query" in line or "feature cache" in line]}
+
+
+def whole_processes(args) -> dict:
+    """Cold and warm `genls query` processes per tree (medians of --repeat), selections vs --exact."""
+    texts = QUERIES[:1]
+    trees = [("this tree", ROOT)] + [(f"baseline {b}", Path(b).resolve()) for b in args.baseline]
+    args.whole, args.ae = args.whole.resolve(), args.ae.resolve()
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        exact = run_query(ROOT, args.whole, args.ae, Path(d) / "exact", texts, exact=True)
+        for name, tree in trees:
+            cold = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_{i}", texts) for i in range(args.repeat)]
+            warm = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", texts) for i in range(args.repeat)]
+            med = lambda rs, k: float(np.median([r[k] for r in rs]))  # noqa: E731
+            rows.append({"tree": name, "cold_wall_s": med(cold, "wall_s"), "cold_cpu_s": med(cold, "cpu_s"),
+                         "warm_wall_s": med(warm, "wall_s"), "warm_cpu_s": med(warm, "cpu_s"),
+                         "same_selection_as_exact": all(r["selections"] == exact["selections"] for r in cold + warm),
+                         "log_cold": cold[0]["log"], "log_warm": warm[0]["log"]})
+    print(f"\n{'tree':30s} {'cold wall':>9s} {'cold cpu':>9s} {'warm wall':>9s} {'warm cpu':>9s}  same as --exact")
+    for r in rows:
+        print(f"{r['tree']:30s} {r['cold_wall_s']:9.2f} {r['cold_cpu_s']:9.2f} {r['warm_wall_s']:9.2f} "
+              f"{r['warm_cpu_s']:9.2f}  {r['same_selection_as_exact']}")
+    print(f"--exact: {exact['wall_s']:.2f} s wall, {exact['cpu_s']:.2f} s cpu; selections {exact['selections']}")
+    return {"benchmark": "genls query, whole processes", "ply": str(args.whole), "queries": texts,
+            "host": platform.node(), "exact": exact, "rows": rows}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--whole", type=Path, help="time whole `genls query` processes on this field instead")
+    ap.add_argument("--ae", type=Path, help="the field's autoencoder (with --whole)")
+    ap.add_argument("--baseline", action="append", default=[], help="another checkout to time (with --whole)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (with --whole; medians)")
     ap.add_argument("--gaussians", type=int, default=1_000_000)
     ap.add_argument("--subset", type=int, default=100_000)
     ap.add_argument("--ae-steps", type=int, default=600)
@@ -184,6 +241,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("-o", "--output", type=Path, default=ROOT / "benchmarks" / "results" / "bench_query.json")
     args = ap.parse_args()
+    if args.whole is not None:
+        doc = whole_processes(args)
+        out = args.output.with_name(args.output.stem + "_whole.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {out}", file=sys.stderr)
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     from genls_cli.models.autoencoder import encode, save_autoencoder

@@ -99,19 +99,21 @@ def query(
     from genls_cli.device import resolve_device
     from genls_cli.models.clip import load_clip
     from genls_cli.query import encode_queries, load_field
+    from genls_cli.query.cache import cache_dir
+    from genls_cli.query.textcache import CachedTextEncoder
 
     if compete and len(all_texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     dev = resolve_device(device)
     sidecar = None
     if scene is None:  # 3D: the means and latents from the PLY's memory-mapped sidecar
-        from genls_cli.query.cache import cache_dir
-
         sidecar = cache_dir() / "ply"
     field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"), sidecar=sidecar)
     lv = field.check_levels(lv)
-    clip = load_clip(clip_model, None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained,
-                     device=dev)
+    weights = None if clip_pretrained.strip().lower() in ("none", "random", "") else clip_pretrained
+    # texts seen before come from the store and CLIP is not loaded at all
+    clip = CachedTextEncoder(lambda: load_clip(clip_model, weights, device=dev), clip_model, weights, dev,
+                             cache_dir() / "text")
     queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev)
 
     doc: dict = {"ply": str(scene_lang), "queries": all_texts, "threshold": threshold, "levels": list(lv),

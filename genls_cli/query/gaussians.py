@@ -48,18 +48,18 @@ def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ..
             out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], False)
             if info is not None:
                 info[lv] = {**stats, "method": "groups", "cached": cached}
-        # the best level (select's choice) must be exact decoding's: where a grouped level's
-        # maximum is not proven apart from every other level's, its possible maxima are decoded
-        for lv in _unsettled(spans, out, queries.num):
-            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], True)
-            if info is not None:
-                info[lv].update(decoded_exactly=stats["decoded_exactly"])
         if rest:
             c = stored if stored is not None else get_cache(field, tuple(rest))
             for lv in rest:
                 out[lv], stats = scores(c, field, queries, lv, threshold)
                 if info is not None:
                     info[lv] = {**stats, "method": "cache", "cached": bool(c.stats.get("cached"))}
+        # the best level (select's choice) must be exact decoding's: where the grouped levels'
+        # maxima do not prove it, their possible maxima are decoded
+        for lv in _unsettled(spans, out, queries.num):
+            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], True)
+            if info is not None:
+                info[lv].update(decoded_exactly=stats["decoded_exactly"])
         return {lv: out[lv] for lv in levels}
     q = queries.to(field.device)
     out = {}
@@ -87,18 +87,20 @@ def _grouped(field, queries, threshold, tolerance, plan, exact_max):
 
 
 def _unsettled(spans: dict, out: dict, nq: int) -> list[str]:
-    """Grouped levels whose maximum, for some query, is not proven above or below every other
-    level's by more than select's rounding (1e-6); other levels' maxima count as exact."""
-    todo = set()
+    """Grouped levels for which some query's membership in :func:`select`'s tied set (maximum
+    within ``TIE`` of the top level's) is not proven by the maxima's intervals; other levels'
+    maxima count as exact. A level is surely in when its lower end is within TIE of every
+    upper end, surely out when its upper end is more than TIE below some lower end; when any
+    level is neither, every grouped level's maximum is made exact (then all are points)."""
+    todo: set[str] = set()
+    if not spans:
+        return []
     for qi in range(nq):
-        iv = {lv: (float(s[0][qi]), float(s[1][qi])) for lv, s in spans.items() if s[0][qi] < s[1][qi]}
-        if not iv:
-            continue
-        allv = {lv: iv.get(lv, (float(out[lv][:, qi].max()),) * 2) for lv in out}
-        for lv in iv:
-            if any(not (allv[lv][0] > hi + 2e-6 or allv[lv][1] < lo - 2e-6)
-                   for o, (lo, hi) in allv.items() if o != lv):
-                todo.add(lv)
+        iv = {lv: (float(spans[lv][0][qi]), float(spans[lv][1][qi])) if lv in spans else
+              (float(out[lv][:, qi].max()),) * 2 for lv in out}
+        top_lo, top_hi = max(a for a, _ in iv.values()), max(b for _, b in iv.values())
+        if any(not (lo >= top_hi - TIE or hi < top_lo - TIE) for lo, hi in iv.values()):
+            todo.update(lv for lv in spans if iv[lv][0] < iv[lv][1])  # make every interval a point
     return sorted(todo)
 
 
@@ -120,9 +122,14 @@ class Selection:
                 "levels": self.per_level}
 
 
+TIE = 1e-4  # levels whose maximum relevancy is within this of the top level's count as tied
+
+
 def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> list[Selection]:
-    """Per query: the level with the highest maximum relevancy (ties: the one selecting more
-    Gaussians), and the Gaussians above ``threshold`` there."""
+    """Per query: the level with the highest maximum relevancy, and the Gaussians above
+    ``threshold`` there. Levels whose maximum is within ``TIE`` of the highest are tied (float32
+    rounding alone moves a maximum by ~1e-7; relevancy saturates near 1 at several levels): the
+    tied level selecting the most Gaussians wins, the first in level order on equal counts."""
     out = []
     levels = list(rel)
     for qi, text in enumerate(texts):
@@ -130,7 +137,9 @@ def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> 
         for lv in levels:
             r = rel[lv][:, qi]
             per[lv] = {"count": int((r > threshold).sum()), "max": round(float(r.max()) if len(r) else 0.0, 6)}
-        best = max(levels, key=lambda lv: (per[lv]["max"], per[lv]["count"]))
+        top = max(float(rel[lv][:, qi].max()) if len(rel[lv]) else 0.0 for lv in levels)
+        tied = [lv for lv in levels if (float(rel[lv][:, qi].max()) if len(rel[lv]) else 0.0) >= top - TIE]
+        best = max(tied, key=lambda lv: per[lv]["count"])  # the first of equal counts
         r = rel[best][:, qi]
         idx = torch.nonzero(r > threshold).flatten()
         sel = r[idx]

@@ -1,0 +1,89 @@
+"""Text embeddings kept between ``genls query`` calls, so that a query whose texts were seen
+before does not load CLIP at all.
+
+Loading the text tower is most of a warm 3D query: ``import open_clip`` pulls in torchvision,
+whose ops import ``torch._dynamo`` (about 1.5 s of a 2-core machine, more than the query), then
+the weights. A shell pipeline runs the same text against many fields, so the embedding of each
+text is stored as ``$GENLS_QUERY_CACHE/text/<key>.npy`` (see :func:`genls_cli.query.cache.cache_dir`),
+keyed by sha256 of (text, CLIP model, weights identity, device type, precision, open_clip and
+torch versions). The weights' identity is the OpenCLIP tag (immutable), or a local file's
+resolved path, size, mtime and ctime, or "random" with the seed (random weights are seeded).
+An entry that does not load as a finite float32 vector is ignored and rewritten.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from importlib import metadata
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+
+def weights_identity(pretrained: str | None) -> str:
+    if pretrained is None:
+        return "random|seed0"
+    if os.path.isfile(pretrained):
+        st = os.stat(pretrained)
+        return f"file|{Path(pretrained).resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_ctime_ns}"
+    return f"tag|{pretrained}"
+
+
+def _version(name: str) -> str:
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "?"
+
+
+class CachedTextEncoder:
+    """``encode_text`` like :class:`genls_cli.models.clip.ClipEncoder`'s, from the store where
+    every text is present, else through ``load()`` (called once, only on a miss)."""
+
+    def __init__(self, load: Callable, model: str, pretrained: str | None, device: str, folder: Path | None):
+        self._load, self._clip = load, None
+        dev = str(device).split(":")[0]
+        precision = "fp16" if dev == "cuda" else "fp32"  # load_clip's default
+        self._ident = (f"{model}|{weights_identity(pretrained)}|{dev}|{precision}|"
+                       f"open_clip {_version('open_clip_torch')}|torch {_version('torch')}")
+        self.folder = folder
+        self.loaded = False
+
+    def _path(self, text: str) -> Path:
+        return self.folder / f"{hashlib.sha256((self._ident + '|' + text).encode()).hexdigest()[:32]}.npy"
+
+    def _get(self, text: str) -> np.ndarray | None:
+        try:
+            v = np.load(self._path(text), allow_pickle=False)
+        except (OSError, ValueError, EOFError):
+            return None
+        return v if v.dtype == np.float32 and v.ndim == 1 and np.isfinite(v).all() else None
+
+    def encode_text(self, texts: Sequence[str]) -> np.ndarray:
+        rows = [self._get(t) for t in texts] if self.folder is not None else [None] * len(texts)
+        miss = [i for i, r in enumerate(rows) if r is None]
+        if miss:
+            if self._clip is None:
+                self._clip, self.loaded = self._load(), True
+            new = np.asarray(self._clip.encode_text([texts[i] for i in miss]), np.float32)
+            for i, v in zip(miss, new):
+                rows[i] = v
+                self._put(texts[i], v)
+        if len({len(r) for r in rows}) > 1:  # a stale entry of another width: start over
+            self.folder, self._clip = None, self._clip or self._load()
+            return np.asarray(self._clip.encode_text(list(texts)), np.float32)
+        return np.stack(rows)
+
+    def _put(self, text: str, v: np.ndarray) -> None:
+        if self.folder is None:
+            return
+        from genls_cli.formats.atomic import atomic_path
+
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            with atomic_path(self._path(text), suffix=".npy") as tmp:
+                np.save(tmp, np.ascontiguousarray(v, np.float32))
+        except OSError:
+            pass  # an unwritable cache only costs loading CLIP next time
