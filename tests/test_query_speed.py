@@ -60,9 +60,11 @@ def test_remainder_bound_holds_against_the_decoder():
             pred = lin["base"] + torch.einsum("ck,ckt->ct", d, lin["grad"])
             err = ((f @ T.double().T) - pred.double()).abs()
             assert bool((err <= lin["err"].double() + 1e-5).all()), float((err - lin["err"]).max())
-            sq = lin["sq"] + 2 * (lin["lin"] * d).sum(1) + torch.einsum("ck,ckj,cj->c", d, lin["quad"], d)
-            nerr = (f.norm(dim=1) - sq.clamp_min(0).sqrt().double()).abs()
-            assert bool((nerr <= lin["norm_err"].double() + 1e-5).all())
+            sq = (lin["sq"] + 2 * (lin["lin"] * d).sum(1)).double()
+            sq_hi = sq + lin["quad"].double() * (d * d).sum(1).double()
+            fn = f.norm(dim=1)
+            assert bool((fn >= sq.clamp_min(0).sqrt() - lin["norm_err"].double() - 1e-5).all())
+            assert bool((fn <= sq_hi.sqrt() + lin["norm_err"].double() + 1e-5).all())
 
 
 @pytest.mark.parametrize("compete", [False, True])

@@ -21,8 +21,8 @@ W_lᵀ D_l y_l (t pulled back through the centre's activation pattern) give exac
 
     t·f(u) = t·f(v) + y_0·δ + Σ_l y_l·r_l,    |Σ_l y_l·r_l| ≤ E_t = Σ_l |y_l|·r̄_l,
 
-and |f(u)| lies within E_f = min(‖W_L‖₂ η_{L−1}, ||W_L| ē_{L−1}|) of |f(v) + W_L J_{L−1} δ|
-(a 16×16 quadratic form in δ). Relevancy (LERF: the min over negatives n of the pairwise softmax
+and |f(u)| lies within E_f = min(‖W_L‖₂ η_{L−1}, ||W_L| ē_{L−1}|) of |f(v) + W_L J_{L−1} δ|,
+whose square is |f(v)|² + 2 (Jᵀ W_Lᵀ f(v))·δ plus a term in [0, ‖W_L‖₂² ‖J‖₂² |δ|²]. Relevancy (LERF: the min over negatives n of the pairwise softmax
 with the query q) is σ(τ·m), m = φ·q − max_n φ·n = g(f)/|f| with g(a) = a·q − max_n a·n, since a
 max commutes with a positive scale. The per-text intervals give g ∈ [q_lo − max_n n_hi,
 q_hi − max_n n_lo]; dividing by |f| ∈ [f_lo, f_hi] (f_lo > 0) gives [m_lo, m_hi]. A latent is
@@ -89,13 +89,13 @@ def group_latents(u: torch.Tensor, grid: float = GRID, max_radius: float = MAX_R
 def linearise(layers, centres: torch.Tensor, radii: torch.Tensor, texts: torch.Tensor) -> dict[str, torch.Tensor]:
     """Per group: t·f(v) ("base", (K, T)), the pulled-back texts y_0 ("grad", (K, k, T)), the
     remainder bounds E_t ("err", (K, T)) and E_f ("norm_err", (K,)), |f(v)|² ("sq", (K,)),
-    Jᵀ W_Lᵀ f(v) ("lin", (K, k)) and Jᵀ W_Lᵀ W_L J ("quad", (K, k, k)), for the module's bound."""
+    Jᵀ W_Lᵀ f(v) ("lin", (K, k)) and a bound λ on |W_L J δ|²/|δ|² ("quad", (K,)), so that
+    |f(v) + W_L J δ|² lies in [sq + 2 lin·δ, sq + 2 lin·δ + λ|δ|²]."""
     K, k = centres.shape
     WL, bL = layers[-1]
     spec = [float(torch.linalg.matrix_norm(W.double(), 2)) for W, _ in layers]
-    gram = WL.T @ WL
     out = {"base": torch.empty(K, len(texts)), "grad": torch.empty(K, k, len(texts)), "err": torch.empty(K, len(texts)),
-           "norm_err": torch.empty(K), "sq": torch.empty(K), "lin": torch.empty(K, k), "quad": torch.empty(K, k, k)}
+           "norm_err": torch.empty(K), "sq": torch.empty(K), "lin": torch.empty(K, k), "quad": torch.empty(K)}
     for s in range(0, K, CHUNK):
         v, rho = centres[s:s + CHUNK], radii[s:s + CHUNK].double() * (1 + 1e-6) + 1e-9  # float32 radii
         c = len(v)
@@ -130,7 +130,8 @@ def linearise(layers, centres: torch.Tensor, radii: torch.Tensor, texts: torch.T
         out["norm_err"][sl] = torch.minimum(spec[-1] * eta, (ebox @ WL.double().abs().T).norm(dim=1)).float()
         out["sq"][sl] = (A * A).sum(1)
         out["lin"][sl] = torch.einsum("cwk,cw->ck", J, A @ WL)
-        out["quad"][sl] = torch.einsum("cwk,wv,cvj->ckj", J, gram, J)
+        # |W_L J δ|² ≤ ‖W_L‖² ‖J‖² |δ|²: a bound on the quadratic term instead of the 16×16 form
+        out["quad"][sl] = spec[-1] ** 2 * torch.linalg.eigvalsh(J.transpose(1, 2) @ J).amax(-1).clamp_min(0)
     return out
 
 
@@ -203,11 +204,11 @@ def grouped_scores(ae, z: torch.Tensor, queries: Queries, threshold: float | Non
             c = assign[rows]
             d = torch.zeros_like(u[rows]) if careless else u[rows] - centres[c]
             dots = g["base"][c] + torch.einsum("nk,nkt->nt", d, g["grad"][c])
-            sq = g["sq"][c] + 2 * (g["lin"][c] * d).sum(1) + torch.einsum("nk,nkj,nj->n", d, g["quad"][c], d)
-            norm = sq.clamp_min(0.0).sqrt()
+            sq = g["sq"][c] + 2 * (g["lin"][c] * d).sum(1)
+            sq_hi = sq + g["quad"][c] * (d * d).sum(1)
             e = 0.0 if careless else g["err"][c] + SLACK
             en = 0.0 if careless else g["norm_err"][c] + SLACK
-            n_lo, n_hi = norm - en, norm + en
+            n_lo, n_hi = sq.clamp_min(0.0).sqrt() - en, sq_hi.clamp_min(0.0).sqrt() + en
             ok = n_lo > 1e-6
             a, b = margin_interval((dots - e)[ok], (dots + e)[ok], n_lo[ok], n_hi[ok], mask)
             lo_m[rows[ok]], hi_m[rows[ok]] = a, b
