@@ -75,7 +75,9 @@ def test_grouped_selection_equals_exact_and_scores_within_tolerance(compete):
     tau = q.temperature
     exact = torch.sigmoid(tau * exact_margins(ae, z, q))
     for thr in (0.5, 0.3, 0.7):
-        thr_cut = float(np.median(exact.numpy()))  # a threshold right inside the scores too
+        srt = np.sort(exact.numpy().ravel())
+        mid = len(srt) // 2  # a threshold right inside the scores too, between two of them (float32
+        thr_cut = float(srt[mid] + srt[mid + 1]) / 2  # decoding differs in the last bits by batch)
         for t in (thr, thr_cut):
             rel, info, (mlo, mhi) = grouped_scores(ae, z, q, t)
             assert info["grouped"] >= 1000 and 0 < info["decoded_exactly"] < len(z)
@@ -195,3 +197,43 @@ def test_field_from_sidecar_equals_field_from_ply(tmp_path):
         assert torch.equal(fast.has_language(lv), plain.has_language(lv))
     np.testing.assert_array_equal(fast.means, plain.cloud.means)
     assert fast.cloud.num == 200  # the full PLY on demand
+
+
+def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, monkeypatch):
+    """Whole 3D path (gaussian_relevancy + select): levels s and m carry the same latents, so
+    their maxima tie and the count decides; l is poorly grouped (the rank-r cache serves it)."""
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.query import load_field
+    from genls_cli.query.gaussians import gaussian_relevancy, select
+
+    monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
+    torch.manual_seed(0)
+    ae = LanguageAutoencoder(in_dim=32, latent_dim=8, encoder_dims=[16], decoder_dims=[16, 32])
+    ae_path = tmp_path / "ae.safetensors"
+    sha = save_autoencoder(ae_path, ae, {})
+    n = 3000
+    grouped = clustered_latents(60, 50, 1e-5, 11).numpy()
+    spread = clustered_latents(n, 1, 0.0, 12).numpy()
+    cloud = small_cloud(n, 3)
+    cloud.lang = {"s": grouped, "m": grouped.copy(), "l": spread}
+    cloud.lang["m"][:500] = 0.0  # m selects fewer: the tie goes to s
+    cloud.meta = {"ae_sha256": sha}
+    write_ply(tmp_path / "f.ply", cloud)
+    field = load_field(tmp_path / "f.ply", ae_path, sidecar=tmp_path / "cache" / "ply")
+    g = torch.Generator().manual_seed(13)
+    for compete in (False, True):
+        q = queries_from_embeddings(["a", "b", "c"], torch.randn(3, 32, generator=g), torch.randn(4, 32, generator=g),
+                                    compete=compete)
+        exact = gaussian_relevancy(field, q, exact=True)
+        for thr in (0.5, 0.35):
+            # float32 decoding itself differs in the last bits with the batch it runs in: keep the
+            # threshold 1e-5 away from every exact score (see groups.py's SLACK)
+            while min(float((r - thr).abs().min()) for r in exact.values()) < 1e-5:
+                thr += 1e-4
+            ex = select(exact, q.texts, thr)
+            info: dict = {}
+            fast = select(gaussian_relevancy(field, q, threshold=thr, info=info), q.texts, thr)
+            assert info["s"]["method"] == "groups" and info["l"]["method"] == "cache"
+            for a, b in zip(ex, fast):
+                assert a.level == b.level and np.array_equal(a.index, b.index)
+                assert abs(a.max_score - b.max_score) <= TOLERANCE

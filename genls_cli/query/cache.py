@@ -79,26 +79,38 @@ class FeatureCache:
 
 
 def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
-           threshold: float | None = None) -> tuple[torch.Tensor, dict]:
+           threshold: float | None = None, exact_max: bool = False) -> tuple[torch.Tensor, dict]:
     """(N, Q) relevancy at ``level`` (0 where no latent) and how it was computed. With a
-    ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly."""
+    ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly;
+    with ``exact_max`` also those that may hold a query's maximum. The stats' "max_span" is
+    each query's maximum relevancy as an interval ((Q,), (Q,)), a point where exact."""
     from genls_cli.query.maps import decode_map
 
     tau = queries.temperature
     idx, m, bound = cache.margins(queries, level)
-    redone = 0
-    if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
-        cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
-        unsure = torch.nonzero(((m - cut).abs() <= bound[:, None]).any(1)).flatten()
-        redone = len(unsure)
-        q = queries.to(field.device)
-        for s in range(0, redone, BATCH):
-            part = unsure[s:s + BATCH]
+    exact = torch.zeros(len(idx), dtype=torch.bool, device=m.device)
+    q = queries.to(field.device)
+
+    def redo(rows: torch.Tensor) -> None:
+        for s in range(0, len(rows), BATCH):
+            part = rows[s:s + BATCH]
             feats = decode_map(field.ae, field.latents(level)[idx[part]])
             m[part] = q.margins_from_dots(feats @ q.positives.T, feats @ q.negatives.T).to(m)
+        exact[rows] = True
+
+    if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
+        cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
+        redo(torch.nonzero(((m - cut).abs() <= bound[:, None]).any(1)).flatten())
+    b = torch.where(exact, 0.0, bound)[:, None]
+    if exact_max and len(idx):
+        best = (m - b).max(0).values
+        redo(torch.nonzero(((m + b) >= best[None]).any(1) & ~exact).flatten())
+        b = torch.where(exact, 0.0, bound)[:, None]
     out = torch.zeros(field.num, queries.num, dtype=torch.float32, device=m.device)
     out[idx] = torch.sigmoid(tau * m)
-    return out, {"latents": int(len(idx)), "decoded_exactly": redone}
+    span = ((torch.sigmoid(tau * (m - b)).max(0).values, torch.sigmoid(tau * (m + b)).max(0).values) if len(idx)
+            else (torch.zeros(queries.num), torch.zeros(queries.num)))
+    return out, {"latents": int(len(idx)), "decoded_exactly": int(exact.sum()), "max_span": span}
 
 
 # ---------------------------------------------------------------------------- build, save, load

@@ -48,16 +48,22 @@ def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ..
             out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], False)
             if info is not None:
                 info[lv] = {**stats, "method": "groups", "cached": cached}
+        c = None
         if rest:
             c = stored if stored is not None else get_cache(field, tuple(rest))
             for lv in rest:
                 out[lv], stats = scores(c, field, queries, lv, threshold)
+                spans[lv] = stats.pop("max_span")
                 if info is not None:
                     info[lv] = {**stats, "method": "cache", "cached": bool(c.stats.get("cached"))}
-        # the best level (select's choice) must be exact decoding's: where the grouped levels'
-        # maxima do not prove it, their possible maxima are decoded
+        # the best level (select's choice) must be exact decoding's: where the maxima's
+        # intervals do not prove it, every level's possible maxima are decoded
         for lv in _unsettled(spans, out, queries.num):
-            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], True)
+            if lv in plans:
+                out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], True)
+            else:
+                out[lv], stats = scores(c, field, queries, lv, threshold, exact_max=True)
+                spans[lv] = stats.pop("max_span")
             if info is not None:
                 info[lv].update(decoded_exactly=stats["decoded_exactly"])
         return {lv: out[lv] for lv in levels}
@@ -87,17 +93,16 @@ def _grouped(field, queries, threshold, tolerance, plan, exact_max):
 
 
 def _unsettled(spans: dict, out: dict, nq: int) -> list[str]:
-    """Grouped levels for which some query's membership in :func:`select`'s tied set (maximum
-    within ``TIE`` of the top level's) is not proven by the maxima's intervals; other levels'
-    maxima count as exact. A level is surely in when its lower end is within TIE of every
-    upper end, surely out when its upper end is more than TIE below some lower end; when any
-    level is neither, every grouped level's maximum is made exact (then all are points)."""
+    """Levels for which some query's membership in :func:`select`'s tied set (maximum within
+    ``TIE`` of the top level's) is not proven by the maxima's intervals ``spans`` ({level:
+    (lo (Q,), hi (Q,))}). A level is surely in when its lower end is within TIE of every upper
+    end, surely out when its upper end is more than TIE below some lower end; when any level is
+    neither, every level's maximum is made exact (then all are points)."""
     todo: set[str] = set()
     if not spans:
         return []
     for qi in range(nq):
-        iv = {lv: (float(spans[lv][0][qi]), float(spans[lv][1][qi])) if lv in spans else
-              (float(out[lv][:, qi].max()),) * 2 for lv in out}
+        iv = {lv: (float(spans[lv][0][qi]), float(spans[lv][1][qi])) for lv in out}
         top_lo, top_hi = max(a for a, _ in iv.values()), max(b for _, b in iv.values())
         if any(not (lo >= top_hi - TIE or hi < top_lo - TIE) for lo, hi in iv.values()):
             todo.update(lv for lv in spans if iv[lv][0] < iv[lv][1])  # make every interval a point
