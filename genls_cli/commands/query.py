@@ -100,14 +100,21 @@ def query(
     from genls_cli.models.clip import load_clip
     from genls_cli.query import encode_queries, load_field
     from genls_cli.query.relevancy import MapRules
+    from genls_cli.query.cache import cache_dir
+    from genls_cli.query.textcache import CachedTextEncoder
 
     if compete and len(all_texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     dev = resolve_device(device)
-    field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
+    sidecar = None
+    if scene is None:  # 3D: the means and latents from the PLY's memory-mapped sidecar
+        sidecar = cache_dir() / "ply"
+    field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"), sidecar=sidecar)
     lv = field.check_levels(lv)
     rules = MapRules.of(maps)
-    clip = load_clip(clip_model, clip_pretrained, device=dev, precision=rules.clip_precision)
+    # texts seen before come from the store and CLIP is not loaded at all
+    clip = CachedTextEncoder(lambda: load_clip(clip_model, clip_pretrained, device=dev, precision=rules.clip_precision),
+                             clip_model, clip_pretrained, dev, cache_dir() / "text", precision=rules.clip_precision)
     queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev,
                              text_dtype=rules.text_dtype)
 
@@ -128,15 +135,9 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
 
     from genls_cli.query.gaussians import gaussian_relevancy, select, write_selections
 
-    t0 = time.perf_counter()
-    cache = None
-    if not exact:
-        from genls_cli.query.cache import get_cache
-
-        cache = get_cache(field, levels)
     t1 = time.perf_counter()
     info: dict = {}
-    rel = gaussian_relevancy(field, queries, levels, exact=exact, cache=cache, threshold=threshold, info=info)
+    rel = gaussian_relevancy(field, queries, levels, exact=exact, threshold=threshold, info=info)
     sels = select(rel, queries.texts, threshold)
     t2 = time.perf_counter()
     out = write_selections(field, sels, output)
@@ -146,8 +147,10 @@ def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Pat
     if exact:
         how = f"exact decoding of {redone} latents"
     else:
-        how = (f"{'cached' if cache.stats.get('cached') else 'new'} feature cache ({t1 - t0:.2f} s), "
-               f"{redone} latents near the threshold decoded exactly")
+        cached = all(v["cached"] for v in info.values())
+        kinds = sorted({"grouped latents" if v["method"] == "groups" else "rank-128 features" for v in info.values()})
+        how = (f"{'cached' if cached else 'new'} feature cache ({' + '.join(kinds)}), {redone} of "
+               f"{sum(v['latents'] for v in info.values())} latents decoded exactly")
     log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
     return out
 

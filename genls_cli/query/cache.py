@@ -16,8 +16,10 @@ decoding's**; only the reported scores of the other latents are approximate, by 
 bound (the benchmark measures the real error).
 
 The cache lives in ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``;
-``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY path, size, modification time,
-autoencoder sha256, levels, rank): a changed PLY or autoencoder gets a new one.
+``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY, autoencoder sha256, levels,
+rank), the PLY named by path, inode, size, mtime and ctime (see :mod:`genls_cli.formats.sidecar`,
+whose memory-mapped PLY sidecars ``genls query`` keeps in the ``ply`` subfolder): a changed PLY
+or autoencoder gets a new one.
 """
 
 from __future__ import annotations
@@ -77,26 +79,38 @@ class FeatureCache:
 
 
 def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
-           threshold: float | None = None) -> tuple[torch.Tensor, dict]:
+           threshold: float | None = None, exact_max: bool = False) -> tuple[torch.Tensor, dict]:
     """(N, Q) relevancy at ``level`` (0 where no latent) and how it was computed. With a
-    ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly."""
+    ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly;
+    with ``exact_max`` also those that may hold a query's maximum. The stats' "max_span" is
+    each query's maximum relevancy as an interval ((Q,), (Q,)), a point where exact."""
     from genls_cli.query.maps import decode_map
 
     tau = queries.temperature
     idx, m, bound = cache.margins(queries, level)
-    redone = 0
-    if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
-        cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
-        unsure = torch.nonzero(((m - cut).abs() <= bound[:, None]).any(1)).flatten()
-        redone = len(unsure)
-        q = queries.to(field.device)
-        for s in range(0, redone, BATCH):
-            part = unsure[s:s + BATCH]
+    exact = torch.zeros(len(idx), dtype=torch.bool, device=m.device)
+    q = queries.to(field.device)
+
+    def redo(rows: torch.Tensor) -> None:
+        for s in range(0, len(rows), BATCH):
+            part = rows[s:s + BATCH]
             feats = decode_map(field.ae, field.latents(level)[idx[part]])
             m[part] = q.margins_from_dots(feats @ q.positives.T, feats @ q.negatives.T).to(m)
+        exact[rows] = True
+
+    if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
+        cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
+        redo(torch.nonzero(((m - cut).abs() <= bound[:, None]).any(1)).flatten())
+    b = torch.where(exact, 0.0, bound)[:, None]
+    if exact_max and len(idx):
+        best = (m - b).max(0).values
+        redo(torch.nonzero(((m + b) >= best[None]).any(1) & ~exact).flatten())
+        b = torch.where(exact, 0.0, bound)[:, None]
     out = torch.zeros(field.num, queries.num, dtype=torch.float32, device=m.device)
     out[idx] = torch.sigmoid(tau * m)
-    return out, {"latents": int(len(idx)), "decoded_exactly": redone}
+    span = ((torch.sigmoid(tau * (m - b)).max(0).values, torch.sigmoid(tau * (m + b)).max(0).values) if len(idx)
+            else (torch.zeros(queries.num), torch.zeros(queries.num)))
+    return out, {"latents": int(len(idx)), "decoded_exactly": int(exact.sum()), "max_span": span}
 
 
 # ---------------------------------------------------------------------------- build, save, load
@@ -109,10 +123,65 @@ def cache_dir() -> Path:
 
 
 def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
-    st = field.path.stat()
-    ident = (f"v{CACHE_VERSION}|{field.path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{field.ae_sha256}|"
-             f"{','.join(levels)}|{rank}")
+    """Names the PLY by :func:`genls_cli.formats.sidecar.stat_key` (path, inode, size, mtime and
+    ctime: content rewritten in place with its old size and mtime still changes ctime)."""
+    from genls_cli.formats.sidecar import stat_key
+
+    ident = f"v{CACHE_VERSION}|{stat_key(field.path)}|{field.ae_sha256}|{','.join(levels)}|{rank}"
     return hashlib.sha256(ident.encode()).hexdigest()[:32]
+
+
+def find_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK) -> FeatureCache | None:
+    """The field's rank-r feature cache when one is stored and loads, else None."""
+    path = cache_dir() / f"{cache_key(field, levels, rank)}.npz"
+    if path.is_file():
+        try:
+            return _load(path, levels, field.device)
+        except (OSError, ValueError, KeyError):
+            return None
+    return None
+
+
+def get_plan(field: LangField, level: str, use_cache: bool = True):
+    """The grouping of ``level``'s latents (:func:`genls_cli.query.groups.plan`): (rows of the
+    Gaussians with a latent, unit latents, assign, centres, radii, cached?), stored as
+    ``<key>.groups.npz`` next to the feature caches."""
+    from genls_cli.query.groups import GRID, MAX_RADIUS, MIN_GROUP, plan
+
+    z = field.latents(level)
+    idx = torch.nonzero(z.abs().amax(dim=1) > 0).flatten()
+    zl = z[idx].cpu()
+    path = cache_dir() / f"{cache_key(field, (level,), 0)}.groups.npz"
+    ident = np.array([GRID, MAX_RADIUS, MIN_GROUP, len(idx)], np.float64)
+    if use_cache and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                if np.array_equal(f["ident"], ident):
+                    assign = torch.from_numpy(f["assign"].astype(np.int64))
+                    centres, radii = torch.from_numpy(f["centres"]), torch.from_numpy(f["radii"])
+                    if (len(assign) == len(idx) and len(assign) and centres.ndim == 2 and centres.shape[1] == zl.shape[1]
+                            and len(radii) == len(centres) and int(assign.max()) < len(centres)):
+                        u = zl / zl.norm(dim=1, keepdim=True).clamp_min(1e-9)
+                        # the radii are re-measured: a damaged file can cost speed, never correctness
+                        keep = assign >= 0
+                        d = torch.zeros(len(u))
+                        d[keep] = (u[keep] - centres[assign[keep]]).norm(dim=1)
+                        radii = torch.maximum(radii, torch.zeros(len(centres)).scatter_reduce_(0, assign[keep], d[keep], "amax"))
+                        return idx, zl, (u, assign, centres, radii), True
+        except (OSError, ValueError, KeyError):
+            pass
+    grouping = plan(zl)
+    if use_cache:
+        from genls_cli.formats.atomic import atomic_path
+
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path, suffix=".npz") as tmp:
+                np.savez(tmp, ident=ident, assign=grouping[1].numpy().astype(np.int32),
+                         centres=grouping[2].numpy(), radii=grouping[3].numpy())
+        except OSError:
+            pass
+    return idx, zl, grouping, False
 
 
 def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True,
@@ -171,13 +240,13 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
-            feats = decode_map(field.ae, z[part]).float()
-            exact_c = (feats - mean) @ basis.T
+            x = decode_map(field.ae, z[part]).float() - mean
+            exact_c = x @ basis.T
             c = exact_c.half()
-            r = feats - mean - c.float() @ basis
-            r_in = r @ basis.T  # (the float16 rounding, inside the basis)
-            resid[s:s + len(part), 0] = (r - r_in @ basis).norm(dim=1)
-            resid[s:s + len(part), 1] = r_in.norm(dim=1)
+            # r = φ − μ − Bᵀc splits into r_⊥ = x − Bᵀ(Bx) (outside the basis) and r_∥ = Bx − c
+            # (the float16 rounding): two products with the basis instead of four
+            resid[s:s + len(part), 0] = torch.addmm(x, exact_c, basis, alpha=-1.0).norm(dim=1)
+            resid[s:s + len(part), 1] = (exact_c - c.float()).norm(dim=1)
             coeffs[s:s + len(part)] = c
             s += len(part)
     full = resid.norm(dim=1)
