@@ -9,25 +9,12 @@ from __future__ import annotations
 import importlib
 import sys
 
+import click
 import typer
 
 from genls_cli import __version__, signals
 from genls_cli.errors import GenlsError
 
-
-def _usage_errors() -> tuple[type[BaseException], ...]:
-    """click's ClickException: typer versions that vendor click call it TyperException."""
-    found = [getattr(typer, "TyperException", None)]
-    try:
-        from click import ClickException
-
-        found.append(ClickException)
-    except ImportError:
-        pass
-    return tuple(c for c in found if c is not None)
-
-
-_USAGE_ERRORS = _usage_errors()
 
 # (command name, module under genls_cli.commands, function name). A command is listed here only
 # once it works end to end.
@@ -90,13 +77,13 @@ def main(argv: list[str] | None = None) -> None:
 def _run(argv: list[str] | None) -> None:
     try:
         rv = app(prog_name="genls", args=argv, standalone_mode=False)
-    except _USAGE_ERRORS as e:  # click's usage errors
+    except click.ClickException as e:  # usage errors: unknown flag, bad value, missing argument
         ctx = getattr(e, "ctx", None)
         if type(e).__name__ == "NoArgsIsHelpError":  # `genls` or `genls CMD` alone: the help was shown
             sys.exit(2)
         where = f"{ctx.command_path}: " if ctx is not None else ""
         hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
-        _fail(f"{where}{e.format_message()}{hint}", getattr(e, "exit_code", 2))
+        _fail(choice_message(e) or f"{where}{e.format_message()}{hint}", getattr(e, "exit_code", 2))
     except typer.Abort:
         _fail(signals.stopped_by(), signals.exit_code())
     except GenlsError as e:
@@ -114,6 +101,20 @@ def _run(argv: list[str] | None) -> None:
         _fail(signals.stopped_by(), signals.exit_code())
     if isinstance(rv, int) and rv:
         sys.exit(rv)
+
+
+def choice_message(e: click.ClickException) -> str | None:
+    """A bad value of a choice flag as every genls error reads: ``--method magic: expected lift,
+    gradient or lift+gradient`` (click says "Invalid value for '--method': 'magic' is not one of ...")."""
+    import re
+
+    param = getattr(e, "param", None)
+    choices = [str(c) for c in getattr(getattr(param, "type", None), "choices", None) or ()]
+    bad = re.search(r"'(.*)' is not one of", getattr(e, "message", "") or "")
+    if not (choices and bad and getattr(param, "opts", None)):
+        return None
+    listed = ", ".join(choices[:-1]) + f" or {choices[-1]}" if len(choices) > 1 else choices[0]
+    return f"{param.opts[0]} {bad.group(1)}: expected {listed}"
 
 
 def _caused_by_interrupt(e: BaseException | None) -> bool:
