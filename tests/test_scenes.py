@@ -179,28 +179,6 @@ def test_every_eighth_camera_is_a_test_view(tmp_path):
     assert len(train) == 14
 
 
-def test_random_points_lie_in_a_camera_frustum(tmp_path):
-    write_colmap(tmp_path, n_images=4, points=False)
-    scene = load_scene(tmp_path)
-    assert len(scene.points) == 0
-    pts, cols = scene.initial_points(500, seed=3)
-    assert pts.shape == (500, 3) and cols.shape == (500, 3)
-    inside = np.zeros(500, bool)
-    for cam in scene.cameras:
-        pc = pts @ cam.viewmat[:3, :3].T + cam.viewmat[:3, 3]
-        uv = pc @ cam.K.T
-        uv = uv[:, :2] / uv[:, 2:]
-        inside |= (pc[:, 2] > 0) & (uv[:, 0] >= -1e-6) & (uv[:, 0] <= cam.width + 1e-6) & (uv[:, 1] >= -1e-6) & (uv[:, 1] <= cam.height + 1e-6)
-    assert inside.all()
-    np.testing.assert_array_equal(pts, scene.initial_points(500, seed=3)[0])
-
-
-def test_no_points_no_bounds_single_camera_is_an_error(tmp_path):
-    write_colmap(tmp_path, n_images=1, points=False)
-    with pytest.raises(GenlsError, match="no 3D points and no bounds"):
-        load_scene(tmp_path).initial_points(10)
-
-
 def test_bad_scenes(tmp_path):
     with pytest.raises(GenlsError, match="not found"):
         load_scene(tmp_path / "missing")

@@ -56,6 +56,11 @@ def fit_rgb(
     save_renders: Annotated[Optional[Path], typer.Option(
         "--save-renders", show_default=False, rich_help_panel=_IO,
         help="Write PNG renders of the test views (all views without --eval) to this folder.")] = None,
+    start: Annotated[str, typer.Option(
+        "--start", rich_help_panel=_TRAIN,
+        help="Initial points: auto (the scene's points, else triangulated from the poses, else random), "
+             "points, triangulate (SIFT + COLMAP with the poses fixed, cached in ~/.cache/genls/points) "
+             "or random (in the region the cameras share).")] = "auto",
     backend: Annotated[str, typer.Option("--backend", help="Rasterizer: auto, torch, cpu or cuda.")] = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
@@ -82,6 +87,10 @@ def fit_rgb(
             raise GenlsError(f"{save_renders}: exists and is not a directory")
     bg = parse_background(background)
     check_backend(backend)
+    from genls_cli.scenes.points import STARTS
+
+    if start not in STARTS:
+        raise GenlsError(f"--start {start}: must be one of {', '.join(STARTS)}")
 
     import torch
 
@@ -98,8 +107,9 @@ def fit_rgb(
                     densify_from=densify_from, densify_until=densify_until, densify_interval=densify_interval,
                     opacity_reset_interval=opacity_reset_interval,
                     densify=DensifyConfig(grad_threshold=densify_grad_threshold),
-                    random_background=random_background, background=bg, seed=seed, backend=backend)
-    trainer = RGBTrainer(scene, cfg, device=dev, eval=eval)
+                    random_background=random_background, background=bg, seed=seed, backend=backend, start=start)
+    trainer = RGBTrainer(scene, cfg, device=dev, eval=eval, log=log)
+    log(f"start: {trainer.start.describe()} in {trainer.start.seconds:.1f} s")
     resumed_from = None
     if resume:
         trainer.load_checkpoint(ckpt)
@@ -139,7 +149,7 @@ def fit_rgb(
     result = {"output": str(out), "iterations": trainer.iteration, "gaussians": trainer.gaussians.num,
               "seconds": round(seconds, 2), "device": dev, "backend": backend,
               "train_psnr": round(sum(recent) / len(recent), 3) if recent else None,
-              "resumed_from": resumed_from}
+              "start": trainer.start.describe(), "resumed_from": resumed_from}
     if trainer.test_cams:
         final = trainer.evaluate()
         result["test"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in final.items()}

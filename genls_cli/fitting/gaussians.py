@@ -90,18 +90,28 @@ def inverse_sigmoid(x: torch.Tensor) -> torch.Tensor:
     return torch.log(x / (1 - x))
 
 
-def knn_mean_sq_dist(points: torch.Tensor, k: int = 3, chunk: int = 4096) -> torch.Tensor:
-    """Mean squared distance of each point to its k nearest other points (exact, chunked)."""
+def knn_mean_sq_dist(points: torch.Tensor, k: int = 3) -> torch.Tensor:
+    """Mean squared distance of each point to its k nearest other points (exact).
+
+    A k-d tree (scipy's cKDTree, in float64) finds the k + 1 nearest points of each point; the
+    first is the point itself (or a duplicate of it, at the same distance 0), so the other k are
+    its k nearest others. O(N log N) time and O(N k) memory: a million points take seconds.
+    """
+    from scipy.spatial import cKDTree
+
     n = points.shape[0]
     if n <= 1:
         return torch.ones(n, device=points.device)
     k = min(k, n - 1)
-    out = torch.empty(n, device=points.device)
-    for s in range(0, n, chunk):
-        d = torch.cdist(points[s:s + chunk], points)
-        d[torch.arange(d.shape[0]), torch.arange(s, s + d.shape[0])] = float("inf")
-        out[s:s + chunk] = d.topk(k, dim=1, largest=False).values.pow(2).mean(1)
-    return out
+    xyz = points.detach().cpu().double().numpy()
+    bad = int((~np.isfinite(xyz).all(1)).sum())
+    if bad:
+        from genls_cli.errors import GenlsError
+
+        raise GenlsError(f"initial points: {bad} of {n} are not finite (NaN or infinite coordinates)")
+    dist, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=max(torch.get_num_threads(), 1))
+    mean_sq = (dist[:, 1:] ** 2).mean(1)
+    return torch.as_tensor(mean_sq, dtype=torch.float32, device=points.device)
 
 
 def init_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int, device="cpu",

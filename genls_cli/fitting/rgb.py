@@ -27,6 +27,7 @@ from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.gaussians import PARAMS, init_from_points
 from genls_cli.fitting.metrics import psnr, ssim
 from genls_cli.scenes import Camera, Scene
+from genls_cli.scenes.points import Start, initial_points
 
 
 @dataclass
@@ -49,7 +50,8 @@ class RGBConfig:
     densify: D.DensifyConfig = field(default_factory=D.DensifyConfig)
     random_background: bool = False
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    max_points: int = 100_000  # random initial points when the scene has none
+    start: str = "auto"  # auto, points, triangulate or random: see genls_cli.scenes.points
+    max_points: int = 100_000  # random initial points (the random start)
     seed: int = 0
     backend: str = "auto"
 
@@ -76,16 +78,20 @@ class ImageCache:
 
 
 class RGBTrainer:
-    def __init__(self, scene: Scene, cfg: RGBConfig, device: str = "cpu", eval: bool = False):
+    def __init__(self, scene: Scene, cfg: RGBConfig, device: str = "cpu", eval: bool = False,
+                 log: Callable[[str], None] | None = None, start: Start | None = None):
+        """``start``: initial points to use instead of ``cfg.start``'s (benchmarks compare starts)."""
         self.scene, self.cfg, self.device = scene, cfg, torch.device(device)
         self.train_cams, self.test_cams = scene.split(eval=eval)
         if not self.train_cams:
             raise GenlsError(f"{scene.root}: no training images")
         self.extent = scene.extent
-        points, colors = scene.initial_points(cfg.max_points, seed=cfg.seed)
-        if len(points) == 0:
+        # the start sees the training views only: held-out views must not shape the fit
+        self.start = start or initial_points(scene, self.train_cams, cfg.start, cfg.max_points, seed=cfg.seed,
+                                             threads=torch.get_num_threads(), log=log)
+        if len(self.start.points) == 0:
             raise GenlsError(f"{scene.root}: no points to initialise the Gaussians from")
-        self.gaussians = init_from_points(points, colors, cfg.sh_degree, device=self.device)
+        self.gaussians = init_from_points(self.start.points, self.start.colors, cfg.sh_degree, device=self.device)
         self.opt = Adam(self.gaussians.params(), self._lrs(0))
         self.stats = D.DensifyStats.zeros(self.gaussians.num, self.device)
         self.generator = torch.Generator().manual_seed(cfg.seed)

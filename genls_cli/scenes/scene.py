@@ -74,44 +74,6 @@ class Scene:
         radius = float(np.linalg.norm(centers - centers.mean(0), axis=1).max()) * 1.1
         return radius if radius > 0 else 1.0
 
-    def initial_points(self, n: int = 100_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """The scene's points and colours, or random points when it has none.
-
-        Random points are drawn inside the scene bounds when known, else inside the camera
-        frusta between 0.05 and 2 scene radii. A scene with neither points, bounds nor a spread
-        of cameras has nothing to start from, which is an error.
-        """
-        if len(self.points):
-            return self.points, self.colors
-        rng = np.random.default_rng(seed)
-        if self.bounds is not None:
-            lo, hi = (np.asarray(b, np.float64) for b in self.bounds)
-            pts = rng.uniform(lo, hi, size=(n, 3))
-        else:
-            centers = np.stack([c.center for c in self.cameras])
-            spread = float(np.linalg.norm(centers - centers.mean(0), axis=1).max()) if len(centers) > 1 else 0.0
-            if spread <= 1e-9:
-                raise GenlsError(
-                    f"{self.root}: the scene has no 3D points and no bounds, and its cameras do not spread"
-                    " out enough to bound it; add points (COLMAP points3D) or bounds"
-                )
-            near, far = 0.05 * spread, 2.0 * spread
-            cam_idx = rng.integers(0, len(self.cameras), n)
-            pts = np.empty((n, 3))
-            for ci in np.unique(cam_idx):
-                cam = self.cameras[ci]
-                sel = np.nonzero(cam_idx == ci)[0]
-                u = rng.uniform(0, cam.width, len(sel))
-                v = rng.uniform(0, cam.height, len(sel))
-                d = rng.uniform(near, far, len(sel))
-                x = (u - cam.K[0, 2]) / cam.K[0, 0] * d
-                y = (v - cam.K[1, 2]) / cam.K[1, 1] * d
-                pc = np.stack([x, y, d], 1)
-                R, t = cam.viewmat[:3, :3], cam.viewmat[:3, 3]
-                pts[sel] = (pc - t) @ R  # R^T (pc - t)
-        colors = rng.uniform(0, 1, size=(n, 3))
-        return pts.astype(np.float32), colors.astype(np.float32)
-
     def check_same_size(self) -> tuple[int, int]:
         """The one (width, height) of all cameras; an error naming the odd one out otherwise."""
         sizes = {(c.width, c.height) for c in self.cameras}
