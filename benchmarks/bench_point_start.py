@@ -147,7 +147,7 @@ def run_fit(a) -> None:
     from genls_cli.synth import generate
 
     torch.set_num_threads(a.threads)
-    os.environ["GENLS_CACHE"] = tempfile.mkdtemp(prefix="genls-bench-cache-")  # time triangulation uncached
+    os.environ["GENLS_POINTS_CACHE"] = tempfile.mkdtemp(prefix="genls-bench-points-")  # time it uncached
     rows = []
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -194,20 +194,23 @@ sys.path.insert(0, {root!r})
 from genls_cli.fitting.gaussians import knn_mean_sq_dist
 torch.set_num_threads({threads})
 pts = torch.rand({n}, 3, generator=torch.Generator().manual_seed(0)) * 4.0
-t0 = time.perf_counter()
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
 d = knn_mean_sq_dist(pts)
-dt = time.perf_counter() - t0
-print(dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, float(d.mean()))
+dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
+print(dt, cpu, base, r1.ru_maxrss, float(d.mean()))
 """
 
 
 def run_knn(a) -> None:
     print(f"knn_mean_sq_dist (3 nearest, cKDTree), {a.threads} threads; fresh process per size")
-    print(f"{'points':>9} | {'seconds':>7} | {'peak RSS MB':>11}")
+    print(f"{'points':>9} | {'wall s':>7} | {'CPU s':>7} | {'RSS before MB':>13} | {'peak RSS MB':>11}")
     for n in a.points:
         code = _KNN_CHILD.format(root=str(ROOT), n=n, threads=a.threads)
         out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
-        print(f"{n:>9} | {float(out[0]):>7.2f} | {int(out[1]) / 1024:>11.0f}")
+        print(f"{n:>9} | {float(out[0]):>7.2f} | {float(out[1]):>7.2f} | {int(out[2]) / 1024:>13.0f} | "
+              f"{int(out[3]) / 1024:>11.0f}")
 
 
 def main() -> None:

@@ -25,8 +25,8 @@ from genls_cli.scenes.points import (FAR, NEAR, camera_spread, in_region, initia
 
 @pytest.fixture(autouse=True)
 def own_cache(tmp_path, monkeypatch):
-    """Triangulation caches under $GENLS_CACHE: keep each test's cache to itself."""
-    monkeypatch.setenv("GENLS_CACHE", str(tmp_path / "cache"))
+    """Keep each test's triangulation cache to itself (not GENLS_CACHE: the kernels live there)."""
+    monkeypatch.setenv("GENLS_POINTS_CACHE", str(tmp_path / "points-cache"))
 
 
 # ---------------------------------------------------------------------------- scenes
@@ -200,7 +200,7 @@ def test_fit_rgb_json_reports_the_start(tmp_path):
     from genls_cli.synth import generate
 
     generate(tmp_path / "tiny", preset="tiny", seed=0)
-    env = {"GENLS_CACHE": str(tmp_path / "cache")}
+    env = {"GENLS_POINTS_CACHE": str(tmp_path / "points-cache")}
     proc = run_genls("fit-rgb", tmp_path / "tiny", "-o", tmp_path / "a.ply", "--iterations", "2", "--json", env=env)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["start"] == "scene points (1,500 points)"

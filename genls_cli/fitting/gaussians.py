@@ -109,7 +109,7 @@ def knn_mean_sq_dist(points: torch.Tensor, k: int = 3) -> torch.Tensor:
         from genls_cli.errors import GenlsError
 
         raise GenlsError(f"initial points: {bad} of {n} are not finite (NaN or infinite coordinates)")
-    dist, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=max(torch.get_num_threads(), 1))
+    dist, _ = cKDTree(xyz, balanced_tree=False).query(xyz, k=k + 1, workers=max(torch.get_num_threads(), 1))
     mean_sq = (dist[:, 1:] ** 2).mean(1)
     return torch.as_tensor(mean_sq, dtype=torch.float32, device=points.device)
 

@@ -9,7 +9,7 @@ or random points in the region the cameras share (docs/design.md, "Cameras and s
   ``EXHAUSTIVE_MAX_VIEWS`` views, else each view with its ``POSE_NEIGHBOURS`` nearest views by
   pose), geometric verification, then triangulation with the poses and PINHOLE intrinsics held
   fixed. Only the cameras passed in (fit-rgb passes its training views) are used, so held-out
-  views never leak into the start. Results are cached under ``$GENLS_CACHE/points`` (default
+  views never leak into the start. Results are cached in :func:`cache_dir` (default
   ``~/.cache/genls/points``), never inside the scene folder;
 * ``random``: uniform random points in the region the cameras share (:func:`in_region`);
 * ``auto``: ``points`` if the scene has any, else ``triangulate``, else (too few points, or
@@ -224,7 +224,9 @@ class TriangulationError(Exception):
 
 
 def cache_dir() -> Path:
-    """``$GENLS_CACHE/points`` (default ``~/.cache/genls/points``)."""
+    """``$GENLS_POINTS_CACHE``, else ``$GENLS_CACHE/points`` (default ``~/.cache/genls/points``)."""
+    if os.environ.get("GENLS_POINTS_CACHE"):
+        return Path(os.environ["GENLS_POINTS_CACHE"])
     return Path(os.environ.get("GENLS_CACHE") or Path.home() / ".cache" / "genls") / "points"
 
 
