@@ -5,7 +5,8 @@ cost of the nearest-neighbour initial scale.
 a Blender-style copy without points (transforms_train.json / transforms_test.json,
 camera_angle_x, OpenGL camera-to-world ``transform_matrix``, ``file_path`` ./train/r_0 without
 extension, PNG images), then fits each start for the same iterations and prints
-scene | start used | points | start s | train PSNR | test PSNR:
+scene | start used | points | start s (points, Gaussians and image cache: the trainer's set-up) |
+train PSNR (all training views after the fit) | test PSNR:
 
 * ``demo``: ``genls synth --preset demo --seed 0`` (160x120, 24 train / 4 test views);
 * ``photo``: a capture of the demo layout with photo-like textures (fine multi-scale noise on
@@ -126,14 +127,13 @@ def fit(scene_dir: Path, start: str, iterations: int) -> dict:
     scene = load_scene(scene_dir)
     cfg = RGBConfig(iterations=iterations, start=start if start != "frusta" else "random")
     given = None
+    t0 = time.perf_counter()
     if start == "frusta":
-        t0 = time.perf_counter()
         train_cams, _ = scene.split(eval=True)
         pts, cols = random_in_frusta(train_cams, cfg.max_points, cfg.seed, scene.bounds, scene.root)
         given = Start(pts, cols, "random in frusta (earlier start)", time.perf_counter() - t0)
-    t0 = time.perf_counter()
     trainer = RGBTrainer(scene, cfg, eval=True, start=given)
-    start_s = given.seconds if given else time.perf_counter() - t0  # includes init_from_points
+    start_s = time.perf_counter() - t0  # the start, the Gaussians made from it, the images loaded
     fit_s = train(trainer, iterations)
     return {"start": trainer.start.describe(), "points": len(trainer.start.points), "start_s": round(start_s, 2),
             "train_psnr": round(trainer.evaluate(trainer.train_cams)["psnr"], 2),
