@@ -56,8 +56,9 @@ _genls() {
             esac
             ;;
         fit-rgb)
-            opts="--output -o --iterations --sh-degree --resolution -r --lambda-dssim --random-background --background --densify-from --densify-until --densify-interval --densify-grad-threshold --opacity-reset-interval --eval --test-every --save-every --checkpoint --resume --save-renders --backend --device --seed --json --help -h"
+            opts="--output -o --iterations --sh-degree --resolution -r --lambda-dssim --random-background --background --densify-from --densify-until --densify-interval --densify-grad-threshold --opacity-reset-interval --eval --test-every --save-every --checkpoint --resume --save-renders --start --backend --device --seed --json --help -h"
             case "$prev" in
+                --start) COMPREPLY=($(compgen -W "auto points triangulate random" -- "$cur")); return ;;
                 --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac

@@ -55,6 +55,15 @@ class Method(Choice):
     lift_gradient = "lift+gradient"
 
 
+class Start(Choice):
+    """``fit-rgb --start``: where the Gaussians start (genls_cli.scenes.points)."""
+
+    auto = "auto"
+    points = "points"
+    triangulate = "triangulate"
+    random = "random"
+
+
 class Space(Choice):
     """``pca-viz --space``: the decoded 512-d features or the stored latents (genls_cli.viz.pca)."""
 

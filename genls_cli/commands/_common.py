@@ -8,7 +8,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space  # noqa: F401
+from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space, Start  # noqa: F401
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
 
 

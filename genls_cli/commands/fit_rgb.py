@@ -7,8 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, ResolutionOpt, SeedOpt, check_backend,
-                                        emit_json, log, parse_background, progress)
+from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, ResolutionOpt, SeedOpt, Start,
+                                        check_backend, emit_json, log, parse_background, progress)
 
 _TRAIN = "Training (3DGS defaults)"
 _DENSE = "Densification"
@@ -55,6 +55,11 @@ def fit_rgb(
     save_renders: Annotated[Optional[Path], typer.Option(
         "--save-renders", show_default=False, rich_help_panel=_IO,
         help="Write PNG renders of the test views (all views without --eval) to this folder.")] = None,
+    start: Annotated[Start, typer.Option(
+        "--start", rich_help_panel=_TRAIN, case_sensitive=False,
+        help="Initial points: auto (the scene's points, else triangulated from the poses, else random), "
+             "points, triangulate (SIFT + COLMAP with the poses fixed, cached in ~/.cache/genls/points) "
+             "or random (in the region the cameras share).")] = "auto",
     backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
@@ -95,8 +100,9 @@ def fit_rgb(
                     densify_from=densify_from, densify_until=densify_until, densify_interval=densify_interval,
                     opacity_reset_interval=opacity_reset_interval,
                     densify=DensifyConfig(grad_threshold=densify_grad_threshold),
-                    random_background=random_background, background=bg, seed=seed, backend=backend)
-    trainer = RGBTrainer(scene, cfg, device=dev, eval=eval)
+                    random_background=random_background, background=bg, seed=seed, backend=backend, start=start.value)
+    trainer = RGBTrainer(scene, cfg, device=dev, eval=eval, log=log)
+    log(f"start: {trainer.start.describe()} in {trainer.start.seconds:.1f} s")
     render_cams = trainer.test_cams or trainer.train_cams
     if save_renders is not None:  # every render's file, before any work
         check_outputs(files=[save_renders / f"{c.stem}.png" for c in render_cams],
@@ -134,7 +140,7 @@ def fit_rgb(
         result = {"output": str(out), "iterations": trainer.iteration, "gaussians": trainer.gaussians.num,
                   "seconds": round(seconds, 2), "device": dev, "backend": backend,
                   "train_psnr": round(sum(recent) / len(recent), 3) if recent else None,
-                  "resumed_from": resumed_from}
+                  "start": trainer.start.describe(), "resumed_from": resumed_from}
         if trainer.test_cams:
             final = trainer.evaluate()
             result["test"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in final.items()}
