@@ -422,8 +422,11 @@ def test_interrupt_while_writing_leaves_no_partial_file(tiny_models, tmp_path, m
     pre = Preprocessor(sam, clip, GeneratorSettings(points_per_side=2, crop_n_layers=0))
     cams = load_scene(scene).cameras
 
-    def interrupted_write(path, **arrays):
-        Path(path).write_bytes(b"PK\x03\x04 half an archive")
+    def interrupted_write(file, **arrays):  # the writer passes an open temp file
+        if hasattr(file, "write"):
+            file.write(b"PK\x03\x04 half an archive")
+        else:
+            Path(file).write_bytes(b"PK\x03\x04 half an archive")
         raise KeyboardInterrupt
 
     monkeypatch.setattr(np, "savez_compressed", interrupted_write)
