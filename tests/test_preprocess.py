@@ -432,7 +432,8 @@ def test_interrupt_while_writing_leaves_no_partial_file(tiny_models, tmp_path, m
     monkeypatch.setattr(np, "savez_compressed", interrupted_write)
     with pytest.raises(KeyboardInterrupt):
         list(run_images(scene, cams, pre))
-    assert list((scene / "language_features").iterdir()) == []
+    out = scene / "language_features"  # made with the first file written, removed if that write fails
+    assert not out.exists() or list(out.iterdir()) == []
 
 
 def test_generator_iou_and_stability_thresholds(tiny_models):
