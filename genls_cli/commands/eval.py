@@ -90,109 +90,20 @@ def evaluate(
 
     Example: genls eval ramen.ply --scene lerf_ovs/ramen --labels lerf_ovs/label/ramen --ae ae.safetensors --json
     """
-    import time
-
-    from genls_cli.errors import GenlsError, require_dir, require_file
-    from genls_cli.outputs import check_outputs
-    from genls_cli.formats.ply import LEVELS, read_ply
-
-    start = time.perf_counter()
-    protocol = benchmark.value
-    check_backend(backend)
-    if smooth_filter and smooth_filter % 2 == 0:
-        raise GenlsError(f"--smooth-filter {smooth_filter}: expected an odd size (or 0 to turn it off)")
-    if threshold is not None and not 0.0 <= threshold < 1.0:
-        raise GenlsError(f"--threshold {threshold}: expected a value in [0, 1)")
-    if not 0.0 <= min_area < max_area <= 1.0:
-        raise GenlsError(f"--min-area {min_area} / --max-area {max_area}: expected 0 <= min < max <= 1")
-    require_file(scene_ply, "PLY file")
-    require_file(ae, "autoencoder")
-    scene_dir = require_dir(scene, "scene directory")
-    label_dir = labels or scene_dir / ("label" if protocol == "lerf" else "segmentations")
-    require_dir(label_dir, "label directory")
-    if save_vis is not None and save_vis.exists() and not save_vis.is_dir():
-        raise GenlsError(f"--save-vis {save_vis}: exists and is not a directory")
-    check_outputs(files=[csv_path], dirs=[save_vis], reads=[scene_ply, ae], protect=[label_dir])
-
-    cloud = read_ply(scene_ply)
-    if not cloud.lang:
-        raise GenlsError(f"{scene_ply}: the PLY has no language latents (lang_<level>_<i>); run genls fit-lang first")
-    if levels:
-        chosen = tuple(dict.fromkeys(v.strip() for v in levels.split(",") if v.strip()))
-        bad = [v for v in chosen if v not in LEVELS]
-        if bad or not chosen:
-            raise GenlsError(f"--levels {levels}: expected a comma list of s, m, l")
-        absent = [v for v in chosen if v not in cloud.lang]
-        if absent:
-            raise GenlsError(f"--levels {levels}: {scene_ply} has no latents for level {', '.join(absent)} "
-                             f"(it has {', '.join(cloud.levels)})")
-        chosen = tuple(v for v in LEVELS if v in chosen)
-    else:
-        chosen = cloud.levels
-
-    # labels before any model: bad label folders fail in a second
-    from genls_cli.formats.labels import read_3dovs, read_lerf_labels
-
-    if protocol == "lerf":
-        if not any(Path(label_dir).glob("*.json")) and any(p.is_dir() for p in Path(label_dir).iterdir()):
-            raise GenlsError(f"{label_dir}: holds folders but no frame_*.json; pass one scene's folder, "
-                             f"e.g. {label_dir}/<scene>")
-        frames = read_lerf_labels(label_dir)
-        ovs = None
-    else:
-        ovs = read_3dovs(label_dir)
-        frames = None
-
-    import torch
-
-    from genls_cli.device import resolve_device
-    from genls_cli.evaluation.scorer import FieldScorer
-    from genls_cli.evaluation.frames import match_frames
     from genls_cli.evaluation.report import skipped_lines, summary_table, write_csv
-    from genls_cli.evaluation.run import Protocol as Settings, evaluate_lerf, evaluate_ovs
-    from genls_cli.models.clip import load_clip
-    from genls_cli.query.field import load_field
-    from genls_cli.query.relevancy import MapRules
-    from genls_cli.scenes import load_scene
+    from genls_cli.evaluation.run import EvalSettings, Protocol as Constants, run_eval
 
-    dev = resolve_device(device)
-    field = load_field(scene_ply, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"))
-    model = field.ae
-    ae_sha, ply_sha = field.ae_sha256, cloud.meta.get("ae_sha256")
-
-    sc = load_scene(scene_dir, resolution)
-    names = [f.name for f in frames] if frames is not None else list(ovs.views)
-    match_frames(names, sc.cameras, skip_missing, "label" if frames is not None else "3D-OVS view")
-
-    rules = MapRules.of(maps)
-    clip = load_clip(clip_model, clip_pretrained, dev, precision=rules.clip_precision)
-    if clip.dim != model.in_dim:
-        raise GenlsError(f"--clip-model {clip_model} embeds to {clip.dim} dims but {ae} decodes to {model.in_dim}")
-    g = field.gaussians
-    scorer = FieldScorer(field, clip, chosen, backend=backend, compete=compete, batch_size=batch_size, rules=rules)
-    proto = Settings(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
-                     ovs_threshold=threshold, stability=stability, min_area=min_area, max_area=max_area)
-    log(f"eval {protocol}: {len(names)} labelled views, {g.num} Gaussians, levels {','.join(chosen)}, "
-        f"{rules.name} maps, device {dev}")
-
+    check_backend(backend)
+    constants = Constants(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
+                          ovs_threshold=threshold, stability=stability, min_area=min_area, max_area=max_area)
+    settings = EvalSettings(ply=scene_ply, scene=scene, ae=ae, protocol=benchmark.value, labels=labels, levels=levels,
+                            resolution=resolution, name=name, skip_missing=skip_missing, force=force, compete=compete,
+                            maps=maps, clip_model=clip_model, clip_pretrained=clip_pretrained, constants=constants,
+                            csv=csv_path, save_vis=save_vis, batch_size=batch_size, backend=backend, device=device)
     with progress(transient=True) as bar:
-        task = bar.add_task(f"eval {protocol}", total=len(names), status="")
-
-        def report(done: int, total: int, frame: str) -> None:
-            bar.update(task, completed=done, total=total, status=frame)
-
-        with torch.no_grad():
-            if frames is not None:
-                doc = evaluate_lerf(scorer, frames, sc.cameras, proto, skip_missing, save_vis, report)
-            else:
-                doc = evaluate_ovs(scorer, ovs, sc.cameras, proto, skip_missing, save_vis, report)
-
-    doc = {"scene": name or scene_dir.resolve().name, **doc, "ply": str(scene_ply), "scene_dir": str(scene_dir),
-           "labels": str(label_dir), "ae": str(ae), "ae_sha256": ae_sha, "ply_ae_sha256": ply_sha,
-           "clip": {"model": clip_model, "pretrained": clip_pretrained, "precision": clip.describe()["precision"]},
-           "maps": rules.describe(), "compete": compete, "device": dev,
-           "backend": backend,
-           "seconds": round(time.perf_counter() - start, 2)}
+        task = bar.add_task(f"eval {benchmark.value}", total=None, status="loading")
+        doc = run_eval(settings, log, lambda done, total, frame: bar.update(task, completed=done, total=total,
+                                                                           status=frame))
     console().print(summary_table(doc))
     for line in skipped_lines(doc):
         log(line)

@@ -50,109 +50,21 @@ def pca_viz(
 
     Example: genls pca-viz scene_lang.ply --ae ae.safetensors --scene scenes/demo --views all -o pca/
     """
-    import time
+    from genls_cli.errors import GenlsError
+    from genls_cli.viz.pca import PcaVizSettings, run_pca_viz
 
-    from genls_cli.errors import GenlsError, require_dir, require_file
-    from genls_cli.formats.ply import LEVELS, read_ply
-
-    start = time.perf_counter()
-    require_file(scene_ply, "PLY file")
-    if space == "decoded" and ae is None:
-        raise GenlsError("--space decoded needs --ae (or use --space latent)")
-    if ae is not None:
-        require_file(ae, "autoencoder")
     check_backend(backend)
     try:
         lo, hi = (float(v) for v in percentiles.split(","))
     except ValueError:
         raise GenlsError(f"--percentiles {percentiles}: expected two numbers, e.g. 1,99") from None
-    bg = parse_background(background)
-    if scene is not None:
-        require_dir(scene, "scene directory")
-    elif parse_views(views) is not None:
-        raise GenlsError(f"--views {views}: renders need --scene (the cameras)")
-    if output.exists() and not output.is_dir():
-        raise GenlsError(f"{output}: exists and is not a directory")
-
-    cloud = read_ply(scene_ply)
-    if not cloud.lang:
-        raise GenlsError(f"{scene_ply}: the PLY has no language latents (lang_<level>_<i>); run genls fit-lang first")
-    if level is not None:
-        if level not in LEVELS:
-            raise GenlsError(f"--level {level}: expected s, m or l")
-        if level not in cloud.lang:
-            raise GenlsError(f"--level {level}: {scene_ply} has latents for {', '.join(cloud.levels)} only")
-        levels = (level.value,)
-    else:
-        levels = cloud.levels
-    from genls_cli.outputs import check_outputs
-
-    check_outputs(files=[output / f"pca_{lv}.ply" for lv in levels],
-                  dirs=[output, *([output / lv for lv in levels] if scene is not None else [])],
-                  reads=[scene_ply, ae])
-
-    import cv2
-    import numpy as np
-    import torch
-
-    from genls_cli.device import resolve_device
-    from genls_cli.fitting.gaussians import Gaussians
-    from genls_cli.formats.atomic import StagedFiles
-    from genls_cli.formats.ply import write_ply
-    from genls_cli.viz.pca import colored_cloud, pca_colors, render_colors
-
-    dev = resolve_device(device)
-    model = None
-    if ae is not None:
-        from genls_cli.models.autoencoder import load_autoencoder
-
-        model, meta = load_autoencoder(ae, dev)
-        ply_sha = cloud.meta.get("ae_sha256")
-        if ply_sha and ply_sha != meta["weights_sha256"]:
-            msg = f"{scene_ply} was fitted with autoencoder {ply_sha[:12]}…, but --ae {ae} is {meta['weights_sha256'][:12]}…"
-            if not force:
-                raise GenlsError(msg + " (pass --force to use it anyway)")
-            log(f"warning: {msg}; using it anyway (--force)")
-        if model.latent_dim != cloud.lang_dim:
-            raise GenlsError(f"{scene_ply}: latents have {cloud.lang_dim} dims but {ae} has latent dim {model.latent_dim}")
-    cams = []
-    if scene is not None:
-        from genls_cli.scenes import load_scene
-
-        sc = load_scene(scene, resolution)
-        cams = sc.select(parse_views(views))
-
-    g = Gaussians.from_cloud(cloud, dev)
-    result = {"ply": str(scene_ply), "space": space, "device": dev, "gaussians": cloud.num, "levels": {}}
-    with StagedFiles() as staged:  # every level's files appear at the end, or none
-        for lv in levels:
-            with progress(transient=True) as bar:
-                task = bar.add_task(f"pca {lv} ({space})", total=cloud.num, status="")
-                with torch.no_grad():
-                    colors, pca, used = pca_colors(g.lang[lv], space, model, sample, seed, batch_size, lo, hi,
-                                                   lambda done, total: bar.update(task, completed=done, status=""))
-            col = colors.cpu().numpy()
-            ply_out = output / f"pca_{lv}.ply"
-            write_ply(staged.path(ply_out), colored_cloud(cloud, col))
-            pngs = []
-            for cam in cams:
-                with torch.no_grad():
-                    img = render_colors(g, colors, cam, bg, backend)
-                ok, buf = cv2.imencode(".png", cv2.cvtColor(np.round(img * 255).astype(np.uint8),
-                                                            cv2.COLOR_RGB2BGR))
-                if not ok:
-                    raise GenlsError(f"could not encode the render of {cam.name}")
-                png = output / lv / f"{cam.stem}.png"
-                staged.path(png).write_bytes(buf.tobytes())
-                pngs.append(str(png))
-            result["levels"][lv] = {"ply": str(ply_out), "pngs": pngs, "fitted_on": used,
-                                    "explained_variance": [round(v, 6) for v in pca.explained],
-                                    "percentiles": {"low": lo, "high": hi, "low_values": pca.lo.tolist(),
-                                                    "high_values": pca.hi.tolist()}}
-            ev = ", ".join(f"{100 * v:.1f}%" for v in pca.explained)
-            log(f"level {lv}: PCA on {used} of {cloud.num} Gaussians explains {ev}; wrote {ply_out}"
-                + (f" and {len(pngs)} PNGs in {output / lv}" if pngs else ""))
-        staged.commit()
-    result["seconds"] = round(time.perf_counter() - start, 2)
+    settings = PcaVizSettings(ply=scene_ply, output=output, ae=ae, space=space, level=level, scene=scene,
+                              views=parse_views(views), resolution=resolution, sample=sample, percentiles=(lo, hi),
+                              background=parse_background(background), batch_size=batch_size, force=force,
+                              backend=backend, device=device, seed=seed)
+    with progress(transient=True) as bar:
+        task = bar.add_task("pca-viz", total=None, status="")
+        result = run_pca_viz(settings, log, lambda what, done, total: bar.update(
+            task, description=what, completed=done, total=total))
     if json_out:
         emit_json(result)

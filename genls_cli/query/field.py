@@ -73,16 +73,38 @@ def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool
     latents were made in another latent space: a GenlsError unless ``force``, in which case
     ``warn`` (default: warnings.warn) is told and loading continues.
     """
-    from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
+    from genls_cli.models.autoencoder import load_autoencoder
 
     ply, ae = Path(ply), Path(ae)
     cloud = read_ply(ply)
     model, _ = load_autoencoder(ae, device=device)
-    check_field(ply, cloud, model.latent_dim)
+    sha, matches = check_autoencoder(ply, cloud, ae, model, force, warn)
+    g = Gaussians.from_cloud(cloud, device=device)
+    for lv in cloud.levels:
+        if lv not in LEVELS:
+            raise GenlsError(f"{ply}: unknown level {lv}")
+    return LangField(ply, cloud, g, model, ae, sha, matches, device)
+
+
+def check_autoencoder(ply: Path, cloud: GaussianCloud, ae: Path | None = None, model=None,
+                      force: bool = False, warn: Callable[[str], None] | None = None) -> tuple[str | None, bool | None]:
+    """The checks of a language PLY against the autoencoder it is decoded with (load_field's, and
+    pca-viz's, which may have no autoencoder): latents present (:func:`check_field`), the same
+    latent size, and the autoencoder the PLY records. Returns (the autoencoder's sha256, whether
+    it is the recorded one: None when the PLY records none); (None, None) without ``model``.
+
+    A different sha256 means the latents were made in another latent space: a GenlsError unless
+    ``force``, in which case ``warn`` (default: warnings.warn) is told and loading continues.
+    """
+    from genls_cli.models.autoencoder import autoencoder_sha256
+
+    check_field(ply, cloud, cloud.lang_dim if model is None else model.latent_dim)
+    if model is None:
+        return None, None
     sha = autoencoder_sha256(ae, verify=False)  # load_autoencoder verified it
     recorded = cloud.meta.get("ae_sha256")
     matches = None if not recorded else recorded == sha
-    say = warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=3))
+    say = warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=4))
     if matches is False:
         msg = (f"{ae}: autoencoder sha256 {sha[:12]}… differs from the {recorded[:12]}… recorded in {ply} "
                "(its latents were fitted with another autoencoder)")
@@ -91,8 +113,4 @@ def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool
         say(msg + "; continuing because of --force")
     elif matches is None:
         say(f"{ply}: records no autoencoder sha256; cannot check that {ae} is the one it was fitted with")
-    g = Gaussians.from_cloud(cloud, device=device)
-    for lv in cloud.levels:
-        if lv not in LEVELS:
-            raise GenlsError(f"{ply}: unknown level {lv}")
-    return LangField(ply, cloud, g, model, ae, sha, matches, device)
+    return sha, matches

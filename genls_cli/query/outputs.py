@@ -51,16 +51,7 @@ def heatmap_rgb(rel: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
 
 
-def write_png(path: Path, img: np.ndarray) -> None:
-    import cv2
-
-    from genls_cli.errors import GenlsError
-    from genls_cli.formats.atomic import atomic_path
-
-    data = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
-    with atomic_path(path, suffix=".png") as tmp:
-        if not cv2.imwrite(str(tmp), data):
-            raise GenlsError(f"{path}: could not write image")
+from genls_cli.formats.images import write_png  # noqa: E402,F401  (the one PNG writer; import it from there)
 
 
 SLUG_BYTES = 120  # UTF-8 bytes of a query's part of a file name (file systems allow 255 per name)

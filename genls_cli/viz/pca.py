@@ -16,11 +16,16 @@ before blending; ``decoded`` = the autoencoder's 512-d decoding of that latent.
 
 Cost: decoding is the only heavy step, one MLP pass per Gaussian, whatever the subset; the fit
 itself runs on the subset only (an SVD of at most ``sample`` x 512).
+
+:func:`run_pca_viz` is the whole of ``genls pca-viz``: per level a coloured PLY and, with a
+scene, one PNG render per view, all written together at the end or not at all.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -127,3 +132,114 @@ def render_colors(g, colors: torch.Tensor, cam, background=(0.0, 0.0, 0.0), back
     bg = torch.tensor(background, dtype=torch.float32, device=g.device)
     out = g.render(cam, colors.to(g.device).float().contiguous(), bg, backend)
     return out.image.clamp(0.0, 1.0).detach().cpu().numpy()
+
+
+# --------------------------------------------------------------------------- genls pca-viz
+
+@dataclass
+class PcaVizSettings:
+    """One ``genls pca-viz`` run (the fields are its flags)."""
+
+    ply: Path  # the language field
+    output: Path  # the output folder
+    ae: Path | None = None  # needed for space "decoded"
+    space: str = "decoded"
+    level: str | None = None  # None: every level in the PLY
+    scene: Path | None = None  # cameras to render PNGs from
+    views: list[str] | None = None  # image names or stems; None: every view of the scene
+    resolution: int | None = None
+    sample: int = DEFAULT_SAMPLE
+    percentiles: tuple[float, float] = (1.0, 99.0)
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    batch_size: int = DEFAULT_BATCH
+    force: bool = False  # use ``ae`` even when the PLY records another one
+    backend: str = "auto"
+    device: str = "auto"
+    seed: int = 0
+
+    def check(self) -> None:
+        """The flags and input files, before anything is read."""
+        from genls_cli.errors import require_dir, require_file
+
+        require_file(self.ply, "PLY file")
+        if self.space == "decoded" and self.ae is None:
+            raise GenlsError("--space decoded needs --ae (or use --space latent)")
+        if self.ae is not None:
+            require_file(self.ae, "autoencoder")
+        if self.scene is not None:
+            require_dir(self.scene, "scene directory")
+        elif self.views is not None:
+            raise GenlsError(f"--views {','.join(self.views)}: renders need --scene (the cameras)")
+        if Path(self.output).exists() and not Path(self.output).is_dir():
+            raise GenlsError(f"{self.output}: exists and is not a directory")
+
+
+def _levels(s: PcaVizSettings, cloud: GaussianCloud) -> tuple[str, ...]:
+    from genls_cli.formats.ply import LEVELS
+
+    if s.level is None:
+        return cloud.levels
+    if s.level not in LEVELS:
+        raise GenlsError(f"--level {s.level}: expected s, m or l")
+    if s.level not in cloud.lang:
+        raise GenlsError(f"--level {s.level}: {s.ply} has latents for {', '.join(cloud.levels)} only")
+    return (str(s.level),)
+
+
+def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m: None,
+                progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """``genls pca-viz``: OUT/pca_<level>.ply and, with a scene, OUT/<level>/<view>.png, for
+    every chosen level; returns the result document. ``log`` gets one line per level and any
+    warning, ``progress`` (what, done, total) the colouring's progress."""
+    from genls_cli.device import resolve_device
+    from genls_cli.fitting.gaussians import Gaussians
+    from genls_cli.formats.atomic import StagedFiles
+    from genls_cli.formats.images import encode_png
+    from genls_cli.formats.ply import read_ply, write_ply
+    from genls_cli.outputs import check_outputs
+    from genls_cli.query.field import check_autoencoder
+
+    s, start, out = settings, time.perf_counter(), Path(settings.output)
+    s.check()
+    cloud = read_ply(s.ply)
+    dev = resolve_device(s.device)
+    model = None
+    if s.ae is not None:
+        from genls_cli.models.autoencoder import load_autoencoder
+
+        model, _ = load_autoencoder(s.ae, dev)
+    check_autoencoder(Path(s.ply), cloud, s.ae, model, s.force, warn=lambda m: log(f"warning: {m}"))
+    levels = _levels(s, cloud)
+    check_outputs(files=[out / f"pca_{lv}.ply" for lv in levels],
+                  dirs=[out, *([out / lv for lv in levels] if s.scene is not None else [])], reads=[s.ply, s.ae])
+    cams = []
+    if s.scene is not None:
+        from genls_cli.scenes import load_scene
+
+        cams = load_scene(s.scene, s.resolution).select(s.views)
+    g = Gaussians.from_cloud(cloud, dev)
+    lo, hi = s.percentiles
+    result = {"ply": str(s.ply), "space": s.space, "device": dev, "gaussians": cloud.num, "levels": {}}
+    with StagedFiles() as staged, torch.no_grad():  # every level's files appear at the end, or none
+        for lv in levels:
+            what = f"pca {lv} ({s.space})"
+            tell = None if progress is None else (lambda done, total, what=what: progress(what, done, total))
+            colors, pca, used = pca_colors(g.lang[lv], s.space, model, s.sample, s.seed, s.batch_size, lo, hi, tell)
+            ply_out = out / f"pca_{lv}.ply"
+            write_ply(staged.path(ply_out), colored_cloud(cloud, colors.cpu().numpy()))
+            pngs = []
+            for cam in cams:
+                png = out / lv / f"{cam.stem}.png"
+                staged.path(png).write_bytes(encode_png(render_colors(g, colors, cam, s.background, s.backend),
+                                                        name=png))
+                pngs.append(str(png))
+            result["levels"][lv] = {"ply": str(ply_out), "pngs": pngs, "fitted_on": used,
+                                    "explained_variance": [round(v, 6) for v in pca.explained],
+                                    "percentiles": {"low": lo, "high": hi, "low_values": pca.lo.tolist(),
+                                                    "high_values": pca.hi.tolist()}}
+            ev = ", ".join(f"{100 * v:.1f}%" for v in pca.explained)
+            log(f"level {lv}: PCA on {used} of {cloud.num} Gaussians explains {ev}; wrote {ply_out}"
+                + (f" and {len(pngs)} PNGs in {out / lv}" if pngs else ""))
+        staged.commit()
+    result["seconds"] = round(time.perf_counter() - start, 2)
+    return result
