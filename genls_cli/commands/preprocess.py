@@ -87,129 +87,30 @@ def preprocess(
 
     For tests only: --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same pipeline with tiny random-weight models, no downloads.
     """
-    from genls_cli.errors import GenlsError, require_dir
-    from genls_cli.formats.features import FEATURE_DIR
+    from genls_cli.preprocess.batch import PreprocessSettings, raise_if_failed, run_preprocess, summary_line
+    from genls_cli.preprocess.pipeline import FilterSettings
+    from genls_cli.preprocess.sam_levels import GeneratorSettings
 
-    root = require_dir(scene_dir, "scene directory")
-    if from_langsplat is not None and to_langsplat is not None:
-        raise GenlsError("--from-langsplat and --to-langsplat: give one of them")
-    if to_langsplat is not None:
-        return _export(root, to_langsplat, images, json_out)
+    gen = GeneratorSettings(points_per_side, points_per_batch, pred_iou_thresh, stability_score_thresh,
+                            stability_score_offset, box_nms_thresh, crop_n_layers, crop_nms_thresh,
+                            crop_overlap_ratio, crop_n_points_downscale_factor, min_mask_region_area)
+    settings = PreprocessSettings(
+        scene=scene_dir, sam_checkpoint=sam_checkpoint, sam_model=sam_model, clip_model=clip_model,
+        clip_pretrained=clip_pretrained, clip_precision=clip_precision, clip_batch_size=clip_batch_size,
+        generator=gen, filter=FilterSettings(nms_iou_thr, nms_score_thr, nms_inner_thr), resolution=resolution,
+        images=images, shard=shard, overwrite=overwrite, from_langsplat=from_langsplat, to_langsplat=to_langsplat,
+        device=device)
+    with progress() as bar:
+        task = []  # the bar shows only once an image is computed
 
-    from genls_cli.preprocess.batch import parse_shard, run_images, select_cameras, split_done, Summary
-    from genls_cli.scenes import load_scene
+        def tick(done: int, total: int, rate: str) -> None:
+            if not task:
+                task.append(bar.add_task("preprocess", total=total, status=""))
+            bar.update(task[0], completed=done, total=total, status=rate)
 
-    shard_ij = parse_shard(shard)
-    if from_langsplat is not None:
-        return _import(root, from_langsplat, resolution, images, overwrite, json_out)
-
-    from genls_cli.models.sam import check_checkpoint
-
-    check_checkpoint(sam_model, sam_checkpoint)
-    scene = load_scene(root, resolution)
-    cameras = select_cameras(scene.cameras, images, shard_ij)
-    from genls_cli.formats.features import feature_path
-    from genls_cli.outputs import check_outputs
-
-    check_outputs(files=[feature_path(root, c.stem) for c in cameras], reads=[c.image_path for c in scene.cameras],
-                  own=[root / FEATURE_DIR])
-    todo, skipped = split_done(root, cameras, overwrite)
-    summary = Summary(selected=len(cameras), skipped=[c.name for c in skipped])
-    if skipped:
-        log(f"{len(skipped)} of {len(cameras)} images already have valid features; skipping them"
-            " (--overwrite redoes them)")
-    info = {"scene": str(root), "output": str(root / FEATURE_DIR), "shard": shard}
-
-    if todo:
-        from genls_cli.device import resolve_device
-        from genls_cli.models.clip import load_clip
-        from genls_cli.models.sam import load_sam
-        from genls_cli.preprocess.pipeline import FilterSettings, Preprocessor
-        from genls_cli.preprocess.sam_levels import GeneratorSettings
-
-        dev = resolve_device(device)
-        clip = load_clip(clip_model, clip_pretrained, device=dev,
-                         precision=None if clip_precision == "auto" else clip_precision)
-        sam = load_sam(sam_model, sam_checkpoint, device=dev)
-        gen = GeneratorSettings(points_per_side, points_per_batch, pred_iou_thresh, stability_score_thresh,
-                                stability_score_offset, box_nms_thresh, crop_n_layers, crop_nms_thresh,
-                                crop_overlap_ratio, crop_n_points_downscale_factor, min_mask_region_area)
-        filt = FilterSettings(nms_iou_thr, nms_score_thr, nms_inner_thr)
-        pre = Preprocessor(sam, clip, gen, filt, device=dev, clip_batch_size=clip_batch_size)
-        info.update(device=dev, sam={"model": sam_model, "checkpoint": str(sam_checkpoint) if sam_checkpoint else None},
-                    clip=clip.describe(), generator=gen.as_dict(), filter=filt.as_dict())
-        try:
-            with progress() as bar:
-                task = bar.add_task("preprocess", total=len(todo), status="")
-                for event in run_images(root, todo, pre):
-                    summary.add(event)
-                    if event.error:
-                        log(f"failed: {event.error}")
-                    elapsed = max(1e-9, sum(sum(d["seconds"].values()) for d in summary.done))
-                    bar.update(task, advance=1, status=f"{summary.masks_done / elapsed:.1f} masks/s")
-        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the finished images' files are complete
-            from genls_cli import signals
-            from genls_cli.errors import Interrupted
-
-            raise Interrupted(f"{signals.stopped_by()} after {len(summary.done)} of {len(todo)} images: their "
-                              f"features are in {root / FEATURE_DIR}; run the same command again to do the rest"
-                              ) from None
-
-    doc = summary.to_json(**info)
+        doc = run_preprocess(settings, log, tick)
     if json_out:
         emit_json(doc)
     else:
-        n = doc["images"]
-        log(f"{n['done']} images done, {n['skipped']} skipped, {n['failed']} failed; masks per level "
-            + ", ".join(f"{k} {v}" for k, v in doc["masks"].items()))
-    if summary.failed:
-        first = summary.failed[0]["error"]
-        raise GenlsError(f"{len(summary.failed)} of {len(todo)} images failed (first: {first})")
-
-
-def _export(root: Path, out: Path, images: str | None, json_out: bool) -> None:
-    import fnmatch
-
-    from genls_cli.formats.features import list_feature_files
-    from genls_cli.preprocess.langsplat_io import export_scene
-
-    stems = None
-    if images:
-        stems = [f.stem for f in list_feature_files(root) if fnmatch.fnmatchcase(f.stem, images)]
-    done = export_scene(root, out, stems)
-    if json_out:
-        emit_json({"exported": done, "output": str(out)})
-    else:
-        log(f"exported {len(done)} feature files to {out}")
-
-
-def _import(root: Path, src: Path, resolution: int | None, images: str | None, overwrite: bool,
-            json_out: bool) -> None:
-    from genls_cli.formats.features import langsplat_stems
-    from genls_cli.preprocess.langsplat_io import import_scene
-    from genls_cli.scenes import load_scene
-    from genls_cli.scenes.scene import find_colmap_model
-
-    transforms_files = ("transforms.json", "transforms_train.json")
-
-    sizes = None
-    if find_colmap_model(root) is not None or any((root / f).is_file() for f in transforms_files):
-        scene = load_scene(root, resolution)
-        sizes = {c.stem: (c.width, c.height) for c in scene.cameras}
-    else:
-        log(f"{root} has no cameras: importing without checking map sizes")
-    stems = None
-    if images:
-        import fnmatch
-
-        stems = [s for s in langsplat_stems(src) if fnmatch.fnmatchcase(s, images)]
-    from genls_cli.formats.features import FEATURE_DIR, feature_path
-    from genls_cli.outputs import check_outputs
-
-    check_outputs(files=[feature_path(root, s) for s in (stems if stems is not None else langsplat_stems(src))],
-                  reads=[src / f"{s}_{k}.npy" for s in langsplat_stems(src) for k in "fs"], own=[root / FEATURE_DIR])
-    imported, skipped = import_scene(root, src, sizes, overwrite, stems)
-    if json_out:
-        emit_json({"imported": imported, "skipped": skipped, "output": str(root / "language_features")})
-    else:
-        log(f"imported {len(imported)} images, {len(skipped)} already present")
+        log(summary_line(doc))
+    raise_if_failed(doc)

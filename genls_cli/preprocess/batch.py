@@ -6,6 +6,9 @@
   done, so a cluster array job can run ``--shard $TASK_ID/$N``.
 * Resume: an image whose ``language_features/<stem>.npz`` exists and reads back as a valid feature
   file is skipped unless ``overwrite``; an unreadable or truncated one is redone.
+
+:func:`run_preprocess` is the whole of ``genls preprocess`` (computing, or the LangSplat import
+and export of genls_cli/preprocess/langsplat_io.py).
 """
 
 from __future__ import annotations
@@ -14,12 +17,13 @@ import fnmatch
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.features import feature_path, is_valid_feature_file, write_features
-from genls_cli.preprocess.pipeline import STAGES, ImageResult, Preprocessor
-from genls_cli.preprocess.sam_levels import LEVELS
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
+from genls_cli.preprocess.pipeline import STAGES, FilterSettings, ImageResult, Preprocessor
+from genls_cli.preprocess.sam_levels import LEVELS, GeneratorSettings
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -127,3 +131,125 @@ class Summary:
             "skipped": self.skipped,
             "failed": self.failed,
         }
+
+
+# --------------------------------------------------------------------------- genls preprocess
+
+@dataclass
+class PreprocessSettings:
+    """One ``genls preprocess`` run (the fields are its flags)."""
+
+    scene: Path
+    sam_checkpoint: Path | None = None
+    sam_model: str = "vit_h"
+    clip_model: str = DEFAULT_CLIP_MODEL
+    clip_pretrained: str = DEFAULT_CLIP_PRETRAINED
+    clip_precision: str = "auto"  # fp16 on CUDA, fp32 on CPU
+    clip_batch_size: int = 64
+    generator: GeneratorSettings = field(default_factory=GeneratorSettings)
+    filter: FilterSettings = field(default_factory=FilterSettings)
+    resolution: int | None = None
+    images: str | None = None  # a glob on image names or stems
+    shard: str | None = None  # "I/N"
+    overwrite: bool = False
+    from_langsplat: Path | None = None  # import LangSplat's files instead of computing
+    to_langsplat: Path | None = None  # export the scene's files in LangSplat's layout instead
+    device: str = "auto"
+
+
+def run_preprocess(settings: PreprocessSettings, log: Callable[[str], None] = lambda m: None,
+                   progress: Callable[[int, int, str], None] | None = None) -> dict:
+    """``genls preprocess``: the result document (:meth:`Summary.to_json`, or the import's or the
+    export's). ``progress`` (done, total, rate) is called once per image computed. Failed images
+    are in the document (see :func:`raise_if_failed`); an interrupt is an Interrupted error that
+    says how far the run got (the finished images' files are complete)."""
+    from genls_cli.errors import require_dir
+    from genls_cli.formats.features import FEATURE_DIR
+    from genls_cli.preprocess.langsplat_io import export_features, import_features
+
+    s = settings
+    root = require_dir(s.scene, "scene directory")
+    if s.from_langsplat is not None and s.to_langsplat is not None:
+        raise GenlsError("--from-langsplat and --to-langsplat: give one of them")
+    if s.to_langsplat is not None:
+        return export_features(root, s.to_langsplat, s.images)
+    shard = parse_shard(s.shard)
+    if s.from_langsplat is not None:
+        return import_features(root, s.from_langsplat, s.resolution, s.images, s.overwrite, log)
+    todo, summary = _plan(s, root, shard, log)
+    info = {"scene": str(root), "output": str(root / FEATURE_DIR), "shard": s.shard}
+    if todo:
+        pre, described = _preprocessor(s)
+        info.update(described)
+        if progress:
+            progress(0, len(todo), "")
+        try:
+            for n, event in enumerate(run_images(root, todo, pre)):
+                summary.add(event)
+                if event.error:
+                    log(f"failed: {event.error}")
+                if progress:
+                    elapsed = max(1e-9, sum(sum(d["seconds"].values()) for d in summary.done))
+                    progress(n + 1, len(todo), f"{summary.masks_done / elapsed:.1f} masks/s")
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the finished images' files are complete
+            from genls_cli import signals
+            from genls_cli.errors import Interrupted
+
+            raise Interrupted(f"{signals.stopped_by()} after {len(summary.done)} of {len(todo)} images: their "
+                              f"features are in {root / FEATURE_DIR}; run the same command again to do the rest"
+                              ) from None
+    return summary.to_json(**info)
+
+
+def _plan(s: PreprocessSettings, root: Path, shard: tuple[int, int] | None, log) -> tuple[list, Summary]:
+    """The cameras to compute (the selection less those done) and the run's Summary."""
+    from genls_cli.formats.features import FEATURE_DIR
+    from genls_cli.models.sam import check_checkpoint
+    from genls_cli.outputs import check_outputs
+    from genls_cli.scenes import load_scene
+
+    check_checkpoint(s.sam_model, s.sam_checkpoint)
+    scene = load_scene(root, s.resolution)
+    cameras = select_cameras(scene.cameras, s.images, shard)
+    check_outputs(files=[feature_path(root, c.stem) for c in cameras], reads=[c.image_path for c in scene.cameras],
+                  own=[root / FEATURE_DIR])
+    todo, skipped = split_done(root, cameras, s.overwrite)
+    if skipped:
+        log(f"{len(skipped)} of {len(cameras)} images already have valid features; skipping them"
+            " (--overwrite redoes them)")
+    return todo, Summary(selected=len(cameras), skipped=[c.name for c in skipped])
+
+
+def _preprocessor(s: PreprocessSettings) -> tuple[Preprocessor, dict]:
+    """The models of the run, and their description for the result document."""
+    from genls_cli.device import resolve_device
+    from genls_cli.models.clip import load_clip
+    from genls_cli.models.sam import load_sam
+
+    dev = resolve_device(s.device)
+    clip = load_clip(s.clip_model, s.clip_pretrained, device=dev,
+                     precision=None if s.clip_precision == "auto" else s.clip_precision)
+    sam = load_sam(s.sam_model, s.sam_checkpoint, device=dev)
+    pre = Preprocessor(sam, clip, s.generator, s.filter, device=dev, clip_batch_size=s.clip_batch_size)
+    return pre, {"device": dev, "sam": {"model": s.sam_model,
+                                        "checkpoint": str(s.sam_checkpoint) if s.sam_checkpoint else None},
+                 "clip": clip.describe(), "generator": s.generator.as_dict(), "filter": s.filter.as_dict()}
+
+
+def summary_line(doc: dict) -> str:
+    """The one line ``genls preprocess`` prints without --json, for any of its result documents."""
+    if "exported" in doc:
+        return f"exported {len(doc['exported'])} feature files to {doc['output']}"
+    if "imported" in doc:
+        return f"imported {len(doc['imported'])} images, {len(doc['skipped'])} already present"
+    n = doc["images"]
+    return (f"{n['done']} images done, {n['skipped']} skipped, {n['failed']} failed; masks per level "
+            + ", ".join(f"{k} {v}" for k, v in doc["masks"].items()))
+
+
+def raise_if_failed(doc: dict) -> None:
+    """A run whose images failed ends with an error (after its result document was shown)."""
+    failed = doc.get("failed") or []
+    if failed:
+        attempted = doc["images"]["selected"] - doc["images"]["skipped"]
+        raise GenlsError(f"{len(failed)} of {attempted} images failed (first: {failed[0]['error']})")

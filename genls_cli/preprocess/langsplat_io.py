@@ -67,3 +67,42 @@ def import_scene(scene_dir: str | Path, src_dir: str | Path, sizes: dict[str, tu
             imported.append(stem)
         staged.commit()
     return imported, skipped
+
+
+def export_features(scene_dir: str | Path, out_dir: str | Path, images: str | None = None) -> dict:
+    """``preprocess --to-langsplat``: :func:`export_scene` of the feature files whose stem matches
+    the ``images`` glob (all without one); returns {"exported": stems, "output"}."""
+    import fnmatch
+
+    stems = None
+    if images:
+        stems = [f.stem for f in list_feature_files(scene_dir) if fnmatch.fnmatchcase(f.stem, images)]
+    return {"exported": export_scene(scene_dir, out_dir, stems), "output": str(out_dir)}
+
+
+def import_features(scene_dir: str | Path, src_dir: str | Path, resolution: int | None = None,
+                    images: str | None = None, overwrite: bool = False, log=lambda m: None) -> dict:
+    """``preprocess --from-langsplat``: :func:`import_scene` of the pairs whose stem matches the
+    ``images`` glob, their map sizes checked against the scene's cameras when it has any;
+    returns {"imported": stems, "skipped": stems, "output"}."""
+    import fnmatch
+
+    from genls_cli.formats.features import FEATURE_DIR
+    from genls_cli.outputs import check_outputs
+    from genls_cli.scenes import load_scene
+    from genls_cli.scenes.scene import find_colmap_model
+
+    root, src = Path(scene_dir), Path(src_dir)
+    sizes = None
+    if find_colmap_model(root) is not None or any((root / f).is_file() for f in ("transforms.json",
+                                                                                 "transforms_train.json")):
+        sizes = {c.stem: (c.width, c.height) for c in load_scene(root, resolution).cameras}
+    else:
+        log(f"{root} has no cameras: importing without checking map sizes")
+    stems = None
+    if images:
+        stems = [s for s in langsplat_stems(src) if fnmatch.fnmatchcase(s, images)]
+    check_outputs(files=[feature_path(root, s) for s in (stems if stems is not None else langsplat_stems(src))],
+                  reads=[src / f"{s}_{k}.npy" for s in langsplat_stems(src) for k in "fs"], own=[root / FEATURE_DIR])
+    imported, skipped = import_scene(root, src, sizes, overwrite, stems)
+    return {"imported": imported, "skipped": skipped, "output": str(root / "language_features")}
