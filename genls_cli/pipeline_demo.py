@@ -76,14 +76,20 @@ class Stage:
     result: dict = field(default_factory=dict)
 
 
-def check_config(cfg: DemoConfig) -> None:
+def check_config(cfg: DemoConfig, overwrite: bool = False) -> None:
+    """The flags and the output folder, before any work."""
+    from genls_cli.outputs import check_outputs
+
+    out, sam = Path(cfg.out_dir), cfg.sam_checkpoint
+    check_outputs(dirs=[out], reads=[sam])
+    if overwrite and sam is not None and out.resolve() in Path(sam).resolve().parents:
+        raise GenlsError(f"{out}: holds --sam-checkpoint {sam}; --overwrite would delete it")
     if cfg.sam_checkpoint is not None and not cfg.clip_pretrained:
         raise GenlsError("--sam-checkpoint needs --clip-pretrained too (the real preprocess uses SAM and CLIP weights)")
     if cfg.clip_pretrained and cfg.sam_checkpoint is None:
         raise GenlsError("--clip-pretrained needs --sam-checkpoint too (the real preprocess uses SAM and CLIP weights)")
     if cfg.sam_checkpoint is not None and not Path(cfg.sam_checkpoint).is_file():
         raise GenlsError(f"{cfg.sam_checkpoint}: SAM checkpoint not found")
-    out = Path(cfg.out_dir)
     if out.exists() and not out.is_dir():
         raise GenlsError(f"{out}: exists and is not a directory")
 
@@ -299,7 +305,7 @@ STAGES: list[tuple[str, Callable[[DemoRun, Stage], None]]] = [
 def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
              on_done: Callable[[Stage], None]) -> dict:
     """Every stage of :data:`STAGES` in order, then the overview picture and ``demo.json``."""
-    check_config(cfg)
+    check_config(cfg, overwrite)
     out = Path(cfg.out_dir)
     prepare_out_dir(out, overwrite)
     d = DemoRun(cfg, Runner(cfg, on_start), out)
@@ -363,6 +369,8 @@ def write_overview(path: Path, view: str, tiles: list[tuple[str, Path]], blend_f
     import cv2
     import numpy as np
 
+    from genls_cli.formats.images import write_png
+
     imgs = []
     base = cv2.imread(str(tiles[0][1]), cv2.IMREAD_COLOR)
     for k, (caption, p) in enumerate(tiles):
@@ -386,7 +394,25 @@ def write_overview(path: Path, view: str, tiles: list[tuple[str, Path]], blend_f
     title = np.full((28, rows[0].shape[1], 3), 255, np.uint8)
     cv2.putText(title, f"genls demo: unseen scene, test view {view}", (4, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
                 (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), np.vstack([title, *rows]))
+    write_png(path, np.vstack([title, *rows]), bgr=True)
+
+
+def report(result: dict) -> list:
+    """What ``genls demo`` shows at the end (rich renderables): the features used, the stages
+    with their times and key figures, and where every file is."""
+    from rich.table import Table
+    from rich.text import Text
+
+    table = Table(title=f"genls demo ({result['mode']}), {result['total_seconds']:.0f} s")
+    for col in ("stage", "time (s)", "key metric"):
+        table.add_column(col)
+    for st in result["stages"]:
+        table.add_row(st["name"], f"{st['seconds']:.1f}", st["metric"])
+    files = Table(title="where everything is", show_header=False)
+    for what, path in result["files"].items():
+        files.add_row(what, path)
+    return [Text.from_markup(f"\n[bold]Features:[/bold] {result['features']}."), table, files,
+            Text(f"Every command the demo ran is in {Path(result['out_dir']) / MARKER} (stages[].commands).")]
 
 
 def _find_number(doc, key: str):

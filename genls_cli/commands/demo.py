@@ -36,22 +36,14 @@ def demo(
 
     Example: genls demo /tmp/genls-demo --quick
     """
-    from rich.table import Table
+    import contextlib
 
-    from genls_cli.pipeline_demo import DemoConfig, run_demo
-    from genls_cli.errors import GenlsError
-    from genls_cli.outputs import check_outputs
-
-    check_outputs(dirs=[out_dir], reads=[sam_checkpoint])
-    if overwrite and sam_checkpoint is not None and out_dir.resolve() in sam_checkpoint.resolve().parents:
-        raise GenlsError(f"{out_dir}: holds --sam-checkpoint {sam_checkpoint}; --overwrite would delete it")
+    from genls_cli.pipeline_demo import DemoConfig, report, run_demo
 
     cfg = DemoConfig(out_dir=out_dir, quick=quick, seed=seed, device=device, sam_checkpoint=sam_checkpoint,
                      sam_model=sam_model, clip_model=clip_model, clip_pretrained=clip_pretrained, verbose=verbose)
     con = console()
-    status = con.status("genls demo", spinner="dots") if not verbose else None
-    if status is not None:
-        status.start()
+    status = None if verbose else con.status("genls demo", spinner="dots")
 
     def on_start(what: str) -> None:
         if status is not None:
@@ -62,23 +54,9 @@ def demo(
     def on_done(stage) -> None:
         con.print(f"[green]done[/green] {stage.name:<12} {stage.seconds:>7.1f} s  {stage.metric}", highlight=False)
 
-    try:
+    with status or contextlib.nullcontext():
         result = run_demo(cfg, overwrite, on_start, on_done)
-    finally:
-        if status is not None:
-            status.stop()
-
-    con.print(f"\n[bold]Features:[/bold] {result['features']}.", highlight=False)
-    table = Table(title=f"genls demo ({result['mode']}), {result['total_seconds']:.0f} s")
-    for col in ("stage", "time (s)", "key metric"):
-        table.add_column(col)
-    for st in result["stages"]:
-        table.add_row(st["name"], f"{st['seconds']:.1f}", st["metric"])
-    con.print(table)
-    files = Table(title="where everything is", show_header=False)
-    for what, path in result["files"].items():
-        files.add_row(what, path)
-    con.print(files)
-    con.print(f"Every command the demo ran is in {Path(out_dir) / 'demo.json'} (stages[].commands).", highlight=False)
+    for part in report(result):
+        con.print(part)
     if json_out:
         emit_json(result)

@@ -49,54 +49,15 @@ def synth(
 
     [bold]Example[/bold]: genls synth /tmp/scene --preset demo --seed 3 --json
     """
-    import time
+    from genls_cli.synth.writer import synthesize
 
-    from genls_cli.synth.writer import check_out_dir, generate, get_preset
-
-    from genls_cli.outputs import check_outputs
-    from genls_cli.synth.dialects import check_format
-
-    spec = get_preset(preset)  # fail before any work on a bad preset, format or folder
-    if format is not None:
-        check_format(format)
-    check_outputs(dirs=[out_dir])
-    check_out_dir(out_dir, overwrite)
-    start = time.perf_counter()
     with progress(transient=True) as bar:
-        task = bar.add_task(f"synth {spec.name}", total=spec.views, status="rendering")
-
-        def report(stage: str, done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total, status=stage)
-
-        manifest = generate(out_dir, preset=spec.name, seed=seed, overwrite=overwrite, progress=report,
-                            format=format)
-        if plant_features:
-            from genls_cli.models.clip import load_clip
-            from genls_cli.synth.planted import plant_features as plant
-
-            bar.update(task, status="planting features")
-            plant(out_dir, load_clip(clip_model, clip_pretrained).encode_text)
-    seconds = time.perf_counter() - start
-    levels = manifest["levels"]
+        task = bar.add_task(f"synth {preset}", total=None, status="rendering")
+        doc = synthesize(out_dir, preset, seed, format, overwrite, plant_features, clip_model, clip_pretrained,
+                         lambda stage, done, total: bar.update(task, completed=done, total=total, status=stage))
     if json_out:
-        emit_json({
-            "out_dir": str(Path(out_dir).absolute()),
-            "preset": manifest["preset"],
-            "seed": manifest["seed"],
-            "width": manifest["width"],
-            "height": manifest["height"],
-            "views": manifest["num_views"],
-            "test_views": manifest["test_views"],
-            "objects": len(manifest["objects"]),
-            "groups": [g["name"] for g in manifest["groups"]],
-            "levels": levels,
-            "points": manifest["num_points"],
-            "planted_features": plant_features,
-            "format": format or "genls",
-            "seconds": round(seconds, 3),
-        })
+        emit_json(doc)
     else:
-        console().print(
-            f"wrote {out_dir}: {manifest['num_views']} views of {manifest['width']}x{manifest['height']}, "
-            f"entities s/m/l {len(levels['s'])}/{len(levels['m'])}/{len(levels['l'])} "
-            f"in {seconds:.1f} s", markup=False)
+        s, m, l = (len(doc["levels"][lv]) for lv in "sml")  # noqa: E741
+        console().print(f"wrote {out_dir}: {doc['views']} views of {doc['width']}x{doc['height']}, "
+                        f"entities s/m/l {s}/{m}/{l} in {doc['seconds']:.1f} s", markup=False)

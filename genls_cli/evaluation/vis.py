@@ -20,8 +20,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from genls_cli.errors import GenlsError
-from genls_cli.formats.atomic import write_bytes_atomic
+from genls_cli.formats.images import write_png
 
 
 def safe_name(text: str) -> str:
@@ -29,13 +28,7 @@ def safe_name(text: str) -> str:
 
 
 def _png(path: Path, bgr: np.ndarray) -> None:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", bgr)
-    if not ok:
-        raise GenlsError(f"{path}: could not encode PNG")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, buf.tobytes())
+    write_png(path, bgr, bgr=True)
 
 
 def _turbo(x: torch.Tensor) -> np.ndarray:

@@ -179,7 +179,7 @@ def read_3dovs(directory: str | Path) -> OvsLabels:
 
 
 def write_3dovs(directory: str | Path, labels: OvsLabels) -> None:
-    import cv2
+    from genls_cli.formats.images import write_png
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -187,5 +187,4 @@ def write_3dovs(directory: str | Path, labels: OvsLabels) -> None:
     for view, masks in labels.views.items():
         (d / view).mkdir(exist_ok=True)
         for cls, mask in masks.items():
-            if not cv2.imwrite(str(d / view / f"{cls}.png"), mask.astype(np.uint8) * 255):
-                raise GenlsError(f"{d / view / cls}.png: could not write mask")
+            write_png(d / view / f"{cls}.png", np.asarray(mask, bool))

@@ -207,6 +207,8 @@ def write_blender(root: Path, test_names: set[str]) -> dict[str, str]:
 
     import cv2
 
+    from genls_cli.formats.images import write_png
+
     rec = _model(root)
     cam = next(iter(rec.cameras.values()))
     fx, fy, cx, cy = _pinhole(cam)
@@ -227,8 +229,7 @@ def write_blender(root: Path, test_names: set[str]) -> dict[str, str]:
             gt = root / "gt" / f"{Path(im.name).stem}.npz"
             hit = np.isfinite(np.load(gt)["depth"]) if gt.is_file() else np.ones(bgr.shape[:2], bool)
             bgra = np.dstack([bgr, np.where(hit, 255, 0).astype(np.uint8)])
-            if not cv2.imwrite(str(root / split / f"r_{i}.png"), bgra):
-                raise GenlsError(f"{root / split}: could not write r_{i}.png")
+            write_png(root / split / f"r_{i}.png", bgra, bgr=True)
             frames.append({"file_path": f"./{split}/r_{i}", "rotation": BLENDER_ROTATION,
                            "transform_matrix": c2w_opengl(_w2c(im)).tolist()})
             if split != "val":

@@ -35,6 +35,7 @@ import numpy as np
 
 from genls_cli import __version__
 from genls_cli.errors import GenlsError
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 from genls_cli.synth.cameras import orbit_views, rotation_to_quaternion
 from genls_cli.synth.catalog import build_scene
 from genls_cli.synth.presets import PRESETS, Preset
@@ -115,6 +116,39 @@ def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite
     return manifest
 
 
+def synthesize(out_dir: str | Path, preset: str = "tiny", seed: int = 0, format: str | None = None,
+               overwrite: bool = False, plant: bool = False, clip_model: str = DEFAULT_CLIP_MODEL,
+               clip_pretrained: str = DEFAULT_CLIP_PRETRAINED, progress: Progress | None = None) -> dict:
+    """``genls synth``: :func:`generate` (after the output check every command makes), then with
+    ``plant`` the planted language features (genls_cli/synth/planted.py, text embeddings of
+    ``clip_model``); returns the summary document ``genls synth --json`` prints."""
+    import time
+
+    from genls_cli.outputs import check_outputs
+
+    spec = get_preset(preset)  # fail before any work on a bad preset, format or folder
+    if format is not None:
+        from genls_cli.synth.dialects import check_format
+
+        check_format(format)
+    check_outputs(dirs=[out_dir])
+    start = time.perf_counter()
+    manifest = generate(out_dir, preset=spec.name, seed=seed, overwrite=overwrite, progress=progress, format=format)
+    if plant:
+        from genls_cli.models.clip import load_clip
+        from genls_cli.synth.planted import plant_features
+
+        if progress:
+            progress("planting features", spec.views, spec.views)
+        plant_features(out_dir, load_clip(clip_model, clip_pretrained).encode_text)
+    return {"out_dir": str(Path(out_dir).absolute()), "preset": manifest["preset"], "seed": manifest["seed"],
+            "width": manifest["width"], "height": manifest["height"], "views": manifest["num_views"],
+            "test_views": manifest["test_views"], "objects": len(manifest["objects"]),
+            "groups": [g["name"] for g in manifest["groups"]], "levels": manifest["levels"],
+            "points": manifest["num_points"], "planted_features": plant, "format": format or "genls",
+            "seconds": round(time.perf_counter() - start, 3)}
+
+
 def _move_into_place(tmp: Path, out: Path) -> None:
     old = None
     if out.exists():
@@ -133,8 +167,7 @@ def _move_into_place(tmp: Path, out: Path) -> None:
 def write_scene(root: Path, spec: Preset, seed: int, progress: Progress | None = None,
                 format: str | None = None) -> dict:
     """Render and write every file of the scene into the (existing, empty) folder ``root``."""
-    import cv2
-
+    from genls_cli.formats.images import write_png
     from genls_cli.formats.labels import LabelFrame, OvsLabels, mask_to_objects, write_3dovs, write_lerf_frame
 
     layout = build_scene(spec, seed)
@@ -157,9 +190,7 @@ def write_scene(root: Path, spec: Preset, seed: int, progress: Progress | None =
             progress("render", k, len(views))
         r = scene.render(view, spec.samples, np.random.default_rng([seed, 2, k]))
         stem = Path(view.name).stem
-        rgb8 = np.clip(np.round(r.image * 255.0), 0, 255).astype(np.uint8)
-        if not cv2.imwrite(str(root / "images" / view.name), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR)):
-            raise GenlsError(f"{root / 'images' / view.name}: could not write image")
+        write_png(root / "images" / view.name, r.image)
         np.savez_compressed(root / "gt" / f"{stem}.npz", ids=r.ids.astype(np.int32), depth=r.depth)
         for li, lv in enumerate(LEVELS):
             ids = np.unique(r.ids[li])
