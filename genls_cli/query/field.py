@@ -88,18 +88,13 @@ def check_field(path: Path, cloud, ae_latent_dim: int) -> None:
 
 def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool = False,
                warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
-    """Load a language PLY and its autoencoder.
-
-    Errors (one line): a PLY without latents, a latent size that differs from the autoencoder's.
-    When the autoencoder's weights sha256 differs from the ``ae_sha256`` the PLY records, the
-    latents were made in another latent space: a GenlsError unless ``force``, in which case
-    ``warn`` (default: warnings.warn) is told and loading continues.
+    """Load a language PLY and its autoencoder, checked against each other (:func:`check_autoencoder`).
 
     ``sidecar``: a folder for the PLY's memory-mapped sidecar (:mod:`genls_cli.formats.sidecar`):
     the means and latents come from it (built on the first call) and the full PLY is parsed
     only if ``cloud`` or ``gaussians`` is used.
     """
-    from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
+    from genls_cli.models.autoencoder import load_autoencoder
 
     ply, ae = Path(ply), Path(ae)
     if sidecar is not None:
@@ -109,11 +104,35 @@ def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool
     else:
         src = cloud = read_ply(ply)
     model, _ = load_autoencoder(ae, device=device)
-    check_field(ply, src, model.latent_dim)
+    sha, matches = check_autoencoder(ply, src, ae, model, force, warn)
+    for lv in src.levels:
+        if lv not in LEVELS:
+            raise GenlsError(f"{ply}: unknown level {lv}")
+    if cloud is None:
+        return LangField(ply, None, None, model, ae, sha, matches, device, src)
+    return LangField(ply, cloud, Gaussians.from_cloud(cloud, device=device), model, ae, sha, matches, device)
+
+
+def check_autoencoder(ply: Path, cloud, ae: Path | None = None, model=None,
+                      force: bool = False, warn: Callable[[str], None] | None = None) -> tuple[str | None, bool | None]:
+    """The checks of a language PLY (a GaussianCloud or its sidecar) against the autoencoder it is
+    decoded with (load_field's, and pca-viz's, which may have no autoencoder): latents present
+    (:func:`check_field`), the same latent size, and the autoencoder the PLY records. Returns (the
+    autoencoder's sha256, whether it is the recorded one: None when the PLY records none); (None,
+    None) without ``model``.
+
+    A different sha256 means the latents were made in another latent space: a GenlsError unless
+    ``force``, in which case ``warn`` (default: warnings.warn) is told and loading continues.
+    """
+    from genls_cli.models.autoencoder import autoencoder_sha256
+
+    check_field(ply, cloud, cloud.lang_dim if model is None else model.latent_dim)
+    if model is None:
+        return None, None
     sha = autoencoder_sha256(ae, verify=False)  # load_autoencoder verified it
-    recorded = src.meta.get("ae_sha256")
+    recorded = cloud.meta.get("ae_sha256")
     matches = None if not recorded else recorded == sha
-    say = warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=3))
+    say = warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=4))
     if matches is False:
         msg = (f"{ae}: autoencoder sha256 {sha[:12]}… differs from the {recorded[:12]}… recorded in {ply} "
                "(its latents were fitted with another autoencoder)")
@@ -122,9 +141,4 @@ def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool
         say(msg + "; continuing because of --force")
     elif matches is None:
         say(f"{ply}: records no autoencoder sha256; cannot check that {ae} is the one it was fitted with")
-    for lv in src.levels:
-        if lv not in LEVELS:
-            raise GenlsError(f"{ply}: unknown level {lv}")
-    if cloud is None:
-        return LangField(ply, None, None, model, ae, sha, matches, device, src)
-    return LangField(ply, cloud, Gaussians.from_cloud(cloud, device=device), model, ae, sha, matches, device)
+    return sha, matches
