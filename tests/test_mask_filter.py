@@ -1,6 +1,6 @@
 """The vectorised mask filter keeps exactly the masks LangSplat's mask_nms rule keeps.
 
-The reference below is the rule as REFERENCE.md states it, written as a plain loop over mask
+The reference below is LangSplat's rule as docs/design.md ("Deliberate differences") describes it, written as a plain loop over mask
 pairs with numpy counts: independent of the matrix-product code under test.
 """
 

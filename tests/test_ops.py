@@ -168,7 +168,7 @@ def test_torch_backend_matches_finite_differences():
 
 
 def composite_by_hand(alphas, colors, background):
-    """One pixel, front to back, written from the rule in DESIGN.md §5."""
+    """One pixel, front to back, written from the rule in docs/design.md, "Rasterizer numerics"."""
     T, out = 1.0, np.zeros(len(background))  # alpha in float32, transmittance in float64
     for a, c in zip(alphas, colors):
         a = min(np.float32(C.ALPHA_MAX), np.float32(a))

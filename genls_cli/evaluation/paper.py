@@ -1,6 +1,6 @@
 """The paper's benchmark numbers and the side-by-side tables of genls results against them.
 
-Numbers (percent) from the Gen-LangSplat paper, as collected in the project's REFERENCE.md.
+Numbers (percent) from the Gen-LangSplat paper, (its tables of LERF-OVS and 3D-OVS results).
 The paper reports 3D-OVS per scene for LangSplat only; for Gen-LangSplat only the mean (93.3).
 
 ``aggregate(docs)`` takes the JSON documents of ``genls eval --json`` (one per scene, each with

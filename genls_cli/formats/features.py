@@ -1,4 +1,4 @@
-"""Per-image language features (DESIGN.md §4) and LangSplat's feature files.
+"""Per-image language features (docs/design.md, "Files") and LangSplat's feature files.
 
 genls writes ``language_features/<image stem>.npz`` holding
 

@@ -1,4 +1,4 @@
-"""Gaussian PLY files, laid out as 3D Gaussian Splatting writes them (DESIGN.md §4).
+"""Gaussian PLY files, laid out as 3D Gaussian Splatting writes them (docs/design.md, "Files").
 
 One ``vertex`` element, float32 properties in 3DGS order::
 

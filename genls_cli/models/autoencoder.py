@@ -13,7 +13,7 @@ synchronised across data-parallel ranks (SyncBatchNorm does not run on CPU/gloo)
 gives LangSplat's layout; its running mean/variance (the eval-mode statistics) are buffers of the
 state dict and are saved with the weights. ``norm="none"`` leaves plain Linear + ReLU.
 
-Checkpoint (DESIGN.md section 4): a safetensors file whose tensors are the state dict (float32;
+Checkpoint (docs/design.md, "Files"): a safetensors file whose tensors are the state dict (float32;
 BatchNorm's counters int64) and whose header metadata holds ``format = genls-autoencoder``,
 ``format_version`` and ``genls`` = a JSON document (architecture, normalisation, loss, training
 data, held-out metrics, genls version, weights sha256). Nothing is ever unpickled. Loading reads

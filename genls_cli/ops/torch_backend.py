@@ -1,4 +1,4 @@
-"""The pure-PyTorch rasterizer: the readable specification of DESIGN.md §5, differentiable by autograd.
+"""The pure-PyTorch rasterizer: the readable specification of docs/design.md ("Rasterizer numerics"), differentiable by autograd.
 
 Three stages, as the C++ and CUDA kernels have them:
 

@@ -1,6 +1,6 @@
 """Planted language features: each ground-truth mask gets the embedding of its own name.
 
-``plant_features(scene_dir, embed)`` writes ``language_features/<stem>.npz`` (DESIGN.md §4) for
+``plant_features(scene_dir, embed)`` writes ``language_features/<stem>.npz`` (docs/design.md, "Files") for
 views of a ``genls synth`` scene, with exactly the structure preprocessing would produce, but
 with perfect masks and perfect features. In each view every visible entity of a level is one
 mask whose feature is ``embed([name])``; the levels are

@@ -1,5 +1,5 @@
 // The CUDA backend's kernels: projection, tile binning and compositing, with the semantics of
-// cpu_raster.cpp decision for decision (DESIGN.md section 5).
+// cpu_raster.cpp decision for decision (docs/design.md, "Rasterizer numerics").
 //
 // This file includes no torch header, so nvcc compiles only the kernels; cuda_raster.cpp holds the
 // bindings, allocates every tensor and calls the launchers below on the current stream.

@@ -1,4 +1,4 @@
-// The rasterizer's numerical constants (DESIGN.md section 5): the single source for all three
+// The rasterizer's numerical constants (docs/design.md, "Rasterizer numerics"): the single source for all three
 // backends. The C++ and CUDA kernels include this header; genls_cli/ops/constants.py parses it
 // for the torch backend. Keep every value a plain literal or a quotient of two literals.
 #pragma once

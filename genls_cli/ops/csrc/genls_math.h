@@ -1,4 +1,4 @@
-// Per-Gaussian and per-pixel maths shared by the C++ and CUDA kernels (DESIGN.md section 5).
+// Per-Gaussian and per-pixel maths shared by the C++ and CUDA kernels (docs/design.md, "Rasterizer numerics").
 // Every formula here mirrors genls_cli/ops/torch_backend.py operation for operation, so that the
 // kernels and the reference agree to rounding; the pixel-level decisions (skip, stop) agree
 // exactly when both see the same projected inputs.
