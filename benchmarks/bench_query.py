@@ -124,7 +124,7 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
     from genls_cli.models.autoencoder import autoencoder_sha256
     from genls_cli.query import encode_queries, load_field
     from genls_cli.query.cache import get_cache, scores
-    from genls_cli.query.gaussians import gaussian_relevancy, select
+    from genls_cli.query.selection import gaussian_relevancy, select
     from genls_cli.query.maps import decode_map
 
     rng = np.random.default_rng([1, len(kind)])

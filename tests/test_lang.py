@@ -19,7 +19,7 @@ from genls_cli.formats.ply import read_ply
 from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps
 from genls_cli.query.cache import build_cache, scores
-from genls_cli.query.gaussians import gaussian_relevancy
+from genls_cli.query.selection import gaussian_relevancy
 from genls_cli.query.outputs import localize
 from genls_cli.scenes import make_camera
 

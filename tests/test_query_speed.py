@@ -204,7 +204,7 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
     their maxima tie and the count decides; l is poorly grouped (the rank-r cache serves it)."""
     from genls_cli.models.autoencoder import save_autoencoder
     from genls_cli.query import load_field
-    from genls_cli.query.gaussians import gaussian_relevancy, select
+    from genls_cli.query.selection import gaussian_relevancy, select
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
     torch.manual_seed(0)

@@ -145,7 +145,7 @@ def session(lang_world):
 
 
 def _exact(field, queries, levels, threshold):
-    from genls_cli.query.gaussians import gaussian_relevancy, select
+    from genls_cli.query.selection import gaussian_relevancy, select
 
     rel = gaussian_relevancy(field, queries, levels, exact=True)
     return rel, select(rel, queries.texts, threshold)

@@ -88,7 +88,7 @@ def query(
         raise GenlsError("no query text given: pass TEXT arguments" + ("" if queries_given else " or --stdin"))
     all_texts = clean_queries(all_texts)
     from genls_cli.outputs import check_outputs
-    from genls_cli.query.gaussians import selection_paths
+    from genls_cli.query.selection import selection_paths
 
     folder = None
     if scene is not None:
@@ -118,7 +118,7 @@ def query(
     queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev,
                              text_dtype=rules.text_dtype)
 
-    from genls_cli.query.gaussians import query_doc
+    from genls_cli.query.selection import query_doc
 
     doc: dict = query_doc(scene_lang, queries, threshold, lv, rules.name)
     if scene is None or output is not None:
@@ -133,7 +133,7 @@ def query(
 def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Path | None) -> list[dict]:
     import time
 
-    from genls_cli.query.gaussians import gaussian_relevancy, select, write_selections
+    from genls_cli.query.selection import gaussian_relevancy, select, write_selections
 
     t1 = time.perf_counter()
     info: dict = {}

@@ -25,8 +25,10 @@ class KernelBuildError(RuntimeError):
 
 
 def cache_root() -> Path:
-    base = os.environ.get("GENLS_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "genls")
-    return Path(base) / "kernels"
+    """The kernels' build root (see :mod:`genls_cli.cache`)."""
+    from genls_cli.cache import cache_dir
+
+    return cache_dir("kernels")
 
 
 def _source_hash(sources: list[Path], extra: str) -> str:

@@ -9,7 +9,7 @@ Library API::
     rel = gaussian_relevancy(field, queries)                          # {level: (N, Q)}, 3D
 
 See :mod:`genls_cli.query.relevancy` (the rule), :mod:`genls_cli.query.maps` (2D),
-:mod:`genls_cli.query.gaussians` (3D, exact or through the cached low-rank features of
+:mod:`genls_cli.query.selection` (3D, exact or through the cached low-rank features of
 :mod:`genls_cli.query.cache`).
 """
 

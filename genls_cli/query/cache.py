@@ -27,7 +27,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,9 +116,9 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
 
 def cache_dir() -> Path:
     """``$GENLS_QUERY_CACHE``, else ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``)."""
-    if os.environ.get("GENLS_QUERY_CACHE"):
-        return Path(os.environ["GENLS_QUERY_CACHE"])
-    return Path(os.environ.get("GENLS_CACHE") or Path.home() / ".cache" / "genls") / "query"
+    from genls_cli.cache import cache_dir as genls_cache_dir
+
+    return genls_cache_dir("query", "GENLS_QUERY_CACHE")
 
 
 def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:

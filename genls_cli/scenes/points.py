@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import shutil
 import tempfile
 import time
@@ -226,9 +225,9 @@ class TriangulationError(Exception):
 
 def cache_dir() -> Path:
     """``$GENLS_POINTS_CACHE``, else ``$GENLS_CACHE/points`` (default ``~/.cache/genls/points``)."""
-    if os.environ.get("GENLS_POINTS_CACHE"):
-        return Path(os.environ["GENLS_POINTS_CACHE"])
-    return Path(os.environ.get("GENLS_CACHE") or Path.home() / ".cache" / "genls") / "points"
+    from genls_cli.cache import cache_dir as genls_cache_dir
+
+    return genls_cache_dir("points", "GENLS_POINTS_CACHE")
 
 
 def cache_key(cameras: list[Camera]) -> str:

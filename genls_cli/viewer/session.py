@@ -36,7 +36,7 @@ class QueryResult:
     levels: tuple[str, ...]  # the levels queried (all of the field's for "auto")
     threshold: float
     rel: dict  # {level: (N, Q) tensor}, every Gaussian
-    selections: list  # genls_cli.query.gaussians.Selection per query
+    selections: list  # genls_cli.query.selection.Selection per query
     seconds: float
 
     @property
@@ -93,7 +93,7 @@ class ViewSession:
     def query(self, text: str, level: str = AUTO, threshold: float = 0.5) -> QueryResult | None:
         """Run the comma-separated queries of ``text``; None (and no result kept) when it is empty."""
         from genls_cli.query import encode_queries
-        from genls_cli.query.gaussians import gaussian_relevancy, select
+        from genls_cli.query.selection import gaussian_relevancy, select
 
         if not self.can_query:
             raise GenlsError("queries need a language field and its autoencoder: start genls view with --ae")
@@ -151,7 +151,7 @@ class ViewSession:
         """Write the current selection as ``genls query -o`` does (one PLY per query, named after
         the queries) and the query's JSON document beside it; returns {"json", "plys", "doc"}."""
         from genls_cli.formats.atomic import write_text_atomic
-        from genls_cli.query.gaussians import query_doc, write_selections
+        from genls_cli.query.selection import query_doc, write_selections
         from genls_cli.query.outputs import slug
 
         r = self.result
