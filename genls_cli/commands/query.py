@@ -65,14 +65,27 @@ def query(
 
     Example: genls query demo_lang.ply "red teapot" "brown cup" --ae ae.safetensors -o teapot.ply
     """
+    from genls_cli.query.run import QueryRequest, run_query
+
+    all_texts, lv = _check_flags(texts, stdin, threshold, levels, scene, views, out_dir, resolution, backend)
+    req = QueryRequest(scene_lang, ae, all_texts, threshold, lv,
+                       tuple(negative or ()), compete, exact, maps, output, scene, views, out_dir, resolution,
+                       backend, device, force, clip_model, clip_pretrained)
+    doc = run_query(req, log=log)
+    if scene is None or json_out:
+        emit_json(doc)
+
+
+def _check_flags(texts, stdin: bool, threshold: float, levels, scene, views, out_dir, resolution, backend: str):
+    """(the query texts: arguments, then --stdin lines, cleaned; the levels or None); a
+    GenlsError for a bad flag."""
     import sys
 
     from genls_cli.errors import GenlsError
+    from genls_cli.lang_options import clean_queries, parse_levels
 
     if not 0.0 <= threshold <= 1.0:
         raise GenlsError(f"--threshold {threshold}: expected a number in [0, 1]")
-    from genls_cli.lang_options import clean_queries, parse_levels
-
     lv = parse_levels(levels) if levels is not None else None
     if scene is None and (views is not None or out_dir is not None or resolution is not None):
         flag = "--views" if views is not None else "--out-dir" if out_dir is not None else "--resolution"
@@ -86,119 +99,4 @@ def query(
         all_texts += [line for line in sys.stdin.read().splitlines() if line.strip()]
     if not all_texts:
         raise GenlsError("no query text given: pass TEXT arguments" + ("" if queries_given else " or --stdin"))
-    all_texts = clean_queries(all_texts)
-    from genls_cli.outputs import check_outputs
-    from genls_cli.query.selection import selection_paths
-
-    folder = None
-    if scene is not None:
-        folder = out_dir if out_dir is not None else Path(f"query_{scene_lang.stem}")
-    check_outputs(files=selection_paths(output, all_texts) if output is not None else [], dirs=[folder],
-                  reads=[scene_lang, ae])
-
-    from genls_cli.device import resolve_device
-    from genls_cli.models.clip import load_clip
-    from genls_cli.query import encode_queries, load_field
-    from genls_cli.query.relevancy import MapRules
-    from genls_cli.query.cache import cache_dir
-    from genls_cli.query.textcache import CachedTextEncoder
-
-    if compete and len(all_texts) < 2:
-        log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
-    dev = resolve_device(device)
-    sidecar = None
-    if scene is None:  # 3D: the means and latents from the PLY's memory-mapped sidecar
-        sidecar = cache_dir() / "ply"
-    field = load_field(scene_lang, ae, device=dev, force=force, warn=lambda m: log(f"warning: {m}"), sidecar=sidecar)
-    lv = field.check_levels(lv)
-    rules = MapRules.of(maps)
-    # texts seen before come from the store and CLIP is not loaded at all
-    clip = CachedTextEncoder(lambda: load_clip(clip_model, clip_pretrained, device=dev, precision=rules.clip_precision),
-                             clip_model, clip_pretrained, dev, cache_dir() / "text", precision=rules.clip_precision)
-    queries = encode_queries(clip, all_texts, negatives=negative or (), compete=compete, device=dev,
-                             text_dtype=rules.text_dtype)
-
-    from genls_cli.query.selection import query_doc
-
-    doc: dict = query_doc(scene_lang, queries, threshold, lv, rules.name)
-    if scene is None or output is not None:
-        doc["gaussians"] = _query_3d(field, queries, lv, threshold, exact, output)
-    if scene is not None:
-        doc["views"], doc["out_dir"] = _query_2d(field, queries, lv, threshold, scene, views, out_dir, resolution,
-                                                 backend, scene_lang, rules)
-    if scene is None or json_out:
-        emit_json(doc)
-
-
-def _query_3d(field, queries, levels, threshold: float, exact: bool, output: Path | None) -> list[dict]:
-    import time
-
-    from genls_cli.query.selection import gaussian_relevancy, select, write_selections
-
-    t1 = time.perf_counter()
-    info: dict = {}
-    rel = gaussian_relevancy(field, queries, levels, exact=exact, threshold=threshold, info=info)
-    sels = select(rel, queries.texts, threshold)
-    t2 = time.perf_counter()
-    out = write_selections(field, sels, output)
-    for sel, s in zip(sels, out):
-        log(f"{sel.text!r}: {s['count']} Gaussians at level {sel.level} (max {sel.max_score:.3f})")
-    redone = sum(v["decoded_exactly"] for v in info.values())
-    if exact:
-        how = f"exact decoding of {redone} latents"
-    else:
-        cached = all(v["cached"] for v in info.values())
-        kinds = sorted({"grouped latents" if v["method"] == "groups" else "rank-128 features" for v in info.values()})
-        how = (f"{'cached' if cached else 'new'} feature cache ({' + '.join(kinds)}), {redone} of "
-               f"{sum(v['latents'] for v in info.values())} latents decoded exactly")
-    log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
-    return out
-
-
-def _query_2d(field, queries, levels, threshold: float, scene_dir: Path, views: str | None, out_dir: Path | None,
-              resolution, backend: str, ply: Path, rules):
-    import json
-
-    import numpy as np
-
-    from genls_cli.errors import GenlsError
-    from genls_cli.formats.atomic import atomic_path
-    from genls_cli.query.maps import relevancy_maps, render_field
-    from genls_cli.lang_options import parse_views
-    from genls_cli.query.outputs import heatmap_rgb, localize, slug, write_png
-    from genls_cli.scenes import load_scene
-
-    sc = load_scene(scene_dir, resolution)
-    cams = sc.select(parse_views(views))
-    folder = out_dir if out_dir is not None else Path(f"query_{ply.stem}")
-    if folder.exists() and not folder.is_dir():
-        raise GenlsError(f"{folder}: exists and is not a directory")
-    folder.mkdir(parents=True, exist_ok=True)
-    taken: set[str] = set()
-    slugs = [slug(t, taken) for t in queries.texts]
-    results = []
-    for cam in cams:
-        rendered = render_field(field, cam, levels, backend)
-        maps = relevancy_maps(field, cam, queries, levels, backend, rendered=rendered, min_support=rules.min_support,
-                              normalize=rules.normalize_latents, half=rules.decode_half)
-        maps = {lv: m.cpu().numpy() for lv, m in maps.items()}
-        entry = {"view": cam.name, "width": cam.width, "height": cam.height, "queries": []}
-        for qi, text in enumerate(queries.texts):
-            per = {lv: m[..., qi] for lv, m in maps.items()}
-            loc = localize(per)
-            rel = per[loc["level"]]
-            mask = rel > threshold
-            heat_path = folder / cam.stem / f"{slugs[qi]}.heatmap.png"
-            mask_path = folder / cam.stem / f"{slugs[qi]}.mask.png"
-            heat_path.parent.mkdir(parents=True, exist_ok=True)
-            write_png(heat_path, heatmap_rgb(rel))
-            write_png(mask_path, (mask * 255).astype(np.uint8))
-            entry["queries"].append({"query": text, "level": loc["level"], "point": loc["point"],
-                                     "smoothed_max": loc["smoothed_max"], "max": round(float(rel.max()), 6),
-                                     "mask_pixels": int(mask.sum()), "per_level_smoothed_max": loc["per_level"],
-                                     "heatmap": str(heat_path), "mask": str(mask_path)})
-        results.append(entry)
-        log(f"{cam.name}: " + ", ".join(f"{q['query']!r} at {q['point']} ({q['level']})" for q in entry["queries"]))
-    with atomic_path(folder / "query.json", suffix=".json") as tmp:
-        tmp.write_text(json.dumps({"ply": str(ply), "queries": queries.texts, "views": results}, indent=2) + "\n")
-    return results, str(folder)
+    return clean_queries(all_texts), lv

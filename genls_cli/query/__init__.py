@@ -7,16 +7,18 @@ Library API::
     queries = encode_queries(clip, ["red teapot", "brown cup"])       # LERF relevancy (+ options)
     maps = relevancy_maps(field, camera, queries)                     # {level: (H, W, Q)}, 2D
     rel = gaussian_relevancy(field, queries)                          # {level: (N, Q)}, 3D
+    doc = run_query(QueryRequest(ply, ae, ["red teapot"]))           # all of `genls query`
 
-See :mod:`genls_cli.query.relevancy` (the rule), :mod:`genls_cli.query.maps` (2D),
+(``run_query`` and ``QueryRequest`` are in :mod:`genls_cli.query.run`; ``gaussian_relevancy`` in
+:mod:`genls_cli.query.selection`.) See :mod:`genls_cli.query.relevancy` (the rule), :mod:`genls_cli.query.maps` (2D),
 :mod:`genls_cli.query.selection` (3D, exact or through the cached low-rank features of
 :mod:`genls_cli.query.cache`).
 """
 
-from genls_cli.query.field import LangField, load_field
-from genls_cli.query.maps import MIN_SUPPORT, RenderedField, decode_map, relevancy_maps, render_field, score_features
+from genls_cli.query.field import LangField, load_field, open_language_field
+from genls_cli.query.maps import MIN_SUPPORT, RenderedField, decode_map, relevancy_maps, render_field
 from genls_cli.query.relevancy import Queries, clean_queries, encode_queries, queries_from_embeddings
 
-__all__ = ["LangField", "load_field", "MIN_SUPPORT", "RenderedField", "decode_map", "relevancy_maps",
-           "render_field", "score_features", "Queries", "clean_queries", "encode_queries",
+__all__ = ["LangField", "load_field", "open_language_field", "MIN_SUPPORT", "RenderedField", "decode_map",
+           "relevancy_maps", "render_field", "Queries", "clean_queries", "encode_queries",
            "queries_from_embeddings"]

@@ -20,8 +20,8 @@ class LangField:
     (tensors on ``device``) load on first use when the field came from a sidecar
     (:mod:`genls_cli.formats.sidecar`): a 3D query reads only the means and latents."""
 
-    def __init__(self, path: Path, cloud: GaussianCloud | None, gaussians: Gaussians | None, ae: torch.nn.Module,
-                 ae_path: Path, ae_sha256: str, sha_matches: bool | None, device: str, sidecar=None) -> None:
+    def __init__(self, path: Path, cloud: GaussianCloud | None, gaussians: Gaussians | None,
+                 ae: torch.nn.Module | None, ae_path: Path | None, ae_sha256: str | None, sha_matches: bool | None, device: str, sidecar=None) -> None:
         self.path, self.ae, self.ae_path, self.ae_sha256 = path, ae, ae_path, ae_sha256
         self.sha_matches, self.device, self.sidecar = sha_matches, device, sidecar
         self._cloud, self._gaussians = cloud, gaussians
@@ -86,45 +86,64 @@ def check_field(path: Path, cloud, ae_latent_dim: int) -> None:
                          f"{ae_latent_dim}-d (a different autoencoder?)")
 
 
-def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool = False,
-               warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
-    """Load a language PLY and its autoencoder.
+def open_language_field(ply: str | Path, ae: str | Path | None = None, device: str = "cpu", force: bool = False,
+                        warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
+    """Open a language PLY and, with ``ae``, its autoencoder: the one place query, eval, pca-viz
+    and the viewer check that they belong together.
 
-    Errors (one line): a PLY without latents, a latent size that differs from the autoencoder's.
-    When the autoencoder's weights sha256 differs from the ``ae_sha256`` the PLY records, the
-    latents were made in another latent space: a GenlsError unless ``force``, in which case
-    ``warn`` (default: warnings.warn) is told and loading continues.
+    Errors (one line): a PLY without latents, an unknown level, a latent size that differs from
+    the autoencoder's. When the autoencoder's weights sha256 differs from the ``ae_sha256`` the
+    PLY records, the latents were made in another latent space: a GenlsError unless ``force``,
+    in which case ``warn`` (default: warnings.warn) is told and loading continues. Without
+    ``ae`` the field's ``ae`` is None (latents only: nothing decodes them).
 
     ``sidecar``: a folder for the PLY's memory-mapped sidecar (:mod:`genls_cli.formats.sidecar`):
     the means and latents come from it (built on the first call) and the full PLY is parsed
     only if ``cloud`` or ``gaussians`` is used.
     """
-    from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
-
-    ply, ae = Path(ply), Path(ae)
+    ply = Path(ply)
     if sidecar is not None:
         from genls_cli.formats.sidecar import load_sidecar
 
         src, cloud = load_sidecar(ply, sidecar), None
     else:
         src = cloud = read_ply(ply)
-    model, _ = load_autoencoder(ae, device=device)
-    check_field(ply, src, model.latent_dim)
-    sha = autoencoder_sha256(ae, verify=False)  # load_autoencoder verified it
-    recorded = src.meta.get("ae_sha256")
-    matches = None if not recorded else recorded == sha
-    say = warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=3))
-    if matches is False:
-        msg = (f"{ae}: autoencoder sha256 {sha[:12]}… differs from the {recorded[:12]}… recorded in {ply} "
-               "(its latents were fitted with another autoencoder)")
-        if not force:
-            raise GenlsError(msg + "; pass --force to decode them anyway")
-        say(msg + "; continuing because of --force")
-    elif matches is None:
-        say(f"{ply}: records no autoencoder sha256; cannot check that {ae} is the one it was fitted with")
+    model, sha, matches = None, None, None
+    if ae is not None:
+        from genls_cli.models.autoencoder import load_autoencoder
+
+        ae = Path(ae)
+        model, meta = load_autoencoder(ae, device=device)  # verifies the weights against the sha256
+        check_field(ply, src, model.latent_dim)
+        sha = meta["weights_sha256"]
+        matches = _check_sha(ply, ae, sha, src.meta.get("ae_sha256"), force,
+                             warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=3)))
+    elif not src.lang:
+        check_field(ply, src, src.lang_dim)
     for lv in src.levels:
         if lv not in LEVELS:
             raise GenlsError(f"{ply}: unknown level {lv}")
     if cloud is None:
         return LangField(ply, None, None, model, ae, sha, matches, device, src)
     return LangField(ply, cloud, Gaussians.from_cloud(cloud, device=device), model, ae, sha, matches, device)
+
+
+def _check_sha(ply: Path, ae: Path, sha: str, recorded: str | None, force: bool, say: Callable[[str], None]):
+    """True / False: the PLY's recorded autoencoder sha256 is / is not ``sha``; None: none recorded."""
+    if not recorded:
+        say(f"{ply}: records no autoencoder sha256; cannot check that {ae} is the one it was fitted with")
+        return None
+    if recorded == sha:
+        return True
+    msg = (f"{ae}: autoencoder sha256 {sha[:12]}… differs from the {recorded[:12]}… recorded in {ply} "
+           "(its latents were fitted with another autoencoder)")
+    if not force:
+        raise GenlsError(msg + "; pass --force to decode them anyway")
+    say(msg + "; continuing because of --force")
+    return False
+
+
+def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool = False,
+               warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
+    """:func:`open_language_field` with the autoencoder required (everything that decodes)."""
+    return open_language_field(ply, ae, device, force, warn, sidecar)

@@ -70,18 +70,6 @@ def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, nor
 
 
 @torch.no_grad()
-def score_features(features: torch.Tensor, queries: Queries, batch_size: int = DECODE_BATCH) -> torch.Tensor:
-    """(..., D) -> (..., Q) relevancy, in batches of rows."""
-    lead = features.shape[:-1]
-    flat = features.reshape(-1, features.shape[-1])
-    q = queries.to(flat.device)
-    out = torch.empty(flat.shape[0], queries.num, dtype=torch.float32, device=flat.device)
-    for s in range(0, flat.shape[0], batch_size):
-        out[s:s + batch_size] = q.scores(flat[s:s + batch_size])
-    return out.reshape(*lead, queries.num)
-
-
-@torch.no_grad()
 def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tuple[str, ...] | None = None,
                    backend: str = "auto", rendered: RenderedField | None = None,
                    min_support: float = MIN_SUPPORT, batch_size: int = DECODE_BATCH, normalize: bool = True,

@@ -1,4 +1,4 @@
-"""2D query outputs: LERF's localization point, heatmap and mask images, file names."""
+"""Query outputs: LERF's localization point, heatmap and mask images, file names (2D and 3D)."""
 
 from __future__ import annotations
 
@@ -83,3 +83,14 @@ def slug(text: str, taken: set[str] | None = None) -> str:
             i += 1
         taken.add(s)
     return s
+
+
+def selection_paths(output, texts: list[str]) -> list:
+    """The PLY of each query's selection: ``output`` for one query, ``OUTPUT_<query slug>.ply``
+    per query for several."""
+    output = Path(output)
+    if len(texts) == 1:
+        return [output]
+    taken: set[str] = set()
+    suffix = output.suffix or ".ply"
+    return [output.with_name(f"{output.stem}_{slug(t, taken)}{suffix}") for t in texts]

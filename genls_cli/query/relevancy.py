@@ -141,6 +141,20 @@ def encode_queries(clip, texts: Sequence[str], negatives: Sequence[str] = (), co
     return Queries(texts, emb[:len(texts)], emb[len(texts):], neg_texts, compete)
 
 
+def encode_cached(texts: Sequence[str], negatives: Sequence[str], compete: bool, clip_model: str,
+                  clip_pretrained: str | None, device: str, rules: MapRules, folder) -> Queries:
+    """:func:`encode_queries` through the text-embedding store ``folder``
+    (:mod:`genls_cli.query.textcache`): texts seen before do not load CLIP at all."""
+    from genls_cli.models.clip import load_clip
+    from genls_cli.query.textcache import CachedTextEncoder
+
+    clip = CachedTextEncoder(lambda: load_clip(clip_model, clip_pretrained, device=device,
+                                               precision=rules.clip_precision),
+                             clip_model, clip_pretrained, device, folder, precision=rules.clip_precision)
+    return encode_queries(clip, texts, negatives=negatives or (), compete=compete, device=device,
+                          text_dtype=rules.text_dtype)
+
+
 def queries_from_embeddings(texts: Sequence[str], positives, negatives, compete: bool = False) -> Queries:
     """Queries from precomputed embeddings (tests, or callers with their own text encoder)."""
     p = torch.as_tensor(np.asarray(positives, np.float32))

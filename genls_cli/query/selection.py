@@ -159,27 +159,13 @@ def query_doc(ply, queries: Queries, threshold: float, levels: tuple[str, ...], 
             "negatives": queries.negative_texts, "compete": queries.compete, "maps": maps}
 
 
-def selection_paths(output, texts: list[str]) -> list:
-    """The PLY of each query's selection: ``output`` for one query, ``OUTPUT_<query slug>.ply``
-    per query for several."""
-    from pathlib import Path
-
-    from genls_cli.query.outputs import slug
-
-    output = Path(output)
-    if len(texts) == 1:
-        return [output]
-    taken: set[str] = set()
-    suffix = output.suffix or ".ply"
-    return [output.with_name(f"{output.stem}_{slug(t, taken)}{suffix}") for t in texts]
-
-
 def write_selections(field: LangField, sels: list[Selection], output=None) -> list[dict]:
     """The summaries of ``sels`` (``genls query``'s "gaussians" entries) and, with ``output``, the
     selected Gaussians as PLYs: ``output`` itself for one query, ``OUTPUT_<query slug>.ply`` per
     query for several (with the query and its level in the PLY's metadata). An empty selection
     writes nothing and its "output" is null."""
     from genls_cli.formats.ply import write_ply
+    from genls_cli.query.outputs import selection_paths
 
     out = []
     paths = selection_paths(output, [sel.text for sel in sels]) if output is not None else []

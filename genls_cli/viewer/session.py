@@ -183,8 +183,8 @@ def open_session(ply: Path, ae: Path | None = None, clip_model: str = "ViT-B-16"
         return ViewSession(Path(ply), read_ply(ply), max_splats=max_splats, seed=seed)
     require_file(ae, "autoencoder")
     from genls_cli.models.clip import load_clip
-    from genls_cli.query import load_field
+    from genls_cli.query.field import open_language_field
 
-    field = load_field(ply, ae, device=device, force=force, warn=warn)
+    field = open_language_field(ply, ae, device=device, force=force, warn=warn)
     clip = load_clip(clip_model, clip_pretrained, device=device)
     return ViewSession(Path(ply), field.cloud, field, clip, max_splats, seed, compete, tuple(negatives or ()))

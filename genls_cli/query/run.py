@@ -1,0 +1,161 @@
+"""``genls query`` as one call: :func:`run_query` takes a :class:`QueryRequest` and returns the
+command's JSON document, writing the outputs it asks for (selection PLYs in 3D; heatmaps, masks
+and query.json in 2D). The command parses flags into a request and reports; Python callers use
+the same entry.
+
+The 3D path from the request to the decoder (docs/design.md, "Relevancy and queries"): this
+module → :mod:`~genls_cli.query.field` (open the field: sidecar, autoencoder, sha256 check) →
+:mod:`~genls_cli.query.relevancy` (encode the texts, cached) → :mod:`~genls_cli.query.selection`
+(score every Gaussian) → :mod:`~genls_cli.query.cache` or :mod:`~genls_cli.query.groups` →
+:mod:`~genls_cli.query.maps` (``decode_map``) → :mod:`genls_cli.models.autoencoder`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from genls_cli.choices import Maps
+
+
+@dataclass
+class QueryRequest:
+    """What ``genls query`` is asked, flags checked (see the command's help for each)."""
+
+    ply: Path
+    ae: Path
+    texts: list[str]  # cleaned queries
+    threshold: float = 0.5
+    levels: tuple[str, ...] | None = None  # None: every level of the field
+    negatives: Sequence[str] = ()
+    compete: bool = False
+    exact: bool = False
+    maps: Maps | str = Maps.genls
+    output: Path | None = None  # 3D selections as PLY(s)
+    scene: Path | None = None  # 2D mode: the scene whose cameras to render
+    views: str | None = None
+    out_dir: Path | None = None  # 2D outputs (default: query_<PLY stem>)
+    resolution: int | None = None
+    backend: str = "auto"
+    device: str = "auto"
+    force: bool = False
+    clip_model: str = "ViT-B-16"
+    clip_pretrained: str | None = "laion2b_s34b_b88k"
+
+    @property
+    def folder(self) -> Path | None:
+        if self.scene is None:
+            return None
+        return self.out_dir if self.out_dir is not None else Path(f"query_{self.ply.stem}")
+
+
+def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) -> dict:
+    """Answer ``req``: the document ``genls query`` prints ({"ply", "queries", "threshold",
+    "levels", "negatives", "compete", "maps"} and "gaussians" (3D or -o) and/or "views" and
+    "out_dir" (2D)). ``log`` gets progress and warnings, one line each."""
+    from genls_cli.cache import cache_dir
+    from genls_cli.device import resolve_device
+    from genls_cli.outputs import check_outputs
+    from genls_cli.query.outputs import selection_paths
+
+    check_outputs(files=selection_paths(req.output, req.texts) if req.output is not None else [],
+                  dirs=[req.folder], reads=[req.ply, req.ae])
+    if req.compete and len(req.texts) < 2:
+        log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
+    dev = resolve_device(req.device)
+    store = cache_dir("query", "GENLS_QUERY_CACHE")
+    from genls_cli.query.field import open_language_field
+
+    # 3D: the means and latents from the PLY's memory-mapped sidecar
+    field = open_language_field(req.ply, req.ae, dev, req.force, warn=lambda m: log(f"warning: {m}"),
+                                sidecar=store / "ply" if req.scene is None else None)
+    levels = field.check_levels(req.levels)
+    from genls_cli.query.relevancy import MapRules, encode_cached
+
+    rules = MapRules.of(req.maps)
+    queries = encode_cached(req.texts, req.negatives, req.compete, req.clip_model, req.clip_pretrained, dev, rules,
+                            store / "text")
+    from genls_cli.query.selection import query_doc
+
+    doc = query_doc(req.ply, queries, req.threshold, levels, rules.name)
+    if req.scene is None or req.output is not None:
+        doc["gaussians"] = _query_3d(field, queries, levels, req, log)
+    if req.scene is not None:
+        doc["views"] = _query_2d(field, queries, levels, req, rules, log)
+        doc["out_dir"] = str(req.folder)
+    return doc
+
+
+def _query_3d(field, queries, levels, req: QueryRequest, log) -> list[dict]:
+    from genls_cli.query.selection import gaussian_relevancy, select, write_selections
+
+    t1 = time.perf_counter()
+    info: dict = {}
+    rel = gaussian_relevancy(field, queries, levels, exact=req.exact, threshold=req.threshold, info=info)
+    sels = select(rel, queries.texts, req.threshold)
+    t2 = time.perf_counter()
+    out = write_selections(field, sels, req.output)
+    for sel, s in zip(sels, out):
+        log(f"{sel.text!r}: {s['count']} Gaussians at level {sel.level} (max {sel.max_score:.3f})")
+    redone = sum(v["decoded_exactly"] for v in info.values())
+    if req.exact:
+        how = f"exact decoding of {redone} latents"
+    else:
+        cached = all(v["cached"] for v in info.values())
+        kinds = sorted({"grouped latents" if v["method"] == "groups" else "rank-128 features" for v in info.values()})
+        how = (f"{'cached' if cached else 'new'} feature cache ({' + '.join(kinds)}), {redone} of "
+               f"{sum(v['latents'] for v in info.values())} latents decoded exactly")
+    log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
+    return out
+
+
+def _query_2d(field, queries, levels, req: QueryRequest, rules, log) -> list[dict]:
+    from genls_cli.errors import GenlsError
+    from genls_cli.formats.atomic import atomic_path
+    from genls_cli.lang_options import parse_views
+    from genls_cli.query.maps import relevancy_maps, render_field
+    from genls_cli.query.outputs import slug
+    from genls_cli.scenes import load_scene
+
+    cams = load_scene(req.scene, req.resolution).select(parse_views(req.views))
+    folder = req.folder
+    if folder.exists() and not folder.is_dir():
+        raise GenlsError(f"{folder}: exists and is not a directory")
+    folder.mkdir(parents=True, exist_ok=True)
+    taken: set[str] = set()
+    slugs = [slug(t, taken) for t in queries.texts]
+    results = []
+    for cam in cams:
+        rendered = render_field(field, cam, levels, req.backend)
+        maps = relevancy_maps(field, cam, queries, levels, req.backend, rendered=rendered,
+                              min_support=rules.min_support, normalize=rules.normalize_latents, half=rules.decode_half)
+        maps = {lv: m.cpu().numpy() for lv, m in maps.items()}
+        entry = {"view": cam.name, "width": cam.width, "height": cam.height,
+                 "queries": [_view_query(folder / cam.stem, slugs[qi], text, {lv: m[..., qi] for lv, m in maps.items()},
+                                         req.threshold) for qi, text in enumerate(queries.texts)]}
+        results.append(entry)
+        log(f"{cam.name}: " + ", ".join(f"{q['query']!r} at {q['point']} ({q['level']})" for q in entry["queries"]))
+    with atomic_path(folder / "query.json", suffix=".json") as tmp:
+        tmp.write_text(json.dumps({"ply": str(req.ply), "queries": queries.texts, "views": results}, indent=2) + "\n")
+    return results
+
+
+def _view_query(folder: Path, name: str, text: str, per: dict, threshold: float) -> dict:
+    """One query's heatmap and mask PNGs in ``folder`` and its entry of query.json."""
+    import numpy as np
+
+    from genls_cli.query.outputs import heatmap_rgb, localize, write_png
+
+    loc = localize(per)
+    rel = per[loc["level"]]
+    mask = rel > threshold
+    heat_path, mask_path = folder / f"{name}.heatmap.png", folder / f"{name}.mask.png"
+    heat_path.parent.mkdir(parents=True, exist_ok=True)
+    write_png(heat_path, heatmap_rgb(rel))
+    write_png(mask_path, (mask * 255).astype(np.uint8))
+    return {"query": text, "level": loc["level"], "point": loc["point"], "smoothed_max": loc["smoothed_max"],
+            "max": round(float(rel.max()), 6), "mask_pixels": int(mask.sum()), "per_level_smoothed_max": loc["per_level"],
+            "heatmap": str(heat_path), "mask": str(mask_path)}
