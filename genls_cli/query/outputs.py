@@ -10,36 +10,32 @@ import numpy as np
 LOCALIZATION_FILTER = 30  # LERF: a 30x30 mean filter before the argmax
 
 
-def smooth(rel: np.ndarray, size: int = LOCALIZATION_FILTER) -> np.ndarray:
-    """(H, W) -> the size x size mean filter (cut to the image size), borders reflected."""
-    import cv2
-
-    h, w = rel.shape
-    kx, ky = max(1, min(size, w)), max(1, min(size, h))
-    return cv2.blur(np.ascontiguousarray(rel, np.float32), (kx, ky), borderType=cv2.BORDER_REFLECT_101)
-
-
 def localize(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZATION_FILTER) -> dict:
-    """LERF's localization over levels: the level whose smoothed relevancy has the highest
-    maximum, and the pixels reaching it (``ties``: the smoothed map has plateaus wherever the
-    window covers a whole small region). One point is reported: among the tied pixels the one
-    with the highest raw relevancy, the first in row-major order. Returns {"level", "point":
-    [x, y] (pixel centre), "ties", "ties_bbox": [x0, y0, x1, y1], "smoothed_max", "per_level"}."""
-    best, best_val, best_map = None, -np.inf, None
-    per = {}
-    for lv, rel in rel_by_level.items():
-        sm = smooth(rel, size)
-        m = float(sm.max())
-        per[lv] = round(m, 6)
-        if m > best_val:
-            best, best_val, best_map = lv, m, sm
-    tied = best_map >= best_val - 1e-6 * max(abs(best_val), 1e-12)
+    """LERF's localization over levels, computed by the evaluation's implementation
+    (:func:`genls_cli.evaluation.lerf.localize` on :func:`genls_cli.evaluation.filters.mean_filter`,
+    LangSplat's 30x30 mean with reflected borders): the level whose smoothed relevancy has the
+    highest maximum (the first on ties). For display, the pixels within 1e-6 (relative) of that
+    maximum are its ``ties`` (the smoothed map has plateaus wherever the window covers a whole
+    small region), and one point is reported: among the tied pixels the one with the highest raw
+    relevancy, the first in row-major order. Returns {"level", "point": [x, y] (pixel centre),
+    "ties", "ties_bbox": [x0, y0, x1, y1], "smoothed_max", "per_level"}."""
+    import torch
+
+    from genls_cli.evaluation.filters import mean_filter
+    from genls_cli.evaluation.lerf import localize as lerf_localize
+
+    names = list(rel_by_level)
+    filtered = mean_filter(torch.from_numpy(np.stack([np.asarray(rel_by_level[lv], np.float32) for lv in names])), size)
+    loc = lerf_localize(filtered, (), mean_size=1)  # already filtered
+    best, best_val = names[loc.level], loc.score
+    tied = (loc.filtered >= best_val - 1e-6 * max(abs(best_val), 1e-12)).numpy()
     raw = np.where(tied, rel_by_level[best], -np.inf)
     y, x = np.unravel_index(int(np.argmax(raw)), raw.shape)
     ys, xs = np.nonzero(tied)
+    maxima = filtered.amax(dim=(-2, -1)).tolist()
     return {"level": best, "point": [float(x) + 0.5, float(y) + 0.5], "ties": int(tied.sum()),
             "ties_bbox": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())],
-            "smoothed_max": round(best_val, 6), "per_level": per}
+            "smoothed_max": round(best_val, 6), "per_level": {lv: round(m, 6) for lv, m in zip(names, maxima)}}
 
 
 def heatmap_rgb(rel: np.ndarray) -> np.ndarray:
