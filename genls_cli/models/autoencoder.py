@@ -310,13 +310,20 @@ def encode(model: LanguageAutoencoder, features: np.ndarray | torch.Tensor, batc
 
 
 def decode(model: LanguageAutoencoder, latents: np.ndarray | torch.Tensor, batch_size: int = 65536,
-           device: str | torch.device | None = None, half: bool | None = None) -> np.ndarray | torch.Tensor:
+           device: str | torch.device | None = None, half: bool | None = None,
+           normalize: bool = False) -> np.ndarray | torch.Tensor:
     """Latents (..., k) -> L2-normalised features (..., in_dim), float32, without gradients.
 
-    Latents are used as given (rendered latents are blends, not unit vectors, as in LangSplat).
-    Batching, device, fp16 and return type as in :func:`encode`.
+    Latents are used as given (rendered latents are blends, not unit vectors, as in LangSplat),
+    or with ``normalize`` rescaled to unit length first (zero latents stay zero; the query
+    package decodes so). Batching, device, fp16 and return type as in :func:`encode`.
     """
     model = _unwrap(model)
+    if normalize:
+        if isinstance(latents, torch.Tensor):
+            latents = latents / latents.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        else:
+            latents = latents / np.maximum(np.linalg.norm(latents, axis=-1, keepdims=True), 1e-9)
     return _apply(model, model.decode, latents, model.latent_dim, model.in_dim, batch_size, device, half,
                   "latents")
 

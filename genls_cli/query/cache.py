@@ -83,7 +83,7 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
     ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly;
     with ``exact_max`` also those that may hold a query's maximum. The stats' "max_span" is
     each query's maximum relevancy as an interval ((Q,), (Q,)), a point where exact."""
-    from genls_cli.query.maps import decode_map
+    from genls_cli.models.autoencoder import decode
 
     tau = queries.temperature
     idx, m, bound = cache.margins(queries, level)
@@ -93,7 +93,7 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
     def redo(rows: torch.Tensor) -> None:
         for s in range(0, len(rows), BATCH):
             part = rows[s:s + BATCH]
-            feats = decode_map(field.ae, field.latents(level)[idx[part]])
+            feats = decode(field.ae, field.latents(level)[idx[part]], normalize=True)
             m[part] = q.margins_from_dots(feats @ q.positives.T, feats @ q.negatives.T).to(m)
         exact[rows] = True
 
@@ -204,7 +204,7 @@ def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int
 
 @torch.no_grad()
 def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0) -> FeatureCache:
-    from genls_cli.query.maps import decode_map
+    from genls_cli.models.autoencoder import decode
 
     t0 = time.perf_counter()
     index, offset, blocks, start = {}, {}, [], 0
@@ -220,7 +220,7 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
     pick = torch.randperm(total, generator=gen)[:SAMPLE] if total > SAMPLE else torch.arange(total)
     pick = pick.to(field.device)
     sample_z = _gather(field, blocks, pick)
-    sample = decode_map(field.ae, sample_z).float() if len(sample_z) else torch.zeros(0, D, device=field.device)
+    sample = decode(field.ae, sample_z, normalize=True).float() if len(sample_z) else torch.zeros(0, D, device=field.device)
     mean = sample.mean(0) if len(sample) else torch.zeros(D, device=field.device)
     rank = min(rank, D)
     if len(sample) > 1:
@@ -239,7 +239,7 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
-            x = decode_map(field.ae, z[part]).float() - mean
+            x = decode(field.ae, z[part], normalize=True).float() - mean
             exact_c = x @ basis.T
             c = exact_c.half()
             # r = φ − μ − Bᵀc splits into r_⊥ = x − Bᵀ(Bx) (outside the basis) and r_∥ = Bx − c

@@ -99,9 +99,12 @@ def open_language_field(ply: str | Path, ae: str | Path | None = None, device: s
 
     ``sidecar``: a folder for the PLY's memory-mapped sidecar (:mod:`genls_cli.formats.sidecar`):
     the means and latents come from it (built on the first call) and the full PLY is parsed
-    only if ``cloud`` or ``gaussians`` is used.
+    only if ``cloud`` or ``gaussians`` is used. ``device`` "auto" is resolved
+    (:func:`genls_cli.device.resolve_device`).
     """
-    ply = Path(ply)
+    from genls_cli.device import resolve_device
+
+    ply, device = Path(ply), resolve_device(device)
     if sidecar is not None:
         from genls_cli.formats.sidecar import load_sidecar
 

@@ -184,7 +184,7 @@ def grouped_scores(ae, z: torch.Tensor, queries: Queries, threshold: float | Non
     interval (lo (Q,), hi (Q,)); with ``exact_max`` the latents that may hold it are decoded
     too, so lo = hi = the exact maximum. ``grouping``: :func:`plan`'s result, when already made. ``careless`` decides by the group centre alone, ignoring the bound (only for the test
     that shows why the bound is needed)."""
-    from genls_cli.query.maps import decode_map
+    from genls_cli.models.autoencoder import decode
 
     q = queries.to("cpu")
     tau, Q, n = q.temperature, q.num, len(z)
@@ -225,7 +225,7 @@ def grouped_scores(ae, z: torch.Tensor, queries: Queries, threshold: float | Non
     for _ in range(2):  # then (exact_max) the possible maxima, once the first round's exact values are in
         for s in range(0, len(todo), 65536):
             part = todo[s:s + 65536]
-            feats = decode_map(ae, z[part].to(dev))
+            feats = decode(ae, z[part].to(dev), normalize=True)
             lo_m[part] = hi_m[part] = qd.margins_from_dots(feats @ qd.positives.T,
                                                            feats @ qd.negatives.T).float().cpu()
         exact[todo] = True

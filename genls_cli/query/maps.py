@@ -63,10 +63,7 @@ def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, nor
     fp16 autocast (None: on CUDA)."""
     from genls_cli.models.autoencoder import decode
 
-    z = latent_map
-    if normalize:
-        z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    return decode(ae, z, batch_size=batch_size, half=half)
+    return decode(ae, latent_map, batch_size=batch_size, half=half, normalize=normalize)
 
 
 @torch.no_grad()

@@ -6,8 +6,9 @@ the same entry.
 The 3D path from the request to the decoder (docs/design.md, "Relevancy and queries"): this
 module → :mod:`~genls_cli.query.field` (open the field: sidecar, autoencoder, sha256 check) →
 :mod:`~genls_cli.query.relevancy` (encode the texts, cached) → :mod:`~genls_cli.query.selection`
-(score every Gaussian) → :mod:`~genls_cli.query.cache` or :mod:`~genls_cli.query.groups` →
-:mod:`~genls_cli.query.maps` (``decode_map``) → :mod:`genls_cli.models.autoencoder`.
+(score every Gaussian) → :mod:`~genls_cli.query.cache` (stored features, groupings) →
+:mod:`~genls_cli.query.groups` (grouped levels) → :mod:`genls_cli.models.autoencoder` (decode);
+tests/test_query_path.py measures it.
 """
 
 from __future__ import annotations
@@ -57,7 +58,6 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     "levels", "negatives", "compete", "maps"} and "gaussians" (3D or -o) and/or "views" and
     "out_dir" (2D)). ``log`` gets progress and warnings, one line each."""
     from genls_cli.cache import cache_dir
-    from genls_cli.device import resolve_device
     from genls_cli.outputs import check_outputs
     from genls_cli.query.outputs import selection_paths
 
@@ -65,28 +65,27 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
                   dirs=[req.folder], reads=[req.ply, req.ae])
     if req.compete and len(req.texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
-    dev = resolve_device(req.device)
     store = cache_dir("query", "GENLS_QUERY_CACHE")
     from genls_cli.query.field import open_language_field
 
     # 3D: the means and latents from the PLY's memory-mapped sidecar
-    field = open_language_field(req.ply, req.ae, dev, req.force, warn=lambda m: log(f"warning: {m}"),
+    field = open_language_field(req.ply, req.ae, req.device, req.force, warn=lambda m: log(f"warning: {m}"),
                                 sidecar=store / "ply" if req.scene is None else None)
     levels = field.check_levels(req.levels)
     from genls_cli.query.relevancy import MapRules, encode_cached
 
     rules = MapRules.of(req.maps)
-    queries = encode_cached(req.texts, req.negatives, req.compete, req.clip_model, req.clip_pretrained, dev, rules,
-                            store / "text")
+    queries = encode_cached(req.texts, req.negatives, req.compete, req.clip_model, req.clip_pretrained,
+                            field.device, rules, store / "text")
+    found = {}
+    if req.scene is None or req.output is not None:
+        found["gaussians"] = _query_3d(field, queries, levels, req, log)
+    if req.scene is not None:
+        found["views"] = _query_2d(field, queries, levels, req, rules, log)
+        found["out_dir"] = str(req.folder)
     from genls_cli.query.selection import query_doc
 
-    doc = query_doc(req.ply, queries, req.threshold, levels, rules.name)
-    if req.scene is None or req.output is not None:
-        doc["gaussians"] = _query_3d(field, queries, levels, req, log)
-    if req.scene is not None:
-        doc["views"] = _query_2d(field, queries, levels, req, rules, log)
-        doc["out_dir"] = str(req.folder)
-    return doc
+    return {**query_doc(req.ply, queries, req.threshold, levels, rules.name), **found}
 
 
 def _query_3d(field, queries, levels, req: QueryRequest, log) -> list[dict]:

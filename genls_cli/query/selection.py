@@ -8,7 +8,8 @@ import numpy as np
 import torch
 
 from genls_cli.query.field import LangField
-from genls_cli.query.maps import DECODE_BATCH, decode_map
+from genls_cli.models.autoencoder import decode
+from genls_cli.query.maps import DECODE_BATCH
 from genls_cli.query.groups import TOLERANCE
 from genls_cli.query.relevancy import Queries
 
@@ -75,7 +76,7 @@ def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ..
         rel = torch.zeros(field.num, queries.num, dtype=torch.float32, device=z.device)
         for s in range(0, len(idx), batch_size):
             part = idx[s:s + batch_size]
-            rel[part] = q.scores(decode_map(field.ae, z[part], batch_size=batch_size))
+            rel[part] = q.scores(decode(field.ae, z[part], batch_size=batch_size, normalize=True))
         out[lv] = rel
         if info is not None:
             info[lv] = {"latents": int(len(idx)), "decoded_exactly": int(len(idx))}
