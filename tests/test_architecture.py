@@ -18,10 +18,8 @@ MAX_BODY = 40  # lines of a function body in genls_cli/commands/, signature and 
 # coordinator empties this list as those branches land; nothing may be added to it. Of these,
 # only query and fit_rgb exceed MAX_BODY today.
 THICK_COMMANDS_ALLOWED = {
-    "query",  # commands/query.py + genls_cli/query/
     "fit_rgb",  # commands/fit_rgb.py + genls_cli/fitting/
     "fit_lang",  # commands/fit_lang.py + genls_cli/fitting/
-    "view",  # commands/view.py + genls_cli/viewer/
     "ae_pretrain",  # commands/ae_pretrain.py + genls_cli/ae/
     "ae_ablate",  # commands/ae_ablate.py + genls_cli/ae/
     "_ae",  # commands/_ae.py, the ae-* commands' shared flags
@@ -30,7 +28,6 @@ THICK_COMMANDS_ALLOWED = {
 # Module-name collisions that exist today, each owned by another branch; the coordinator empties
 # this as they are renamed. Keys: the repeated name; values: exactly the files that share it.
 NAME_CLASHES_ALLOWED = {
-    "gaussians": {"fitting/gaussians.py", "query/gaussians.py"},  # query/gaussians.py is being renamed
     "report": {"evaluation/report.py", "selfcheck/report.py"},
     "outputs": {"outputs.py", "query/outputs.py"},
     "cameras": {"synth/cameras.py", "viewer/cameras.py"},

@@ -63,22 +63,7 @@ def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, nor
     fp16 autocast (None: on CUDA)."""
     from genls_cli.models.autoencoder import decode
 
-    z = latent_map
-    if normalize:
-        z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    return decode(ae, z, batch_size=batch_size, half=half)
-
-
-@torch.no_grad()
-def score_features(features: torch.Tensor, queries: Queries, batch_size: int = DECODE_BATCH) -> torch.Tensor:
-    """(..., D) -> (..., Q) relevancy, in batches of rows."""
-    lead = features.shape[:-1]
-    flat = features.reshape(-1, features.shape[-1])
-    q = queries.to(flat.device)
-    out = torch.empty(flat.shape[0], queries.num, dtype=torch.float32, device=flat.device)
-    for s in range(0, flat.shape[0], batch_size):
-        out[s:s + batch_size] = q.scores(flat[s:s + batch_size])
-    return out.reshape(*lead, queries.num)
+    return decode(ae, latent_map, batch_size=batch_size, half=half, normalize=normalize)
 
 
 @torch.no_grad()

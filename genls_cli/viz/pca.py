@@ -192,23 +192,17 @@ def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m:
     every chosen level; returns the result document. ``log`` gets one line per level and any
     warning, ``progress`` (what, done, total) the colouring's progress."""
     from genls_cli.device import resolve_device
-    from genls_cli.fitting.gaussians import Gaussians
     from genls_cli.formats.atomic import StagedFiles
     from genls_cli.formats.images import encode_png
-    from genls_cli.formats.ply import read_ply, write_ply
+    from genls_cli.formats.ply import write_ply
     from genls_cli.outputs import check_outputs
-    from genls_cli.query.field import check_autoencoder
+    from genls_cli.query.field import open_language_field
 
     s, start, out = settings, time.perf_counter(), Path(settings.output)
     s.check()
-    cloud = read_ply(s.ply)
     dev = resolve_device(s.device)
-    model = None
-    if s.ae is not None:
-        from genls_cli.models.autoencoder import load_autoencoder
-
-        model, _ = load_autoencoder(s.ae, dev)
-    check_autoencoder(Path(s.ply), cloud, s.ae, model, s.force, warn=lambda m: log(f"warning: {m}"))
+    field = open_language_field(s.ply, s.ae, dev, s.force, warn=lambda m: log(f"warning: {m}"))
+    cloud, model = field.cloud, field.ae
     levels = _levels(s, cloud)
     check_outputs(files=[out / f"pca_{lv}.ply" for lv in levels],
                   dirs=[out, *([out / lv for lv in levels] if s.scene is not None else [])], reads=[s.ply, s.ae])
@@ -217,7 +211,7 @@ def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m:
         from genls_cli.scenes import load_scene
 
         cams = load_scene(s.scene, s.resolution).select(s.views)
-    g = Gaussians.from_cloud(cloud, dev)
+    g = field.gaussians
     lo, hi = s.percentiles
     result = {"ply": str(s.ply), "space": s.space, "device": dev, "gaussians": cloud.num, "levels": {}}
     with StagedFiles() as staged, torch.no_grad():  # every level's files appear at the end, or none

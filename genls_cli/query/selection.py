@@ -8,7 +8,8 @@ import numpy as np
 import torch
 
 from genls_cli.query.field import LangField
-from genls_cli.query.maps import DECODE_BATCH, decode_map
+from genls_cli.models.autoencoder import decode
+from genls_cli.query.maps import DECODE_BATCH
 from genls_cli.query.groups import TOLERANCE
 from genls_cli.query.relevancy import Queries
 
@@ -75,7 +76,7 @@ def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ..
         rel = torch.zeros(field.num, queries.num, dtype=torch.float32, device=z.device)
         for s in range(0, len(idx), batch_size):
             part = idx[s:s + batch_size]
-            rel[part] = q.scores(decode_map(field.ae, z[part], batch_size=batch_size))
+            rel[part] = q.scores(decode(field.ae, z[part], batch_size=batch_size, normalize=True))
         out[lv] = rel
         if info is not None:
             info[lv] = {"latents": int(len(idx)), "decoded_exactly": int(len(idx))}
@@ -159,27 +160,13 @@ def query_doc(ply, queries: Queries, threshold: float, levels: tuple[str, ...], 
             "negatives": queries.negative_texts, "compete": queries.compete, "maps": maps}
 
 
-def selection_paths(output, texts: list[str]) -> list:
-    """The PLY of each query's selection: ``output`` for one query, ``OUTPUT_<query slug>.ply``
-    per query for several."""
-    from pathlib import Path
-
-    from genls_cli.query.outputs import slug
-
-    output = Path(output)
-    if len(texts) == 1:
-        return [output]
-    taken: set[str] = set()
-    suffix = output.suffix or ".ply"
-    return [output.with_name(f"{output.stem}_{slug(t, taken)}{suffix}") for t in texts]
-
-
 def write_selections(field: LangField, sels: list[Selection], output=None) -> list[dict]:
     """The summaries of ``sels`` (``genls query``'s "gaussians" entries) and, with ``output``, the
     selected Gaussians as PLYs: ``output`` itself for one query, ``OUTPUT_<query slug>.ply`` per
     query for several (with the query and its level in the PLY's metadata). An empty selection
     writes nothing and its "output" is null."""
     from genls_cli.formats.ply import write_ply
+    from genls_cli.query.outputs import selection_paths
 
     out = []
     paths = selection_paths(output, [sel.text for sel in sels]) if output is not None else []
