@@ -58,7 +58,7 @@ def score(world, lang_ply: Path, test_views=None) -> dict:
 
 
 def write_field(world, g, latents, levels, out: Path, method: str) -> Path:
-    from genls_cli.fitting.gaussians import Gaussians
+    from genls_cli.splats import Gaussians
     from genls_cli.formats.ply import write_ply
     from genls_cli.models.autoencoder import autoencoder_sha256
 
@@ -100,7 +100,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from lang_world import build_lang_world
 
-    from genls_cli.fitting.gaussians import Gaussians
+    from genls_cli.splats import Gaussians
     from genls_cli.fitting.lang import (FrozenGeometry, GradientFitter, LangConfig, fit_language, lift_sums,
                                         load_targets)
     from genls_cli.formats.ply import read_ply

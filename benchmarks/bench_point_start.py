@@ -15,7 +15,7 @@ train PSNR (all training views after the fit) | test PSNR:
 Starts: the scene's points (COLMAP copy), and on the Blender copy: triangulated, random in the
 cameras' shared region, and genls's earlier random start along the frusta.
 
-``knn`` times :func:`genls_cli.fitting.gaussians.knn_mean_sq_dist` on random clouds, each size in
+``knn`` times :func:`genls_cli.fitting.init_points.knn_mean_sq_dist` on random clouds, each size in
 a fresh child process, and reports its wall time and the child's peak RSS.
 
     python benchmarks/bench_point_start.py fit [--iterations 1000] [--threads 2]
@@ -190,7 +190,7 @@ def run_fit(a) -> None:
 _KNN_CHILD = """
 import resource, sys, time, torch
 sys.path.insert(0, {root!r})
-from genls_cli.fitting.gaussians import knn_mean_sq_dist
+from genls_cli.fitting.init_points import knn_mean_sq_dist
 torch.set_num_threads({threads})
 pts = torch.rand({n}, 3, generator=torch.Generator().manual_seed(0)) * 4.0
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -16,9 +16,10 @@ from conftest import ROOT, assert_one_line_error, run_genls
 
 from genls_cli.fitting import densify as D
 from genls_cli.fitting.adam import Adam
-from genls_cli.fitting.gaussians import Gaussians, init_from_points, inverse_sigmoid, knn_mean_sq_dist
+from genls_cli.fitting.init_points import init_from_points, knn_mean_sq_dist
 from genls_cli.fitting.metrics import SSIM_C1, psnr, ssim, ssim_map
 from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, expon_lr, train
+from genls_cli.splats import Gaussians, inverse_sigmoid
 from genls_cli.formats.ply import read_ply
 from genls_cli.scenes import load_scene
 

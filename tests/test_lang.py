@@ -12,7 +12,6 @@ import pytest
 import torch
 from conftest import assert_one_line_error, run_genls
 
-from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.fitting.lang import (FrozenGeometry, GradientFitter, LangConfig, ViewTargets, lift_sums,
                                     masked_losses)
 from genls_cli.formats.ply import read_ply
@@ -22,6 +21,7 @@ from genls_cli.query.cache import build_cache, scores
 from genls_cli.query.gaussians import gaussian_relevancy
 from genls_cli.query.outputs import localize
 from genls_cli.scenes import make_camera
+from genls_cli.splats import Gaussians
 
 ENV = {"OMP_NUM_THREADS": "1"}  # two shared cores: one thread per process is faster and steadier
 CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]

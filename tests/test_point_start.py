@@ -17,7 +17,7 @@ import torch
 
 from conftest import assert_one_line_error, run_genls
 from genls_cli.errors import GenlsError
-from genls_cli.fitting.gaussians import knn_mean_sq_dist
+from genls_cli.fitting.init_points import knn_mean_sq_dist
 from genls_cli.scenes import load_scene, make_camera
 from genls_cli.scenes.points import (FAR, NEAR, camera_spread, in_region, initial_points, random_in_frusta,
                                      region_min_views)

@@ -96,7 +96,7 @@ def pca_viz(
     import torch
 
     from genls_cli.device import resolve_device
-    from genls_cli.fitting.gaussians import Gaussians
+    from genls_cli.splats import Gaussians
     from genls_cli.formats.atomic import StagedFiles
     from genls_cli.formats.ply import write_ply
     from genls_cli.viz.pca import colored_cloud, pca_colors, render_colors

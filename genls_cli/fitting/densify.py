@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import torch
 
 from genls_cli.fitting.adam import Adam
-from genls_cli.fitting.gaussians import PARAMS, Gaussians, inverse_sigmoid
 from genls_cli.ops.torch_backend import quat_to_rotmat
+from genls_cli.splats import PARAMS, Gaussians, inverse_sigmoid
 
 
 @dataclass
@@ -66,11 +66,6 @@ def _append(g: Gaussians, new: dict[str, torch.Tensor]) -> None:
         setattr(g, name, torch.cat([getattr(g, name).detach(), new[name]]).contiguous())
 
 
-def _keep(g: Gaussians, mask: torch.Tensor) -> None:
-    for name in PARAMS:
-        setattr(g, name, getattr(g, name).detach()[mask].contiguous())
-
-
 @torch.no_grad()
 def clone(g: Gaussians, opt: Adam, stats: DensifyStats, grads: torch.Tensor, cfg: DensifyConfig,
           extent: float) -> int:
@@ -120,7 +115,7 @@ def split(g: Gaussians, opt: Adam, stats: DensifyStats, grads: torch.Tensor, cfg
 def prune_mask(g: Gaussians, opt: Adam, stats: DensifyStats, keep: torch.Tensor) -> int:
     removed = int((~keep).sum())
     if removed:
-        _keep(g, keep)
+        g.keep(keep)
         opt.keep(keep)
         stats.keep(keep)
     return removed

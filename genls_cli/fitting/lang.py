@@ -45,12 +45,11 @@ import torch
 
 from genls_cli.errors import GenlsError
 from genls_cli.fitting.adam import Adam
-from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
 from genls_cli.formats.ply import LEVELS
 from genls_cli.choices import Method
-from genls_cli.ops import rasterize
 from genls_cli.scenes import Camera
+from genls_cli.splats import Gaussians
 
 METHODS = tuple(m.value for m in Method)
 DEFAULT_ITERATIONS = {"gradient": 30_000, "lift+gradient": 200, "lift": 0}
@@ -174,22 +173,16 @@ def normalize_levels(z: torch.Tensor, num_levels: int) -> torch.Tensor:
 
 
 class FrozenGeometry:
-    """The activated, frozen Gaussian parameters the language passes render with."""
+    """The frozen (detached) Gaussians the language passes render with, and the backend they use."""
 
     def __init__(self, g: Gaussians, backend: str = "auto"):
-        with torch.no_grad():
-            self.means = g.means.detach().contiguous()
-            self.quats = g.quats.detach().contiguous()
-            self.scales = g.scales().detach().contiguous()
-            self.opacities = g.opacities().detach().contiguous()
+        self.gaussians = g.detached()
         self.backend = backend
         self.num = g.num
         self.device = g.device
 
     def render(self, features: torch.Tensor, cam: Camera):
-        viewmat, K = cam.tensors(self.device)
-        return rasterize(self.means, self.quats, self.scales, self.opacities, features, viewmat, K,
-                         cam.width, cam.height, backend=self.backend)
+        return self.gaussians.render(cam, features, backend=self.backend)
 
 
 # ---------------------------------------------------------------------------- lift
@@ -401,18 +394,12 @@ def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConf
     without = {lv: int((~support[:, i] & seen).sum()) for i, lv in enumerate(cfg.levels)}
     pruned = 0
     if cfg.prune_unseen and unseen:
-        out = subset_gaussians(out, seen)
+        out.keep(seen)
         pruned = unseen
     return LangResult(gaussians=out, method=cfg.method, levels=tuple(cfg.levels), latent_dim=k,
                       seconds=time.perf_counter() - start, lift_seconds=lift_seconds,
                       gradient_seconds=grad_seconds, iterations=iterations, unseen=unseen, pruned=pruned,
                       without_language=without, final_loss=final_loss)
-
-
-def subset_gaussians(g: Gaussians, keep: torch.Tensor) -> Gaussians:
-    return Gaussians(means=g.means[keep], sh_dc=g.sh_dc[keep], sh_rest=g.sh_rest[keep],
-                     opacity_logits=g.opacity_logits[keep], log_scales=g.log_scales[keep], quats=g.quats[keep],
-                     lang={lv: z[keep] for lv, z in g.lang.items()})
 
 
 # ---------------------------------------------------------------------------- files in, files out

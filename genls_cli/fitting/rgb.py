@@ -24,10 +24,11 @@ from genls_cli import __version__
 from genls_cli.errors import GenlsError
 from genls_cli.fitting import densify as D
 from genls_cli.fitting.adam import Adam
-from genls_cli.fitting.gaussians import PARAMS, Gaussians, init_from_points
+from genls_cli.fitting.init_points import init_from_points
 from genls_cli.fitting.metrics import psnr, ssim
 from genls_cli.scenes import Camera, Scene
 from genls_cli.scenes.points import Start, initial_points
+from genls_cli.splats import PARAMS, Gaussians
 
 
 @dataclass

@@ -11,8 +11,8 @@ import numpy as np
 import torch
 
 from genls_cli.errors import GenlsError
-from genls_cli.fitting.gaussians import Gaussians
 from genls_cli.formats.ply import LEVELS, GaussianCloud, read_ply
+from genls_cli.splats import Gaussians
 
 
 class LangField:
