@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from enum import Enum
 
+from genls_cli.backends import BACKENDS
+
 
 class Choice(str, Enum):
     """Prints, formats and hashes as its value (a plain ``str, Enum`` prints as ``Class.name``)."""
@@ -28,11 +30,7 @@ class Device(Choice):
     cuda = "cuda"
 
 
-class Backend(Choice):
-    auto = "auto"
-    torch = "torch"
-    cpu = "cpu"
-    cuda = "cuda"
+Backend = Choice("Backend", [(b, b) for b in BACKENDS], module=__name__)  # the op layer's names
 
 
 class ClipPrecision(Choice):
@@ -46,6 +44,8 @@ class Level(Choice):
     m = "m"
     l = "l"  # noqa: E741
 
+
+LEVELS = tuple(lv.value for lv in Level)  # the language levels s, m, l, in this order everywhere
 
 class Method(Choice):
     """``fit-lang --method`` (genls_cli.fitting.lang)."""

@@ -5,8 +5,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from genls_cli.errors import GenlsError
-
-LEVELS = ("s", "m", "l")  # the language levels, as in formats/ply.py
+from genls_cli.choices import LEVELS
 
 
 def parse_levels(text: str) -> tuple[str, ...]:

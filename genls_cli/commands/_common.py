@@ -8,11 +8,9 @@ from typing import Annotated, Any, Optional
 
 import typer
 
+from genls_cli.backends import BACKENDS
 from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space, Start  # noqa: F401
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
-
-
-BACKENDS = tuple(b.value for b in Backend)
 
 # Options with the same name and meaning on every command.
 DeviceOpt = Annotated[Device, typer.Option("--device", case_sensitive=False,
@@ -85,18 +83,10 @@ def log(message: str) -> None:
 
 
 def emit_json(doc: Any) -> None:
-    sys.stdout.write(json.dumps(doc, indent=2, default=_json_default) + "\n")
+    from genls_cli.jsonable import json_default_report
+
+    sys.stdout.write(json.dumps(doc, indent=2, default=json_default_report) + "\n")
     sys.stdout.flush()
-
-
-def _json_default(o: Any):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def progress(transient: bool = False):

@@ -94,7 +94,8 @@ def evaluate(
 
     from genls_cli.errors import GenlsError, require_dir, require_file
     from genls_cli.outputs import check_outputs
-    from genls_cli.formats.ply import LEVELS, read_ply
+    from genls_cli.choices import LEVELS
+    from genls_cli.formats.ply import read_ply
 
     start = time.perf_counter()
     protocol = benchmark.value

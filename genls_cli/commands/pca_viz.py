@@ -53,7 +53,8 @@ def pca_viz(
     import time
 
     from genls_cli.errors import GenlsError, require_dir, require_file
-    from genls_cli.formats.ply import LEVELS, read_ply
+    from genls_cli.choices import LEVELS
+    from genls_cli.formats.ply import read_ply
 
     start = time.perf_counter()
     require_file(scene_ply, "PLY file")

@@ -43,11 +43,10 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from genls_cli.choices import LEVELS, Method
 from genls_cli.errors import GenlsError
 from genls_cli.fitting.adam import Adam
 from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
-from genls_cli.formats.ply import LEVELS
-from genls_cli.choices import Method
 from genls_cli.scenes import Camera
 from genls_cli.splats import Gaussians
 

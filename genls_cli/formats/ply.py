@@ -26,11 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from genls_cli.choices import LEVELS
 from genls_cli.errors import GenlsError, require_file
 from genls_cli.formats.atomic import atomic_path
 
-LEVELS = ("s", "m", "l")
-SH_C0 = 0.28209479177387814
 F_REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
 MAX_HEADER_BYTES = 10_000  # the antimatter15 viewer reads only the first 10 KB (what genls writes)
 MAX_READ_HEADER_BYTES = 1 << 20  # what genls reads: a header longer than 1 MiB is not a Gaussian PLY
@@ -106,6 +105,8 @@ class GaussianCloud:
 
     def colors(self) -> np.ndarray:
         """The view-independent colour of the DC term, clipped to [0, 1]."""
+        from genls_cli.ops.sh import SH_C0  # here: the op layer loads torch, reading a PLY does not
+
         return np.clip(self.sh[:, 0, :] * SH_C0 + 0.5, 0.0, 1.0)
 
     def subset(self, index: np.ndarray) -> "GaussianCloud":
@@ -121,6 +122,8 @@ class GaussianCloud:
 
 
 def rgb_to_sh_dc(rgb: np.ndarray) -> np.ndarray:
+    from genls_cli.ops.sh import SH_C0  # here: the op layer loads torch, reading a PLY does not
+
     return (rgb - 0.5) / SH_C0
 
 

@@ -44,6 +44,7 @@ from torch import nn
 from genls_cli import __version__
 from genls_cli.errors import GenlsError, require_file
 from genls_cli.formats.tensorfile import TensorInfo, dtype_name, load_tensors, read_header
+from genls_cli.jsonable import json_default
 from genls_cli.models.autoencoder_spec import (DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM,
                                               MAX_WIDTH, NORMS)
 
@@ -166,21 +167,13 @@ def save_autoencoder(path: str | Path, model: LanguageAutoencoder, meta: Mapping
                 "genls_version": __version__,
                 "weights_sha256": sha})
     try:
-        text = json.dumps(doc, sort_keys=True, allow_nan=False, default=_json_default)
+        text = json.dumps(doc, sort_keys=True, allow_nan=False, default=json_default)
     except ValueError as e:
         raise GenlsError(f"autoencoder metadata is not valid JSON ({e})") from None
     header = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "genls": text}
     with atomic_path(path, suffix=".safetensors") as tmp:
         save_file(tensors, str(tmp), metadata=header)
     return sha
-
-
-def _json_default(o: Any):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, (Path, np.ndarray)):
-        return str(o) if isinstance(o, Path) else o.tolist()
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 def _unwrap(model: nn.Module) -> LanguageAutoencoder:

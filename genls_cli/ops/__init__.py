@@ -22,13 +22,13 @@ from dataclasses import dataclass
 
 import torch
 
+from genls_cli.backends import BACKENDS
 from genls_cli.ops import kernels, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels
 from genls_cli.ops.sh import eval_sh
 
 __all__ = ["RasterOutput", "rasterize", "check_inputs", "eval_sh", "BACKENDS"]
 
-BACKENDS = ("auto", "torch", "cpu", "cuda")
 
 
 @dataclass

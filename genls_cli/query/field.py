@@ -10,8 +10,9 @@ from typing import Callable
 import numpy as np
 import torch
 
+from genls_cli.choices import LEVELS
 from genls_cli.errors import GenlsError
-from genls_cli.formats.ply import LEVELS, GaussianCloud, read_ply
+from genls_cli.formats.ply import GaussianCloud, read_ply
 from genls_cli.splats import Gaussians
 
 

@@ -26,7 +26,6 @@ import numpy as np
 from genls_cli.synth.primitives import Ground, Shape
 from genls_cli.synth.textures import Texture
 
-LEVELS = ("s", "m", "l")
 MISS = -2  # shape index of a ray that hits nothing
 TABLE = -1  # shape index of a ray that hits the table
 

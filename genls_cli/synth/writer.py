@@ -34,11 +34,12 @@ from typing import Callable
 import numpy as np
 
 from genls_cli import __version__
+from genls_cli.choices import LEVELS
 from genls_cli.errors import GenlsError
 from genls_cli.synth.cameras import orbit_views, rotation_to_quaternion
 from genls_cli.synth.catalog import build_scene
 from genls_cli.synth.presets import PRESETS, Preset
-from genls_cli.synth.raycast import LEVELS, SynthScene, View
+from genls_cli.synth.raycast import SynthScene, View
 
 TEST_EVERY = 8
 MANIFEST = "scene.json"
