@@ -71,7 +71,7 @@ def fit_rgb(
 
     Example: genls fit-rgb scenes/demo -o demo.ply --iterations 7000 --eval --json
     """
-    from genls_cli.errors import GenlsError, Interrupted, require_dir
+    from genls_cli.errors import GenlsError, require_dir
     from genls_cli.outputs import check_outputs
 
     root = require_dir(scene_dir, "scene directory")
@@ -83,109 +83,41 @@ def fit_rgb(
     bg = parse_background(background)
     check_backend(backend)
 
-    import torch
-
-    from genls_cli import signals
     from genls_cli.device import resolve_device
     from genls_cli.fitting.densify import DensifyConfig
-    from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, train
-    from genls_cli.formats.atomic import StagedFiles
-    from genls_cli.formats.ply import write_ply
-    from genls_cli.scenes import load_scene
+    from genls_cli.fitting.rgb import RGBConfig
+    from genls_cli.fitting.rgb_run import RGBRun, run_fit_rgb
 
-    dev = resolve_device(device)
-    torch.manual_seed(seed)
-    scene = load_scene(root, resolution, background=bg)  # RGBA images are composited on it
     cfg = RGBConfig(iterations=iterations, sh_degree=sh_degree, lambda_dssim=lambda_dssim,
                     densify_from=densify_from, densify_until=densify_until, densify_interval=densify_interval,
                     opacity_reset_interval=opacity_reset_interval,
                     densify=DensifyConfig(grad_threshold=densify_grad_threshold),
                     random_background=random_background, background=bg, seed=seed, backend=backend, start=start.value)
-    trainer = RGBTrainer(scene, cfg, device=dev, eval=eval, log=log)
-    log(f"start: {trainer.start.describe()} in {trainer.start.seconds:.1f} s")
-    render_cams = trainer.test_cams or trainer.train_cams
-    if save_renders is not None:  # every render's file, before any work
-        check_outputs(files=[save_renders / f"{c.stem}.png" for c in render_cams],
-                      reads=[c.image_path for c in scene.cameras])
-    resumed_from = None
-    if resume:
-        trainer.load_checkpoint(ckpt)
-        resumed_from = trainer.iteration
-        log(f"resumed from {ckpt} at iteration {trainer.iteration}")
-    evals: list[dict] = []
-
-    def on_eval(it: int, metrics: dict) -> None:
-        evals.append({"iteration": it, **metrics})
-        log(f"[iteration {it}] test PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.4f}")
-
-    recent: list[float] = []
-    seconds = 0.0
-    result = {}
-    try:  # from here on Ctrl-C or SIGTERM saves the checkpoint and the PLY
-        log(f"fit-rgb: {len(trainer.train_cams)} training and {len(trainer.test_cams)} test views, "
-            f"{trainer.gaussians.num} initial Gaussians, device {dev}")
-        with progress() as bar:
-            task = bar.add_task("fit-rgb", total=iterations, completed=trainer.iteration, status="")
-
-            def on_step(it: int, info: dict) -> None:
-                recent.append(info["psnr"])
-                del recent[:-100]
-                if it % 10 == 0 or it == iterations:
-                    bar.update(task, completed=it, status=f"loss {info['loss']:.4f}  PSNR "
-                                                          f"{sum(recent) / len(recent):.2f}  "
-                                                          f"{trainer.gaussians.num} Gaussians")
-
-            seconds = train(trainer, iterations, on_step, test_every, on_eval, save_every, ckpt)
-
-        result = {"output": str(out), "iterations": trainer.iteration, "gaussians": trainer.gaussians.num,
-                  "seconds": round(seconds, 2), "device": dev, "backend": backend,
-                  "train_psnr": round(sum(recent) / len(recent), 3) if recent else None,
-                  "start": trainer.start.describe(), "resumed_from": resumed_from}
-        if trainer.test_cams:
-            final = trainer.evaluate()
-            result["test"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in final.items()}
-            result["evaluations"] = evals
-            log(f"test PSNR {final['psnr']:.2f} dB, SSIM {final['ssim']:.4f} on {final['views']} views")
-            from genls_cli.fitting.metrics import lpips_fn
-
-            lp = lpips_fn(dev)
-            if lp is not None:
-                result["test"]["lpips"] = round(sum(lp(trainer.render(c).image.clamp(0, 1),
-                                                       trainer.test_images.get(c))
-                                                    for c in trainer.test_cams) / len(trainer.test_cams), 4)
-        with StagedFiles() as staged:  # the renders appear with the PLY or not at all
-            if save_renders is not None:
-                result["renders"] = _save_renders(trainer, render_cams, save_renders, staged)
-            write_ply(out, trainer.cloud())
-            if save_every:
-                trainer.save_checkpoint(ckpt)
-            staged.commit()
-    except KeyboardInterrupt:
-        trainer.save_checkpoint(ckpt)
-        write_ply(out, trainer.cloud())
-        raise Interrupted(f"{signals.stopped_by()} at iteration {trainer.iteration}: wrote {out} and {ckpt}; "
-                          "continue with --resume") from None
-    log(f"wrote {out} ({trainer.gaussians.num} Gaussians, {seconds:.1f} s)")
+    run = RGBRun(root, out, ckpt, cfg, resolution=resolution, eval=eval, test_every=test_every,
+                 save_every=save_every, resume=resume, save_renders=save_renders, device=resolve_device(device))
+    with _IterationBar() as bar:
+        result = run_fit_rgb(run, bar, log)
     if json_out:
         emit_json(result)
 
 
-def _save_renders(trainer, cams, folder: Path, staged) -> list[str]:
-    """Render ``cams`` to ``folder/<stem>.png`` through ``staged`` (committed by the caller)."""
-    import cv2
-    import numpy as np
-    import torch
+class _IterationBar:
+    """The progress callback of run_fit_rgb: a bar that appears at the first update (when training
+    starts, after the start and resume messages) and goes with the context."""
 
-    from genls_cli.errors import GenlsError
+    def __init__(self) -> None:
+        self.bar = self.task = None
 
-    paths = []
-    with torch.no_grad():
-        for cam in cams:
-            img = trainer.render(cam).image.clamp(0, 1).cpu().numpy()
-            ok, buf = cv2.imencode(".png", cv2.cvtColor(np.round(img * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise GenlsError(f"could not encode the render of {cam.name}")
-            path = folder / f"{cam.stem}.png"
-            staged.path(path).write_bytes(buf.tobytes())
-            paths.append(str(path))
-    return paths
+    def __enter__(self) -> "_IterationBar":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+    def __call__(self, done: int, total: int, status: str) -> None:
+        if self.bar is None:
+            self.bar = progress()
+            self.bar.start()
+            self.task = self.bar.add_task("fit-rgb", total=total, completed=done, status=status)
+        self.bar.update(self.task, completed=done, status=status)
