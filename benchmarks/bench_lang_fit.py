@@ -40,7 +40,7 @@ import torch  # noqa: E402
 def score(world, lang_ply: Path, test_views=None) -> dict:
     from lang_world import entity_ious
 
-    from genls_cli.fitting.lang import FrozenGeometry, fit_error
+    from genls_cli.fitting.lang_targets import FrozenGeometry, fit_error
     from genls_cli.query import encode_queries, load_field
 
     field = load_field(lang_ply, world.ae_path)
@@ -101,8 +101,10 @@ def main() -> None:
     from lang_world import build_lang_world
 
     from genls_cli.splats import Gaussians
-    from genls_cli.fitting.lang import (FrozenGeometry, GradientFitter, LangConfig, fit_language, lift_sums,
-                                        load_targets)
+    from genls_cli.fitting.lang import LangConfig, fit_language
+    from genls_cli.fitting.lang_gradient import GradientFitter
+    from genls_cli.fitting.lang_targets import FrozenGeometry, load_targets
+    from genls_cli.fitting.lift import lift_sums
     from genls_cli.formats.ply import read_ply
     from genls_cli.models.autoencoder import load_autoencoder
 

@@ -12,8 +12,10 @@ import pytest
 import torch
 from conftest import assert_one_line_error, run_genls
 
-from genls_cli.fitting.lang import (FrozenGeometry, GradientFitter, LangConfig, ViewTargets, lift_sums,
-                                    masked_losses)
+from genls_cli.fitting.lang import LangConfig
+from genls_cli.fitting.lang_gradient import GradientFitter, masked_losses
+from genls_cli.fitting.lang_targets import FrozenGeometry, ViewTargets
+from genls_cli.fitting.lift import lift_sums
 from genls_cli.formats.ply import read_ply
 from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps

@@ -21,6 +21,10 @@ pixels and Σ w over all pixels, for every level at once.
 
 ``lift+gradient``: lift, then a few (default 200) gradient iterations from the lifted latents.
 
+The parts: the targets, the frozen geometry and the fit error in ``fitting/lang_targets.py``,
+the lift and coverage sums in ``fitting/lift.py``, the gradient fit in ``fitting/lang_gradient.py``;
+this module is the entry (settings, the whole fit, files in and out).
+
 Language support (genls' rule, the same for every method)
 --------------------------------------------------------
 A Gaussian carries language at a level only where at least ``min_coverage`` (default ½) of its
@@ -40,21 +44,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 
 from genls_cli.choices import LEVELS, Method
 from genls_cli.errors import GenlsError
-from genls_cli.fitting.adam import Adam
-from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
-from genls_cli.scenes import Camera
+from genls_cli.fitting.lang_gradient import GradientFitter
+from genls_cli.fitting.lang_targets import (FrozenGeometry, Progress, ViewTargets, fit_error, load_targets,
+                                            missing_feature_files, missing_features_message)
+from genls_cli.fitting.lift import lift_sums
 from genls_cli.splats import Gaussians
 
 METHODS = tuple(m.value for m in Method)
 DEFAULT_ITERATIONS = {"gradient": 30_000, "lift+gradient": 200, "lift": 0}
-_EPS = 1e-9
-
-Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
 
 @dataclass
@@ -91,243 +92,6 @@ class LangConfig:
             return 0
         return DEFAULT_ITERATIONS[self.method] if self.iterations is None else self.iterations
 
-
-# ---------------------------------------------------------------------------- targets
-
-@dataclass
-class ViewTargets:
-    """One view's targets: the encoder latents of its masks and, per level, which mask covers a pixel."""
-
-    camera: Camera
-    latents: torch.Tensor  # (M, k) float32
-    seg: torch.Tensor  # (L, H, W) int32: a row of ``latents`` or -1 (no mask at that level)
-
-    @property
-    def k(self) -> int:
-        return int(self.latents.shape[1])
-
-    def dense(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """targets (H, W, L·k), zero where uncovered, and mask (H, W, L) in {0, 1}."""
-        seg = self.seg.long()
-        covered = seg >= 0
-        t = self.latents[seg.clamp_min(0)] * covered[..., None]  # (L, H, W, k)
-        L, H, W = seg.shape
-        return t.permute(1, 2, 0, 3).reshape(H, W, L * self.k), covered.permute(1, 2, 0).to(self.latents.dtype)
-
-
-def missing_feature_files(scene_dir: str | Path, cameras: Sequence[Camera]) -> list[Camera]:
-    return [c for c in cameras if not feature_path(scene_dir, c.stem).is_file()]
-
-
-def missing_features_message(scene_dir: str | Path, missing: Sequence[Camera], total: int) -> str:
-    names = ", ".join(c.stem for c in missing[:5]) + (", …" if len(missing) > 5 else "")
-    return (f"{scene_dir}: {len(missing)} of {total} training views have no language features "
-            f"(language_features/<stem>.npz missing for {names}); make them with `genls preprocess {scene_dir}`")
-
-
-def load_targets(scene_dir: str | Path, cameras: Sequence[Camera], model, levels: Sequence[str],
-                 device: str | torch.device = "cpu") -> list[ViewTargets]:
-    """Read each camera's feature file and encode its masks with the frozen autoencoder.
-
-    Segmentation maps of another size than the camera (features made at another resolution)
-    are resized with nearest-neighbour sampling when the aspect ratio agrees.
-    """
-    from genls_cli.models.autoencoder import encode
-
-    rows = [FEATURE_LEVELS.index(lv) for lv in levels]
-    out = []
-    for cam in cameras:
-        path = feature_path(scene_dir, cam.stem)
-        feats = read_features(path)
-        seg = feats.seg_maps[rows]
-        h, w = seg.shape[1:]
-        if (h, w) != (cam.height, cam.width):
-            if abs(w / h - cam.width / cam.height) > 0.02:
-                raise GenlsError(f"{path}: segmentation maps are {w}x{h} but the image is {cam.width}x{cam.height} "
-                                 "(a different aspect ratio: were they made for this scene?)")
-            seg = _resize_nearest(seg, cam.width, cam.height)
-        x = feats.features.astype(np.float32)
-        if x.shape[1] != model.in_dim:
-            raise GenlsError(f"{path}: features are {x.shape[1]}-d but the autoencoder takes {model.in_dim}-d input")
-        z = encode(model, x) if len(x) else np.zeros((0, model.latent_dim), np.float32)
-        seg_t = torch.from_numpy(np.ascontiguousarray(seg)).to(device)
-        out.append(ViewTargets(cam, torch.from_numpy(z).to(device), seg_t))
-    return out
-
-
-def _resize_nearest(seg: np.ndarray, width: int, height: int) -> np.ndarray:
-    h, w = seg.shape[1:]
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    return seg[:, rows][:, :, cols]
-
-
-# ---------------------------------------------------------------------------- rendering
-
-def normalize_levels(z: torch.Tensor, num_levels: int) -> torch.Tensor:
-    """(N, L·k) -> each level's k-block L2-normalised per Gaussian (zero blocks stay zero)."""
-    n = z.shape[0]
-    blocks = z.reshape(n, num_levels, -1)
-    return (blocks / blocks.norm(dim=-1, keepdim=True).clamp_min(_EPS)).reshape(n, -1)
-
-
-class FrozenGeometry:
-    """The frozen (detached) Gaussians the language passes render with, and the backend they use."""
-
-    def __init__(self, g: Gaussians, backend: str = "auto"):
-        self.gaussians = g.detached()
-        self.backend = backend
-        self.num = g.num
-        self.device = g.device
-
-    def render(self, features: torch.Tensor, cam: Camera):
-        return self.gaussians.render(cam, features, backend=self.backend)
-
-
-# ---------------------------------------------------------------------------- lift
-
-@dataclass
-class LiftSums:
-    """Per-Gaussian sums over the training views (L levels, k latent channels)."""
-
-    weighted: torch.Tensor  # (N, L, k): Σ_p w_ip · target_p over covered pixels
-    covered: torch.Tensor  # (N, L): Σ_p w_ip over covered pixels
-    total: torch.Tensor  # (N,): Σ_p w_ip over all pixels
-
-    @property
-    def seen(self) -> torch.Tensor:
-        return self.total > 0
-
-    def support(self, min_coverage: float) -> torch.Tensor:
-        """(N, L) bool: the Gaussian carries language at the level (see the module docstring)."""
-        return (self.covered > 0) & (self.covered >= min_coverage * self.total[:, None])
-
-    def latents(self, min_coverage: float) -> torch.Tensor:
-        """(N, L, k): the normalised weighted means, zero where there is no support."""
-        z = self.weighted / self.weighted.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-        return z * self.support(min_coverage)[..., None]
-
-
-def lift_sums(geom: FrozenGeometry, views: Sequence[ViewTargets], progress: Progress | None = None) -> LiftSums:
-    """One forward + backward per view; see the module docstring."""
-    if not views:
-        raise GenlsError("no training views to lift from")
-    L, k = views[0].seg.shape[0], views[0].k
-    channels = L * k + L + 1
-    feats = torch.zeros(geom.num, channels, device=geom.device, requires_grad=True)
-    acc = torch.zeros(geom.num, channels, device=geom.device, dtype=torch.float64)
-    for i, view in enumerate(views):
-        out = geom.render(feats, view.camera)
-        targets, mask = view.dense()
-        ones = torch.ones_like(mask[..., :1])
-        (grad,) = torch.autograd.grad(out.image, feats, torch.cat([targets, mask, ones], -1))
-        acc += grad.double()
-        if progress:
-            progress("lift", i + 1, len(views))
-    acc = acc.float()
-    return LiftSums(acc[:, :L * k].reshape(-1, L, k), acc[:, L * k:L * k + L], acc[:, -1])
-
-
-# ---------------------------------------------------------------------------- gradient
-
-def masked_losses(rendered: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, k: int):
-    """Per level (L1 over covered pixels and channels, mean 1 − cos over covered pixels, pixel count).
-
-    rendered, targets (H, W, L·k); mask (H, W, L)."""
-    H, W, L = mask.shape
-    r = rendered.reshape(H, W, L, k)
-    t = targets.reshape(H, W, L, k)
-    count = mask.sum((0, 1))  # (L,)
-    denom = count.clamp_min(1.0)
-    l1 = ((r - t).abs().mean(-1) * mask).sum((0, 1)) / denom
-    cos = torch.nn.functional.cosine_similarity(r, t, dim=-1, eps=1e-8)
-    one_minus_cos = ((1.0 - cos) * mask).sum((0, 1)) / denom
-    return l1, one_minus_cos, count
-
-
-class GradientFitter:
-    """LangSplat's optimisation of the latents of all levels at once (one L·k-channel pass).
-
-    Initial latents: LangSplat starts from zeros, but zero is the singular point of the
-    normalisation before blending (z / max(|z|, ε) has gradient 1/ε there): the first gradient
-    is ~1e9 times too large and fills Adam's second moment, which then shrinks every step for
-    thousands of iterations (measured: no progress at all between 250 and 500 iterations).
-    genls starts from random directions of length ``cfg.init_norm`` (0.1: short enough that the
-    early steps of size lr turn the directions fast). With ``init`` (lift+gradient) the lifted
-    latents are the start; zero (unsupported) rows there get the same random start.
-    """
-
-    def __init__(self, geom: FrozenGeometry, views: Sequence[ViewTargets], cfg: LangConfig,
-                 init: torch.Tensor | None = None):
-        self.geom, self.views, self.cfg = geom, list(views), cfg
-        self.L, self.k = views[0].seg.shape[0], views[0].k
-        self.generator = torch.Generator().manual_seed(cfg.seed)
-        rand = torch.randn(geom.num, self.L, self.k, generator=self.generator)
-        z0 = cfg.init_norm * rand / rand.norm(dim=-1, keepdim=True)  # init_norm 0: LangSplat's zeros
-        if init is not None:
-            init = init.reshape(geom.num, self.L, self.k).to(z0)
-            z0 = torch.where(init.norm(dim=-1, keepdim=True) > 0, init, z0)
-        z0 = z0.reshape(geom.num, -1)
-        self.z = z0.to(geom.device).requires_grad_(True)
-        self.opt = Adam({"lang": self.z}, {"lang": cfg.lr})
-        self.order: list[int] = []
-        self.iteration = 0
-
-    def _next_view(self) -> ViewTargets:
-        if not self.order:
-            self.order = torch.randperm(len(self.views), generator=self.generator).tolist()
-        return self.views[self.order.pop()]
-
-    def step(self) -> dict[str, float]:
-        view = self._next_view()
-        out = self.geom.render(normalize_levels(self.z, self.L), view.camera)
-        targets, mask = view.dense()
-        l1, omc, count = masked_losses(out.image, targets, mask, self.k)
-        present = (count > 0).to(l1.dtype)
-        loss = ((l1 + self.cfg.cos_weight * omc) * present).sum()
-        self.z.grad = None
-        if loss.requires_grad:
-            loss.backward()
-            self.opt.step({"lang": self.z})
-        self.iteration += 1
-        return {"loss": float(loss.detach())}
-
-    def latents(self) -> torch.Tensor:
-        """(N, L, k) normalised."""
-        with torch.no_grad():
-            return normalize_levels(self.z.detach(), self.L).reshape(self.geom.num, self.L, self.k)
-
-
-# ---------------------------------------------------------------------------- evaluation
-
-@torch.no_grad()
-def fit_error(geom: FrozenGeometry, latents: torch.Tensor, views: Sequence[ViewTargets],
-              levels: Sequence[str]) -> dict[str, dict[str, float]]:
-    """Per level over the covered pixels of ``views``: mean L1 (per channel) and mean cosine
-    between the rendered latent, normalised per pixel, and the target; plus the pixel count."""
-    L, k = len(levels), latents.shape[-1]
-    feats = latents.reshape(geom.num, L * k)
-    sums = torch.zeros(L, 3, dtype=torch.float64)
-    for view in views:
-        out = geom.render(feats, view.camera)
-        targets, mask = view.dense()
-        H, W = mask.shape[:2]
-        r = out.image.reshape(H, W, L, k)
-        r = r / r.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-        t = targets.reshape(H, W, L, k)
-        m = mask.double()
-        sums[:, 0] += ((r - t).abs().mean(-1).double() * m).sum((0, 1)).cpu()
-        sums[:, 1] += ((r * t).sum(-1).double() * m).sum((0, 1)).cpu()
-        sums[:, 2] += m.sum((0, 1)).cpu()
-    out = {}
-    for i, lv in enumerate(levels):
-        n = float(sums[i, 2])
-        out[lv] = {"l1": float(sums[i, 0]) / n if n else None, "cosine": float(sums[i, 1]) / n if n else None,
-                   "pixels": int(n)}
-    return out
-
-
-# ---------------------------------------------------------------------------- the whole fit
 
 @dataclass
 class LangResult:
@@ -400,8 +164,6 @@ def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConf
                       gradient_seconds=grad_seconds, iterations=iterations, unseen=unseen, pruned=pruned,
                       without_language=without, final_loss=final_loss)
 
-
-# ---------------------------------------------------------------------------- files in, files out
 
 def lang_meta(result: LangResult, cfg: LangConfig, ae_sha256: str,
               base: dict[str, str] | None = None) -> dict[str, str]:
