@@ -132,12 +132,45 @@ def train_autoencoder(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene]
     """Train one autoencoder; see the module docstring. Only rank 0 writes files."""
     dist = dist or Dist()
     cfg.check(dist.world)
-    output = Path(output)
-    emit = on_event or (lambda *a, **k: None)
-    device = dist.device
-    local_batch = cfg.batch_size // dist.world
+    data = _load_data(train_scenes, val_scenes, cfg, dist)
+    run = _build_run(data, cfg, dist, Path(output), resume, on_event or (lambda *a, **k: None))
+    run.emit("start", epochs=cfg.epochs, steps=data.steps, start_epoch=run.state["epoch"], start_step=run.start_step,
+             params=run.model.num_parameters(), train_rows=data.train_rows,
+             val_rows=sum(f.rows for f in data.val_files), cached=data.train_src.cached, world=dist.world)
+    stopped_early = False
+    with signals.deferred() as stop:
+        for epoch in range(run.state["epoch"], cfg.epochs):
+            sums, first, t0 = _train_epoch(run, epoch, stop)
+            record = _end_epoch(run, epoch, sums, first, t0)
+            if record["heldout"] is not None and cfg.patience > 0 and run.state["bad_epochs"] >= cfg.patience:
+                stopped_early = True
+                break
+            if run.state["epoch"] < cfg.epochs and _stop_requested(stop, dist):
+                raise _interrupted(run, run.state["epoch"], 0, None)
+        stop.pending = None  # a signal during the last epoch: the run is complete, finish it
+    return _finish(run, stopped_early)
 
-    # ---- data: shard by file, validate every row before the first step
+
+@dataclass
+class _Data:
+    """The features of one run, sharded by file over the processes and validated."""
+
+    train_scenes: Sequence[Scene]
+    val_scenes: Sequence[Scene]
+    val_files: list
+    mine: list[int]  # this process's training files (indices into its RowSource's files)
+    val_mine: list[int]  # this process's held-out files
+    train_src: RowSource
+    val_src: RowSource
+    steps: int  # per epoch, the same on every process
+    local_batch: int
+    train_rows: int
+
+
+def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: TrainConfig, dist: Dist) -> _Data:
+    """Shard by file and validate every row before the first step (an error names the first problem
+    of any process)."""
+    local_batch = cfg.batch_size // dist.world
     train_files = [f for s in train_scenes for f in s.files]
     val_files = [f for s in val_scenes for f in s.files]
     train_shards = partition(train_files, dist.world, cfg.seed)
@@ -162,146 +195,182 @@ def train_autoencoder(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene]
     problems = [p for ps in dist.gather_objects(problems) for p in ps]
     if problems:
         raise GenlsError(problems[0])
+    return _Data(train_scenes, val_scenes, val_files, mine, val_mine, train_src, val_src, steps, local_batch,
+                 sum(shard_rows))
 
-    # ---- model, optimiser, resume
+
+@dataclass
+class _Run:
+    """One training run in progress: data, model, optimiser, the resumable state, where it writes."""
+
+    data: _Data
+    cfg: TrainConfig
+    dist: Dist
+    output: Path
+    emit: Event
+    model: LanguageAutoencoder
+    ddp: torch.nn.Module  # the model, wrapped in DistributedDataParallel under torchrun
+    opt: torch.optim.Optimizer
+    state: dict[str, Any]  # epoch, best loss/epoch/metrics, bad epochs, history (+ step, sums mid-epoch)
+    fingerprint: dict[str, Any]  # what a resume file must match
+    base_meta: dict[str, Any]
+    resumed_from: int
+    start_step: int  # > 0: resumed inside an interrupted epoch
+    train_time: float = 0.0
+    samples: int = 0
+
+    @property
+    def rpath(self) -> Path:
+        return resume_path(self.output)
+
+
+def _build_run(data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: bool, emit: Event) -> _Run:
+    """The model, its optimiser and the state, from scratch or from ``<output>.resume``."""
+    device = dist.device
     torch.manual_seed(cfg.seed)
     model = LanguageAutoencoder(cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm)
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     fingerprint = {"config": cfg.fingerprint(),
-                   "train": [[str(s.path), s.rows] for s in train_scenes],
-                   "val": [[str(s.path), s.rows] for s in val_scenes]}
+                   "train": [[str(s.path), s.rows] for s in data.train_scenes],
+                   "val": [[str(s.path), s.rows] for s in data.val_scenes]}
     state = {"epoch": 0, "best_loss": None, "best_epoch": 0, "bad_epochs": 0, "history": [],
              "best_metrics": {"train": None, "heldout": None}}
     rpath = resume_path(output)
     if resume and rpath.exists():
         state = _load_resume(rpath, model, opt, fingerprint, device)
-    resumed_from = state["epoch"]
     ddp = model
     if dist.active:
         from torch.nn.parallel import DistributedDataParallel
 
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    return _Run(data, cfg, dist, output, emit, model, ddp, opt, state, fingerprint, _base_meta(data, cfg, dist),
+                resumed_from=state["epoch"], start_step=int(state.get("step", 0)))
 
-    base_meta = {
+
+def _base_meta(data: _Data, cfg: TrainConfig, dist: Dist) -> dict[str, Any]:
+    """The checkpoint metadata every write of this run shares."""
+    tr, va = data.train_scenes, data.val_scenes
+    return {
         "kind": "genls generalized language autoencoder (Gen-LangSplat)",
         "loss": {"reconstruction": cfg.loss, "cos_weight": cfg.cos_weight,
                  "formula": f"{cfg.loss.upper()}(f, f_hat) + {cfg.cos_weight} * (1 - cos(f, f_hat))"},
-        "training": {"scenes": [s.summary() for s in train_scenes],
-                     "features": sum(s.rows for s in train_scenes),
-                     "heldout_scenes": [s.summary() for s in val_scenes],
-                     "heldout_features": sum(s.rows for s in val_scenes),
+        "training": {"scenes": [s.summary() for s in tr], "features": sum(s.rows for s in tr),
+                     "heldout_scenes": [s.summary() for s in va], "heldout_features": sum(s.rows for s in va),
                      "optimizer": "adam", "lr": cfg.lr, "batch_size": cfg.batch_size, "epochs": cfg.epochs,
                      "patience": cfg.patience, "seed": cfg.seed, "buffer_rows": cfg.buffer_rows,
-                     "steps_per_epoch": steps, "world_size": dist.world, "device": device.type,
+                     "steps_per_epoch": data.steps, "world_size": dist.world, "device": dist.device.type,
                      "feature_dim": cfg.feature_dim},
     }
-    start_step = int(state.get("step", 0))  # > 0: resumed inside an interrupted epoch
-    emit("start", epochs=cfg.epochs, steps=steps, start_epoch=state["epoch"], start_step=start_step,
-         params=model.num_parameters(), train_rows=sum(shard_rows), val_rows=sum(f.rows for f in val_files),
-         cached=train_src.cached, world=dist.world)
 
-    def interrupted(epoch: int, step: int, sums: torch.Tensor | None) -> Interrupted:
-        """Save what resumes the run at (epoch, step) and the output if none exists yet."""
-        where = f"epoch {epoch + 1} step {step}" if step else f"the end of epoch {epoch}"
-        wrote = [str(rpath)]
-        if dist.is_main:
-            if step:  # inside an epoch: the resume state carries the position and the running sums
-                _save_resume(rpath, model, opt, {**state, "step": step, "sums": sums.cpu().tolist()}, fingerprint)
-            if not output.exists():  # no epoch finished yet: the current weights, marked unfinished
-                save_autoencoder(output, model, {**_meta(base_meta, state, finished=False),
-                                                 "interrupted": {"epoch": epoch, "step": step}})
-                wrote.append(str(output))
-        dist.barrier()
-        return Interrupted(f"{signals.stopped_by()} at {where}: wrote {' and '.join(wrote)}; "
-                           "continue with --resume")
 
-    train_time, samples = 0.0, 0
-    stopped_early = False
-    with signals.deferred() as stop:
-        for epoch in range(state["epoch"], cfg.epochs):
-            ddp.train()
-            rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
-            order = rng.permutation(len(mine)).tolist()
-            sums = torch.zeros(4, dtype=torch.float64, device=device)
-            first = 0
-            if start_step and epoch == state["epoch"]:
-                first, start_step = start_step, 0
-                sums += torch.tensor(state.pop("sums"), dtype=torch.float64, device=device)
-            t0 = time.perf_counter()
-            emit("epoch_start", epoch=epoch, steps=steps)
-            for step, batch in enumerate(shuffled_batches(train_src.load, order, local_batch, steps,
-                                                          cfg.buffer_rows, rng)):
-                if step < first:  # replay the epoch's batch order up to where it was interrupted
-                    continue
-                x = torch.from_numpy(batch).to(device, non_blocking=True).float()
-                recon, _ = ddp(x)
-                per, mse, cos = loss_terms(recon, x, cfg.loss, cfg.cos_weight)
-                loss = per.mean()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                with torch.no_grad():
-                    sums += torch.stack([per.sum(), mse.sum(), cos.sum(), per.new_tensor(float(len(x)))]).double()
-                emit("step", epoch=epoch, step=step, steps=steps, loss=loss.detach())
-                if step + 1 < steps and _stop_requested(stop, dist):
-                    raise interrupted(epoch, step + 1, sums)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            train_time += time.perf_counter() - t0
-            samples += (steps - first) * cfg.batch_size
-            train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
-            held_m = None
-            if val_files:
-                held = eval_sums(model, val_src, val_mine, [0] * len(val_mine), 1, cfg.loss, cfg.cos_weight,
-                                 cfg.eval_batch, device)[0]
-                held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
-                held_m["scenes"] = [s.name for s in val_scenes]
-            score = held_m["loss"] if held_m else train_m["loss"]
-            improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
-            if improved:
-                state.update(best_loss=score, best_epoch=epoch + 1, bad_epochs=0,
-                             best_metrics={"train": train_m, "heldout": held_m})
-            else:
-                state["bad_epochs"] += 1
-            record = {"epoch": epoch + 1, "train": train_m, "heldout": held_m, "improved": improved,
-                      "seconds": round(time.perf_counter() - t0, 3)}
-            state["history"].append(record)
-            state["epoch"] = epoch + 1
-            state["step"] = 0
-            if dist.is_main:
-                if improved:
-                    meta = _meta(base_meta, state, finished=False)
-                    save_autoencoder(output, model, meta)
-                _save_resume(rpath, model, opt, state, fingerprint)
-            dist.barrier()
-            emit("epoch", **record, best_epoch=state["best_epoch"])
-            if held_m is not None and cfg.patience > 0 and state["bad_epochs"] >= cfg.patience:
-                stopped_early = True
-                break
-            if state["epoch"] < cfg.epochs and _stop_requested(stop, dist):
-                raise interrupted(state["epoch"], 0, None)
-        stop.pending = None  # a signal during the last epoch: the run is complete, finish it
+def _train_epoch(run: _Run, epoch: int, stop: "signals.Stop") -> tuple[torch.Tensor, int, float]:
+    """One pass over this process's training files: (loss sums, first step, start time). A stop
+    request of any process between steps raises Interrupted after saving the position."""
+    cfg, data, device = run.cfg, run.data, run.dist.device
+    run.ddp.train()
+    rng = np.random.default_rng([cfg.seed, epoch, run.dist.rank])
+    order = rng.permutation(len(data.mine)).tolist()
+    sums = torch.zeros(4, dtype=torch.float64, device=device)
+    first = 0
+    if run.start_step and epoch == run.state["epoch"]:
+        first, run.start_step = run.start_step, 0
+        sums += torch.tensor(run.state.pop("sums"), dtype=torch.float64, device=device)
+    t0 = time.perf_counter()
+    run.emit("epoch_start", epoch=epoch, steps=data.steps)
+    for step, batch in enumerate(shuffled_batches(data.train_src.load, order, data.local_batch, data.steps,
+                                                  cfg.buffer_rows, rng)):
+        if step < first:  # replay the epoch's batch order up to where it was interrupted
+            continue
+        x = torch.from_numpy(batch).to(device, non_blocking=True).float()
+        recon, _ = run.ddp(x)
+        per, mse, cos = loss_terms(recon, x, cfg.loss, cfg.cos_weight)
+        loss = per.mean()
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        run.opt.step()
+        with torch.no_grad():
+            sums += torch.stack([per.sum(), mse.sum(), cos.sum(), per.new_tensor(float(len(x)))]).double()
+        run.emit("step", epoch=epoch, step=step, steps=data.steps, loss=loss.detach())
+        if step + 1 < data.steps and _stop_requested(stop, run.dist):
+            raise _interrupted(run, epoch, step + 1, sums)
+    return sums, first, t0
 
+
+def _end_epoch(run: _Run, epoch: int, sums: torch.Tensor, first: int, t0: float) -> dict[str, Any]:
+    """Held-out metrics, best-epoch bookkeeping and the writes after an epoch; its history record."""
+    cfg, data, dist, state = run.cfg, run.data, run.dist, run.state
+    if dist.device.type == "cuda":
+        torch.cuda.synchronize(dist.device)
+    run.train_time += time.perf_counter() - t0
+    run.samples += (data.steps - first) * cfg.batch_size
+    train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
+    held_m = None
+    if data.val_files:
+        held = eval_sums(run.model, data.val_src, data.val_mine, [0] * len(data.val_mine), 1, cfg.loss,
+                         cfg.cos_weight, cfg.eval_batch, dist.device)[0]
+        held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
+        held_m["scenes"] = [s.name for s in data.val_scenes]
+    score = held_m["loss"] if held_m else train_m["loss"]
+    improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
+    if improved:
+        state.update(best_loss=score, best_epoch=epoch + 1, bad_epochs=0,
+                     best_metrics={"train": train_m, "heldout": held_m})
+    else:
+        state["bad_epochs"] += 1
+    record = {"epoch": epoch + 1, "train": train_m, "heldout": held_m, "improved": improved,
+              "seconds": round(time.perf_counter() - t0, 3)}
+    state["history"].append(record)
+    state["epoch"] = epoch + 1
+    state["step"] = 0
+    if dist.is_main:
+        if improved:
+            save_autoencoder(run.output, run.model, _meta(run.base_meta, state, finished=False))
+        _save_resume(run.rpath, run.model, run.opt, state, run.fingerprint)
+    dist.barrier()
+    run.emit("epoch", **record, best_epoch=state["best_epoch"])
+    return record
+
+
+def _interrupted(run: _Run, epoch: int, step: int, sums: torch.Tensor | None) -> Interrupted:
+    """Save what resumes the run at (epoch, step) and the output if none exists yet."""
+    where = f"epoch {epoch + 1} step {step}" if step else f"the end of epoch {epoch}"
+    wrote = [str(run.rpath)]
+    if run.dist.is_main:
+        if step:  # inside an epoch: the resume state carries the position and the running sums
+            _save_resume(run.rpath, run.model, run.opt, {**run.state, "step": step, "sums": sums.cpu().tolist()},
+                         run.fingerprint)
+        if not run.output.exists():  # no epoch finished yet: the current weights, marked unfinished
+            save_autoencoder(run.output, run.model, {**_meta(run.base_meta, run.state, finished=False),
+                                                     "interrupted": {"epoch": epoch, "step": step}})
+            wrote.append(str(run.output))
+    run.dist.barrier()
+    return Interrupted(f"{signals.stopped_by()} at {where}: wrote {' and '.join(wrote)}; "
+                       "continue with --resume")
+
+
+def _finish(run: _Run, stopped_early: bool) -> TrainResult:
+    """Rewrite the best weights with the final summary, drop the resume file, report."""
+    state, dist = run.state, run.dist
     epochs_run = state["epoch"]
     meta: dict[str, Any] = {}
     sha = ""
     if dist.is_main:
-        best_model, _ = load_autoencoder(output)
-        meta = _meta(base_meta, state, finished=True)
+        best_model, _ = load_autoencoder(run.output)
+        meta = _meta(run.base_meta, state, finished=True)
         meta["training"].update(epochs_run=epochs_run, stopped_early=stopped_early,
-                                resumed_from_epoch=resumed_from,
-                                samples_per_s=round(samples / train_time, 1) if train_time else None)
+                                resumed_from_epoch=run.resumed_from,
+                                samples_per_s=round(run.samples / run.train_time, 1) if run.train_time else None)
         meta["history"] = state["history"]
-        sha = save_autoencoder(output, best_model, meta)
-        rpath.unlink(missing_ok=True)
+        sha = save_autoencoder(run.output, best_model, meta)
+        run.rpath.unlink(missing_ok=True)
     dist.barrier()
     sha = dist.gather_objects(sha)[0]
-    return TrainResult(output=output, weights_sha256=sha, best_epoch=state["best_epoch"], epochs_run=epochs_run,
+    return TrainResult(output=run.output, weights_sha256=sha, best_epoch=state["best_epoch"], epochs_run=epochs_run,
                        stopped_early=stopped_early, train=state["best_metrics"]["train"],
                        heldout=state["best_metrics"]["heldout"], history=state["history"],
-                       samples_per_s=samples / train_time if train_time else 0.0, world_size=dist.world,
-                       resumed_from_epoch=resumed_from, meta=meta)
+                       samples_per_s=run.samples / run.train_time if run.train_time else 0.0,
+                       world_size=dist.world, resumed_from_epoch=run.resumed_from, meta=meta)
 
 
 def _stop_requested(stop: "signals.Stop", dist: Dist) -> bool:
