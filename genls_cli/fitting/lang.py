@@ -10,7 +10,7 @@ Methods
 ``gradient`` (LangSplat / Gen-LangSplat): each Gaussian's latent is L2-normalised per level
 before blending, Adam (lr 0.0025) on L1 + γ·(1 − cos) between rendered and target latents over
 mask-covered pixels, one random training view per iteration. LangSplat starts from zeros; genls
-from short random latents (see :class:`GradientFitter` for why).
+from short random latents (see :class:`genls_cli.fitting.lang_gradient.GradientFitter` for why).
 
 ``lift`` (training-free, after Occam's LGS): every Gaussian's latent is the rendering-weight
 (α·T) weighted mean of the target latents of the pixels it contributes to, over all training
@@ -48,7 +48,7 @@ import torch
 
 from genls_cli.choices import LEVELS, Method
 from genls_cli.errors import GenlsError
-from genls_cli.fitting.lang_gradient import GradientFitter
+from genls_cli.fitting.lang_gradient import fit_gradient
 from genls_cli.fitting.lang_targets import (FrozenGeometry, Progress, ViewTargets, fit_error, load_targets,
                                             missing_feature_files, missing_features_message)
 from genls_cli.fitting.lift import lift_sums
@@ -134,25 +134,15 @@ def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConf
     grad_seconds, final_loss = 0.0, None
     if cfg.method in ("gradient", "lift+gradient"):
         t0 = time.perf_counter()
-        fitter = GradientFitter(geom, train_views, cfg, init=latents)
-        recent: list[float] = []
-        for it in range(iterations):
-            info = fitter.step()
-            recent.append(info["loss"])
-            del recent[:-100]
-            if progress and ((it + 1) % 10 == 0 or it + 1 == iterations):
-                progress("gradient", it + 1, iterations)
-        final_loss = sum(recent) / len(recent) if recent else None
-        latents = fitter.latents() * support[..., None]
+        latents, final_loss = fit_gradient(geom, train_views, cfg, iterations, latents, progress)
+        latents = latents * support[..., None]
         grad_seconds = time.perf_counter() - t0
     assert latents is not None
     seen = sums.seen
     latents = latents * seen[:, None, None]
 
-    out = Gaussians(means=g.means.detach(), sh_dc=g.sh_dc.detach(), sh_rest=g.sh_rest.detach(),
-                    opacity_logits=g.opacity_logits.detach(), log_scales=g.log_scales.detach(),
-                    quats=g.quats.detach(),
-                    lang={lv: latents[:, i].contiguous() for i, lv in enumerate(cfg.levels)})
+    out = g.detached()
+    out.lang = {lv: latents[:, i].contiguous() for i, lv in enumerate(cfg.levels)}
     unseen = int((~seen).sum())
     without = {lv: int((~support[:, i] & seen).sum()) for i, lv in enumerate(cfg.levels)}
     pruned = 0
@@ -163,6 +153,34 @@ def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConf
                       seconds=time.perf_counter() - start, lift_seconds=lift_seconds,
                       gradient_seconds=grad_seconds, iterations=iterations, unseen=unseen, pruned=pruned,
                       without_language=without, final_loss=final_loss)
+
+
+def _read_inputs(root: Path, scene_ply: str | Path, ae_path: str | Path, eval: bool, resolution: int | None,
+                 device: str):
+    """The scene PLY, the autoencoder (and its sha256) and the training and held-out cameras, every
+    training view with its feature file."""
+    from genls_cli.formats.ply import read_ply
+    from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
+    from genls_cli.scenes import load_scene
+
+    cloud = read_ply(scene_ply)
+    model, _ = load_autoencoder(ae_path, device=device)
+    sha = autoencoder_sha256(ae_path, verify=False)  # load_autoencoder verified it
+    train, test = load_scene(root, resolution).split(eval=eval)
+    if not train:
+        raise GenlsError(f"{root}: no training views")
+    missing = missing_feature_files(root, train)
+    if missing:
+        raise GenlsError(missing_features_message(root, missing, len(train)))
+    return cloud, model, sha, train, test
+
+
+def _fit_error(result: LangResult, cfg: LangConfig, views: Sequence[ViewTargets]):
+    """fit_error of the fitted latents on ``views`` (None without views)."""
+    if not views:
+        return None
+    latents = torch.stack([result.gaussians.lang[lv] for lv in cfg.levels], 1)
+    return fit_error(FrozenGeometry(result.gaussians, cfg.backend), latents, views, cfg.levels)
 
 
 def lang_meta(result: LangResult, cfg: LangConfig, ae_sha256: str,
@@ -185,24 +203,13 @@ def fit_lang_files(scene_dir: str | Path, scene_ply: str | Path, ae_path: str | 
     held-out views, or on the training views when ``eval`` is False)."""
     from genls_cli.errors import require_dir
     from genls_cli.formats.atomic import check_writable
-    from genls_cli.formats.ply import read_ply, write_ply
-    from genls_cli.models.autoencoder import autoencoder_sha256, load_autoencoder
-    from genls_cli.scenes import load_scene
+    from genls_cli.formats.ply import write_ply
 
     say = log or (lambda m: None)
     cfg.check()
     root = require_dir(scene_dir, "scene directory")
     check_writable(output)
-    cloud = read_ply(scene_ply)
-    model, _ = load_autoencoder(ae_path, device=device)
-    sha = autoencoder_sha256(ae_path, verify=False)  # load_autoencoder verified it
-    scene = load_scene(root, resolution)
-    train, test = scene.split(eval=eval)
-    if not train:
-        raise GenlsError(f"{root}: no training views")
-    missing = missing_feature_files(root, train)
-    if missing:
-        raise GenlsError(missing_features_message(root, missing, len(train)))
+    cloud, model, sha, train, test = _read_inputs(root, scene_ply, ae_path, eval, resolution, device)
     t0 = time.perf_counter()
     train_views = load_targets(root, train, model, cfg.levels, device)
     load_seconds = time.perf_counter() - t0
@@ -215,11 +222,9 @@ def fit_lang_files(scene_dir: str | Path, scene_ply: str | Path, ae_path: str | 
     write_ply(output, result.gaussians.to_cloud(lang_meta(result, cfg, sha, base_meta)))
 
     no_features = {c.name for c in missing_feature_files(root, test)}
-    err_cams = [c for c in test if c.name not in no_features] if eval else train
-    err_views = load_targets(root, err_cams, model, cfg.levels, device) if eval else train_views
-    latents = torch.stack([result.gaussians.lang[lv] for lv in cfg.levels], 1)
-    error = fit_error(FrozenGeometry(result.gaussians, cfg.backend), latents, err_views, cfg.levels) \
-        if err_views else None
+    err_views = load_targets(root, [c for c in test if c.name not in no_features], model, cfg.levels, device) \
+        if eval else train_views
+    error = _fit_error(result, cfg, err_views)
     doc = {"output": str(output), "method": cfg.method, "levels": list(cfg.levels), "latent_dim": result.latent_dim,
            "gaussians": result.gaussians.num, "unseen": result.unseen, "pruned": result.pruned,
            "without_language": result.without_language, "iterations": result.iterations,

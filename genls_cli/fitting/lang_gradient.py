@@ -87,3 +87,18 @@ class GradientFitter:
         """(N, L, k) normalised."""
         with torch.no_grad():
             return normalize_levels(self.z.detach(), self.L).reshape(self.geom.num, self.L, self.k)
+
+
+def fit_gradient(geom: FrozenGeometry, views: Sequence[ViewTargets], cfg: "LangConfig", iterations: int,
+                 init: torch.Tensor | None = None, progress=None) -> tuple[torch.Tensor, float | None]:
+    """``iterations`` GradientFitter steps from ``init`` (or the random start): the (N, L, k)
+    normalised latents and the mean loss of the last 100 steps (None without steps)."""
+    fitter = GradientFitter(geom, views, cfg, init=init)
+    recent: list[float] = []
+    for it in range(iterations):
+        info = fitter.step()
+        recent.append(info["loss"])
+        del recent[:-100]
+        if progress and ((it + 1) % 10 == 0 or it + 1 == iterations):
+            progress("gradient", it + 1, iterations)
+    return fitter.latents(), (sum(recent) / len(recent) if recent else None)
