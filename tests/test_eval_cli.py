@@ -127,7 +127,8 @@ def test_bad_label_inputs_fail_with_one_clear_line(planted, tmp_path):
 def test_pca_viz_colours_match_a_numpy_pca(planted, tmp_path):
     import cv2
 
-    from genls_cli.formats.ply import SH_C0, read_ply
+    from genls_cli.formats.ply import read_ply
+    from genls_cli.ops.sh import SH_C0
     from genls_cli.models.autoencoder import decode, load_autoencoder
 
     out = tmp_path / "pca"
