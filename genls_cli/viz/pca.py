@@ -175,7 +175,7 @@ class PcaVizSettings:
 
 
 def _levels(s: PcaVizSettings, cloud: GaussianCloud) -> tuple[str, ...]:
-    from genls_cli.formats.ply import LEVELS
+    from genls_cli.choices import LEVELS
 
     if s.level is None:
         return cloud.levels
