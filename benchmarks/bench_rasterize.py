@@ -30,7 +30,7 @@ GARDEN = ROOT / "tests" / "data" / "test_garden.npz"
 
 
 def garden(channels: int):
-    from genls_cli.selfcheck.scenes import garden_npz
+    from genls_cli.selfcheck.workloads import garden_npz
 
     scene, viewmat, K, w, h = garden_npz(GARDEN, channels=channels)
     return tuple(scene), viewmat, K, w, h

@@ -78,7 +78,7 @@ class Stage:
 
 def check_config(cfg: DemoConfig, overwrite: bool = False) -> None:
     """The flags and the output folder, before any work."""
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
 
     out, sam = Path(cfg.out_dir), cfg.sam_checkpoint
     check_outputs(dirs=[out], reads=[sam])

@@ -14,25 +14,6 @@ PKG = Path(__file__).resolve().parents[1] / "genls_cli"
 COMMANDS = PKG / "commands"
 MAX_BODY = 40  # lines of a function body in genls_cli/commands/, signature and docstring not counted
 
-# Command modules that still hold logic and are being thinned elsewhere (tracker issue 15). The
-# coordinator empties this list as those branches land; nothing may be added to it. Of these,
-# only query and fit_rgb exceed MAX_BODY today.
-THICK_COMMANDS_ALLOWED = {
-    "fit_rgb",  # commands/fit_rgb.py + genls_cli/fitting/
-    "fit_lang",  # commands/fit_lang.py + genls_cli/fitting/
-    "ae_pretrain",  # commands/ae_pretrain.py + genls_cli/ae/
-    "ae_ablate",  # commands/ae_ablate.py + genls_cli/ae/
-    "_ae",  # commands/_ae.py, the ae-* commands' shared flags
-}
-
-# Module-name collisions that exist today, each owned by another branch; the coordinator empties
-# this as they are renamed. Keys: the repeated name; values: exactly the files that share it.
-NAME_CLASHES_ALLOWED = {
-    "report": {"evaluation/report.py", "selfcheck/report.py"},
-    "outputs": {"outputs.py", "query/outputs.py"},
-    "cameras": {"synth/cameras.py", "viewer/cameras.py"},
-    "scenes": {"selfcheck/scenes.py", "scenes/"},  # a module named like the scenes package
-}
 
 
 def body_lines(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
@@ -55,15 +36,11 @@ def test_body_lines_counts_from_the_first_statement_after_the_docstring():
 def test_command_functions_are_thin():
     offenders = []
     for path in sorted(COMMANDS.glob("*.py")):
-        if path.stem in THICK_COMMANDS_ALLOWED:
-            continue
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and body_lines(node) > MAX_BODY:
                 offenders.append(f"commands/{path.name}:{node.lineno} {node.name}: {body_lines(node)} lines")
     assert not offenders, (f"function bodies in genls_cli/commands/ over {MAX_BODY} lines (move the logic into "
                            "the library, docs/design.md \"Layers\"):\n" + "\n".join(offenders))
-    missing = sorted(m for m in THICK_COMMANDS_ALLOWED if not (COMMANDS / f"{m}.py").is_file())
-    assert not missing, f"allow-listed command modules that no longer exist (drop them from the list): {missing}"
 
 
 def _names() -> dict[str, set[str]]:
@@ -95,7 +72,4 @@ def test_module_names_are_unique():
             clash = clash | packages
         if clash:
             clashes[name] = clash
-    unexpected = {k: sorted(v) for k, v in clashes.items() if NAME_CLASHES_ALLOWED.get(k) != v}
-    assert not unexpected, f"module names used twice in genls_cli (rename one of each): {unexpected}"
-    gone = sorted(set(NAME_CLASHES_ALLOWED) - set(clashes))
-    assert not gone, f"allow-listed name clashes that are gone (drop them from NAME_CLASHES_ALLOWED): {gone}"
+    assert not clashes, f"module names used twice in genls_cli (rename one of each): {clashes}"

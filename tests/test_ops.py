@@ -11,8 +11,8 @@ import torch
 from genls_cli.ops import RasterOutput, check_inputs, kernels, rasterize, torch_backend
 from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.ops import constants as C
-from genls_cli.selfcheck.scenes import garden_npz, random_scene
-from genls_cli.selfcheck.scenes import test_camera as camera
+from genls_cli.selfcheck.workloads import garden_npz, random_scene
+from genls_cli.selfcheck.workloads import test_camera as camera
 
 CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")

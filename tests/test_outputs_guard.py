@@ -20,7 +20,7 @@ import pytest
 from conftest import MEMORY_LIMIT, assert_one_line_error, run_genls
 from genls_cli.errors import GenlsError
 from genls_cli.formats.atomic import StagedFiles, atomic_path, partial_path, remove_stale_partials
-from genls_cli.outputs import check_outputs
+from genls_cli.output_guard import check_outputs
 
 TINY_CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]
 

@@ -19,9 +19,9 @@ from conftest import ROOT
 from genls_cli.ops import torch_backend
 from genls_cli.ops.build import load_cpu_kernels
 from genls_cli.selfcheck import checks, cli, gsplat_compare
-from genls_cli.selfcheck.report import Report
-from genls_cli.selfcheck.scenes import GARDEN_POINTS, garden_like, garden_npz, random_gaussians, random_scene
-from genls_cli.selfcheck.scenes import test_camera as camera
+from genls_cli.selfcheck.table import Report
+from genls_cli.selfcheck.workloads import GARDEN_POINTS, garden_like, garden_npz, random_gaussians, random_scene
+from genls_cli.selfcheck.workloads import test_camera as camera
 
 CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")

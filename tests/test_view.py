@@ -111,7 +111,7 @@ def test_selection_colours_keep_the_selected_and_fade_the_rest():
 def test_frustum_pose_is_the_camera_to_world_transform(lang_world):
     import viser.transforms as vtf
 
-    from genls_cli.viewer.cameras import pose_of, vertical_fov, viser_pose, world_up
+    from genls_cli.viewer.frusta import pose_of, vertical_fov, viser_pose, world_up
 
     cams = lang_world.scene.cameras
     rng = np.random.default_rng(0)

@@ -66,7 +66,7 @@ def quiet_on_other_ranks() -> Iterator[None]:
 
 def check_ae_outputs(files: list[Path], dirs: list[Path], scenes) -> None:
     """The outputs of a training command must not be, or lie in, the feature folders it reads."""
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
 
     check_outputs(files=files, dirs=dirs, reads=[f.path for s in scenes for f in s.files],
                   protect=[s.path for s in scenes])

@@ -68,7 +68,7 @@ def fit_lang(
     cfg = LangConfig(method=method.value, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,
                      min_coverage=min_coverage, prune_unseen=prune_unseen, seed=seed, backend=backend)
     cfg.check()
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
 
     check_outputs(files=[output], reads=[scene_ply, ae])
 

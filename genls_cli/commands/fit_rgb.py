@@ -72,7 +72,7 @@ def fit_rgb(
     Example: genls fit-rgb scenes/demo -o demo.ply --iterations 7000 --eval --json
     """
     from genls_cli.errors import GenlsError, require_dir
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
 
     root = require_dir(scene_dir, "scene directory")
     out = output or root / "scene.ply"

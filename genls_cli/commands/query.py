@@ -65,7 +65,7 @@ def query(
 
     Example: genls query demo_lang.ply "red teapot" "brown cup" --ae ae.safetensors -o teapot.ply
     """
-    from genls_cli.query.run import QueryRequest, run_query
+    from genls_cli.query.request import QueryRequest, run_query
 
     all_texts, lv = _check_flags(texts, stdin, threshold, levels, scene, views, out_dir, resolution, backend)
     req = QueryRequest(scene_lang, ae, all_texts, threshold, lv,

@@ -263,7 +263,7 @@ class EvalSettings:
     def check(self) -> None:
         """Every flag and file, before any work: one-line errors, nothing written."""
         from genls_cli.errors import require_dir, require_file
-        from genls_cli.outputs import check_outputs
+        from genls_cli.output_guard import check_outputs
 
         self.constants.check()
         require_file(self.ply, "PLY file")

@@ -39,7 +39,7 @@ def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | No
     (after writing the checkpoint and the PLY) when the run is stopped."""
     from genls_cli.errors import Interrupted
     from genls_cli.formats.ply import write_ply
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
     from genls_cli.scenes import load_scene
     from genls_cli import signals
 

@@ -25,8 +25,8 @@ class KernelBuildError(RuntimeError):
 
 
 def cache_root() -> Path:
-    """The kernels' build root (see :mod:`genls_cli.cache`)."""
-    from genls_cli.cache import cache_dir
+    """The kernels' build root (see :mod:`genls_cli.cache_root`)."""
+    from genls_cli.cache_root import cache_dir
 
     return cache_dir("kernels")
 

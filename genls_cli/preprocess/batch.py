@@ -205,7 +205,7 @@ def _plan(s: PreprocessSettings, root: Path, shard: tuple[int, int] | None, log)
     """The cameras to compute (the selection less those done) and the run's Summary."""
     from genls_cli.formats.features import FEATURE_DIR
     from genls_cli.models.sam import check_checkpoint
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
     from genls_cli.scenes import load_scene
 
     check_checkpoint(s.sam_model, s.sam_checkpoint)

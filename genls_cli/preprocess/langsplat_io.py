@@ -20,7 +20,7 @@ def export_scene(scene_dir: str | Path, out_dir: str | Path, stems: list[str] | 
     if not files:
         raise GenlsError(f"{root}: no language_features/*.npz to export (run genls preprocess first)")
     out = Path(out_dir)
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
 
     check_outputs(files=[out / f"{f.stem}_{k}.npy" for f in files for k in "fs"], dirs=[out], reads=files)
     done = []
@@ -88,7 +88,7 @@ def import_features(scene_dir: str | Path, src_dir: str | Path, resolution: int 
     import fnmatch
 
     from genls_cli.formats.features import FEATURE_DIR
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
     from genls_cli.scenes import load_scene
     from genls_cli.scenes.scene import find_colmap_model
 

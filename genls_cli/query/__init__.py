@@ -9,7 +9,7 @@ Library API::
     rel = gaussian_relevancy(field, queries)                          # {level: (N, Q)}, 3D
     doc = run_query(QueryRequest(ply, ae, ["red teapot"]))           # all of `genls query`
 
-(``run_query`` and ``QueryRequest`` are in :mod:`genls_cli.query.run`; ``gaussian_relevancy`` in
+(``run_query`` and ``QueryRequest`` are in :mod:`genls_cli.query.request`; ``gaussian_relevancy`` in
 :mod:`genls_cli.query.selection`.) See :mod:`genls_cli.query.relevancy` (the rule), :mod:`genls_cli.query.maps` (2D),
 :mod:`genls_cli.query.selection` (3D, exact or through the cached low-rank features of
 :mod:`genls_cli.query.cache`).

@@ -116,7 +116,7 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
 
 def cache_dir() -> Path:
     """``$GENLS_QUERY_CACHE``, else ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``)."""
-    from genls_cli.cache import cache_dir as genls_cache_dir
+    from genls_cli.cache_root import cache_dir as genls_cache_dir
 
     return genls_cache_dir("query", "GENLS_QUERY_CACHE")
 

@@ -225,7 +225,7 @@ class TriangulationError(Exception):
 
 def cache_dir() -> Path:
     """``$GENLS_POINTS_CACHE``, else ``$GENLS_CACHE/points`` (default ``~/.cache/genls/points``)."""
-    from genls_cli.cache import cache_dir as genls_cache_dir
+    from genls_cli.cache_root import cache_dir as genls_cache_dir
 
     return genls_cache_dir("points", "GENLS_POINTS_CACHE")
 

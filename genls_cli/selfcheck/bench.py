@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 
 from genls_cli.ops import rasterize
-from genls_cli.selfcheck.report import time_ms
+from genls_cli.selfcheck.table import time_ms
 
 
 @dataclass

@@ -3,7 +3,7 @@ same five functions) against the CPU kernel, stage by stage from identical input
 the torch reference, end to end with gradients; hand-computed pixels; empty views; bad inputs.
 
 Each check returns a short detail string, raises AssertionError on a disagreement and
-:class:`genls_cli.selfcheck.report.Skip` when it does not apply.
+:class:`genls_cli.selfcheck.table.Skip` when it does not apply.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import numpy as np
 import torch
 
 from genls_cli.ops import kernels, rasterize, torch_backend
-from genls_cli.selfcheck.report import Skip
-from genls_cli.selfcheck.scenes import random_scene
-from genls_cli.selfcheck.scenes import test_camera as camera
+from genls_cli.selfcheck.table import Skip
+from genls_cli.selfcheck.workloads import random_scene
+from genls_cli.selfcheck.workloads import test_camera as camera
 
 FUNCTIONS = ("project_forward", "project_backward", "bin_tiles", "rasterize_forward", "rasterize_backward")
 

@@ -34,9 +34,9 @@ import torch
 from genls_cli.errors import GenlsError
 from genls_cli.ops import build
 from genls_cli.selfcheck import bench, checks, gsplat_compare
-from genls_cli.selfcheck.report import Report, log
-from genls_cli.selfcheck.scenes import GARDEN_POINTS, garden_like, garden_npz, random_gaussians, random_scene
-from genls_cli.selfcheck.scenes import test_camera as camera
+from genls_cli.selfcheck.table import Report, log
+from genls_cli.selfcheck.workloads import GARDEN_POINTS, garden_like, garden_npz, random_gaussians, random_scene
+from genls_cli.selfcheck.workloads import test_camera as camera
 
 CHECK_CHANNELS = (1, 3, 16, 19, 48, 70)  # every register path of the kernels and the generic one
 CHECK_SIZES = ((67, 45), (17, 9))  # partial edge tiles

@@ -125,7 +125,7 @@ def synthesize(out_dir: str | Path, preset: str = "tiny", seed: int = 0, format:
     ``clip_model``); returns the summary document ``genls synth --json`` prints."""
     import time
 
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
 
     spec = get_preset(preset)  # fail before any work on a bad preset, format or folder
     if format is not None:

@@ -25,7 +25,7 @@ import numpy as np
 
 from genls_cli.errors import GenlsError
 from genls_cli.viewer import colors as col
-from genls_cli.viewer.cameras import pose_of, vertical_fov, viser_pose, world_up
+from genls_cli.viewer.frusta import pose_of, vertical_fov, viser_pose, world_up
 from genls_cli.viewer.session import AUTO, ViewSession
 
 SPLATS = "/gaussians"

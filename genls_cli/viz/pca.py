@@ -195,7 +195,7 @@ def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m:
     from genls_cli.formats.atomic import StagedFiles
     from genls_cli.formats.images import encode_png
     from genls_cli.formats.ply import write_ply
-    from genls_cli.outputs import check_outputs
+    from genls_cli.output_guard import check_outputs
     from genls_cli.query.field import open_language_field
 
     s, start, out = settings, time.perf_counter(), Path(settings.output)

@@ -57,8 +57,8 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     """Answer ``req``: the document ``genls query`` prints ({"ply", "queries", "threshold",
     "levels", "negatives", "compete", "maps"} and "gaussians" (3D or -o) and/or "views" and
     "out_dir" (2D)). ``log`` gets progress and warnings, one line each."""
-    from genls_cli.cache import cache_dir
-    from genls_cli.outputs import check_outputs
+    from genls_cli.cache_root import cache_dir
+    from genls_cli.output_guard import check_outputs
     from genls_cli.query.outputs import selection_paths
 
     check_outputs(files=selection_paths(req.output, req.texts) if req.output is not None else [],
