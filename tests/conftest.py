@@ -65,6 +65,16 @@ def one_torch_thread():
         yield
 
 
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    """A `genls synth --preset tiny --seed 1` scene (COLMAP model with points), one per module."""
+    from genls_cli.synth import generate
+
+    out = tmp_path_factory.mktemp("synth") / "tiny"
+    generate(out, preset="tiny", seed=1)
+    return out
+
+
 @pytest.fixture(scope="session")
 def garden_path() -> Path:
     p = ROOT / "tests" / "data" / "test_garden.npz"

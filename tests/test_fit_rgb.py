@@ -24,15 +24,6 @@ from genls_cli.formats.ply import read_ply
 from genls_cli.scenes import load_scene
 
 
-@pytest.fixture(scope="module")
-def tiny_scene(tmp_path_factory):
-    from genls_cli.synth import generate
-
-    out = tmp_path_factory.mktemp("synth") / "tiny"
-    generate(out, preset="tiny", seed=1)
-    return out
-
-
 def test_short_fit_raises_test_psnr(tiny_scene):
     scene = load_scene(tiny_scene)
     trainer = RGBTrainer(scene, RGBConfig(iterations=300, densify_from=100, densify_until=250, densify_interval=50),

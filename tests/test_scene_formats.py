@@ -41,13 +41,7 @@ def ring_c2w(n: int, radius: float = 3.0) -> list[np.ndarray]:
             for i in range(n)]
 
 
-def quat_wxyz(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix to COLMAP's qw qx qy qz (written here, not taken from genls or pycolmap)."""
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    return np.array([w, x, y, z])
+from test_scenes import quat_wxyz_from_R as quat_wxyz  # noqa: E402  (rotation to COLMAP's quaternion, written independently)
 
 
 def write_colmap_text(root: Path, cameras: list[tuple[str, int, int, tuple]], images: list[tuple[str, int]],

@@ -17,9 +17,7 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -58,15 +56,6 @@ def terminate(proc: subprocess.Popen, seen: list[str] = ()) -> subprocess.Comple
     assert_one_line_error(done, "SIGTERM")
     assert "*** " not in done.stderr and "received at time" not in done.stderr, done.stderr  # no glog dump
     return done
-
-
-@pytest.fixture(scope="module")
-def tiny_scene(tmp_path_factory):
-    from genls_cli.synth import generate
-
-    out = tmp_path_factory.mktemp("synth") / "tiny"
-    generate(out, preset="tiny", seed=1)
-    return out
 
 
 # ---------------------------------------------------------------------------- in process: the deferral
