@@ -10,8 +10,8 @@ What counts as the path (docs/design.md, "Relevancy and queries"):
   and loading the autoencoder) is its own business and is listed, not counted;
 * not counted: module bodies (imports), method and property calls on genls objects (reading the
   LangField / Queries / MapRules the path carries), and the shared helpers errors.py (raising),
-  choices.py, lang_options.py (flag values), cache.py (the cache root from environment variables)
-  and outputs.py (the output guard every command runs).
+  choices.py, lang_options.py (flag values), cache_root.py (the cache root from environment variables)
+  and output_guard.py (the output guard every command runs).
 
 The path must pass through at most 8 files, and never come back to a file it left.
 """
@@ -33,7 +33,7 @@ from genls_cli.formats.ply import GaussianCloud, write_ply
 from genls_cli.models.autoencoder import LanguageAutoencoder, save_autoencoder
 
 ROOT = str(Path(genls_cli.__file__).resolve().parent) + os.sep
-NOT_COUNTED = {"errors.py", "choices.py", "lang_options.py", "cache.py", "outputs.py"}
+NOT_COUNTED = {"errors.py", "choices.py", "lang_options.py", "cache_root.py", "output_guard.py"}
 DECODER = ("models/autoencoder.py", "decode")
 TEXTS = ["red teapot", "brown cup"]
 
