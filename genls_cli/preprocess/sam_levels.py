@@ -19,7 +19,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-LEVELS = ("default", "s", "m", "l")
+from genls_cli.formats.features import FEATURE_LEVELS
+
+LEVELS = FEATURE_LEVELS  # the feature files' level order: default, s, m, l
 
 
 @dataclass
