@@ -21,7 +21,7 @@ from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps
 from genls_cli.query.cache import build_cache, scores
 from genls_cli.query.selection import gaussian_relevancy
-from genls_cli.query.outputs import localize
+from genls_cli.query.outputs import localization_point
 from genls_cli.scenes import make_camera
 from genls_cli.splats import Gaussians
 
@@ -157,7 +157,7 @@ def test_localization_is_the_argmax_of_the_30x30_mean():
     rel[22, 53] = 1.0  # its brightest pixel
     rel[5, 5] = 1.0  # a lone hot pixel: the highest raw value too, but a low mean
     other = np.full((60, 80), 0.02, np.float32)
-    loc = localize({"s": other, "m": rel})
+    loc = localization_point({"s": other, "m": rel})
     # reference: at (y, x) the mean over rows y-15..y+14, cols x-15..x+14 (the anchor of an even
     # kernel), the image mirrored at its borders without repeating the edge
     padded = np.pad(rel.astype(np.float64), ((15, 14), (15, 14)), mode="reflect")
@@ -416,7 +416,7 @@ def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):
         assert heat.shape == (cam.height, cam.width, 3) and mask.shape == (cam.height, cam.width)
         expect = maps[q["level"]][..., qi].numpy() > 0.5
         assert ((mask > 127) != expect).sum() <= 2  # same map, up to float noise at the threshold
-        loc = localize({lv: maps[lv][..., qi].numpy() for lv in maps})
+        loc = localization_point({lv: maps[lv][..., qi].numpy() for lv in maps})
         assert q["level"] == loc["level"] and q["point"] == loc["point"]
     # the localization point of an object name lands on that object when it is visible
     for q in view["queries"]:

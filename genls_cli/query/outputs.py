@@ -10,7 +10,7 @@ import numpy as np
 LOCALIZATION_FILTER = 30  # LERF: a 30x30 mean filter before the argmax
 
 
-def localize(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZATION_FILTER) -> dict:
+def localization_point(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZATION_FILTER) -> dict:
     """LERF's localization over levels, computed by the evaluation's implementation
     (:func:`genls_cli.evaluation.lerf.localize` on :func:`genls_cli.evaluation.filters.mean_filter`,
     LangSplat's 30x30 mean with reflected borders): the level whose smoothed relevancy has the

@@ -147,9 +147,9 @@ def _view_query(folder: Path, name: str, text: str, per: dict, threshold: float)
     import numpy as np
 
     from genls_cli.formats.images import write_png
-    from genls_cli.query.outputs import heatmap_rgb, localize
+    from genls_cli.query.outputs import heatmap_rgb, localization_point
 
-    loc = localize(per)
+    loc = localization_point(per)
     rel = per[loc["level"]]
     mask = rel > threshold
     heat_path, mask_path = folder / f"{name}.heatmap.png", folder / f"{name}.mask.png"
