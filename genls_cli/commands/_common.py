@@ -8,7 +8,6 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from genls_cli.backends import BACKENDS
 from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space, Start  # noqa: F401
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
 
@@ -41,15 +40,6 @@ MapsOpt = Annotated[Maps, typer.Option(
          "each rendered latent is normalised before decoding, text embeddings are normalised in float32. "
          "langsplat: LangSplat's evaluation as published (every pixel scored, latents decoded as rendered, "
          "in float32; CLIP text tower in fp16, embeddings normalised in fp16).")]
-
-
-def check_backend(backend: str) -> str:
-    """A --backend value, or the one-line error every rendering command gives for a bad one."""
-    from genls_cli.errors import GenlsError
-
-    if backend not in BACKENDS:
-        raise GenlsError(f"--backend {backend}: expected auto, torch, cpu or cuda")
-    return backend
 
 
 def parse_background(text: str) -> tuple[float, float, float]:

@@ -9,7 +9,7 @@ import typer
 
 from genls_cli.commands._common import (BackendOpt, ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
                                         DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, LevelsOpt, Maps, MapsOpt,
-                                        Protocol, ResolutionOpt, check_backend, console, emit_json, log,
+                                        Protocol, ResolutionOpt, console, emit_json, log,
                                         progress)
 
 _IN = "Inputs"
@@ -93,7 +93,6 @@ def evaluate(
     from genls_cli.evaluation.report import skipped_lines, summary_table, write_csv
     from genls_cli.evaluation.run import EvalSettings, Protocol as Constants, run_eval
 
-    check_backend(backend)
     constants = Constants(mean_filter=mean_filter, smooth_filter=smooth_filter, mask_threshold=mask_threshold,
                           ovs_threshold=threshold, stability=stability, min_area=min_area, max_area=max_area)
     settings = EvalSettings(ply=scene_ply, scene=scene, ae=ae, protocol=benchmark.value, labels=labels, levels=levels,

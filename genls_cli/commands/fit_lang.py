@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, LevelsOpt, Method, ResolutionOpt,
-                                        SeedOpt, check_backend, emit_json, log, progress)
+                                        SeedOpt, emit_json, log, progress)
 
 _FIT = "Fitting"
 _IO = "Views and output"
@@ -62,7 +62,6 @@ def fit_lang(
 
     require_dir(scene_dir, "scene directory")
     lv = parse_levels(levels or "s,m,l")
-    check_backend(backend)
     from genls_cli.fitting.lang import LangConfig
 
     cfg = LangConfig(method=method.value, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,

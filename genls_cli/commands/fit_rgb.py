@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, ResolutionOpt, SeedOpt, Start,
-                                        check_backend, emit_json, log, parse_background, progress)
+                                        emit_json, log, parse_background, progress)
 
 _TRAIN = "Training (3DGS defaults)"
 _DENSE = "Densification"
@@ -81,7 +81,6 @@ def fit_rgb(
     if resume and not ckpt.is_file():
         raise GenlsError(f"{ckpt}: no checkpoint to resume from")
     bg = parse_background(background)
-    check_backend(backend)
 
     from genls_cli.device import resolve_device
     from genls_cli.fitting.densify import DensifyConfig

@@ -9,7 +9,7 @@ import typer
 
 from genls_cli.lang_options import parse_views
 from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, Level, ResolutionOpt, SeedOpt, Space,
-                                        ViewsOpt, check_backend, emit_json, log, parse_background, progress)
+                                        ViewsOpt, emit_json, log, parse_background, progress)
 
 
 def pca_viz(
@@ -53,7 +53,6 @@ def pca_viz(
     from genls_cli.errors import GenlsError
     from genls_cli.viz.pca import PcaVizSettings, run_pca_viz
 
-    check_backend(backend)
     try:
         lo, hi = (float(v) for v in percentiles.split(","))
     except ValueError:

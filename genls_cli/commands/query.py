@@ -9,7 +9,7 @@ import typer
 
 from genls_cli.commands._common import (BackendOpt, ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
                                         DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, LevelsOpt, Maps, MapsOpt,
-                                        ResolutionOpt, ViewsOpt, check_backend, emit_json, log)
+                                        ResolutionOpt, ViewsOpt, emit_json, log)
 
 _REL = "Relevancy"
 _2D = "2D mode (rendered views)"
@@ -90,7 +90,6 @@ def _check_flags(texts, stdin: bool, threshold: float, levels, scene, views, out
     if scene is None and (views is not None or out_dir is not None or resolution is not None):
         flag = "--views" if views is not None else "--out-dir" if out_dir is not None else "--resolution"
         raise GenlsError(f"{flag} needs --scene SCENE_DIR (2D mode)")
-    check_backend(backend)
     all_texts = list(texts or [])
     queries_given = bool(all_texts)
     if all_texts:
