@@ -60,6 +60,18 @@ def vocabulary() -> list[str]:
     return [f"{c} {n}" for c in COLORS for n in NOUNS] + list(PARTS) + list(GROUPS)
 
 
+def vocabulary_autoencoder(clip, folder: Path, steps: int, kind: str):
+    """An autoencoder trained on the vocabulary's tiny-CLIP embeddings, saved in ``folder``:
+    (its path, the latents of the vocabulary's texts, which the benchmark fields are made of)."""
+    from genls_cli.models.autoencoder import encode, save_autoencoder
+
+    emb = clip.encode_text(vocabulary())
+    model = train_ae(emb, steps)
+    ae_path = folder / "ae.safetensors"
+    save_autoencoder(ae_path, model, {"kind": f"{kind}: vocabulary embeddings"})
+    return ae_path, encode(model, emb)
+
+
 def train_ae(emb: np.ndarray, steps: int, seed: int = 0):
     from genls_cli.ae.train import loss_terms
     from genls_cli.models.autoencoder import LanguageAutoencoder
@@ -250,17 +262,12 @@ def main() -> None:
         return
     if args.threads:
         torch.set_num_threads(args.threads)
-    from genls_cli.models.autoencoder import encode, save_autoencoder
     from genls_cli.models.clip import load_clip
 
     clip = load_clip("genls-tiny", None)
-    emb = clip.encode_text(vocabulary())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        model = train_ae(emb, args.ae_steps)
-        ae_path = tmp / "ae.safetensors"
-        save_autoencoder(ae_path, model, {"kind": "bench_query: vocabulary embeddings"})
-        mask_latents = encode(model, emb)
+        ae_path, mask_latents = vocabulary_autoencoder(clip, tmp, args.ae_steps, "bench_query")
         rows = [run_case(kind, args, ae_path, clip, mask_latents, tmp) for kind in args.cases.split(",")]
 
     print(f"\n{'latents':9s} {'N':>9s} {'read PLY':>9s} {'load':>6s} {'cache':>7s} {'cached':>7s} "

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from bench_query import QUERIES, make_cloud, make_latents, train_ae, vocabulary  # noqa: E402
+from bench_query import QUERIES, make_cloud, make_latents, vocabulary_autoencoder  # noqa: E402
 
 
 def run_size(n: int, args, ae_path: Path, mask_latents: np.ndarray, tmp: Path) -> dict:
@@ -102,16 +102,11 @@ def main() -> None:
     ap.add_argument("--ae-steps", type=int, default=300)
     ap.add_argument("-o", "--output", type=Path, default=ROOT / "benchmarks" / "results" / "bench_view.json")
     args = ap.parse_args()
-    from genls_cli.models.autoencoder import encode, save_autoencoder
     from genls_cli.models.clip import load_clip
 
-    emb = load_clip("genls-tiny", None).encode_text(vocabulary())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        model = train_ae(emb, args.ae_steps)
-        ae_path = tmp / "ae.safetensors"
-        save_autoencoder(ae_path, model, {"kind": "bench_view: vocabulary embeddings"})
-        mask_latents = encode(model, emb)
+        ae_path, mask_latents = vocabulary_autoencoder(load_clip("genls-tiny", None), tmp, args.ae_steps, "bench_view")
         rows = [run_size(int(n), args, ae_path, mask_latents, tmp) for n in args.sizes.split(",")]
     print(f"\n{'N':>9s} {'shown':>7s} {'load':>6s} {'(open':>6s} {'display':>7s} {'server)':>7s} {'cache':>7s} "
           f"{'cached':>7s} {'query':>6s} {'q->recolour':>11s} {'mode':>6s} {'MB':>5s}")
