@@ -18,14 +18,11 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 MAX_HEADER_BYTES = 100_000_000  # the safetensors library's own limit
 DTYPE_SIZES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
                "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
-_TORCH_NAMES = {torch.bool: "BOOL", torch.uint8: "U8", torch.int8: "I8", torch.int16: "I16", torch.float16: "F16",
-                torch.bfloat16: "BF16", torch.int32: "I32", torch.float32: "F32", torch.int64: "I64",
-                torch.float64: "F64"}
+_DTYPE_NAMES = {"bool": "BOOL", "uint8": "U8", "int8": "I8", "int16": "I16", "float16": "F16", "bfloat16": "BF16",
+                "int32": "I32", "float32": "F32", "int64": "I64", "float64": "F64"}
 
 
 @dataclass(frozen=True)
@@ -37,9 +34,10 @@ class TensorInfo:
         return f"{self.shape} {self.dtype}"
 
 
-def dtype_name(dtype: torch.dtype) -> str:
-    """safetensors' name of a torch dtype (F32 for torch.float32)."""
-    return _TORCH_NAMES.get(dtype, str(dtype))
+def dtype_name(dtype) -> str:
+    """safetensors' name of a torch or numpy dtype (F32 for torch.float32 and np.float32)."""
+    name = str(dtype).removeprefix("torch.")
+    return _DTYPE_NAMES.get(name, name)
 
 
 def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]]:
@@ -100,13 +98,14 @@ def _tensor(name: str, entry, data_bytes: int) -> TensorInfo:
     return TensorInfo(dtype, tuple(shape))
 
 
-def load_tensors(path: str | Path, names=None) -> dict[str, torch.Tensor]:
-    """The tensors (all, or ``names``) of a file whose header :func:`read_header` accepted.
+def load_tensors(path: str | Path, names=None, framework: str = "pt") -> dict:
+    """The tensors (all, or ``names``) of a file whose header :func:`read_header` accepted, as
+    torch tensors (``framework="pt"``) or numpy arrays (``"np"``: torch is not imported).
     Raises ValueError when the library cannot read them."""
     from safetensors import SafetensorError, safe_open
 
     try:
-        with safe_open(str(path), framework="pt", device="cpu") as f:
+        with safe_open(str(path), framework=framework, device="cpu") as f:
             return {k: f.get_tensor(k) for k in (f.keys() if names is None else names)}
     except (SafetensorError, OSError) as e:
         raise ValueError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None

@@ -31,7 +31,6 @@ into a scene PLY and query refuses a different autoencoder.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -42,14 +41,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from genls_cli import __version__
-from genls_cli.errors import GenlsError, require_file
-from genls_cli.formats.tensorfile import TensorInfo, dtype_name, load_tensors, read_header
+from genls_cli.errors import GenlsError
+from genls_cli.formats.tensorfile import TensorInfo, dtype_name
+from genls_cli.models.ae_file import (FORMAT, FORMAT_VERSION, architecture_args, check_weights, checkpoint_header, read_weights,  # noqa: F401
+                                     weights_sha256)
 from genls_cli.jsonable import json_default
 from genls_cli.models.autoencoder_spec import (DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM,
                                               MAX_WIDTH, NORMS)
 
-FORMAT = "genls-autoencoder"
-FORMAT_VERSION = 1
 _EPS = 1e-6
 
 
@@ -115,12 +114,7 @@ def _mlp(widths: list[int], norm: str) -> nn.Sequential:
 def build_autoencoder(config: Mapping[str, Any], device: str | torch.device | None = None) -> LanguageAutoencoder:
     """Rebuild the module from :meth:`LanguageAutoencoder.config` output. On ``device="meta"``
     it allocates nothing: its state dict gives the shapes the architecture needs."""
-    try:
-        args = dict(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
-                    encoder_dims=[int(d) for d in config["encoder_dims"]],
-                    decoder_dims=[int(d) for d in config["decoder_dims"]], norm=str(config.get("norm", "layer")))
-    except (KeyError, TypeError, ValueError, OverflowError) as e:
-        raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None
+    args = architecture_args(config)
     if device is None:
         return LanguageAutoencoder(**args)
     with torch.device(device):
@@ -128,18 +122,6 @@ def build_autoencoder(config: Mapping[str, Any], device: str | torch.device | No
 
 
 # --------------------------------------------------------------------------- weights digest
-
-def weights_sha256(state: Mapping[str, torch.Tensor]) -> str:
-    """sha256 of a state dict, defined in the module docstring (independent of metadata)."""
-    h = hashlib.sha256()
-    for name in sorted(state):
-        t = state[name].detach().to("cpu").contiguous()
-        h.update(name.encode("utf-8") + b"\0")
-        h.update(str(t.dtype).removeprefix("torch.").encode() + b"\0")
-        h.update(",".join(str(s) for s in t.shape).encode() + b"\0")
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
 
 def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
@@ -188,53 +170,8 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
 
     Every way the file can fail to be a genls autoencoder raises a one-line GenlsError.
     """
-    p, _, meta = _checkpoint_header(path)
-    return _read_tensors(p), meta
-
-
-def _checkpoint_header(path: str | Path) -> tuple[Path, dict[str, TensorInfo], dict[str, Any]]:
-    """(path, tensor shapes, metadata) of a genls autoencoder, from its header alone (checked
-    against the file's size: :mod:`genls_cli.formats.tensorfile`)."""
-    p = require_file(path, "autoencoder")
-    try:
-        infos, header = read_header(p)
-    except (ValueError, OSError) as e:
-        raise GenlsError(f"{p}: {_what_is_it(p)}, not a genls autoencoder (.safetensors): {e}") from None
-    if header.get("format") != FORMAT or "genls" not in header:
-        raise GenlsError(f"{p}: a safetensors file but not a genls autoencoder (no '{FORMAT}' metadata)")
-    try:
-        version = int(header.get("format_version", "0"))
-    except ValueError:
-        version = -1
-    if not 1 <= version <= FORMAT_VERSION:
-        raise GenlsError(f"{p}: genls autoencoder format version {header.get('format_version')!r} "
-                         f"is not supported by genls {__version__} (reads 1..{FORMAT_VERSION})")
-    try:
-        meta = json.loads(header["genls"])
-    except json.JSONDecodeError as e:
-        raise GenlsError(f"{p}: genls autoencoder metadata is not valid JSON ({e})") from None
-    if not isinstance(meta, dict) or not isinstance(meta.get("architecture"), dict):
-        raise GenlsError(f"{p}: genls autoencoder metadata has no architecture")
-    return p, infos, meta
-
-
-def _read_tensors(p: Path) -> dict[str, torch.Tensor]:
-    try:
-        return load_tensors(p)
-    except ValueError as e:
-        raise GenlsError(f"{p}: unreadable autoencoder weights ({e})") from None
-
-
-def _what_is_it(p: Path) -> str:
-    with open(p, "rb") as f:
-        head = f.read(8)
-    if head[:2] == b"PK":
-        return "a zip archive (a PyTorch .pt/.pth checkpoint?); genls never unpickles"
-    if head[:1] == b"\x80" and len(head) > 1 and 2 <= head[1] <= 5:
-        return "a Python pickle; genls never unpickles"
-    if not head:
-        return "an empty file"
-    return "not a safetensors file"
+    p, _, meta = checkpoint_header(path)
+    return read_weights(p), meta
 
 
 def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tuple[LanguageAutoencoder, dict[str, Any]]:
@@ -243,7 +180,7 @@ def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tu
     Rejects, with a one-line GenlsError, anything that is not a genls autoencoder, weights that
     do not fit the recorded architecture, and weights whose digest differs from the recorded one.
     """
-    p, infos, meta = _checkpoint_header(path)
+    p, infos, meta = checkpoint_header(path)
     try:
         skeleton = build_autoencoder(meta["architecture"], device="meta")  # shapes only, no memory
     except GenlsError as e:
@@ -257,14 +194,8 @@ def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tu
         if infos[name] != need:
             raise GenlsError(f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture "
                              f"needs {need.describe()}")
-    tensors = _read_tensors(p)
-    for name, t in tensors.items():
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise GenlsError(f"{p}: tensor {name} holds NaN or inf weights")
-    sha = weights_sha256(tensors)
-    if meta.get("weights_sha256") != sha:
-        raise GenlsError(f"{p}: weights sha256 {sha[:12]}… does not match the recorded "
-                         f"{str(meta.get('weights_sha256'))[:12]}… (file modified or corrupt)")
+    tensors = read_weights(p)
+    check_weights(p, tensors, meta)
     model = build_autoencoder(meta["architecture"])
     model.load_state_dict(tensors, strict=True)
     model.eval()

@@ -1,0 +1,115 @@
+"""The genls autoencoder file, read without torch: its header, its metadata and its weights
+digest (the module docstring of :mod:`genls_cli.models.autoencoder` defines the format).
+
+Both runtimes of an autoencoder start here: :func:`genls_cli.models.autoencoder.load_autoencoder`
+(the torch module: training, 2D maps, evaluation) and
+:func:`genls_cli.models.numpy_decoder.load_numpy_decoder` (the decoder as numpy arrays: 3D
+queries, which then never import torch).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from genls_cli import __version__
+from genls_cli.errors import GenlsError, require_file
+from genls_cli.formats.tensorfile import TensorInfo, load_tensors, read_header
+
+FORMAT = "genls-autoencoder"
+FORMAT_VERSION = 1
+
+
+def checkpoint_header(path: str | Path) -> tuple[Path, dict[str, TensorInfo], dict[str, Any]]:
+    """(path, tensor shapes, metadata) of a genls autoencoder, from its header alone (checked
+    against the file's size: :mod:`genls_cli.formats.tensorfile`)."""
+    p = require_file(path, "autoencoder")
+    try:
+        infos, header = read_header(p)
+    except (ValueError, OSError) as e:
+        raise GenlsError(f"{p}: {what_is_it(p)}, not a genls autoencoder (.safetensors): {e}") from None
+    if header.get("format") != FORMAT or "genls" not in header:
+        raise GenlsError(f"{p}: a safetensors file but not a genls autoencoder (no '{FORMAT}' metadata)")
+    try:
+        version = int(header.get("format_version", "0"))
+    except ValueError:
+        version = -1
+    if not 1 <= version <= FORMAT_VERSION:
+        raise GenlsError(f"{p}: genls autoencoder format version {header.get('format_version')!r} "
+                         f"is not supported by genls {__version__} (reads 1..{FORMAT_VERSION})")
+    try:
+        meta = json.loads(header["genls"])
+    except json.JSONDecodeError as e:
+        raise GenlsError(f"{p}: genls autoencoder metadata is not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("architecture"), dict):
+        raise GenlsError(f"{p}: genls autoencoder metadata has no architecture")
+    return p, infos, meta
+
+
+def read_weights(p: Path, framework: str = "pt") -> dict:
+    """All tensors of the checkpoint ``p`` (torch tensors, or numpy arrays with ``"np"``)."""
+    try:
+        return load_tensors(p, framework=framework)
+    except ValueError as e:
+        raise GenlsError(f"{p}: unreadable autoencoder weights ({e})") from None
+
+
+def what_is_it(p: Path) -> str:
+    with open(p, "rb") as f:
+        head = f.read(8)
+    if head[:2] == b"PK":
+        return "a zip archive (a PyTorch .pt/.pth checkpoint?); genls never unpickles"
+    if head[:1] == b"\x80" and len(head) > 1 and 2 <= head[1] <= 5:
+        return "a Python pickle; genls never unpickles"
+    if not head:
+        return "an empty file"
+    return "not a safetensors file"
+
+
+def weights_sha256(state: Mapping[str, Any]) -> str:
+    """sha256 of a state dict (torch tensors or numpy arrays: the same digest for the same
+    weights), as the module docstring of :mod:`genls_cli.models.autoencoder` defines it."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name]
+        if hasattr(t, "detach"):  # a torch tensor: its bytes through a uint8 view (bfloat16 too)
+            import torch
+
+            t = t.detach().to("cpu").contiguous()
+            dtype, shape, raw = str(t.dtype).removeprefix("torch."), t.shape, t.reshape(-1).view(torch.uint8).numpy()
+        else:
+            t = np.ascontiguousarray(t)
+            dtype, shape, raw = str(t.dtype), t.shape, t.reshape(-1).view(np.uint8)
+        h.update(name.encode("utf-8") + b"\0")
+        h.update(dtype.encode() + b"\0")
+        h.update(",".join(str(s) for s in shape).encode() + b"\0")
+        h.update(raw.tobytes())
+    return h.hexdigest()
+
+
+def check_weights(p: Path, tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> str:
+    """Refuse NaN/inf weights and weights whose digest is not the recorded one; returns it."""
+    for name, t in tensors.items():
+        a = t.detach().cpu().float().numpy() if hasattr(t, "detach") and t.is_floating_point() else np.asarray(t)
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise GenlsError(f"{p}: tensor {name} holds NaN or inf weights")
+    sha = weights_sha256(tensors)
+    if meta.get("weights_sha256") != sha:
+        raise GenlsError(f"{p}: weights sha256 {sha[:12]}… does not match the recorded "
+                         f"{str(meta.get('weights_sha256'))[:12]}… (file modified or corrupt)")
+    return sha
+
+
+def architecture_args(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The keyword arguments of :class:`genls_cli.models.autoencoder.LanguageAutoencoder` that
+    ``config`` (the checkpoint's "architecture") names, as ints and a norm name."""
+    try:
+        return dict(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
+                    encoder_dims=[int(d) for d in config["encoder_dims"]],
+                    decoder_dims=[int(d) for d in config["decoder_dims"]], norm=str(config.get("norm", "layer")))
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None

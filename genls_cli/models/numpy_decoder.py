@@ -1,0 +1,99 @@
+"""The autoencoder's decoder as numpy arrays: what a 3D query decodes latents with.
+
+A 3D query only decodes latents: no rendering, no gradients, no GPU needed. The decoder is
+Linear, ReLU, ..., Linear, then L2 normalisation (:class:`genls_cli.models.autoencoder.
+LanguageAutoencoder` builds it so for every norm setting), which numpy's BLAS runs as fast as
+torch does on a CPU. Loading it from the checkpoint with numpy alone spares a query the torch
+import (1.5 s of a 2-core machine, more than a warm 3D query of a million Gaussians takes;
+docs/design.md, "Relevancy and queries"). It gives the torch module's features to float32
+rounding (tests/test_query_speed.py compares them).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from genls_cli.errors import GenlsError
+from genls_cli.models.ae_file import architecture_args, check_weights, checkpoint_header, read_weights
+from genls_cli.models.autoencoder_spec import MAX_WIDTH
+
+BATCH = 4096  # rows per pass: the activations stay in cache (65536 rows run 1.8x slower)
+_EPS = 1e-6  # the torch module's F.normalize eps
+
+
+class NumpyDecoder:
+    """``layers`` = [(W (out, in) float32, b (out,) float32)], a ReLU between consecutive layers."""
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.layers = [(np.ascontiguousarray(W, np.float32), np.ascontiguousarray(b, np.float32)) for W, b in layers]
+        self.latent_dim = self.layers[0][0].shape[1]
+        self.feature_dim = self.layers[-1][0].shape[0]
+        self._wt = [np.ascontiguousarray(W.T) for W, _ in self.layers]  # h @ Wᵀ as a plain GEMM
+
+    @classmethod
+    def from_module(cls, ae) -> "NumpyDecoder":
+        """The decoder of a torch :class:`~genls_cli.models.autoencoder.LanguageAutoencoder`
+        (tests and in-process callers that hold the module)."""
+        import torch
+
+        mods = list(getattr(getattr(ae, "module", ae), "decoder", ()))
+        lin, acts = mods[0::2], mods[1::2]
+        if (not mods or len(lin) != len(acts) + 1 or not all(isinstance(m, torch.nn.Linear) for m in lin)
+                or not all(isinstance(m, torch.nn.ReLU) for m in acts)):
+            raise GenlsError("the autoencoder's decoder is not a chain of Linear and ReLU layers")
+        return cls([(m.weight.detach().float().cpu().numpy(), m.bias.detach().float().cpu().numpy()) for m in lin])
+
+    def __call__(self, z: np.ndarray, normalize: bool = True) -> np.ndarray:
+        """(n, k) latents -> (n, D) unit features, float32; with ``normalize`` each latent is
+        rescaled to unit length first (as :func:`genls_cli.models.autoencoder.decode` does)."""
+        z = np.asarray(z, np.float32)
+        out = np.empty((len(z), self.feature_dim), np.float32)
+        for s in range(0, len(z), BATCH):
+            out[s:s + BATCH] = self.raw(unit(z[s:s + BATCH]) if normalize else z[s:s + BATCH])
+        n = np.linalg.norm(out, axis=1, keepdims=True)
+        return np.divide(out, np.maximum(n, _EPS), out=out)
+
+    def raw(self, z: np.ndarray) -> np.ndarray:
+        """The last layer's output f(z), before the final L2 normalisation."""
+        h = z
+        for i, ((_, b), wt) in enumerate(zip(self.layers, self._wt)):
+            h = h @ wt
+            h += b
+            if i < len(self.layers) - 1:
+                np.maximum(h, 0.0, out=h)
+        return h
+
+
+def unit(z: np.ndarray) -> np.ndarray:
+    """Rows rescaled to unit length; zero rows stay zero."""
+    return z / np.maximum(np.linalg.norm(z, axis=-1, keepdims=True), 1e-9)
+
+
+def load_numpy_decoder(path: str | Path) -> tuple[NumpyDecoder, dict[str, Any]]:
+    """(the decoder of the genls autoencoder at ``path``, its metadata), read with numpy alone.
+    The same one-line GenlsErrors as :func:`genls_cli.models.autoencoder.load_autoencoder` for a
+    file that is not a genls autoencoder, weights that do not fit the recorded decoder, NaN
+    weights, and weights whose sha256 is not the recorded one."""
+    p, infos, meta = checkpoint_header(path)
+    try:
+        arch = architecture_args(meta["architecture"])
+    except GenlsError as e:
+        raise GenlsError(f"{p}: {e}") from None
+    widths = [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]]
+    if not all(1 <= w <= MAX_WIDTH for w in widths):
+        raise GenlsError(f"{p}: autoencoder widths must be positive integers up to {MAX_WIDTH}, got decoder {widths}")
+    need = {}
+    for i in range(len(widths) - 1):
+        need[f"decoder.{2 * i}.weight"] = (widths[i + 1], widths[i])
+        need[f"decoder.{2 * i}.bias"] = (widths[i + 1],)
+    for name, shape in need.items():
+        if name not in infos or infos[name].shape != shape or infos[name].dtype != "F32":
+            got = infos[name].describe() if name in infos else "missing"
+            raise GenlsError(f"{p}: tensor {name} is {got}, the recorded architecture needs {shape} F32")
+    arrays = read_weights(p, framework="np")
+    check_weights(p, arrays, meta)
+    return NumpyDecoder([(arrays[f"decoder.{2 * i}.weight"], arrays[f"decoder.{2 * i}.bias"])
+                         for i in range(len(widths) - 1)]), meta
