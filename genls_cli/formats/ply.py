@@ -23,6 +23,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -232,10 +233,10 @@ def check_declared_sizes(p: Path) -> None:
                          "it (a truncated file or a forged element count)")
 
 
-def check_values(p: Path, data, names: list[str], row: str = "vertex") -> None:
-    """Refuse values the float32 pipeline cannot use, naming the first bad ``row`` and property:
-    NaN or inf anywhere, a log scale whose exp overflows (> MAX_LOG_SCALE), a quaternion whose
-    norm is outside QUAT_NORM_RANGE. ``data[name]`` is the column of property ``name``."""
+def check_columns(p: Path, data, names: list[str], row: str = "vertex") -> None:
+    """Refuse NaN or inf in any column of ``names`` and a log scale whose exp overflows
+    (> MAX_LOG_SCALE), naming the first bad ``row`` (the lowest row; then the first property
+    name in sort order). ``data[name]`` is the column of property ``name``."""
     bad: list[tuple[int, str, str]] = []
     for name in names:
         col = np.asarray(data[name], np.float32)
@@ -250,6 +251,13 @@ def check_values(p: Path, data, names: list[str], row: str = "vertex") -> None:
     if bad:
         r, _, msg = min(bad)
         raise GenlsError(f"{p}: {row} {r}: {msg}")
+
+
+def check_values(p: Path, data, names: list[str], row: str = "vertex") -> None:
+    """Refuse values the float32 pipeline cannot use, naming the first bad ``row`` and property:
+    NaN or inf anywhere, a log scale whose exp overflows (:func:`check_columns`), a quaternion
+    whose norm is outside QUAT_NORM_RANGE. ``data[name]`` is the column of property ``name``."""
+    check_columns(p, data, names, row)
     rot = np.stack([np.asarray(data[f"rot_{i}"], np.float64) for i in range(4)], 1)
     norm = np.linalg.norm(rot, axis=1)
     lo, hi = QUAT_NORM_RANGE
@@ -264,6 +272,64 @@ def check_cloud_values(p: Path, cloud: GaussianCloud, row: str = "Gaussian") -> 
     """:func:`check_values` for Gaussians not read from a PLY (a checkpoint's)."""
     names, data = vertex_table(cloud)
     check_values(p, {name: data[:, i] for i, name in enumerate(names)}, names, row)
+
+
+GAUSSIAN_PROPERTIES = ("x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
+                       "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")
+
+
+def gaussian_layout(p: Path, names: list[str], n: int, allow_empty: bool = False) -> tuple[list[str], dict[str, list[str]]]:
+    """The checks of a vertex element's property names (and count ``n``) that make it a Gaussian
+    PLY: the required properties, f_rest properties of an SH degree 0-3 numbered from 0, at least
+    one vertex unless ``allow_empty``, ``lang_<level>_<i>`` of known levels numbered from 0 with
+    one latent size. Returns (the f_rest names in order, {level: its lang names in order}) with
+    the levels in LEVELS order."""
+    missing = [r for r in GAUSSIAN_PROPERTIES if r not in names]
+    if missing:
+        raise GenlsError(f"{p}: not a Gaussian PLY, missing properties {', '.join(missing)}")
+    n_rest = sum(1 for name in names if name.startswith("f_rest_"))
+    if n_rest not in F_REST_COUNTS:
+        raise GenlsError(f"{p}: {n_rest} f_rest properties; expected 0, 9, 24 or 45 (SH degree 0-3)")
+    rest_names = [f"f_rest_{i}" for i in range(n_rest)]
+    if any(r not in names for r in rest_names):
+        raise GenlsError(f"{p}: f_rest properties are not numbered 0..{n_rest - 1}")
+    if n == 0 and not allow_empty:
+        raise GenlsError(f"{p}: the PLY contains no Gaussians")
+
+    lang_idx: dict[str, list[int]] = {}
+    for name in names:
+        m = _LANG_RE.match(name)
+        if m:
+            level, i = m.group(1), int(m.group(2))
+            if level not in LEVELS:
+                raise GenlsError(f"{p}: property {name!r} names unknown level {level!r} (expected s, m, l)")
+            lang_idx.setdefault(level, []).append(i)
+    lang: dict[str, list[str]] = {}
+    for level in LEVELS:
+        if level not in lang_idx:
+            continue
+        idx = sorted(lang_idx[level])
+        if idx != list(range(len(idx))):
+            raise GenlsError(f"{p}: lang_{level}_* properties are not numbered 0..{len(idx) - 1}")
+        lang[level] = [f"lang_{level}_{i}" for i in idx]
+    dims = {len(v) for v in lang.values()}
+    if len(dims) > 1:
+        raise GenlsError(f"{p}: language levels have different latent sizes {sorted(dims)}")
+    return rest_names, lang
+
+
+def genls_meta(p: Path, comments: list[str], lang_dim: int) -> dict[str, str]:
+    """The ``genls key=value`` header comments (each comment as plyfile gives it: the text after
+    ``comment ``), refusing a ``lang_dim`` that is not the file's latent size (0: no latents)."""
+    meta: dict[str, str] = {}
+    for comment in comments:
+        parts = comment.split(None, 1)
+        if len(parts) == 2 and parts[0] == "genls" and "=" in parts[1]:
+            key, value = parts[1].split("=", 1)
+            meta[key.strip()] = decode_meta_value(value.strip())
+    if lang_dim and "lang_dim" in meta and meta["lang_dim"] != str(lang_dim):
+        raise GenlsError(f"{p}: header says lang_dim={meta['lang_dim']} but the file has {lang_dim} latent channels")
+    return meta
 
 
 def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
@@ -295,63 +361,21 @@ def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
                 f"{p}: property {name!r} has type {props[name].val_dtype if name in props else data.dtype[name]}"
                 ", expected float"
             )
-    required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
-    required += ["scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    missing = [r for r in required if r not in names]
-    if missing:
-        raise GenlsError(f"{p}: not a Gaussian PLY, missing properties {', '.join(missing)}")
-    n_rest = sum(1 for name in names if name.startswith("f_rest_"))
-    if n_rest not in F_REST_COUNTS:
-        raise GenlsError(f"{p}: {n_rest} f_rest properties; expected 0, 9, 24 or 45 (SH degree 0-3)")
-    rest_names = [f"f_rest_{i}" for i in range(n_rest)]
-    if any(r not in names for r in rest_names):
-        raise GenlsError(f"{p}: f_rest properties are not numbered 0..{n_rest - 1}")
-
     n = len(data)
-    if n == 0 and not allow_empty:
-        raise GenlsError(f"{p}: the PLY contains no Gaussians")
+    rest_names, lang_names = gaussian_layout(p, names, n, allow_empty)
 
     def cols(keys: list[str]) -> np.ndarray:
         if not keys:
             return np.zeros((n, 0), np.float32)
         return np.stack([np.asarray(data[k], np.float32) for k in keys], axis=1)
 
-    degree = F_REST_COUNTS[n_rest]
+    degree = F_REST_COUNTS[len(rest_names)]
     k = (degree + 1) ** 2
     sh = np.empty((n, k, 3), np.float32)
     sh[:, 0, :] = cols(["f_dc_0", "f_dc_1", "f_dc_2"])
     sh[:, 1:, :] = cols(rest_names).reshape(n, 3, k - 1).transpose(0, 2, 1)
-
-    lang_idx: dict[str, list[int]] = {}
-    for name in names:
-        m = _LANG_RE.match(name)
-        if m:
-            level, i = m.group(1), int(m.group(2))
-            if level not in LEVELS:
-                raise GenlsError(f"{p}: property {name!r} names unknown level {level!r} (expected s, m, l)")
-            lang_idx.setdefault(level, []).append(i)
-    lang: dict[str, np.ndarray] = {}
-    for level in LEVELS:
-        if level not in lang_idx:
-            continue
-        idx = sorted(lang_idx[level])
-        if idx != list(range(len(idx))):
-            raise GenlsError(f"{p}: lang_{level}_* properties are not numbered 0..{len(idx) - 1}")
-        lang[level] = cols([f"lang_{level}_{i}" for i in idx])
-    dims = {v.shape[1] for v in lang.values()}
-    if len(dims) > 1:
-        raise GenlsError(f"{p}: language levels have different latent sizes {sorted(dims)}")
-
-    meta: dict[str, str] = {}
-    for comment in ply.comments:
-        parts = comment.split(None, 1)
-        if len(parts) == 2 and parts[0] == "genls" and "=" in parts[1]:
-            key, value = parts[1].split("=", 1)
-            meta[key.strip()] = decode_meta_value(value.strip())
-    if lang and "lang_dim" in meta and meta["lang_dim"] != str(next(iter(dims))):
-        raise GenlsError(
-            f"{p}: header says lang_dim={meta['lang_dim']} but the file has {next(iter(dims))} latent channels"
-        )
+    lang = {level: cols(keys) for level, keys in lang_names.items()}
+    meta = genls_meta(p, ply.comments, next((len(v) for v in lang_names.values()), 0))
 
     check_values(p, data, names)
     cloud = GaussianCloud(
@@ -364,3 +388,130 @@ def read_ply(path: str | Path, allow_empty: bool = False) -> GaussianCloud:
         meta=meta,
     )
     return cloud
+
+
+# ---------------------------------------------------------------------------- the 3D query's read
+
+_FLOAT_TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+_CHUNK_BYTES = 1 << 22  # rows read at a time: a few MB stay in cache while their columns are copied out
+
+
+class QueryArrays(NamedTuple):
+    """What a 3D query reads of a language PLY (:func:`read_query_arrays`)."""
+
+    num: int
+    means: np.ndarray  # (N, 3) float32
+    lang: dict[str, np.ndarray]  # level -> (N, k) float32, levels in LEVELS order
+    meta: dict[str, str]
+
+
+@dataclass
+class _PlainHeader:
+    offset: int  # of the vertex data
+    count: int
+    properties: list[tuple[str, str]]  # (name, numpy dtype), in file order
+    comments: list[str]  # as plyfile gives them (the text after "comment "), before the element
+
+
+def _plain_header(p: Path) -> _PlainHeader | None:
+    """The header of a binary little-endian PLY whose one element is ``vertex`` with float or
+    double scalar properties only (what genls, 3DGS and most tools write), read line for line
+    the way plyfile reads it; None for any other header (read_ply then reads the file)."""
+    with open(p, "rb") as f:
+        head = f.read(MAX_READ_HEADER_BYTES)
+    if not head.startswith(b"ply\n"):
+        return None
+    at = head.find(b"\nend_header\n")
+    if at < 0:
+        return None
+    try:
+        lines = head[4:at].decode("ascii").split("\n")
+    except UnicodeDecodeError:
+        return None
+    fmt, count, props, comments = None, None, [], []
+    for raw in lines:
+        line = raw.strip()
+        keyword = line.split(None, 1)[0] if line else ""
+        fields = line[len(keyword) + 1:].strip().split()
+        if keyword == "comment":
+            if count is None:
+                comments.append(line[len(keyword) + 1:])
+        elif keyword == "format" and fmt is None and count is None:
+            fmt = fields
+        elif keyword == "element" and count is None and fmt is not None:
+            if len(fields) != 2 or fields[0] != "vertex" or not fields[1].isdigit():
+                return None
+            count = int(fields[1])
+        elif keyword == "property" and count is not None:
+            if len(fields) != 2 or fields[0] not in _FLOAT_TYPES:
+                return None
+            props.append((fields[1], _FLOAT_TYPES[fields[0]]))
+        else:
+            return None  # an empty line, obj_info, a second element, a list or integer property ...
+    if fmt != ["binary_little_endian", "1.0"] or count is None or len({n for n, _ in props}) != len(props):
+        return None
+    return _PlainHeader(at + len(b"\nend_header\n"), count, props, comments)
+
+
+def _read_columns(p: Path, head: _PlainHeader, groups: list[list[str]]) -> list[np.ndarray]:
+    """Float32 (N, len(g)) arrays of the property columns of each group ``g``, read in chunks of
+    rows; a run of properties adjacent in the file and of one type is copied as one block."""
+    dtype = np.dtype([(name, t) for name, t in head.properties])
+    where = {name: (i, dtype.fields[name][1], np.dtype(t)) for i, (name, t) in enumerate(head.properties)}
+    n, row = head.count, dtype.itemsize
+    outs = [np.empty((n, len(g)), np.float32) for g in groups]
+    runs = []  # (out, first column, columns, byte offset in a row, type)
+    for out, g in zip(outs, groups):
+        j = 0
+        while j < len(g):
+            i, off, t = where[g[j]]
+            m = 1
+            while j + m < len(g) and where[g[j + m]][0] == i + m and where[g[j + m]][2] == t:
+                m += 1
+            runs.append((out, j, m, off, t))
+            j += m
+    rows = max(1, _CHUNK_BYTES // row)
+    buf = np.empty(min(rows, n) * row, np.uint8)
+    with open(p, "rb", buffering=0) as f:
+        f.seek(head.offset)
+        for s in range(0, n, rows):
+            c = min(rows, n - s)
+            got = f.readinto(memoryview(buf)[:c * row])
+            if got != c * row:
+                raise GenlsError(f"{p}: truncated PLY ({s + got // row} of {n} vertices)")
+            for out, j, m, off, t in runs:
+                out[s:s + c, j:j + m] = np.ndarray((c, m), t, buf, off, (row, t.itemsize))
+    return outs
+
+
+def read_query_arrays(path: str | Path) -> QueryArrays:
+    """The means, the latents of each level and the genls metadata of a language PLY: what a 3D
+    query reads (the PLY sidecar, :mod:`genls_cli.formats.sidecar`), ten times faster than
+    :func:`read_ply` on a 1M-Gaussian file.
+
+    A binary little-endian PLY whose one element is ``vertex`` with float or double scalar
+    properties is read here, without plyfile: the header line by line, then the columns it
+    returns, chunk by chunk. It gets the same checks as read_ply, by the same functions: the
+    declared sizes (:func:`check_declared_sizes`), the property names (:func:`gaussian_layout`),
+    the header's lang_dim (:func:`genls_meta`) and finite values (:func:`check_columns`), the
+    last for the columns returned only: the SH, opacity, scale and rotation values a 3D query
+    never reads are not checked here, and read_ply checks them when the full cloud is needed
+    (``LangField.cloud``, e.g. ``genls query -o``). Any other PLY (ASCII, big endian, integer
+    or list properties, more elements ...) goes through read_ply, errors included.
+    """
+    p = require_file(path, "PLY file")
+    head = _plain_header(p)
+    if head is None:
+        cloud = read_ply(p)
+        return QueryArrays(cloud.num, cloud.means, dict(cloud.lang), dict(cloud.meta))
+    check_declared_sizes(p)
+    names = [name for name, _ in head.properties]
+    _, lang_names = gaussian_layout(p, names, head.count)
+    meta = genls_meta(p, head.comments, next((len(v) for v in lang_names.values()), 0))
+    groups = [["x", "y", "z"], *lang_names.values()]
+    means, *latents = _read_columns(p, head, groups)
+    arrays = [means, *latents]
+    if not all(np.isfinite(a).all() for a in arrays):
+        check_columns(p, {name: a[:, j] for g, a in zip(groups, arrays) for j, name in enumerate(g)},
+                      [name for g in groups for name in g])
+    return QueryArrays(head.count, means, dict(zip(lang_names, latents)), meta)

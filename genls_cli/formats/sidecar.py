@@ -2,9 +2,10 @@
 
 Parsing a 1M-Gaussian PLY (420 MB, 110 float properties a vertex) costs seconds on every call;
 a 3D query needs only the means (N, 3), the latents of each level (N, k) and the header
-metadata. The first read of a PLY goes through :func:`genls_cli.formats.ply.read_ply` (all its
-checks) and stores those arrays in ``FOLDER/<key>/``; later reads ``np.load(mmap_mode="r")``
-them (milliseconds).
+metadata. The first read of a PLY goes through :func:`genls_cli.formats.ply.read_query_arrays`
+(read_ply's checks of those columns and of the header, without plyfile: about 0.15 s for 1M
+Gaussians) and stores those arrays in ``FOLDER/<key>/`` as they are (contiguous float32, one
+write each); later reads ``np.load(mmap_mode="r")`` them (milliseconds).
 
 Key, and why it is safe: sha256 of (resolved path, device, inode, size, mtime_ns, ctime_ns).
 Any write to the file's content changes its ctime, and ctime cannot be set back from user space
@@ -76,7 +77,8 @@ def partial_digest(path: Path) -> str:
 
 def load_sidecar(ply: str | Path, folder: str | Path | None) -> Sidecar:
     """The PLY's sidecar from ``folder`` when present and valid, else built from the PLY (and
-    stored there unless ``folder`` is None). PLY errors are read_ply's GenlsErrors."""
+    stored there unless ``folder`` is None). PLY errors are read_query_arrays' GenlsErrors (those
+    of read_ply)."""
     ply = Path(ply)
     if folder is not None:
         where = Path(folder) / stat_key(ply)
@@ -84,10 +86,12 @@ def load_sidecar(ply: str | Path, folder: str | Path | None) -> Sidecar:
             return _load(ply, where)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # absent, damaged or stale: rebuilt below
-    from genls_cli.formats.ply import read_ply
+    from genls_cli.formats.ply import read_query_arrays
 
-    cloud = read_ply(ply)
-    car = Sidecar(ply, None, cloud.num, cloud.means, dict(cloud.lang), dict(cloud.meta), False)
+    num, means, lang, meta = read_query_arrays(ply)
+    for a in (means, *lang.values()):
+        a.flags.writeable = False  # as a loaded sidecar's
+    car = Sidecar(ply, None, num, means, lang, meta, False)
     if folder is not None:
         try:
             car.folder = _save(car, Path(folder) / stat_key(ply))
@@ -115,9 +119,10 @@ def _save(car: Sidecar, where: Path) -> Path:
     where.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=where.parent))
     try:
-        np.save(tmp / "means.npy", np.ascontiguousarray(car.means, np.float32))
+        # contiguous float32 already (read_query_arrays'): np.save writes each in one call, no copy
+        np.save(tmp / "means.npy", np.ascontiguousarray(car.means, np.float32), allow_pickle=False)
         for lv, v in car.lang.items():
-            np.save(tmp / f"lang_{lv}.npy", np.ascontiguousarray(v, np.float32))
+            np.save(tmp / f"lang_{lv}.npy", np.ascontiguousarray(v, np.float32), allow_pickle=False)
         doc = {"version": VERSION, "ply": str(car.path.resolve()), "digest": partial_digest(car.path),
                "num": car.num, "lang_dim": car.lang_dim, "levels": list(car.lang), "meta": car.meta}
         (tmp / "manifest.json").write_text(json.dumps(doc))
