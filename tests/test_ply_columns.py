@@ -129,7 +129,7 @@ def test_doubles_and_unrelated_properties(tmp_path, no_fallback):
     cols["lang_m_1"] = rng.standard_normal(n).astype("f4")
     cols["lang_m_2"] = rng.standard_normal(n).astype("f4")
     path = plyfile_write(tmp_path / "d.ply", cols, comments=("genls lang_dim=3", "made by hand", "genls a = b "))
-    raw = path.read_bytes().replace(b"property float y\n", b"comment on the element\nproperty float y\n", 1)
+    raw = path.read_bytes().replace(b"property float y\n", b"comment genls on_the_element=1\nproperty float y\n", 1)
     path.write_bytes(raw)
     assert_same_fast(path, no_fallback)
     got = read_query_arrays(path)
@@ -195,7 +195,8 @@ HOSTILE = {
     "inf in a mean": (lambda raw, body, names: _edit_value(raw, body, names, 4, "y", -np.inf), "vertex 4: y = -inf"),
     "NaN before another NaN": (lambda raw, body, names: _edit_value(
         _edit_value(raw, body, names, 9, "lang_s_0", np.nan), body, names, 3, "z", np.nan), "vertex 3: z = nan"),
-    "missing lang index": (lambda raw, body, names: raw.replace(b"property float lang_s_1\n", b"property float lang_s_9\n"),
+    "missing lang index": (lambda raw, body, names: raw.replace(b"property float lang_s_1\n",
+                                                                b"property float lang_s_9\n"),
                            "lang_s_* properties are not numbered 0..3"),
     "unknown level": (lambda raw, body, names: raw.replace(b"property float lang_m_0\n", b"property float lang_q_0\n"),
                       "unknown level 'q'"),
@@ -203,11 +204,13 @@ HOSTILE = {
                             "different latent sizes [3, 4]"),
     "header lang_dim": (lambda raw, body, names: raw.replace(b"genls lang_dim=4", b"genls lang_dim=8"),
                         "header says lang_dim=8"),
-    "missing required": (lambda raw, body, names: raw.replace(b"property float opacity\n", b"property float opacityx\n"),
+    "missing required": (lambda raw, body, names: raw.replace(b"property float opacity\n",
+                                                              b"property float opacityx\n"),
                          "missing properties opacity"),
     "f_rest count": (lambda raw, body, names: raw.replace(b"property float f_rest_8\n", b"property float g_rest_8\n"),
                      "8 f_rest properties"),
-    "f_rest numbering": (lambda raw, body, names: raw.replace(b"property float f_rest_0\n", b"property float f_rest_9\n"),
+    "f_rest numbering": (lambda raw, body, names: raw.replace(b"property float f_rest_0\n",
+                                                              b"property float f_rest_9\n"),
                          "f_rest properties are not numbered 0..8"),
     "no vertices": (lambda raw, body, names: raw[:body].replace(b"element vertex 25\n", b"element vertex 0\n"),
                     "no Gaussians"),
