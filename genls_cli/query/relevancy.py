@@ -21,7 +21,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from genls_cli.choices import Maps
 from genls_cli.lang_options import clean_queries
@@ -73,92 +72,110 @@ MAP_RULES = {
 
 @dataclass
 class Queries:
-    """Encoded queries and negatives (rows L2-normalised, float32, on one device)."""
+    """Encoded queries and negatives: rows L2-normalised, float32 numpy arrays (the 3D engine is
+    numpy; :meth:`tensors` gives them to the 2D maps' torch code)."""
 
     texts: list[str]
-    positives: torch.Tensor  # (Q, D)
-    negatives: torch.Tensor  # (M, D): canonical phrases, then extra negatives
+    positives: np.ndarray  # (Q, D)
+    negatives: np.ndarray  # (M, D): canonical phrases, then extra negatives
     negative_texts: list[str] = field(default_factory=list)
     compete: bool = False
     temperature: float = RELEVANCY_TEMPERATURE
+
+    @classmethod
+    def encode(cls, clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False,
+               text_dtype: str = "float32") -> "Queries":
+        """Encode the queries and negatives with ``clip`` (a :class:`genls_cli.models.clip.ClipEncoder`,
+        or the store of :func:`text_encoder`) in one text-tower call."""
+        texts, neg_texts = query_texts(texts, negatives)
+        emb = embed_texts(clip, texts + neg_texts, text_dtype)
+        return cls(texts, emb[:len(texts)], emb[len(texts):], neg_texts, compete)
 
     @property
     def num(self) -> int:
         return len(self.texts)
 
-    def to(self, device) -> "Queries":
-        return Queries(self.texts, self.positives.to(device), self.negatives.to(device), self.negative_texts,
-                       self.compete, self.temperature)
-
-    def margins_from_dots(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
+    def margins_from_dots(self, pos: np.ndarray, neg: np.ndarray) -> np.ndarray:
         """φ·q − max over q's negatives of φ·n, from dot products: pos (..., Q) with the queries,
         neg (..., M) with the negatives. Relevancy is sigmoid(τ · margin)."""
-        worst = neg.max(dim=-1, keepdim=True).values  # (..., 1)
+        worst = neg.max(axis=-1, keepdims=True)  # (..., 1)
         if self.compete:
             # the best competing query, per query; a text given twice does not compete with itself
             first_of = {t: i for i, t in reversed(list(enumerate(self.texts)))}
-            group = torch.tensor([first_of[t] for t in self.texts], device=pos.device)
-            uniq = torch.tensor(sorted(set(first_of.values())), device=pos.device)
+            group = np.array([first_of[t] for t in self.texts])
+            uniq = np.array(sorted(set(first_of.values())))
             if len(uniq) > 1:
                 pu = pos[..., uniq]
-                top2 = pu.topk(2, dim=-1)
-                first, second = top2.values[..., :1], top2.values[..., 1:2]
-                is_first = uniq[top2.indices[..., :1]] == group  # (..., Q)
-                worst = torch.maximum(worst, torch.where(is_first, second, first))
+                top = pu.argmax(axis=-1)[..., None]
+                first = np.take_along_axis(pu, top, axis=-1)
+                rest = pu.copy()
+                np.put_along_axis(rest, top, -np.inf, axis=-1)
+                second = rest.max(axis=-1, keepdims=True)
+                is_first = uniq[top] == group  # (..., Q)
+                worst = np.maximum(worst, np.where(is_first, second, first))
         return pos - worst
 
-    def scores_from_dots(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.temperature * self.margins_from_dots(pos, neg))
+    def relevancy(self, margins: np.ndarray) -> np.ndarray:
+        """sigmoid(τ · margin), float32 (as tanh: no overflow for any margin)."""
+        x = np.asarray(margins, np.float32) * np.float32(0.5 * self.temperature)
+        return (np.tanh(x) * np.float32(0.5) + np.float32(0.5)).astype(np.float32, copy=False)
 
-    def texts_matrix(self) -> torch.Tensor:
+    def scores_from_dots(self, pos: np.ndarray, neg: np.ndarray) -> np.ndarray:
+        return self.relevancy(self.margins_from_dots(pos, neg))
+
+    def texts_matrix(self) -> np.ndarray:
         """(Q + M, D): the queries, then the negatives."""
-        return torch.cat([self.positives, self.negatives])
+        return np.concatenate([self.positives, self.negatives])
 
-    def scores(self, features: torch.Tensor) -> torch.Tensor:
+    def scores(self, features: np.ndarray) -> np.ndarray:
         """(..., D) features -> (..., Q) relevancy in (0, 1)."""
-        f = features.to(self.positives.dtype)
+        f = np.asarray(features, np.float32)
         return self.scores_from_dots(f @ self.positives.T, f @ self.negatives.T)
 
+    def tensors(self, device) -> tuple:
+        """(positives, negatives) as float32 torch tensors on ``device``."""
+        import torch
 
-def embed_texts(clip, texts: Sequence[str], text_dtype: str = "float32",
-                device: str | torch.device = "cpu") -> torch.Tensor:
+        return torch.from_numpy(self.positives).to(device), torch.from_numpy(self.negatives).to(device)
+
+
+def embed_texts(clip, texts: Sequence[str], text_dtype: str = "float32") -> np.ndarray:
     """(n, D) float32 unit text embeddings, normalised in ``text_dtype`` (see :class:`MapRules`)."""
-    emb = torch.from_numpy(np.asarray(clip.encode_text(list(texts), text_dtype), np.float32)).to(device)
+    emb = np.asarray(clip.encode_text(list(texts), text_dtype), np.float32)
     if text_dtype == "float32":
-        emb = emb / emb.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        emb = emb / np.maximum(np.linalg.norm(emb, axis=-1, keepdims=True), 1e-12)
     return emb
 
 
-def encode_queries(clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False,
-                   device: str | torch.device = "cpu", text_dtype: str = "float32") -> Queries:
-    """Encode the queries and negatives with ``clip`` (a :class:`genls_cli.models.clip.ClipEncoder`)
-    in one text-tower call."""
-    texts = clean_queries(texts)
+def query_texts(texts: Sequence[str], negatives: Sequence[str] = ()) -> tuple[list[str], list[str]]:
+    """(the cleaned queries, the negatives: canonical phrases, then the extra ones)."""
     extra = [" ".join(str(n).split()) for n in negatives]
-    extra = [n for n in extra if n]
-    neg_texts = list(CANONICAL_PHRASES) + [n for n in extra if n not in CANONICAL_PHRASES]
-    emb = embed_texts(clip, texts + neg_texts, text_dtype, device)
-    return Queries(texts, emb[:len(texts)], emb[len(texts):], neg_texts, compete)
+    return clean_queries(texts), list(CANONICAL_PHRASES) + [n for n in extra if n and n not in CANONICAL_PHRASES]
 
 
-def encode_cached(texts: Sequence[str], negatives: Sequence[str], compete: bool, clip_model: str,
-                  clip_pretrained: str | None, device: str, rules: MapRules, folder) -> Queries:
-    """:func:`encode_queries` through the text-embedding store ``folder``
-    (:mod:`genls_cli.query.textcache`): texts seen before do not load CLIP at all."""
+def encode_queries(clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False,
+                   text_dtype: str = "float32") -> Queries:
+    """:meth:`Queries.encode`, as a function."""
+    return Queries.encode(clip, texts, negatives, compete, text_dtype)
+
+
+def text_encoder(clip_model: str, clip_pretrained: str | None, device: str, rules: MapRules, folder):
+    """The text-embedding store ``folder`` (:mod:`genls_cli.query.textcache`) in front of CLIP on
+    ``device`` ("auto" resolved): texts seen before do not load CLIP at all."""
+    from genls_cli.device import resolve_device
     from genls_cli.models.clip import load_clip
     from genls_cli.query.textcache import CachedTextEncoder
 
-    clip = CachedTextEncoder(lambda: load_clip(clip_model, clip_pretrained, device=device,
+    device = resolve_device(device)
+
+    return CachedTextEncoder(lambda: load_clip(clip_model, clip_pretrained, device=device,
                                                precision=rules.clip_precision),
                              clip_model, clip_pretrained, device, folder, precision=rules.clip_precision)
-    return encode_queries(clip, texts, negatives=negatives or (), compete=compete, device=device,
-                          text_dtype=rules.text_dtype)
 
 
 def queries_from_embeddings(texts: Sequence[str], positives, negatives, compete: bool = False) -> Queries:
     """Queries from precomputed embeddings (tests, or callers with their own text encoder)."""
-    p = torch.as_tensor(np.asarray(positives, np.float32))
-    n = torch.as_tensor(np.asarray(negatives, np.float32))
-    p = p / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    p, n = np.asarray(positives, np.float32), np.asarray(negatives, np.float32)
+    p = p / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-12)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     return Queries(list(texts), p, n, [], compete)

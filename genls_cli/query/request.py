@@ -7,8 +7,9 @@ The 3D path from the request to the decoder (docs/design.md, "Relevancy and quer
 module → :mod:`~genls_cli.query.field` (open the field: sidecar, autoencoder, sha256 check) →
 :mod:`~genls_cli.query.relevancy` (encode the texts, cached) → :mod:`~genls_cli.query.selection`
 (score every Gaussian) → :mod:`~genls_cli.query.cache` (stored features, groupings) →
-:mod:`~genls_cli.query.groups` (grouped levels) → :mod:`genls_cli.models.autoencoder` (decode);
-tests/test_query_path.py measures it.
+:mod:`~genls_cli.query.groups` (grouped levels) → :mod:`genls_cli.models.numpy_decoder` (decode);
+tests/test_query_path.py measures it. The path is numpy: with the texts' embeddings stored, a 3D
+query imports no torch.
 """
 
 from __future__ import annotations
@@ -67,19 +68,22 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     store = cache_dir("query", "GENLS_QUERY_CACHE")
     from genls_cli.query.field import open_language_field
-
-    # 3D: the means and latents from the PLY's memory-mapped sidecar
-    field = open_language_field(req.ply, req.ae, req.device, req.force, warn=lambda m: log(f"warning: {m}"),
-                                sidecar=store / "ply" if req.scene is None else None)
-    levels = field.check_levels(req.levels)
-    from genls_cli.query.relevancy import MapRules, encode_cached
+    from genls_cli.query.relevancy import MapRules, Queries, query_texts, text_encoder
+    from genls_cli.query.selection import plan_levels
 
     rules = MapRules.of(req.maps)
-    queries = encode_cached(req.texts, req.negatives, req.compete, req.clip_model, req.clip_pretrained,
-                            field.device, rules, store / "text")
+    encoder = text_encoder(req.clip_model, req.clip_pretrained, req.device, rules, store / "text")
+    with encoder.prefetch([t for part in query_texts(req.texts, req.negatives) for t in part], rules.text_dtype):
+        # while CLIP encodes new texts elsewhere: the field (3D: from its memory-mapped sidecar)
+        # and everything of the 3D query that does not depend on the texts
+        field = open_language_field(req.ply, req.ae, req.device, req.force, warn=lambda m: log(f"warning: {m}"),
+                                    sidecar=store / "ply" if req.scene is None else None)
+        levels = field.check_levels(req.levels)
+        plan = plan_levels(field, levels) if (req.scene is None or req.output is not None) and not req.exact else None
+    queries = Queries.encode(encoder, req.texts, req.negatives or (), req.compete, rules.text_dtype)
     found = {}
     if req.scene is None or req.output is not None:
-        found["gaussians"] = _query_3d(field, queries, levels, req, log)
+        found["gaussians"] = _query_3d(field, queries, levels, plan, req, log)
     if req.scene is not None:
         found["views"] = _query_2d(field, queries, levels, req, rules, log)
         found["out_dir"] = str(req.folder)
@@ -88,12 +92,12 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     return {**query_doc(req.ply, queries, req.threshold, levels, rules.name), **found}
 
 
-def _query_3d(field, queries, levels, req: QueryRequest, log) -> list[dict]:
+def _query_3d(field, queries, levels, plan, req: QueryRequest, log) -> list[dict]:
     from genls_cli.query.selection import gaussian_relevancy, select, write_selections
 
     t1 = time.perf_counter()
     info: dict = {}
-    rel = gaussian_relevancy(field, queries, levels, exact=req.exact, threshold=req.threshold, info=info)
+    rel = gaussian_relevancy(field, queries, levels, exact=req.exact, threshold=req.threshold, info=info, plan=plan)
     sels = select(rel, queries.texts, req.threshold)
     t2 = time.perf_counter()
     out = write_selections(field, sels, req.output)

@@ -9,15 +9,24 @@ keyed by sha256 of (text, CLIP model, weights identity, device type, precision, 
 torch versions). The weights' identity is the OpenCLIP tag (immutable), or a local file's
 resolved path, size, mtime and ctime, or "random" with the seed (random weights are seeded).
 An entry that does not load as a finite float32 vector is ignored and rewritten.
+
+A query with texts the store lacks encodes them in a child process (:meth:`CachedTextEncoder.prefetch`) while it
+opens its field: CLIP's imports (torch, open_clip, torchvision) take about 3 s of one core, the
+field's sidecar and grouping use the other. The child only fills the store; the query then reads
+it, and if the child failed, loads CLIP itself, so errors are reported as before.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
 import os
+import subprocess
+import sys
 from importlib import metadata
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -45,6 +54,7 @@ class CachedTextEncoder:
     def __init__(self, load: Callable, model: str, pretrained: str | None, device: str, folder: Path | None,
                  precision: str | None = None):
         self._load, self._clip = load, None
+        self._args = {"model": model, "pretrained": pretrained, "device": str(device), "precision": precision}
         dev = str(device).split(":")[0]
         if precision in (None, "auto"):
             precision = "fp16" if dev == "cuda" else "fp32"  # load_clip's default
@@ -64,6 +74,12 @@ class CachedTextEncoder:
             return None
         return v if v.dtype == np.float32 and v.ndim == 1 and np.isfinite(v).all() else None
 
+    def missing(self, texts: Sequence[str], normalize_in: str = "float32") -> list[str]:
+        """The texts the store has no embedding of."""
+        if self.folder is None:
+            return list(texts)
+        return [t for t in dict.fromkeys(texts) if self._get(t, normalize_in) is None]
+
     def encode_text(self, texts: Sequence[str], normalize_in: str = "float32") -> np.ndarray:
         rows = [self._get(t, normalize_in) for t in texts] if self.folder is not None else [None] * len(texts)
         miss = [i for i, r in enumerate(rows) if r is None]
@@ -79,6 +95,30 @@ class CachedTextEncoder:
             return np.asarray(self._clip.encode_text(list(texts), normalize_in), np.float32)
         return np.stack(rows)
 
+    @contextlib.contextmanager
+    def prefetch(self, texts: Sequence[str], normalize_in: str = "float32") -> Iterator[None]:
+        """Encode the ``texts`` the store lacks in a child process while the body runs; on exit
+        wait for it (and stop it if the body raised). Nothing runs when every text is stored or
+        there is no store."""
+        todo = self.missing(texts, normalize_in)
+        if not todo or self.folder is None:
+            yield
+            return
+        job = {**self._args, "folder": str(self.folder), "normalize_in": normalize_in, "texts": todo}
+        root = str(Path(__file__).resolve().parents[2])  # the genls_cli package's parent, for the child's path
+        env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        child = subprocess.Popen([sys.executable, "-m", "genls_cli.query.textcache"], stdin=subprocess.PIPE,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        try:
+            child.stdin.write(json.dumps(job).encode())
+            child.stdin.close()
+            yield
+            child.wait()
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+
     def _put(self, text: str, normalize_in: str, v: np.ndarray) -> None:
         if self.folder is None:
             return
@@ -90,3 +130,19 @@ class CachedTextEncoder:
                 np.save(tmp, np.ascontiguousarray(v, np.float32))
         except OSError:
             pass  # an unwritable cache only costs loading CLIP next time
+
+
+def _encode_job() -> int:
+    """The child of :meth:`CachedTextEncoder.prefetch`: a JSON job on stdin, the embeddings into the store."""
+    job = json.load(sys.stdin)
+    from genls_cli.models.clip import load_clip
+
+    enc = CachedTextEncoder(lambda: load_clip(job["model"], job["pretrained"], device=job["device"],
+                                              precision=job["precision"]),
+                            job["model"], job["pretrained"], job["device"], Path(job["folder"]), job["precision"])
+    enc.encode_text(job["texts"], job["normalize_in"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_encode_job())
