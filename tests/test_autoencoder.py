@@ -277,3 +277,18 @@ def test_ae_info_prints_the_metadata(tmp_path):
     assert doc["parameters"] == sum(p.numel() for p in LanguageAutoencoder().parameters())
     assert sha in proc.stderr.replace("\n", "")
     assert "1 scene(s), 64 features" in proc.stderr
+
+
+@pytest.mark.parametrize("norm", ["layer", "batch", "none"])
+def test_the_torch_free_file_checks_know_the_modules_state_dict(norm):
+    """ae_file.expected_tensors (what both loaders check a checkpoint's header against, before a
+    weight is read) names exactly the module's state dict; the weights digest is the same from
+    torch tensors and from numpy arrays."""
+    from genls_cli.formats.tensorfile import TensorInfo, dtype_name
+    from genls_cli.models.ae_file import architecture_args, expected_tensors
+
+    m = LanguageAutoencoder(in_dim=24, latent_dim=4, encoder_dims=[16, 8], decoder_dims=[8, 16], norm=norm)
+    state = m.state_dict()
+    got = expected_tensors(architecture_args(m.config()))
+    assert got == {k: TensorInfo(dtype_name(t.dtype), tuple(t.shape)) for k, t in state.items()}
+    assert weights_sha256({k: t.numpy() for k, t in state.items()}) == weights_sha256(state)

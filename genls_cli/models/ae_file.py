@@ -19,6 +19,7 @@ import numpy as np
 from genls_cli import __version__
 from genls_cli.errors import GenlsError, require_file
 from genls_cli.formats.tensorfile import TensorInfo, load_tensors, read_header
+from genls_cli.models.autoencoder_spec import MAX_WIDTH, NORMS
 
 FORMAT = "genls-autoencoder"
 FORMAT_VERSION = 1
@@ -82,7 +83,7 @@ def weights_sha256(state: Mapping[str, Any]) -> str:
             t = t.detach().to("cpu").contiguous()
             dtype, shape, raw = str(t.dtype).removeprefix("torch."), t.shape, t.reshape(-1).view(torch.uint8).numpy()
         else:
-            t = np.ascontiguousarray(t)
+            t = np.array(t, copy=None, order="C")  # (np.ascontiguousarray would make a 0-d array 1-d)
             dtype, shape, raw = str(t.dtype), t.shape, t.reshape(-1).view(np.uint8)
         h.update(name.encode("utf-8") + b"\0")
         h.update(dtype.encode() + b"\0")
@@ -106,10 +107,70 @@ def check_weights(p: Path, tensors: Mapping[str, Any], meta: Mapping[str, Any]) 
 
 def architecture_args(config: Mapping[str, Any]) -> dict[str, Any]:
     """The keyword arguments of :class:`genls_cli.models.autoencoder.LanguageAutoencoder` that
-    ``config`` (the checkpoint's "architecture") names, as ints and a norm name."""
+    ``config`` (the checkpoint's "architecture") names, as ints and a norm name, checked by
+    :func:`check_widths`."""
     try:
-        return dict(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
+        args = dict(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
                     encoder_dims=[int(d) for d in config["encoder_dims"]],
                     decoder_dims=[int(d) for d in config["decoder_dims"]], norm=str(config.get("norm", "layer")))
     except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None
+    check_widths(**args)
+    return args
+
+
+def check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm) -> None:
+    """Every width a positive integer up to MAX_WIDTH and a known norm, else a GenlsError."""
+    dims = [in_dim, latent_dim, *encoder_dims, *decoder_dims]
+    if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or not 1 <= d <= MAX_WIDTH for d in dims):
+        raise GenlsError(f"autoencoder widths must be positive integers up to {MAX_WIDTH}, got in {in_dim}, "
+                         f"latent {latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}")
+    if norm not in NORMS:
+        raise GenlsError(f"autoencoder norm {norm!r}: expected one of {', '.join(NORMS)}")
+
+
+def expected_tensors(arch: Mapping[str, Any]) -> dict[str, TensorInfo]:
+    """The state dict (names, dtypes, shapes) of a LanguageAutoencoder with the architecture
+    ``arch`` (:func:`architecture_args`): Linear, then norm (encoder only) and ReLU between layers
+    (tests/test_autoencoder.py compares it with the module's own state dict for every norm)."""
+    out: dict[str, TensorInfo] = {}
+
+    def mlp(prefix: str, widths: list[int], norm: str) -> None:
+        i = 0
+        for j in range(len(widths) - 1):
+            w_in, w_out = widths[j], widths[j + 1]
+            out[f"{prefix}.{i}.weight"], out[f"{prefix}.{i}.bias"] = TensorInfo("F32", (w_out, w_in)), TensorInfo("F32", (w_out,))
+            i += 1
+            if j == len(widths) - 2:
+                break
+            if norm in ("layer", "batch"):
+                for name in ("weight", "bias") + (("running_mean", "running_var") if norm == "batch" else ()):
+                    out[f"{prefix}.{i}.{name}"] = TensorInfo("F32", (w_out,))
+                if norm == "batch":
+                    out[f"{prefix}.{i}.num_batches_tracked"] = TensorInfo("I64", ())
+                i += 1
+            i += 1  # the ReLU
+
+    mlp("encoder", [arch["in_dim"], *arch["encoder_dims"], arch["latent_dim"]], arch["norm"])
+    mlp("decoder", [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]], "none")
+    return out
+
+
+def check_architecture(p: Path, infos: Mapping[str, TensorInfo], meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The checkpoint's architecture (:func:`architecture_args`) when its tensors, as the header
+    lists them, are exactly the ones it needs; else a one-line GenlsError. Nothing is allocated:
+    this runs before a weight is read."""
+    try:
+        arch = architecture_args(meta["architecture"])
+    except GenlsError as e:
+        raise GenlsError(f"{p}: {e}") from None
+    expected = expected_tensors(arch)
+    if set(infos) != set(expected):
+        missing, extra = sorted(set(expected) - set(infos)), sorted(set(infos) - set(expected))
+        raise GenlsError(f"{p}: weights do not fit the recorded architecture "
+                         f"(missing {missing[:3]}, unexpected {extra[:3]})")
+    for name, need in expected.items():
+        if infos[name] != need:
+            raise GenlsError(f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture "
+                             f"needs {need.describe()}")
+    return arch

@@ -42,12 +42,10 @@ from torch import nn
 
 from genls_cli import __version__
 from genls_cli.errors import GenlsError
-from genls_cli.formats.tensorfile import TensorInfo, dtype_name
-from genls_cli.models.ae_file import (FORMAT, FORMAT_VERSION, architecture_args, check_weights, checkpoint_header, read_weights,  # noqa: F401
-                                     weights_sha256)
+from genls_cli.models.ae_file import (FORMAT, FORMAT_VERSION, architecture_args, check_architecture,  # noqa: F401
+                                     check_weights, check_widths, checkpoint_header, read_weights, weights_sha256)
 from genls_cli.jsonable import json_default
-from genls_cli.models.autoencoder_spec import (DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM,
-                                              MAX_WIDTH, NORMS)
+from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM
 
 _EPS = 1e-6
 
@@ -63,12 +61,7 @@ class LanguageAutoencoder(nn.Module):
                  encoder_dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
                  decoder_dims: Sequence[int] = DEFAULT_DECODER_DIMS, norm: str = "layer") -> None:
         super().__init__()
-        dims = [in_dim, latent_dim, *encoder_dims, *decoder_dims]
-        if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or not 1 <= d <= MAX_WIDTH for d in dims):
-            raise GenlsError(f"autoencoder widths must be positive integers up to {MAX_WIDTH}, got in {in_dim}, "
-                             f"latent {latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}")
-        if norm not in NORMS:
-            raise GenlsError(f"autoencoder norm {norm!r}: expected one of {', '.join(NORMS)}")
+        check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm)
         self.in_dim = int(in_dim)
         self.latent_dim = int(latent_dim)
         self.encoder_dims = tuple(int(d) for d in encoder_dims)
@@ -181,19 +174,7 @@ def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tu
     do not fit the recorded architecture, and weights whose digest differs from the recorded one.
     """
     p, infos, meta = checkpoint_header(path)
-    try:
-        skeleton = build_autoencoder(meta["architecture"], device="meta")  # shapes only, no memory
-    except GenlsError as e:
-        raise GenlsError(f"{p}: {e}") from None
-    expected = {k: TensorInfo(dtype_name(t.dtype), tuple(t.shape)) for k, t in skeleton.state_dict().items()}
-    if set(infos) != set(expected):
-        missing, extra = sorted(set(expected) - set(infos)), sorted(set(infos) - set(expected))
-        raise GenlsError(f"{p}: weights do not fit the recorded architecture "
-                         f"(missing {missing[:3]}, unexpected {extra[:3]})")
-    for name, need in expected.items():
-        if infos[name] != need:
-            raise GenlsError(f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture "
-                             f"needs {need.describe()}")
+    check_architecture(p, infos, meta)  # before a weight is read
     tensors = read_weights(p)
     check_weights(p, tensors, meta)
     model = build_autoencoder(meta["architecture"])

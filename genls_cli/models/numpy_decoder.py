@@ -17,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from genls_cli.errors import GenlsError
-from genls_cli.models.ae_file import architecture_args, check_weights, checkpoint_header, read_weights
-from genls_cli.models.autoencoder_spec import MAX_WIDTH
+from genls_cli.models.ae_file import check_architecture, check_weights, checkpoint_header, read_weights
 
 BATCH = 4096  # rows per pass: the activations stay in cache (65536 rows run 1.8x slower)
 _EPS = 1e-6  # the torch module's F.normalize eps
@@ -56,6 +55,18 @@ class NumpyDecoder:
         n = np.linalg.norm(out, axis=1, keepdims=True)
         return np.divide(out, np.maximum(n, _EPS), out=out)
 
+    def dots(self, z: np.ndarray, texts: np.ndarray) -> np.ndarray:
+        """(n, T) dot products of the unit features of the latents z (n, k), each rescaled to unit
+        length first, with the rows of ``texts`` (T, D), a batch at a time: the (n, D) features
+        are never held (a million of them would take 2 GB)."""
+        z = np.asarray(z, np.float32)
+        tt = np.ascontiguousarray(np.asarray(texts, np.float32).T)
+        out = np.empty((len(z), tt.shape[1]), np.float32)
+        for s in range(0, len(z), BATCH):
+            f = self(z[s:s + BATCH])
+            out[s:s + BATCH] = f @ tt
+        return out
+
     def raw(self, z: np.ndarray) -> np.ndarray:
         """The last layer's output f(z), before the final L2 normalisation."""
         h = z
@@ -78,21 +89,8 @@ def load_numpy_decoder(path: str | Path) -> tuple[NumpyDecoder, dict[str, Any]]:
     file that is not a genls autoencoder, weights that do not fit the recorded decoder, NaN
     weights, and weights whose sha256 is not the recorded one."""
     p, infos, meta = checkpoint_header(path)
-    try:
-        arch = architecture_args(meta["architecture"])
-    except GenlsError as e:
-        raise GenlsError(f"{p}: {e}") from None
+    arch = check_architecture(p, infos, meta)  # before a weight is read
     widths = [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]]
-    if not all(1 <= w <= MAX_WIDTH for w in widths):
-        raise GenlsError(f"{p}: autoencoder widths must be positive integers up to {MAX_WIDTH}, got decoder {widths}")
-    need = {}
-    for i in range(len(widths) - 1):
-        need[f"decoder.{2 * i}.weight"] = (widths[i + 1], widths[i])
-        need[f"decoder.{2 * i}.bias"] = (widths[i + 1],)
-    for name, shape in need.items():
-        if name not in infos or infos[name].shape != shape or infos[name].dtype != "F32":
-            got = infos[name].describe() if name in infos else "missing"
-            raise GenlsError(f"{p}: tensor {name} is {got}, the recorded architecture needs {shape} F32")
     arrays = read_weights(p, framework="np")
     check_weights(p, arrays, meta)
     return NumpyDecoder([(arrays[f"decoder.{2 * i}.weight"], arrays[f"decoder.{2 * i}.bias"])
