@@ -138,7 +138,7 @@ def test_relevancy_is_lerfs_min_over_pairwise_softmax():
     feats, pos, neg = unit(rng.normal(size=(50, 8))), unit(rng.normal(size=(3, 8))), unit(rng.normal(size=(4, 8)))
     for compete in (False, True):
         q = queries_from_embeddings(["a", "b", "c"], pos, neg, compete=compete)
-        got = q.scores(torch.from_numpy(feats).float()).numpy()
+        got = q.scores(feats.astype(np.float32))
         for qi in range(3):
             others = [neg[j] for j in range(4)] + ([pos[j] for j in range(3) if j != qi] if compete else [])
             pairs = [np.exp(10 * feats @ pos[qi]) / (np.exp(10 * feats @ pos[qi]) + np.exp(10 * feats @ o))
@@ -147,8 +147,8 @@ def test_relevancy_is_lerfs_min_over_pairwise_softmax():
     # a text given twice does not compete with itself
     twice = queries_from_embeddings(["a", "b", "c", "a"], np.vstack([pos, pos[:1]]), neg, compete=True)
     once = queries_from_embeddings(["a", "b", "c"], pos, neg, compete=True)
-    f = torch.from_numpy(feats).float()
-    torch.testing.assert_close(twice.scores(f), once.scores(f)[:, [0, 1, 2, 0]])
+    f = feats.astype(np.float32)
+    np.testing.assert_allclose(twice.scores(f), once.scores(f)[:, [0, 1, 2, 0]], rtol=0, atol=1e-7)
 
 
 def test_localization_is_the_argmax_of_the_30x30_mean():
@@ -221,14 +221,14 @@ def test_canonical_phrases_alone_suffice_where_the_embedding_separates_names(lan
     are selected with IoU >= 0.8; the others are not, with perfect features either."""
     w = lang_world
     scores = entity_scores(w, w.field(), compete=False)
-    canon = torch.from_numpy(w.embed(CANONICAL_PHRASES))
+    canon = w.embed(CANONICAL_PHRASES)
     separable = set()
     for lv in "sml":
-        emb = torch.from_numpy(w.embed(w.levels[lv]))
+        emb = w.embed(w.levels[lv])
         ideal = queries_from_embeddings(w.levels[lv], emb, canon).scores(emb)  # rows: pixel's true name
         for i, name in enumerate(w.levels[lv]):
-            others = torch.cat([ideal[:i, i], ideal[i + 1:, i]])
-            if others.numel() == 0 or float(others.max()) < 0.5:
+            others = np.concatenate([ideal[:i, i], ideal[i + 1:, i]])
+            if others.size == 0 or float(others.max()) < 0.5:
                 separable.add((name, lv))
     print("\n" + _report(scores), "\n  separable:", sorted(separable))
     assert separable  # the groups of this scene are far apart in the tiny encoder
@@ -247,16 +247,16 @@ def test_3d_selection_finds_each_entitys_gaussians(lang_world):
     rel = gaussian_relevancy(field, q, exact=True)
     labels = w.gaussian_labels(field.cloud.means)
     for li, lv in enumerate("sml"):
-        has = field.has_language(lv).numpy()
+        has = field.has_language(lv)
         for e, name in enumerate(w.levels[lv]):
             known = labels[:, li] >= -1
-            sel = (rel[lv][:, w.names.index(name)].numpy() > 0.5) & known
+            sel = (rel[lv][:, w.names.index(name)] > 0.5) & known
             mine = (labels[:, li] == e) & has
             if mine.sum() < 10:
                 continue
             precision = (labels[sel, li] == e).mean()
             recall = sel[mine].mean()
-            share_known = sel.sum() / (rel[lv][:, w.names.index(name)].numpy() > 0.5).sum()
+            share_known = sel.sum() / (rel[lv][:, w.names.index(name)] > 0.5).sum()
             print(f"  {name:16s} {lv}: {sel.sum():5d} selected with ground truth ({share_known:.0%}), "
                   f"precision {precision:.3f}, recall {recall:.3f}")
             assert share_known > 0.6 and precision >= 0.9 and recall >= 0.8, (name, lv, precision, recall)
@@ -274,17 +274,18 @@ def test_cached_features_give_exact_selections_and_bounded_scores(lang_world):
     redone = total = 0
     for lv in field.levels:
         idx, m, bound = cache.margins(q, lv)
-        exact_margin = torch.logit(exact[lv][idx].double().clamp(1e-12, 1 - 1e-12)) / q.temperature
-        ok = (exact_margin - m.double()).abs() <= bound[:, None].double() + 1e-5
-        assert bool(ok[exact[lv][idx] < 0.999].all())  # (logit of a saturated float is not recoverable)
+        p = np.clip(exact[lv][idx].astype(np.float64), 1e-12, 1 - 1e-12)
+        exact_margin = np.log(p / (1 - p)) / q.temperature
+        ok = np.abs(exact_margin - m) <= bound[:, None] + 1e-5
+        assert ok[exact[lv][idx] < 0.999].all()  # (logit of a saturated float is not recoverable)
         approx, info = scores(cache, field, q, lv)
-        assert float((approx - exact[lv]).abs().max()) <= 10 / 4 * float(bound.max()) + 1e-4
+        assert float(np.abs(approx - exact[lv]).max()) <= 10 / 4 * float(bound.max()) + 1e-4
         checked, info = scores(cache, field, q, lv, threshold=0.5)
-        assert torch.equal(checked > 0.5, exact[lv] > 0.5)
+        assert np.array_equal(checked > 0.5, exact[lv] > 0.5)
         redone, total = redone + info["decoded_exactly"], total + info["latents"]
     assert 0 < redone < total  # some latents had to be decoded again, not all
     via_api = gaussian_relevancy(field, q, cache=cache, threshold=0.5)
-    assert all(torch.equal(via_api[lv] > 0.5, exact[lv] > 0.5) for lv in field.levels)
+    assert all(np.array_equal(via_api[lv] > 0.5, exact[lv] > 0.5) for lv in field.levels)
 
 
 # ---------------------------------------------------------------------------- fit-lang CLI
@@ -373,7 +374,7 @@ def test_query_cli_3d_writes_the_selection_and_a_summary(lang_world, tmp_path):
     rel = gaussian_relevancy(field, encode_queries(w.clip, texts, compete=True), exact=True)
     for qi, s in enumerate(doc["gaussians"]):
         best = max("sml", key=lambda lv: float(rel[lv][:, qi].max()))
-        sel = np.flatnonzero(rel[s["best_level"]][:, qi].numpy() > 0.5)
+        sel = np.flatnonzero(rel[s["best_level"]][:, qi] > 0.5)
         assert s["query"] == texts[qi] and s["best_level"] in "sml"
         assert float(rel[s["best_level"]][:, qi].max()) == pytest.approx(float(rel[best][:, qi].max()), abs=0.02)
         assert s["count"] == len(sel)  # the cached features select exactly what exact decoding does

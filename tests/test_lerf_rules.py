@@ -242,11 +242,11 @@ def test_langsplat_text_embeddings_are_normalised_in_fp16():
 
     clip16 = load_clip("genls-tiny", None, precision="fp16")
     texts = ["red teapot", "object", "a very long query about a chair"]
-    e16 = embed_texts(clip16, texts, "float16").numpy()
+    e16 = embed_texts(clip16, texts, "float16")
     ref = _langsplat_text(clip16, texts)
     np.testing.assert_allclose(e16, ref, rtol=2.0 ** -10, atol=0)  # at most one fp16 ulp (norm rounding)
     assert np.array_equal(e16, e16.astype(np.float16).astype(np.float32))  # fp16 values, widened
-    e32 = embed_texts(clip16, texts, "float32").numpy()
+    e32 = embed_texts(clip16, texts, "float32")
     assert np.allclose(np.linalg.norm(e32, axis=1), 1, atol=1e-6) and not np.array_equal(e16, e32)
 
 

@@ -283,8 +283,8 @@ def test_sidecar_and_query_field_serve_read_plys_arrays(tmp_path):
     assert field.levels == plain.levels == ref.levels and field.num == plain.num == 300
     np.testing.assert_array_equal(field.means, plain.cloud.means)
     for lv in plain.levels:
-        assert np.array_equal(field.latents(lv).numpy(), ref.lang[lv])
-        assert np.array_equal(field.latents(lv).numpy(), plain.latents(lv).numpy())
+        assert np.array_equal(field.latents(lv), ref.lang[lv])
+        assert np.array_equal(field.latents(lv), plain.latents(lv))
 
 
 def test_sidecar_build_refuses_a_bad_file_and_stores_nothing(tmp_path):

@@ -4,7 +4,7 @@ runs in-process under ``sys.setprofile`` and the genls_cli files it passes throu
 What counts as the path (docs/design.md, "Relevancy and queries"):
 
 * the *chain*: the frames on the stack when the decoder is entered
-  (``genls_cli/models/autoencoder.py: decode``), from the command function down;
+  (``genls_cli/models/numpy_decoder.py: NumpyDecoder.__call__``), from the command function down;
 * the *steps*: every call a chain frame makes into another genls_cli file before the decoder is
   reached, in time order; what a step does inside (e.g. open_language_field reading the sidecar
   and loading the autoencoder) is its own business and is listed, not counted;
@@ -34,7 +34,7 @@ from genls_cli.models.autoencoder import LanguageAutoencoder, save_autoencoder
 
 ROOT = str(Path(genls_cli.__file__).resolve().parent) + os.sep
 NOT_COUNTED = {"errors.py", "choices.py", "lang_options.py", "cache_root.py", "output_guard.py"}
-DECODER = ("models/autoencoder.py", "decode")
+DECODER = ("models/numpy_decoder.py", "__call__")
 TEXTS = ["red teapot", "brown cup"]
 
 
@@ -178,7 +178,7 @@ def test_3d_query_path_is_short_and_linear(tmp_path, monkeypatch, capsys, groupe
     path = got["path"]
     sys.stderr.write(f"\npath ({len(path)} files): {' -> '.join(path)}\nside trips: {got['side']}\n"
                      f"raw: {len(got['raw'])} segments, {len(set(got['raw']))} files\n")
-    assert path[0] == "commands/query.py" and path[-1] == "models/autoencoder.py"
+    assert path[0] == "commands/query.py" and path[-1] == "models/numpy_decoder.py"
     assert len(set(path)) == len(path), f"the path comes back to a file it left: {path}"
     assert len(path) <= 8, path
     assert ("query/groups.py" in path) == grouped  # the method the field's latents call for
@@ -186,3 +186,42 @@ def test_3d_query_path_is_short_and_linear(tmp_path, monkeypatch, capsys, groupe
     ref = _reference_counts(ply, ae, threshold)
     assert {g["query"]: g["count"] for g in doc["gaussians"]} == ref
     assert any(v > 0 for v in ref.values())
+
+
+@pytest.mark.parametrize("grouped", [False, True], ids=["feature-cache", "grouped"])
+def test_a_3d_query_process_never_imports_torch(tmp_path, grouped):
+    """The 3D engine is numpy: a whole `genls query` process imports no torch (1.5 s of a 2-core
+    machine). New texts are encoded by CLIP in a child process, which fills the text store while
+    the field opens; the next query reads the store and starts no child."""
+    from conftest import run_genls
+
+    ply, ae = _field(tmp_path, grouped)
+    store = tmp_path / "cache" / "text"
+    env = {"GENLS_QUERY_CACHE": str(tmp_path / "cache"), "PYTHONPROFILEIMPORTTIME": "1"}
+    args = ("query", ply, *TEXTS, "--ae", ae, "--clip-model", "genls-tiny", "--clip-pretrained", "none")
+
+    def imported(proc) -> set[str]:
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return {line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+
+    first = run_genls(*args, env=env)
+    stored = sorted(store.glob("*.npy"))
+    again = run_genls(*args, env=env)
+    assert "torch" not in imported(first) and "torch" not in imported(again)
+    # the texts were encoded (the queries and the 4 canonical phrases), not by this process: by its child
+    assert len(stored) == len(TEXTS) + 4
+    assert sorted(store.glob("*.npy")) == stored
+    assert json.loads(again.stdout)["gaussians"] == json.loads(first.stdout)["gaussians"]
+
+
+def test_a_failing_text_encoder_child_leaves_the_error_to_the_query(tmp_path):
+    """CLIP weights that do not load: the child fails silently, the query loads CLIP itself and
+    says what is wrong in one line, and nothing is stored."""
+    from conftest import assert_one_line_error, run_genls
+
+    ply, ae = _field(tmp_path, True)
+    missing = tmp_path / "nowhere" / "open_clip_pytorch_model.bin"
+    proc = run_genls("query", ply, *TEXTS, "--ae", ae, "--clip-model", "genls-tiny", "--clip-pretrained", missing,
+                     env={"GENLS_QUERY_CACHE": str(tmp_path / "cache")})
+    assert_one_line_error(proc, "--clip-pretrained", str(missing))
+    assert not list((tmp_path / "cache").glob("text/*.npy"))

@@ -1,5 +1,6 @@
-"""Fast 3D queries: the grouped evaluation's bound and selections against exact decoding, the
-careless shortcut it avoids, and the PLY sidecar's invalidation and repair."""
+"""Fast 3D queries: the numpy decoder against the torch module, the grouped evaluation's bound
+and selections against exact decoding, the careless shortcut it avoids, and the PLY sidecar's
+invalidation and repair."""
 
 from __future__ import annotations
 
@@ -12,105 +13,130 @@ import torch
 from genls_cli.formats.ply import GaussianCloud, write_ply
 from genls_cli.formats.sidecar import load_sidecar
 from genls_cli.models.autoencoder import LanguageAutoencoder
-from genls_cli.query.groups import TOLERANCE, decoder_layers, group_latents, grouped_scores, linearise, plan
+from genls_cli.models.numpy_decoder import NumpyDecoder, load_numpy_decoder
+from genls_cli.query.groups import TOLERANCE, group_latents, grouped_scores, linearise
 from genls_cli.query.maps import decode_map
 from genls_cli.query.relevancy import queries_from_embeddings
 
 
-def tiny_decoder(seed: int = 0) -> LanguageAutoencoder:
+def tiny_decoder(seed: int = 0) -> NumpyDecoder:
     torch.manual_seed(seed)
     ae = LanguageAutoencoder(in_dim=64, latent_dim=8, encoder_dims=[32, 16], decoder_dims=[16, 32, 64])
-    return ae.eval()
+    return NumpyDecoder.from_module(ae.eval())
 
 
-def clustered_latents(n_centres: int, per: int, spread: float, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    c = torch.nn.functional.normalize(torch.randn(n_centres, 8, generator=g), dim=1)
-    z = c.repeat_interleave(per, 0) + spread * torch.randn(n_centres * per, 8, generator=g)
-    return torch.nn.functional.normalize(z, dim=1)
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
 
 
-def exact_margins(ae, z, q):
-    f = decode_map(ae, z)
+def clustered_latents(n_centres: int, per: int, spread: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    c = unit_rows(rng.standard_normal((n_centres, 8)))
+    return unit_rows(np.repeat(c, per, 0) + spread * rng.standard_normal((n_centres * per, 8)))
+
+
+def exact_margins(dec, z, q):
+    f = dec(z)
     return q.margins_from_dots(f @ q.positives.T, f @ q.negatives.T)
 
 
 def queries(seed: int, compete: bool = False):
-    g = torch.Generator().manual_seed(seed)
-    return queries_from_embeddings(["a", "b", "c"], torch.randn(3, 64, generator=g), torch.randn(4, 64, generator=g),
+    rng = np.random.default_rng(seed)
+    return queries_from_embeddings(["a", "b", "c"], rng.standard_normal((3, 64)), rng.standard_normal((4, 64)),
                                    compete=compete)
+
+
+def test_numpy_decoder_gives_the_torch_modules_features(tmp_path):
+    """The 3D engine's decoder (numpy, loaded without torch) against the torch module through
+    decode_map, on a checkpoint file; and the same one-line refusal of a modified file."""
+    from genls_cli.errors import GenlsError
+    from genls_cli.models.autoencoder import load_autoencoder, save_autoencoder
+
+    torch.manual_seed(0)
+    path = tmp_path / "ae.safetensors"
+    sha = save_autoencoder(path, LanguageAutoencoder(in_dim=64, latent_dim=8, encoder_dims=[32], decoder_dims=[16, 32]))
+    dec, meta = load_numpy_decoder(path)
+    ae, _ = load_autoencoder(path)
+    z = np.random.default_rng(1).standard_normal((5000, 8)).astype(np.float32)
+    z[:3] = 0.0  # zero latents stay zero before decoding, as in decode(normalize=True)
+    ref = decode_map(ae, torch.from_numpy(z)).numpy()
+    got = dec(z)
+    assert meta["weights_sha256"] == sha and got.dtype == np.float32 and got.shape == (5000, 64)
+    assert float(np.abs(got - ref).max()) < 1e-6
+    raw = bytearray(path.read_bytes())
+    raw[-5] ^= 0xFF  # one weight byte: the digest no longer matches
+    path.write_bytes(bytes(raw))
+    for load in (load_numpy_decoder, load_autoencoder):
+        with pytest.raises(GenlsError, match="does not match the recorded"):
+            load(path)
 
 
 def test_remainder_bound_holds_against_the_decoder():
     """|t·f(u) − (t·f(v) + y_0·δ)| ≤ E_t and |f(u)| within E_f of the linear norm, for members
     anywhere in the ball, including its rim, where neurons switch."""
-    ae = tiny_decoder()
-    layers = decoder_layers(ae)
-    g = torch.Generator().manual_seed(3)
-    centres = torch.nn.functional.normalize(torch.randn(40, 8, generator=g), dim=1)
-    T = torch.nn.functional.normalize(torch.randn(5, 64, generator=g), dim=1)
+    dec = tiny_decoder()
+    rng = np.random.default_rng(3)
+    centres = unit_rows(rng.standard_normal((40, 8)))
+    T = unit_rows(rng.standard_normal((5, 64)))
     for rho in (1e-3, 1e-2, 5e-2):
-        radii = torch.full((40,), rho)
-        lin = linearise(layers, centres, radii, T)
+        radii = np.full(40, rho, np.float32)
+        lin = linearise(dec.layers, centres, radii, T)
         for _ in range(5):
-            d = torch.randn(40, 8, generator=g)
-            d = d / d.norm(dim=1, keepdim=True) * rho * torch.rand(40, 1, generator=g).sqrt()
-            with torch.no_grad():
-                f = ae.decoder(centres + d).double()
-            pred = lin["base"] + torch.einsum("ck,ckt->ct", d, lin["grad"])
-            err = ((f @ T.double().T) - pred.double()).abs()
-            assert bool((err <= lin["err"].double() + 1e-5).all()), float((err - lin["err"]).max())
-            sq = (lin["sq"] + 2 * (lin["lin"] * d).sum(1)).double()
-            sq_hi = sq + lin["quad"].double() * (d * d).sum(1).double()
-            fn = f.norm(dim=1)
-            assert bool((fn >= sq.clamp_min(0).sqrt() - lin["norm_err"].double() - 1e-5).all())
-            assert bool((fn <= sq_hi.sqrt() + lin["norm_err"].double() + 1e-5).all())
+            d = rng.standard_normal((40, 8))
+            d = (d / np.linalg.norm(d, axis=1, keepdims=True) * rho * np.sqrt(rng.random((40, 1)))).astype(np.float32)
+            f = dec.raw(centres + d).astype(np.float64)
+            pred = lin["base"] + np.einsum("ck,ckt->ct", d, lin["grad"])
+            err = np.abs(f @ T.T.astype(np.float64) - pred)
+            assert (err <= lin["err"] + 1e-5).all(), float((err - lin["err"]).max())
+            sq = lin["sq"] + 2 * (lin["lin"] * d).sum(1).astype(np.float64)
+            sq_hi = sq + lin["quad"] * (d * d).sum(1)
+            fn = np.linalg.norm(f, axis=1)
+            assert (fn >= np.sqrt(np.maximum(sq, 0)) - lin["norm_err"] - 1e-5).all()
+            assert (fn <= np.sqrt(sq_hi) + lin["norm_err"] + 1e-5).all()
 
 
 @pytest.mark.parametrize("compete", [False, True])
 def test_grouped_selection_equals_exact_and_scores_within_tolerance(compete):
-    ae = tiny_decoder(1)
-    z = torch.cat([clustered_latents(30, 40, 3e-5, 1), clustered_latents(200, 1, 0.0, 2)])  # grouped + alone
+    dec = tiny_decoder(1)
+    z = np.concatenate([clustered_latents(30, 40, 3e-5, 1), clustered_latents(200, 1, 0.0, 2)])  # grouped + alone
     q = queries(4, compete)
-    tau = q.temperature
-    exact = torch.sigmoid(tau * exact_margins(ae, z, q))
+    exact = q.relevancy(exact_margins(dec, z, q))
     for thr in (0.5, 0.3, 0.7):
-        srt = np.sort(exact.numpy().ravel())
+        srt = np.sort(exact.ravel())
         mid = len(srt) // 2  # a threshold right inside the scores too, between two of them (float32
         thr_cut = float(srt[mid] + srt[mid + 1]) / 2  # decoding differs in the last bits by batch)
         for t in (thr, thr_cut):
-            rel, info, (mlo, mhi) = grouped_scores(ae, z, q, t)
+            rel, info, (mlo, mhi) = grouped_scores(dec, z, q, t)
             assert info["grouped"] >= 1000 and 0 < info["decoded_exactly"] < len(z)
-            assert torch.equal(rel > t, exact > t)
-            assert float((rel - exact).abs().max()) <= TOLERANCE + 1e-6
-            mx = exact.max(0).values
-            assert bool((mlo <= mx + 1e-6).all() and (mx <= mhi + 1e-6).all())
-            rel, info, (mlo, mhi) = grouped_scores(ae, z, q, t, exact_max=True)
-            torch.testing.assert_close(rel.max(0).values, mx, atol=1e-6, rtol=0)
+            assert np.array_equal(rel > t, exact > t)
+            assert float(np.abs(rel - exact).max()) <= TOLERANCE + 1e-6
+            mx = exact.max(0)
+            assert (mlo <= mx + 1e-6).all() and (mx <= mhi + 1e-6).all()
+            rel, info, (mlo, mhi) = grouped_scores(dec, z, q, t, exact_max=True)
+            np.testing.assert_allclose(rel.max(0), mx, atol=1e-6, rtol=0)
 
 
 def test_careless_shortcut_flips_a_selection_that_the_bound_keeps():
     """A group whose centre scores above the threshold while some members score below it: the
     centre's decision (the shortcut) selects them all; the bound decodes the straddling ones."""
-    ae = tiny_decoder(2)
+    dec = tiny_decoder(2)
     q = queries(5)
-    tau = q.temperature
-    g = torch.Generator().manual_seed(7)
+    rng = np.random.default_rng(7)
     # find a centre near the decision boundary of query 0, then a tight group around it
-    cands = torch.nn.functional.normalize(torch.randn(4000, 8, generator=g), dim=1)
-    m = exact_margins(ae, cands, q)[:, 0]
-    v = cands[int(torch.argmin(m.abs()))]
-    z = torch.nn.functional.normalize(v + 1e-4 * torch.randn(64, 8, generator=g), dim=1)
-    exact = torch.sigmoid(tau * exact_margins(ae, z, q))
-    thr = float(exact[:, 0].median())  # a threshold through the group
+    cands = unit_rows(rng.standard_normal((4000, 8)))
+    m = exact_margins(dec, cands, q)[:, 0]
+    v = cands[int(np.argmin(np.abs(m)))]
+    z = unit_rows(v + 1e-4 * rng.standard_normal((64, 8)))
+    exact = q.relevancy(exact_margins(dec, z, q))
+    thr = float(np.median(exact[:, 0]))  # a threshold through the group
     assert (exact[:, 0] > thr).any() and (exact[:, 0] <= thr).any()  # the group straddles
     # one group of all members (any grouping is valid: the bound uses the measured radius)
-    centre = z.mean(0, keepdim=True)
-    grouping = (z, torch.zeros(len(z), dtype=torch.long), centre, (z - centre).norm(dim=1).max().reshape(1))
-    careless, _, _ = grouped_scores(ae, z, q, thr, grouping=grouping, careless=True)
-    honest, info, _ = grouped_scores(ae, z, q, thr, grouping=grouping)
-    assert not torch.equal(careless[:, 0] > thr, exact[:, 0] > thr)  # the shortcut flips some
-    assert torch.equal(honest > thr, exact > thr)
+    centre = z.mean(0, keepdims=True)
+    grouping = (z, np.zeros(len(z), np.int64), centre, np.linalg.norm(z - centre, axis=1).max(keepdims=True))
+    careless, _, _ = grouped_scores(dec, z, q, thr, grouping=grouping, careless=True)
+    honest, info, _ = grouped_scores(dec, z, q, thr, grouping=grouping)
+    assert not np.array_equal(careless[:, 0] > thr, exact[:, 0] > thr)  # the shortcut flips some
+    assert np.array_equal(honest > thr, exact > thr)
     assert 0 < info["decoded_exactly"] <= len(z)
 
 
@@ -118,9 +144,9 @@ def test_grouping_measures_its_radii():
     z = clustered_latents(5, 50, 1e-4, 9)
     assign, centres, radii = group_latents(z)
     keep = assign >= 0
-    d = (z[keep] - centres[assign[keep]]).norm(dim=1)
+    d = np.linalg.norm(z[keep] - centres[assign[keep]], axis=1)
     assert int(keep.sum()) > 100
-    assert bool((d <= radii[assign[keep]] + 1e-7).all())
+    assert (d <= radii[assign[keep]] + 1e-7).all()
 
 
 # ---------------------------------------------------------------------------- sidecar
@@ -193,8 +219,8 @@ def test_field_from_sidecar_equals_field_from_ply(tmp_path):
     fast = load_field(tmp_path / "f.ply", ae_path, sidecar=tmp_path / "cache")
     assert fast._cloud is None and fast.levels == plain.levels and fast.num == plain.num
     for lv in plain.levels:
-        assert torch.equal(fast.latents(lv), plain.latents(lv))
-        assert torch.equal(fast.has_language(lv), plain.has_language(lv))
+        np.testing.assert_array_equal(fast.latents(lv), plain.latents(lv))
+        np.testing.assert_array_equal(fast.has_language(lv), plain.has_language(lv))
     np.testing.assert_array_equal(fast.means, plain.cloud.means)
     assert fast.cloud.num == 200  # the full PLY on demand
 
@@ -212,23 +238,23 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
     ae_path = tmp_path / "ae.safetensors"
     sha = save_autoencoder(ae_path, ae, {})
     n = 3000
-    grouped = clustered_latents(60, 50, 1e-5, 11).numpy()
-    spread = clustered_latents(n, 1, 0.0, 12).numpy()
+    grouped = clustered_latents(60, 50, 1e-5, 11)
+    spread = clustered_latents(n, 1, 0.0, 12)
     cloud = small_cloud(n, 3)
     cloud.lang = {"s": grouped, "m": grouped.copy(), "l": spread}
     cloud.lang["m"][:500] = 0.0  # m selects fewer: the tie goes to s
     cloud.meta = {"ae_sha256": sha}
     write_ply(tmp_path / "f.ply", cloud)
     field = load_field(tmp_path / "f.ply", ae_path, sidecar=tmp_path / "cache" / "ply")
-    g = torch.Generator().manual_seed(13)
+    rng = np.random.default_rng(13)
     for compete in (False, True):
-        q = queries_from_embeddings(["a", "b", "c"], torch.randn(3, 32, generator=g), torch.randn(4, 32, generator=g),
+        q = queries_from_embeddings(["a", "b", "c"], rng.standard_normal((3, 32)), rng.standard_normal((4, 32)),
                                     compete=compete)
         exact = gaussian_relevancy(field, q, exact=True)
         for thr in (0.5, 0.35):
             # float32 decoding itself differs in the last bits with the batch it runs in: keep the
             # threshold 1e-5 away from every exact score (see groups.py's SLACK)
-            while min(float((r - thr).abs().min()) for r in exact.values()) < 1e-5:
+            while min(float(np.abs(r - thr).min()) for r in exact.values()) < 1e-5:
                 thr += 1e-4
             ex = select(exact, q.texts, thr)
             info: dict = {}

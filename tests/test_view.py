@@ -164,7 +164,7 @@ def test_query_handler_selects_as_exact_decoding(session):
         for mine, ref in zip(r.selections, sels):
             assert mine.level == ref.level and np.array_equal(mine.index, ref.index)
         for lv in r.levels:
-            assert torch.allclose(r.rel[lv], rel[lv], atol=0.02)
+            np.testing.assert_allclose(r.rel[lv], rel[lv], atol=0.02, rtol=0)
     r = session.query("white teapot, toy blocks", "auto", 0.5)
     assert len(r.selections[0].index) > 100  # a real object, not an empty selection
 
@@ -179,7 +179,7 @@ def test_colours_of_each_mode_for_the_displayed_subsample(session):
                           .astype(np.float32))
     for qi, sel in enumerate(r.selections):
         heat = session.colors("relevancy", qi)
-        ref = heatmap_rgb(r.rel[sel.level][:, qi].numpy()[None, sp.index])[0]
+        ref = heatmap_rgb(r.rel[sel.level][:, qi][None, sp.index])[0]
         assert np.array_equal(np.round(heat * 255).astype(np.uint8), ref)
         shown = session.colors("selection", qi)
         chosen = np.isin(sp.index, sel.index)
@@ -189,7 +189,7 @@ def test_colours_of_each_mode_for_the_displayed_subsample(session):
     # loading is positive, each component stretched between its 1st and 99th percentile
     lv = session.pca_level(0)
     assert lv == r.selections[0].level
-    z = session.field.latents(lv)[torch.from_numpy(sp.index)].double().numpy()
+    z = session.field.latents(lv)[sp.index].astype(np.float64)
     z = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-9)
     with torch.no_grad():
         f = session.field.ae.decode(torch.from_numpy(z).float()).double().numpy()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 
 from genls_cli.query.field import LangField
@@ -20,21 +21,20 @@ class TextBank:
     """CLIP text embeddings of label texts (cached by string) and of the canonical phrases,
     normalised in ``text_dtype`` (see :class:`MapRules`)."""
 
-    def __init__(self, clip, device, text_dtype: str = "float32") -> None:
+    def __init__(self, clip, text_dtype: str = "float32") -> None:
         self.clip = clip
-        self.device = device
         self.text_dtype = text_dtype
-        self._cache: dict[str, torch.Tensor] = {}
+        self._cache: dict[str, np.ndarray] = {}
         self.canonical = self.embed(CANONICAL_PHRASES)
 
-    def embed(self, texts: Sequence[str]) -> torch.Tensor:
+    def embed(self, texts: Sequence[str]) -> np.ndarray:
         todo = [t for t in dict.fromkeys(texts) if t not in self._cache]
         if todo:
-            for t, e in zip(todo, embed_texts(self.clip, todo, self.text_dtype, self.device)):
+            for t, e in zip(todo, embed_texts(self.clip, todo, self.text_dtype)):
                 self._cache[t] = e
         if not texts:
-            return torch.zeros((0, self.clip.dim), device=self.device)
-        return torch.stack([self._cache[t] for t in texts])
+            return np.zeros((0, self.clip.dim), np.float32)
+        return np.stack([self._cache[t] for t in texts])
 
 
 class FieldScorer:
@@ -44,7 +44,7 @@ class FieldScorer:
                  compete: bool = False, batch_size: int = DECODE_BATCH,
                  rules: MapRules = MAP_RULES[Maps.genls]) -> None:
         self.field = field
-        self.texts = TextBank(clip, field.device, rules.text_dtype)
+        self.texts = TextBank(clip, rules.text_dtype)
         self.levels = tuple(levels)
         self.backend = backend
         self.compete = compete

@@ -16,8 +16,19 @@ Library API::
 """
 
 from genls_cli.query.field import LangField, load_field, open_language_field
-from genls_cli.query.maps import MIN_SUPPORT, RenderedField, decode_map, relevancy_maps, render_field
-from genls_cli.query.relevancy import Queries, clean_queries, encode_queries, queries_from_embeddings
+from genls_cli.query.relevancy import MIN_SUPPORT, Queries, clean_queries, encode_queries, queries_from_embeddings
+
+_MAPS = ("RenderedField", "decode_map", "relevancy_maps", "render_field")
+
+
+def __getattr__(name: str):
+    """The 2D pieces (:mod:`genls_cli.query.maps`) import torch: loaded when first asked for, so
+    that the 3D path (numpy) does not."""
+    if name in _MAPS:
+        from genls_cli.query import maps
+
+        return getattr(maps, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["LangField", "load_field", "open_language_field", "MIN_SUPPORT", "RenderedField", "decode_map",
            "relevancy_maps", "render_field", "Queries", "clean_queries", "encode_queries",

@@ -16,8 +16,9 @@ decoding's**; only the reported scores of the other latents are approximate, by 
 bound (the benchmark measures the real error).
 
 The cache lives in ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``;
-``$GENLS_QUERY_CACHE`` overrides the folder), one ``.npz`` per (PLY, autoencoder sha256, levels,
-rank), the PLY named by path, inode, size, mtime and ctime (see :mod:`genls_cli.formats.sidecar`,
+``$GENLS_QUERY_CACHE`` overrides the folder), one folder of ``.npy`` arrays (memory-mapped when
+read: a query touches only the rows it scores) per (PLY, autoencoder sha256, levels, rank), the
+PLY named by path, inode, size, mtime and ctime (see :mod:`genls_cli.formats.sidecar`,
 whose memory-mapped PLY sidecars ``genls query`` keeps in the ``ply`` subfolder): a changed PLY
 or autoencoder gets a new one.
 """
@@ -27,88 +28,92 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from genls_cli.query.field import LangField
 from genls_cli.query.relevancy import Queries
 
 RANK = 128
 SAMPLE = 65_536
-BATCH = 65_536
-CACHE_VERSION = 4
+BATCH = 8192  # rows at once: temporaries of a few MB (fresh 100 MB ones fault their pages in, slowly)
+CACHE_VERSION = 5
 _SLACK = 1e-4  # float32 arithmetic in the bound itself
 
 
 @dataclass
 class FeatureCache:
     levels: tuple[str, ...]
-    index: dict[str, torch.Tensor]  # level -> (n,) int64: the Gaussians with a latent there, ascending
+    index: dict[str, np.ndarray]  # level -> (n,) int64: the Gaussians with a latent there, ascending
     offset: dict[str, int]  # level -> first row of its latents in coeffs / resid (rows are contiguous)
-    mean: torch.Tensor  # (D,)
-    basis: torch.Tensor  # (r, D), orthonormal rows
-    coeffs: torch.Tensor  # (R, r) float16
-    resid: torch.Tensor  # (R, 2) float32: |r_⊥| and |r_∥| of the residual r = φ − φ̂
+    mean: np.ndarray  # (D,)
+    basis: np.ndarray  # (r, D), orthonormal rows
+    coeffs: np.ndarray  # (R, r) float16
+    resid: np.ndarray  # (R, 2) float32: |r_⊥| and |r_∥| of the residual r = φ − φ̂
     stats: dict = field(default_factory=dict)
 
-    def margins(self, queries: Queries, level: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def margins(self, queries: Queries, level: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows with a latent (n,), approximate margins (n, Q), their error bound (n,)).
 
         For a text t, r·t = r_⊥·t_⊥ + r_∥·(Bᵀ B t), so |r·t| ≤ |r_⊥| |t_⊥| + |r_∥| |B t|, with r_⊥
         the part of the residual outside the basis (what rank r leaves out) and r_∥ the part
         inside (float16 rounding of the coefficients); the margin is off by at most twice the
         largest of these over the texts."""
-        T = queries.texts_matrix().to(self.basis.device)
+        T = queries.texts_matrix()
         proj, off = T @ self.basis.T, T @ self.mean  # (Q+M, r), (Q+M,)
-        t_in = proj.norm(dim=1)
-        t_out = (1.0 - t_in.pow(2)).clamp_min(0.0).sqrt()
+        t_in = np.linalg.norm(proj, axis=1)
+        t_out = np.sqrt(np.maximum(1.0 - t_in ** 2, 0.0))
         idx, o = self.index[level], self.offset[level]
         n = len(idx)
-        dots = torch.empty(n, T.shape[0], dtype=torch.float32, device=self.basis.device)
+        m = np.empty((n, queries.num), np.float32)
+        bound = np.empty(n, np.float32)
+        pt = np.ascontiguousarray(proj.T)
         for s in range(0, n, BATCH):
-            dots[s:s + BATCH] = torch.addmm(off, self.coeffs[o + s:o + min(s + BATCH, n)].float(), proj.T)
-        m = queries.margins_from_dots(dots[:, :queries.num], dots[:, queries.num:])
-        res = self.resid[o:o + n]
-        per_text = res[:, :1] * t_out + res[:, 1:] * t_in  # (n, Q+M): bound on |φ·t − φ̂·t|
-        return idx, m, 2.0 * per_text.max(dim=1).values + _SLACK
+            e = min(s + BATCH, n)
+            dots = self.coeffs[o + s:o + e].astype(np.float32) @ pt + off
+            m[s:e] = queries.margins_from_dots(dots[:, :queries.num], dots[:, queries.num:])
+            res = np.asarray(self.resid[o + s:o + e])
+            per_text = res[:, :1] * t_out + res[:, 1:] * t_in  # (n, Q+M): bound on |φ·t − φ̂·t|
+            bound[s:e] = 2.0 * per_text.max(axis=1) + _SLACK
+        return idx, m, bound
 
 
 def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
-           threshold: float | None = None, exact_max: bool = False) -> tuple[torch.Tensor, dict]:
+           threshold: float | None = None, exact_max: bool = False) -> tuple[np.ndarray, dict]:
     """(N, Q) relevancy at ``level`` (0 where no latent) and how it was computed. With a
     ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly;
     with ``exact_max`` also those that may hold a query's maximum. The stats' "max_span" is
     each query's maximum relevancy as an interval ((Q,), (Q,)), a point where exact."""
-    from genls_cli.models.autoencoder import decode
-
     tau = queries.temperature
     idx, m, bound = cache.margins(queries, level)
-    exact = torch.zeros(len(idx), dtype=torch.bool, device=m.device)
-    q = queries.to(field.device)
+    exact = np.zeros(len(idx), bool)
+    q = queries
 
-    def redo(rows: torch.Tensor) -> None:
+    def redo(rows: np.ndarray) -> None:
         for s in range(0, len(rows), BATCH):
             part = rows[s:s + BATCH]
-            feats = decode(field.ae, field.latents(level)[idx[part]], normalize=True)
-            m[part] = q.margins_from_dots(feats @ q.positives.T, feats @ q.negatives.T).to(m)
+            d = field.decoder.dots(field.latents(level)[idx[part]], q.texts_matrix())
+            m[part] = q.margins_from_dots(d[:, :q.num], d[:, q.num:])
         exact[rows] = True
 
     if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
         cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
-        redo(torch.nonzero(((m - cut).abs() <= bound[:, None]).any(1)).flatten())
-    b = torch.where(exact, 0.0, bound)[:, None]
+        redo(np.flatnonzero((np.abs(m - cut) <= bound[:, None]).any(1)))
+    b = np.where(exact, 0.0, bound)[:, None]
     if exact_max and len(idx):
-        best = (m - b).max(0).values
-        redo(torch.nonzero(((m + b) >= best[None]).any(1) & ~exact).flatten())
-        b = torch.where(exact, 0.0, bound)[:, None]
-    out = torch.zeros(field.num, queries.num, dtype=torch.float32, device=m.device)
-    out[idx] = torch.sigmoid(tau * m)
-    span = ((torch.sigmoid(tau * (m - b)).max(0).values, torch.sigmoid(tau * (m + b)).max(0).values) if len(idx)
-            else (torch.zeros(queries.num), torch.zeros(queries.num)))
+        best = (m - b).max(0)
+        redo(np.flatnonzero(((m + b) >= best[None]).any(1) & ~exact))
+        b = np.where(exact, 0.0, bound)[:, None]
+    out = np.zeros((field.num, queries.num), np.float32)
+    out[idx] = q.relevancy(m)
+    span = ((q.relevancy(m - b).max(0), q.relevancy(m + b).max(0)) if len(idx)
+            else (np.zeros(queries.num, np.float32), np.zeros(queries.num, np.float32)))
     return out, {"latents": int(len(idx)), "decoded_exactly": int(exact.sum()), "max_span": span}
 
 
@@ -132,43 +137,48 @@ def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
 
 def find_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK) -> FeatureCache | None:
     """The field's rank-r feature cache when one is stored and loads, else None."""
-    path = cache_dir() / f"{cache_key(field, levels, rank)}.npz"
-    if path.is_file():
+    path = cache_dir() / cache_key(field, levels, rank)
+    if path.is_dir():
         try:
-            return _load(path, levels, field.device)
-        except (OSError, ValueError, KeyError):
+            return _load(path, levels)
+        except (OSError, ValueError, KeyError, TypeError):
             return None
     return None
 
 
 def get_plan(field: LangField, level: str, use_cache: bool = True):
     """The grouping of ``level``'s latents (:func:`genls_cli.query.groups.plan`): (rows of the
-    Gaussians with a latent, unit latents, assign, centres, radii, cached?), stored as
-    ``<key>.groups.npz`` next to the feature caches."""
+    Gaussians with a latent, their latents, (unit latents, assign, centres, radii), cached?),
+    stored as ``<key>.groups.npz`` next to the feature caches. A stored grouping's radii are
+    measured again: a damaged file can cost speed, never correctness."""
     from genls_cli.query.groups import GRID, MAX_RADIUS, MIN_GROUP, plan
 
     z = field.latents(level)
-    idx = torch.nonzero(z.abs().amax(dim=1) > 0).flatten()
-    zl = z[idx].cpu()
     path = cache_dir() / f"{cache_key(field, (level,), 0)}.groups.npz"
-    ident = np.array([GRID, MAX_RADIUS, MIN_GROUP, len(idx)], np.float64)
+    ident = np.array([GRID, MAX_RADIUS, MIN_GROUP, field.num], np.float64)
     if use_cache and path.is_file():
         try:
             with np.load(path, allow_pickle=False) as f:
                 if np.array_equal(f["ident"], ident):
-                    assign = torch.from_numpy(f["assign"].astype(np.int64))
-                    centres, radii = torch.from_numpy(f["centres"]), torch.from_numpy(f["radii"])
-                    if (len(assign) == len(idx) and len(assign) and centres.ndim == 2 and centres.shape[1] == zl.shape[1]
-                            and len(radii) == len(centres) and int(assign.max()) < len(centres)):
-                        u = zl / zl.norm(dim=1, keepdim=True).clamp_min(1e-9)
-                        # the radii are re-measured: a damaged file can cost speed, never correctness
-                        keep = assign >= 0
-                        d = torch.zeros(len(u))
-                        d[keep] = (u[keep] - centres[assign[keep]]).norm(dim=1)
-                        radii = torch.maximum(radii, torch.zeros(len(centres)).scatter_reduce_(0, assign[keep], d[keep], "amax"))
-                        return idx, zl, (u, assign, centres, radii), True
-        except (OSError, ValueError, KeyError):
+                    idx = f["index"].astype(np.int64)
+                    assign = f["assign"].astype(np.int64)
+                    centres, radii = f["centres"], f["radii"]
+                    if (len(assign) == len(idx) and (not len(idx) or (idx[0] >= 0 and idx[-1] < field.num
+                                                                      and (np.diff(idx) > 0).all()))
+                            and centres.ndim == 2 and centres.shape[1] == z.shape[1] and len(radii) == len(centres)
+                            and (not len(assign) or int(assign.max()) < len(centres))):
+                        zl = np.asarray(z[idx], np.float32)
+                        if not len(zl) or (np.abs(zl).max(1) > 0).all():
+                            u = zl / np.maximum(np.linalg.norm(zl, axis=1, keepdims=True), 1e-9)
+                            keep = assign >= 0
+                            d = np.linalg.norm(u[keep] - centres[assign[keep]], axis=1)
+                            measured = np.zeros(len(centres), np.float32)
+                            np.maximum.at(measured, assign[keep], d.astype(np.float32))
+                            return idx, zl, (u, assign, centres, np.maximum(radii, measured)), True
+        except (OSError, ValueError, KeyError, IndexError):
             pass
+    idx = np.flatnonzero(np.abs(z).max(axis=1) > 0) if len(z) else np.zeros(0, np.int64)
+    zl = np.asarray(z[idx], np.float32)
     grouping = plan(zl)
     if use_cache:
         from genls_cli.formats.atomic import atomic_path
@@ -176,8 +186,8 @@ def get_plan(field: LangField, level: str, use_cache: bool = True):
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_path(path, suffix=".npz") as tmp:
-                np.savez(tmp, ident=ident, assign=grouping[1].numpy().astype(np.int32),
-                         centres=grouping[2].numpy(), radii=grouping[3].numpy())
+                np.savez(tmp, ident=ident, index=idx.astype(np.int32), assign=grouping[1].astype(np.int32),
+                         centres=grouping[2], radii=grouping[3])
         except OSError:
             pass
     return idx, zl, grouping, False
@@ -187,11 +197,11 @@ def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int
               seed: int = 0) -> FeatureCache:
     """The field's feature cache: loaded when present, else built (and saved)."""
     levels = field.check_levels(levels)
-    path = cache_dir() / f"{cache_key(field, levels, rank)}.npz"
-    if use_cache and path.is_file():
+    path = cache_dir() / cache_key(field, levels, rank)
+    if use_cache and path.is_dir():
         try:
-            return _load(path, levels, field.device)
-        except (OSError, ValueError, KeyError):
+            return _load(path, levels)
+        except (OSError, ValueError, KeyError, TypeError):
             pass  # a damaged entry is rebuilt
     cache = build_cache(field, levels, rank, seed)
     if use_cache:
@@ -202,88 +212,97 @@ def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int
     return cache
 
 
-@torch.no_grad()
 def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0) -> FeatureCache:
-    from genls_cli.models.autoencoder import decode
-
     t0 = time.perf_counter()
+    dec = field.decoder
     index, offset, blocks, start = {}, {}, [], 0
     for lv in levels:
-        nz = torch.nonzero(field.has_language(lv)).flatten()
+        nz = np.flatnonzero(field.has_language(lv))
         index[lv], offset[lv] = nz, start
         blocks.append((lv, nz))
         start += len(nz)
     total = start
-    D = field.ae.in_dim
+    D = dec.feature_dim
     # the PCA basis from a sample of decoded features
-    gen = torch.Generator().manual_seed(seed)
-    pick = torch.randperm(total, generator=gen)[:SAMPLE] if total > SAMPLE else torch.arange(total)
-    pick = pick.to(field.device)
-    sample_z = _gather(field, blocks, pick)
-    sample = decode(field.ae, sample_z, normalize=True).float() if len(sample_z) else torch.zeros(0, D, device=field.device)
-    mean = sample.mean(0) if len(sample) else torch.zeros(D, device=field.device)
+    rng = np.random.default_rng(seed)
+    pick = np.sort(rng.permutation(total)[:SAMPLE]) if total > SAMPLE else np.arange(total)
+    sample = dec(_gather(field, blocks, pick)) if len(pick) else np.zeros((0, D), np.float32)
+    mean = sample.mean(0) if len(sample) else np.zeros(D, np.float32)
     rank = min(rank, D)
     if len(sample) > 1:
-        cov = (sample - mean).T @ (sample - mean) / len(sample)
-        _, vecs = torch.linalg.eigh(cov.double())
-        basis = vecs[:, -rank:].flip(1).T.float().contiguous()  # (r, D), largest first
+        x = (sample - mean).astype(np.float64)
+        _, vecs = np.linalg.eigh(x.T @ x / len(sample))
+        basis = np.ascontiguousarray(vecs[:, -rank:][:, ::-1].T, np.float32)  # (r, D), largest first
     else:
-        basis = torch.eye(D, device=field.device)[:rank]
+        basis = np.eye(D, dtype=np.float32)[:rank]
     t1 = time.perf_counter()
-    dev = field.device
-    mean, basis = mean.to(dev), basis.to(dev)
-    coeffs = torch.empty(total, rank, dtype=torch.float16, device=dev)
-    resid = torch.empty(total, 2, dtype=torch.float32, device=dev)
+    coeffs = np.empty((total, rank), np.float16)
+    resid = np.empty((total, 2), np.float32)
+    bt = np.ascontiguousarray(basis.T)
     s = 0
     for lv, nz in blocks:
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
-            x = decode(field.ae, z[part], normalize=True).float() - mean
-            exact_c = x @ basis.T
-            c = exact_c.half()
+            x = dec(z[part]) - mean
+            exact_c = x @ bt
+            c = exact_c.astype(np.float16)
             # r = φ − μ − Bᵀc splits into r_⊥ = x − Bᵀ(Bx) (outside the basis) and r_∥ = Bx − c
             # (the float16 rounding): two products with the basis instead of four
-            resid[s:s + len(part), 0] = torch.addmm(x, exact_c, basis, alpha=-1.0).norm(dim=1)
-            resid[s:s + len(part), 1] = (exact_c - c.float()).norm(dim=1)
+            resid[s:s + len(part), 0] = np.linalg.norm(x - exact_c @ basis, axis=1)
+            resid[s:s + len(part), 1] = np.linalg.norm(exact_c - c.astype(np.float32), axis=1)
             coeffs[s:s + len(part)] = c
             s += len(part)
-    full = resid.norm(dim=1)
+    full = np.linalg.norm(resid, axis=1)
     stats = {"latents": int(total), "rank": rank, "max_residual": float(full.max()) if total else 0.0,
              "mean_residual": float(full.mean()) if total else 0.0,
              "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
-    return FeatureCache(levels, index, offset, mean, basis, coeffs, resid, stats)
+    return FeatureCache(levels, index, offset, mean.astype(np.float32), basis, coeffs, resid, stats)
 
 
-def _gather(field: LangField, blocks, pick: torch.Tensor) -> torch.Tensor:
+def _gather(field: LangField, blocks, pick: np.ndarray) -> np.ndarray:
     out, start = [], 0
     for lv, nz in blocks:
         mine = pick[(pick >= start) & (pick < start + len(nz))] - start
-        out.append(field.latents(lv)[nz[mine]])
+        out.append(np.asarray(field.latents(lv)[nz[mine]], np.float32))
         start += len(nz)
-    return torch.cat(out) if out else torch.zeros(0, field.latent_dim, device=field.device)
+    return np.concatenate(out) if out else np.zeros((0, field.latent_dim), np.float32)
 
 
 def _save(path: Path, c: FeatureCache) -> None:
-    from genls_cli.formats.atomic import atomic_path
-
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f"index_{lv}": c.index[lv].cpu().numpy().astype(np.int32) for lv in c.levels}
-    arrays["offsets"] = np.array([c.offset[lv] for lv in c.levels], np.int64)
-    arrays.update(mean=c.mean.cpu().numpy(), basis=c.basis.cpu().numpy(), coeffs=c.coeffs.cpu().numpy(),
-                  resid=c.resid.cpu().numpy(), levels=np.array(",".join(c.levels)), stats=np.array(json.dumps(c.stats)))
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, **arrays)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=path.parent))
+    try:
+        for lv in c.levels:
+            np.save(tmp / f"index_{lv}.npy", c.index[lv].astype(np.int32))
+        for name in ("mean", "basis", "coeffs", "resid"):
+            np.save(tmp / f"{name}.npy", np.ascontiguousarray(getattr(c, name)))
+        doc = {"version": CACHE_VERSION, "levels": list(c.levels), "offsets": [c.offset[lv] for lv in c.levels],
+               "stats": c.stats}
+        (tmp / "manifest.json").write_text(json.dumps(doc))
+        if path.exists():
+            shutil.rmtree(path, ignore_errors=True)  # a damaged one
+        os.replace(tmp, path)  # atomic: a reader sees the whole cache or none
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
-def _load(path: Path, levels: tuple[str, ...], device) -> FeatureCache:
-    with np.load(path, allow_pickle=False) as z:
-        if str(z["levels"]) != ",".join(levels):
-            raise ValueError("levels differ")
-        t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device)  # noqa: E731
-        index = {lv: t(z[f"index_{lv}"].astype(np.int64)) for lv in levels}
-        offset = {lv: int(o) for lv, o in zip(levels, z["offsets"])}
-        cache = FeatureCache(levels, index, offset, t(z["mean"]), t(z["basis"]), t(z["coeffs"]), t(z["resid"]),
-                             json.loads(str(z["stats"])))
+def _load(path: Path, levels: tuple[str, ...]) -> FeatureCache:
+    doc = json.loads((path / "manifest.json").read_text())
+    if doc.get("version") != CACHE_VERSION or doc.get("levels") != list(levels):
+        raise ValueError("another version or other levels")
+    arr = {name: np.load(path / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+           for name in ("mean", "basis", "coeffs", "resid")}
+    index = {lv: np.load(path / f"index_{lv}.npy", allow_pickle=False).astype(np.int64) for lv in levels}
+    offset = {lv: int(o) for lv, o in zip(levels, doc["offsets"])}
+    R, r = arr["coeffs"].shape
+    D = arr["mean"].shape[0]
+    if (arr["basis"].shape != (r, D) or arr["resid"].shape != (R, 2) or arr["coeffs"].dtype != np.float16
+            or sum(len(v) for v in index.values()) != R
+            or any(offset[lv] + len(index[lv]) > R for lv in levels)):
+        raise ValueError("shapes")
+    cache = FeatureCache(levels, index, offset, np.asarray(arr["mean"]), np.asarray(arr["basis"]), arr["coeffs"],
+                         arr["resid"], dict(doc.get("stats", {})))
     cache.stats["cached"] = True
     return cache

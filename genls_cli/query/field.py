@@ -5,28 +5,45 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-import torch
 
 from genls_cli.choices import LEVELS
 from genls_cli.errors import GenlsError
 from genls_cli.formats.ply import GaussianCloud, read_ply
-from genls_cli.splats import Gaussians
+
+if TYPE_CHECKING:
+    from genls_cli.models.numpy_decoder import NumpyDecoder
+    from genls_cli.splats import Gaussians
 
 
 class LangField:
-    """A language PLY and its autoencoder. ``cloud`` (all Gaussian parameters) and ``gaussians``
-    (tensors on ``device``) load on first use when the field came from a sidecar
-    (:mod:`genls_cli.formats.sidecar`): a 3D query reads only the means and latents."""
+    """A language PLY and its autoencoder.
 
-    def __init__(self, path: Path, cloud: GaussianCloud | None, gaussians: Gaussians | None,
-                 ae: torch.nn.Module | None, ae_path: Path | None, ae_sha256: str | None, sha_matches: bool | None, device: str, sidecar=None) -> None:
-        self.path, self.ae, self.ae_path, self.ae_sha256 = path, ae, ae_path, ae_sha256
-        self.sha_matches, self.device, self.sidecar = sha_matches, device, sidecar
-        self._cloud, self._gaussians = cloud, gaussians
-        self._lang: dict[str, torch.Tensor] = {}
+    The 3D query side is numpy: ``means``, ``latents(level)`` (from the memory-mapped sidecar
+    when the field came from one, :mod:`genls_cli.formats.sidecar`) and ``decoder`` (the
+    autoencoder's decoder as numpy arrays). The torch side loads on first use: ``ae`` (the torch
+    module), ``gaussians`` (tensors on ``device``) and ``cloud`` (every Gaussian parameter, the
+    full PLY parse when the field came from a sidecar). A 3D query uses the first three only,
+    so it never imports torch."""
+
+    def __init__(self, path: Path, cloud: GaussianCloud | None, ae_path: Path | None, ae_sha256: str | None,
+                 sha_matches: bool | None, device: str, sidecar=None, decoder: "NumpyDecoder | None" = None,
+                 ae=None) -> None:
+        self.path, self.ae_path, self.ae_sha256 = path, ae_path, ae_sha256
+        self.sha_matches, self.sidecar = sha_matches, sidecar
+        self._device, self._decoder, self._ae = device, decoder, ae
+        self._cloud, self._gaussians = cloud, None
+
+    @property
+    def device(self) -> str:
+        """The torch device (``"auto"`` resolved on first use: :func:`genls_cli.device.resolve_device`)."""
+        if self._device == "auto" or self._device is None:
+            from genls_cli.device import resolve_device
+
+            self._device = resolve_device("auto")
+        return self._device
 
     @property
     def cloud(self) -> GaussianCloud:
@@ -35,38 +52,62 @@ class LangField:
         return self._cloud
 
     @property
-    def gaussians(self) -> Gaussians:  # float32 tensors on ``device``; ``lang`` = {level: (N, k)}
+    def gaussians(self) -> "Gaussians":  # float32 tensors on ``device``; ``lang`` = {level: (N, k)}
         if self._gaussians is None:
+            from genls_cli.splats import Gaussians
+
             self._gaussians = Gaussians.from_cloud(self.cloud, device=self.device)
         return self._gaussians
 
     @property
+    def ae(self):
+        """The torch autoencoder (None for a field opened without one), loaded on first use."""
+        if self._ae is None and self.ae_path is not None:
+            from genls_cli.models.autoencoder import load_autoencoder
+
+            self._ae, _ = load_autoencoder(self.ae_path, device=self.device)
+        return self._ae
+
+    @property
+    def decoder(self) -> "NumpyDecoder":
+        """The autoencoder's decoder as numpy arrays (what a 3D query decodes with)."""
+        if self._decoder is None:
+            if self._ae is None and self.ae_path is None:
+                raise GenlsError(f"{self.path}: no autoencoder was given to decode the latents with")
+            from genls_cli.models.numpy_decoder import NumpyDecoder, load_numpy_decoder
+
+            self._decoder = (NumpyDecoder.from_module(self._ae) if self._ae is not None
+                             else load_numpy_decoder(self.ae_path)[0])
+        return self._decoder
+
+    @property
+    def _src(self):
+        return self.sidecar if self._cloud is None and self.sidecar is not None else self.cloud
+
+    @property
     def levels(self) -> tuple[str, ...]:
-        return self.sidecar.levels if self._cloud is None and self.sidecar is not None else self.cloud.levels
+        return self._src.levels
 
     @property
     def latent_dim(self) -> int:
-        return self.sidecar.lang_dim if self._cloud is None and self.sidecar is not None else self.cloud.lang_dim
+        return self._src.lang_dim
 
     @property
     def num(self) -> int:
-        return self.sidecar.num if self._cloud is None and self.sidecar is not None else self.cloud.num
+        return self._src.num
 
     @property
     def means(self) -> np.ndarray:
         """(N, 3) float32 Gaussian centres (read-only when from a sidecar)."""
-        return self.sidecar.means if self._cloud is None and self.sidecar is not None else self.cloud.means
+        return self._src.means
 
-    def latents(self, level: str) -> torch.Tensor:
-        if self._gaussians is not None or self.sidecar is None:
-            return self.gaussians.lang[level]
-        if level not in self._lang:
-            self._lang[level] = torch.from_numpy(np.array(self.sidecar.lang[level])).to(self.device)
-        return self._lang[level]
+    def latents(self, level: str) -> np.ndarray:
+        """(N, k) float32 latents of ``level`` (read-only, memory-mapped when from a sidecar)."""
+        return self._src.lang[level]
 
-    def has_language(self, level: str) -> torch.Tensor:
+    def has_language(self, level: str) -> np.ndarray:
         """(N,) bool: the Gaussian carries a latent at ``level`` (fit-lang writes zeros where not)."""
-        return self.latents(level).abs().amax(dim=1) > 0
+        return np.abs(self.latents(level)).max(axis=1) > 0
 
     def check_levels(self, levels: tuple[str, ...] | None) -> tuple[str, ...]:
         if levels is None:
@@ -100,31 +141,31 @@ def open_language_field(ply: str | Path, ae: str | Path | None = None, device: s
 
     ``sidecar``: a folder for the PLY's memory-mapped sidecar (:mod:`genls_cli.formats.sidecar`):
     the means and latents come from it (built on the first call) and the full PLY is parsed
-    only if ``cloud`` or ``gaussians`` is used. ``device`` "auto" is resolved
-    (:func:`genls_cli.device.resolve_device`).
+    only if ``cloud`` or ``gaussians`` is used. ``device`` (the torch side's) is checked here,
+    "auto" resolved on first use (:func:`genls_cli.device.resolve_device`).
     """
-    from genls_cli.device import resolve_device
-
-    ply, device = Path(ply), resolve_device(device)
+    ply = Path(ply)
     if sidecar is not None:
         from genls_cli.formats.sidecar import load_sidecar
 
         src, cloud = load_sidecar(ply, sidecar), None
     else:
         src = cloud = read_ply(ply)
-    model = meta = None
+    decoder = meta = None
     if ae is not None:
-        from genls_cli.models.autoencoder import load_autoencoder
+        from genls_cli.models.numpy_decoder import load_numpy_decoder
 
         ae = Path(ae)
-        model, meta = load_autoencoder(ae, device=device)  # verifies the weights against the sha256
-    sha, matches = check_autoencoder(ply, src, ae, model, force, warn, sha=meta["weights_sha256"] if meta else None)
+        decoder, meta = load_numpy_decoder(ae)  # verifies the weights against the sha256; no torch
+    sha, matches = check_autoencoder(ply, src, ae, decoder, force, warn, sha=meta["weights_sha256"] if meta else None)
     for lv in src.levels:
         if lv not in LEVELS:
             raise GenlsError(f"{ply}: unknown level {lv}")
-    if cloud is None:
-        return LangField(ply, None, None, model, ae, sha, matches, device, src)
-    return LangField(ply, cloud, Gaussians.from_cloud(cloud, device=device), model, ae, sha, matches, device)
+    if device != "auto":
+        from genls_cli.device import resolve_device
+
+        device = resolve_device(device)
+    return LangField(ply, cloud, ae, sha, matches, device, None if cloud is not None else src, decoder)
 
 
 def check_autoencoder(ply: Path, cloud, ae: Path | None = None, model=None, force: bool = False,
@@ -138,7 +179,7 @@ def check_autoencoder(ply: Path, cloud, ae: Path | None = None, model=None, forc
     A different sha256 means the latents were made in another latent space: a GenlsError unless
     ``force``, in which case ``warn`` (default: warnings.warn) is told and loading continues.
     """
-    check_field(ply, cloud, cloud.lang_dim if model is None else model.latent_dim)
+    check_field(ply, cloud, cloud.lang_dim if model is None else model.latent_dim)  # a decoder or a module
     if model is None:
         return None, None
     if sha is None:

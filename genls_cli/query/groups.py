@@ -41,105 +41,102 @@ from __future__ import annotations
 
 import math
 
-import torch
+import numpy as np
 
+from genls_cli.models.numpy_decoder import NumpyDecoder
 from genls_cli.query.relevancy import Queries
 
 GRID = 1e-3  # cell size of the grouping grid on the unit latent sphere
 MAX_RADIUS = 4e-3  # a group wider than this is decoded member by member
 MIN_GROUP = 8  # smaller groups are cheaper decoded member by member
 CHUNK = 1024  # groups linearised at once
+ROWS = 65536  # latents evaluated (or decoded) at once
 SLACK = 1e-5  # on every dot product and norm: float32 rounding
 TOLERANCE = 0.01  # default bound on |reported relevancy − exact relevancy|
 
 
-def decoder_layers(ae) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
-    """[(W, b)] of a Linear, ReLU, …, Linear decoder; None for any other layout."""
-    mods = list(getattr(ae, "decoder", ()))
-    lin, acts = mods[0::2], mods[1::2]
-    if (not mods or len(lin) != len(acts) + 1 or not all(isinstance(m, torch.nn.Linear) for m in lin)
-            or not all(isinstance(m, torch.nn.ReLU) for m in acts)):
-        return None
-    return [(m.weight.detach().float().cpu(), m.bias.detach().float().cpu()) for m in lin]
-
-
-def group_latents(u: torch.Tensor, grid: float = GRID, max_radius: float = MAX_RADIUS,
-                  min_size: int = MIN_GROUP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def group_latents(u: np.ndarray, grid: float = GRID, max_radius: float = MAX_RADIUS,
+                  min_size: int = MIN_GROUP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(assign (n,) with −1 for latents left alone, centres (K, k), radii (K,)) for unit latents
     (n, k): latents in one cell of a grid of step ``grid`` form a group (a hash of the cell; a
     collision only merges cells, and the radius is measured), kept when it has ``min_size``
     members within ``max_radius`` of their mean."""
     n, k = u.shape
-    cells = torch.round(u / grid).long()
-    mult = torch.randint(1, 2**61, (k,), generator=torch.Generator().manual_seed(0)) | 1
-    key = (cells * mult).sum(1)
-    _, inv, counts = torch.unique(key, return_inverse=True, return_counts=True)
-    x = u.double()
-    sums = torch.zeros(len(counts), k, dtype=torch.float64).index_add_(0, inv, x)
-    centres = sums / counts[:, None]
-    dist = (x - centres[inv]).norm(dim=1)
-    radii = torch.zeros(len(counts), dtype=torch.float64).scatter_reduce_(0, inv, dist, "amax")
+    cells = np.round(u / grid).astype(np.int64)
+    mult = np.random.default_rng(0).integers(1, 2**61, size=k, dtype=np.int64) | 1
+    with np.errstate(over="ignore"):
+        key = (cells * mult).sum(1)  # wraps modulo 2^64: a hash
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    x = u.astype(np.float64)
+    sums = np.stack([np.bincount(inv, weights=x[:, j], minlength=len(counts)) for j in range(k)], 1)
+    centres = sums.reshape(len(counts), k) / counts[:, None]
+    dist = np.linalg.norm(x - centres[inv], axis=1)
+    radii = np.zeros(len(counts))
+    np.maximum.at(radii, inv, dist)
     keep = (counts >= min_size) & (radii <= max_radius)
-    remap = torch.full((len(counts),), -1, dtype=torch.long)
-    remap[keep] = torch.arange(int(keep.sum()))
-    return remap[inv], centres[keep].float(), radii[keep].float()
+    remap = np.full(len(counts), -1, np.int64)
+    remap[keep] = np.arange(int(keep.sum()))
+    return remap[inv], centres[keep].astype(np.float32), radii[keep].astype(np.float32)
 
 
-@torch.no_grad()
-def linearise(layers, centres: torch.Tensor, radii: torch.Tensor, texts: torch.Tensor) -> dict[str, torch.Tensor]:
+def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray) -> dict[str, np.ndarray]:
     """Per group: t·f(v) ("base", (K, T)), the pulled-back texts y_0 ("grad", (K, k, T)), the
     remainder bounds E_t ("err", (K, T)) and E_f ("norm_err", (K,)), |f(v)|² ("sq", (K,)),
     Jᵀ W_Lᵀ f(v) ("lin", (K, k)) and a bound λ on |W_L J δ|²/|δ|² ("quad", (K,)), so that
-    |f(v) + W_L J δ|² lies in [sq + 2 lin·δ, sq + 2 lin·δ + λ|δ|²]."""
+    |f(v) + W_L J δ|² lies in [sq + 2 lin·δ, sq + 2 lin·δ + λ|δ|²]. ``layers``: the decoder's
+    [(W, b)] (:class:`~genls_cli.models.numpy_decoder.NumpyDecoder`)."""
     K, k = centres.shape
+    T = len(texts)
     WL, bL = layers[-1]
-    spec = [float(torch.linalg.matrix_norm(W.double(), 2)) for W, _ in layers]
-    out = {"base": torch.empty(K, len(texts)), "grad": torch.empty(K, k, len(texts)), "err": torch.empty(K, len(texts)),
-           "norm_err": torch.empty(K), "sq": torch.empty(K), "lin": torch.empty(K, k), "quad": torch.empty(K)}
+    spec = [float(np.linalg.norm(W.astype(np.float64), 2)) for W, _ in layers]
+    out = {"base": np.empty((K, T), np.float32), "grad": np.empty((K, k, T), np.float32),
+           "err": np.empty((K, T), np.float32), "norm_err": np.empty(K, np.float32), "sq": np.empty(K, np.float32),
+           "lin": np.empty((K, k), np.float32), "quad": np.empty(K, np.float32)}
     for s in range(0, K, CHUNK):
-        v, rho = centres[s:s + CHUNK], radii[s:s + CHUNK].double() * (1 + 1e-6) + 1e-9  # float32 radii
+        v, rho = centres[s:s + CHUNK], radii[s:s + CHUNK].astype(np.float64) * (1 + 1e-6) + 1e-9  # float32 radii
         c = len(v)
-        h, J = v, torch.eye(k).expand(c, k, k)
-        ebox = torch.zeros(c, k, dtype=torch.float64)
-        eta = torch.zeros(c, dtype=torch.float64)
+        h, J = v, np.broadcast_to(np.eye(k, dtype=np.float32), (c, k, k))
+        ebox = np.zeros((c, k))
+        eta = np.zeros(c)
         rbars, pats = [], []
         for li, (W, b) in enumerate(layers[:-1]):
             p = h @ W.T + b
-            P = torch.matmul(W, J)
-            Wabs = W.double().abs()
-            dev = rho[:, None] * P.double().norm(dim=2)
-            moved = torch.minimum(ebox @ Wabs.T, W.double().norm(dim=1)[None] * eta[:, None])
-            rbar = (dev + moved - p.double().abs()).clamp_min(0.0)
+            P = np.matmul(W, J)  # (c, w, k)
+            Wabs = np.abs(W.astype(np.float64))
+            dev = rho[:, None] * np.linalg.norm(P.astype(np.float64), axis=2)
+            moved = np.minimum(ebox @ Wabs.T, np.linalg.norm(W.astype(np.float64), axis=1)[None] * eta[:, None])
+            rbar = np.maximum(dev + moved - np.abs(p.astype(np.float64)), 0.0)
             on = p > 0
-            ebox = torch.where(on, moved, 0.0) + rbar
-            eta = torch.minimum(spec[li] * eta + rbar.norm(dim=1), ebox.norm(dim=1))
+            ebox = np.where(on, moved, 0.0) + rbar
+            eta = np.minimum(spec[li] * eta + np.linalg.norm(rbar, axis=1), np.linalg.norm(ebox, axis=1))
             rbars.append(rbar)
             pats.append(on)
-            J = P * on[:, :, None].to(P.dtype)
-            h = p * on.to(p.dtype)
+            J = P * on[:, :, None]
+            h = p * on
         A = h @ WL.T + bL
-        y = (texts @ WL).double()[None].expand(c, -1, -1)  # (c, T, w)
-        err = torch.zeros(c, len(texts), dtype=torch.float64)
+        y = np.broadcast_to((texts @ WL).astype(np.float64)[None], (c, T, WL.shape[1]))  # (c, T, w)
+        err = np.zeros((c, T))
         for li in range(len(layers) - 2, -1, -1):
-            err += (y.abs() * rbars[li][:, None, :]).sum(-1)
-            y = (y * pats[li][:, None, :]) @ layers[li][0].double()
+            err += (np.abs(y) * rbars[li][:, None, :]).sum(-1)
+            y = (y * pats[li][:, None, :]) @ layers[li][0].astype(np.float64)
         sl = slice(s, s + c)
         out["base"][sl] = A @ texts.T
-        out["grad"][sl] = y.transpose(1, 2).float()
-        out["err"][sl] = err.float()
-        out["norm_err"][sl] = torch.minimum(spec[-1] * eta, (ebox @ WL.double().abs().T).norm(dim=1)).float()
+        out["grad"][sl] = y.transpose(0, 2, 1)
+        out["err"][sl] = err
+        out["norm_err"][sl] = np.minimum(spec[-1] * eta, np.linalg.norm(ebox @ np.abs(WL.astype(np.float64)).T, axis=1))
         out["sq"][sl] = (A * A).sum(1)
-        out["lin"][sl] = torch.einsum("cwk,cw->ck", J, A @ WL)
+        out["lin"][sl] = np.matmul((A @ WL)[:, None, :], J)[:, 0, :]
         # |W_L J δ|² ≤ ‖W_L‖² ‖J‖² |δ|²: a bound on the quadratic term instead of the 16×16 form
-        out["quad"][sl] = spec[-1] ** 2 * torch.linalg.eigvalsh(J.transpose(1, 2) @ J).amax(-1).clamp_min(0)
+        out["quad"][sl] = spec[-1] ** 2 * np.maximum(np.linalg.eigvalsh(np.matmul(J.transpose(0, 2, 1), J))[:, -1], 0)
     return out
 
 
-def negative_mask(queries: Queries) -> torch.Tensor:
+def negative_mask(queries: Queries) -> np.ndarray:
     """(Q, Q+M) bool: which texts (the queries, then the negatives) are query i's negatives, the
     set :meth:`Queries.margins_from_dots` takes its max over."""
     Q, M = queries.num, queries.negatives.shape[0]
-    mask = torch.zeros(Q, Q + M, dtype=torch.bool)
+    mask = np.zeros((Q, Q + M), bool)
     mask[:, Q:] = True
     if queries.compete:
         first_of = {t: i for i, t in reversed(list(enumerate(queries.texts)))}
@@ -151,94 +148,88 @@ def negative_mask(queries: Queries) -> torch.Tensor:
     return mask
 
 
-def margin_interval(lo: torch.Tensor, hi: torch.Tensor, n_lo: torch.Tensor, n_hi: torch.Tensor,
-                    mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def margin_interval(lo: np.ndarray, hi: np.ndarray, n_lo: np.ndarray, n_hi: np.ndarray,
+                    mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """[m_lo, m_hi] of m = (a·q − max_n a·n)/|a| from a·t ∈ [lo, hi] ((n, Q+M), queries first)
     and |a| ∈ [n_lo, n_hi] ((n,), n_lo > 0)."""
     Q = mask.shape[0]
-    neg = torch.tensor(-torch.inf)
-    worst_lo = torch.where(mask[None], lo[:, None, :], neg).amax(-1)
-    worst_hi = torch.where(mask[None], hi[:, None, :], neg).amax(-1)
+    worst_lo = np.where(mask[None], lo[:, None, :], -np.inf).max(-1)
+    worst_hi = np.where(mask[None], hi[:, None, :], -np.inf).max(-1)
     g_lo, g_hi = lo[:, :Q] - worst_hi, hi[:, :Q] - worst_lo
     nl, nh = n_lo[:, None], n_hi[:, None]
-    m_lo = torch.where(g_lo >= 0, g_lo / nh, g_lo / nl).clamp(-2.0, 2.0)
-    m_hi = torch.where(g_hi >= 0, g_hi / nl, g_hi / nh).clamp(-2.0, 2.0)
+    m_lo = np.clip(np.where(g_lo >= 0, g_lo / nh, g_lo / nl), -2.0, 2.0)
+    m_hi = np.clip(np.where(g_hi >= 0, g_hi / nl, g_hi / nh), -2.0, 2.0)
     return m_lo, m_hi
 
 
 MIN_COVERAGE = 0.5  # below this share of grouped latents the rank-r feature cache serves better
 
 
-def plan(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def plan(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(unit latents, assign, centres, radii) of the nonzero latents z (n, k)."""
-    u = z / z.norm(dim=1, keepdim=True).clamp_min(1e-9)
+    u = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-9)
     return (u, *group_latents(u))
 
 
-@torch.no_grad()
-def grouped_scores(ae, z: torch.Tensor, queries: Queries, threshold: float | None, tolerance: float = TOLERANCE,
-                   grouping=None, careless: bool = False, exact_max: bool = False) -> tuple[torch.Tensor, dict, tuple]:
+def grouped_scores(decoder: NumpyDecoder, z: np.ndarray, queries: Queries, threshold: float | None,
+                   tolerance: float = TOLERANCE, grouping=None, careless: bool = False,
+                   exact_max: bool = False) -> tuple[np.ndarray, dict, tuple]:
     """(n, Q) relevancy of the nonzero latents z (n, k) with the guarantees of the module
     docstring: exact (decoded) wherever the threshold, the maximum or ``tolerance`` needs it,
     else the middle of the proven interval. Also returns each query's maximum relevancy as an
     interval (lo (Q,), hi (Q,)); with ``exact_max`` the latents that may hold it are decoded
-    too, so lo = hi = the exact maximum. ``grouping``: :func:`plan`'s result, when already made. ``careless`` decides by the group centre alone, ignoring the bound (only for the test
+    too, so lo = hi = the exact maximum. ``grouping``: :func:`plan`'s result, when already made.
+    ``careless`` decides by the group centre alone, ignoring the bound (only for the test
     that shows why the bound is needed)."""
-    from genls_cli.models.autoencoder import decode
-
-    q = queries.to("cpu")
+    q = queries
     tau, Q, n = q.temperature, q.num, len(z)
-    layers = decoder_layers(ae)
-    if layers is None or n == 0:
-        u, assign, centres, radii = z, torch.full((n,), -1, dtype=torch.long), z.new_zeros(0, z.shape[1]), z.new_zeros(0)
+    if n == 0:
+        u, assign, centres, radii = z, np.full(n, -1), np.zeros((0, z.shape[1]), np.float32), np.zeros(0, np.float32)
     else:
         u, assign, centres, radii = grouping if grouping is not None else plan(z)
-    lo_m = torch.full((n, Q), -torch.inf)
-    hi_m = torch.full((n, Q), torch.inf)
+    lo_m = np.full((n, Q), -np.inf, np.float32)
+    hi_m = np.full((n, Q), np.inf, np.float32)
     if len(centres):
-        g = linearise(layers, centres, radii, q.texts_matrix())
+        g = linearise(decoder.layers, centres, radii, q.texts_matrix())
         mask = negative_mask(q)
-        inside = torch.nonzero(assign >= 0).flatten()
-        for s in range(0, len(inside), 65536):
-            rows = inside[s:s + 65536]
+        inside = np.flatnonzero(assign >= 0)
+        for s in range(0, len(inside), ROWS):
+            rows = inside[s:s + ROWS]
             c = assign[rows]
-            d = torch.zeros_like(u[rows]) if careless else u[rows] - centres[c]
-            dots = g["base"][c] + torch.einsum("nk,nkt->nt", d, g["grad"][c])
+            d = np.zeros_like(u[rows]) if careless else u[rows] - centres[c]
+            dots = g["base"][c] + np.matmul(d[:, None, :], g["grad"][c])[:, 0, :]
             sq = g["sq"][c] + 2 * (g["lin"][c] * d).sum(1)
             sq_hi = sq + g["quad"][c] * (d * d).sum(1)
             e = 0.0 if careless else g["err"][c] + SLACK
             en = 0.0 if careless else g["norm_err"][c] + SLACK
-            n_lo, n_hi = sq.clamp_min(0.0).sqrt() - en, sq_hi.clamp_min(0.0).sqrt() + en
+            n_lo, n_hi = np.sqrt(np.maximum(sq, 0.0)) - en, np.sqrt(np.maximum(sq_hi, 0.0)) + en
             ok = n_lo > 1e-6
             a, b = margin_interval((dots - e)[ok], (dots + e)[ok], n_lo[ok], n_hi[ok], mask)
             lo_m[rows[ok]], hi_m[rows[ok]] = a, b
-    exact = torch.zeros(n, dtype=torch.bool)
-    need = ~torch.isfinite(lo_m).all(1)  # alone, or |f| not bounded away from 0
+    exact = np.zeros(n, bool)
+    need = ~np.isfinite(lo_m).all(1)  # alone, or |f| not bounded away from 0
     if not careless:
         if threshold is not None and 0.0 < threshold < 1.0:
             cut = math.log(threshold / (1.0 - threshold)) / tau
             need |= ((lo_m <= cut) & (hi_m > cut)).any(1)
-        need |= ((torch.sigmoid(tau * hi_m) - torch.sigmoid(tau * lo_m)) / 2 > tolerance).any(1)
-    todo = torch.nonzero(need).flatten()
-    dev = next(ae.parameters()).device
-    qd = queries.to(dev)
+        need |= ((q.relevancy(hi_m) - q.relevancy(lo_m)) / 2 > tolerance).any(1)
+    todo = np.flatnonzero(need)
     for _ in range(2):  # then (exact_max) the possible maxima, once the first round's exact values are in
-        for s in range(0, len(todo), 65536):
-            part = todo[s:s + 65536]
-            feats = decode(ae, z[part].to(dev), normalize=True)
-            lo_m[part] = hi_m[part] = qd.margins_from_dots(feats @ qd.positives.T,
-                                                           feats @ qd.negatives.T).float().cpu()
+        for s in range(0, len(todo), ROWS):
+            part = todo[s:s + ROWS]
+            d = decoder.dots(z[part], q.texts_matrix())
+            lo_m[part] = hi_m[part] = q.margins_from_dots(d[:, :Q], d[:, Q:])
         exact[todo] = True
         if careless or not exact_max:
             break
-        best = lo_m.max(0).values  # (Q,): the largest proven lower bound per query
-        todo = torch.nonzero((hi_m >= best[None]).any(1) & ~exact).flatten()
+        best = lo_m.max(0)  # (Q,): the largest proven lower bound per query
+        todo = np.flatnonzero((hi_m >= best[None]).any(1) & ~exact)
         if not len(todo):
             break
-    r_lo, r_hi = torch.sigmoid(tau * lo_m), torch.sigmoid(tau * hi_m)
+    r_lo, r_hi = q.relevancy(lo_m), q.relevancy(hi_m)
     rel = (r_lo + r_hi) / 2  # exact where lo = hi
     info = {"latents": int(n), "groups": int(len(centres)), "grouped": int((assign >= 0).sum()),
             "decoded_exactly": int(exact.sum())}
     if n == 0:
-        return rel, info, (torch.zeros(Q), torch.zeros(Q))
-    return rel, info, (r_lo.max(0).values, r_hi.max(0).values)
+        return rel, info, (np.zeros(Q, np.float32), np.zeros(Q, np.float32))
+    return rel, info, (r_lo.max(0), r_hi.max(0))

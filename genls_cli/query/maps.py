@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from genls_cli.query.field import LangField
@@ -89,11 +90,12 @@ def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tupl
         rel = torch.zeros(H, W, queries.num, dtype=torch.float32, device=lat.device)
         if bool(keep.any()):
             kept = lat[keep]
-            scores = torch.empty(kept.shape[0], queries.num, dtype=torch.float32, device=lat.device)
-            q = queries.to(lat.device)
+            scores = np.empty((kept.shape[0], queries.num), np.float32)
+            pos, neg = queries.tensors(lat.device)
             for s in range(0, kept.shape[0], batch_size):
-                scores[s:s + batch_size] = q.scores(decode_map(field.ae, kept[s:s + batch_size], batch_size,
-                                                               normalize, half))
-            rel[keep] = scores
+                f = decode_map(field.ae, kept[s:s + batch_size], batch_size, normalize, half)
+                # the dot products on the device, the relevancy rule (numpy) on the few columns
+                scores[s:s + batch_size] = queries.scores_from_dots((f @ pos.T).cpu().numpy(), (f @ neg.T).cpu().numpy())
+            rel[keep] = torch.from_numpy(scores).to(lat.device)
         out[lv] = rel
     return out

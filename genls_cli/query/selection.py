@@ -5,78 +5,105 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from genls_cli.query.field import LangField
-from genls_cli.models.autoencoder import decode
-from genls_cli.query.maps import DECODE_BATCH
 from genls_cli.query.groups import TOLERANCE
 from genls_cli.query.relevancy import Queries
 
+BATCH = 65536  # latents decoded at once by --exact
 
-@torch.no_grad()
+
+@dataclass
+class Plan:
+    """How each level of a field is scored, with everything that does not depend on the texts
+    already loaded or built: per level the grouping (``grouped``: rows, latents, grouping) or the
+    rank-r feature cache (``cache``, one for every level it serves)."""
+
+    levels: tuple[str, ...]
+    grouped: dict  # level -> (rows with a latent, their latents, grouping) (query.cache.get_plan)
+    cache: object | None  # a query.cache.FeatureCache over the other levels
+    cached: dict  # level -> whether its stored grouping / cache was reused
+
+
+def plan_levels(field: LangField, levels: tuple[str, ...] | None = None, cache=None) -> Plan:
+    """The text-independent half of :func:`gaussian_relevancy`: per level, ``cache`` when given
+    (a :class:`genls_cli.query.cache.FeatureCache`), else a stored feature cache of the field,
+    else, when at least half of the level's latents fall in tight groups, the grouped evaluation
+    of :mod:`genls_cli.query.groups` (the grouping is stored), else a feature cache built now
+    (and stored). ``genls query`` runs it while CLIP encodes the texts."""
+    from genls_cli.query.cache import find_cache, get_cache, get_plan
+    from genls_cli.query.groups import MIN_COVERAGE
+
+    levels = field.check_levels(levels)
+    stored = cache if cache is not None else find_cache(field, levels)
+    grouped, rest, cached = {}, [], {}
+    for lv in levels:
+        if stored is not None:
+            rest.append(lv)
+            continue
+        idx, zl, grouping, cached[lv] = get_plan(field, lv)
+        if len(idx) and int((grouping[1] >= 0).sum()) < MIN_COVERAGE * len(idx):
+            rest.append(lv)
+            continue
+        grouped[lv] = idx, zl, grouping
+    c = None
+    if rest:
+        c = stored if stored is not None else get_cache(field, tuple(rest))
+        cached.update({lv: bool(c.stats.get("cached")) for lv in rest})
+    return Plan(levels, grouped, c, cached)
+
+
 def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ...] | None = None,
                        exact: bool = False, cache=None, threshold: float | None = None,
-                       batch_size: int = DECODE_BATCH, info: dict | None = None,
-                       tolerance: float = TOLERANCE) -> dict[str, torch.Tensor]:
-    """{level: (N, Q)} relevancy of each Gaussian's latent; 0 for Gaussians without a latent there.
+                       info: dict | None = None, tolerance: float = TOLERANCE, plan: Plan | None = None) -> dict[str, np.ndarray]:
+    """{level: (N, Q) float32} relevancy of each Gaussian's latent; 0 for Gaussians without a
+    latent there. Numpy throughout (the field's :class:`~genls_cli.models.numpy_decoder.
+    NumpyDecoder`): a 3D query never imports torch.
 
-    ``exact`` decodes every latent with the decoder (batched; nothing 512-d is kept). Otherwise,
-    per level: ``cache`` when given (a :class:`genls_cli.query.cache.FeatureCache`), else a stored
-    feature cache of the field, else, when at least half of the level's latents fall in tight
-    groups, the grouped evaluation of :mod:`genls_cli.query.groups` (proven intervals, every
-    undecided latent decoded; the grouping is stored), else a feature cache built now (and
-    stored). Both keep ``> threshold`` (counts and selections) and each level's maximum exact;
-    grouped scores are within ``tolerance`` of exact, cached ones within the cache's proven bound.
-    ``info`` (a dict) receives per level the counts of latents decoded at query time, the
-    method ("groups" or "cache") and whether its stored data was reused ("cached")."""
-    levels = field.check_levels(levels)
-    if not exact:
-        from genls_cli.query.cache import find_cache, get_cache, get_plan, scores
-        from genls_cli.query.groups import MIN_COVERAGE
+    ``exact`` decodes every latent (batched; nothing 512-d is kept). Otherwise each level is
+    scored as ``plan`` (default :func:`plan_levels` with ``cache``) says. Both methods keep
+    ``> threshold`` (counts and selections) and each level's maximum exact; grouped scores are
+    within ``tolerance`` of exact, cached ones within the cache's proven bound. ``info`` (a dict)
+    receives per level the counts of latents decoded at query time, the method ("groups" or
+    "cache") and whether its stored data was reused ("cached")."""
+    if exact:
+        return _exact(field, queries, field.check_levels(levels), info)
+    from genls_cli.query.cache import scores
 
-        out, rest, plans, spans = {}, [], {}, {}
-        stored = cache if cache is not None else find_cache(field, levels)
-        for lv in levels:
-            if stored is not None:
-                rest.append(lv)
-                continue
-            idx, zl, grouping, cached = get_plan(field, lv)
-            if len(idx) and int((grouping[1] >= 0).sum()) < MIN_COVERAGE * len(idx):
-                rest.append(lv)
-                continue
-            plans[lv] = idx, zl, grouping
-            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], False)
-            if info is not None:
-                info[lv] = {**stats, "method": "groups", "cached": cached}
-        c = None
-        if rest:
-            c = stored if stored is not None else get_cache(field, tuple(rest))
-            for lv in rest:
-                out[lv], stats = scores(c, field, queries, lv, threshold)
-                spans[lv] = stats.pop("max_span")
-                if info is not None:
-                    info[lv] = {**stats, "method": "cache", "cached": bool(c.stats.get("cached"))}
-        # the best level (select's choice) must be exact decoding's: where the maxima's
-        # intervals do not prove it, every level's possible maxima are decoded
-        for lv in _unsettled(spans, out, queries.num):
-            if lv in plans:
-                out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plans[lv], True)
-            else:
-                out[lv], stats = scores(c, field, queries, lv, threshold, exact_max=True)
-                spans[lv] = stats.pop("max_span")
-            if info is not None:
-                info[lv].update(decoded_exactly=stats["decoded_exactly"])
-        return {lv: out[lv] for lv in levels}
-    q = queries.to(field.device)
+    plan = plan if plan is not None else plan_levels(field, levels, cache)
+    out, spans, c = {}, {}, plan.cache
+    for lv in plan.levels:
+        if lv in plan.grouped:
+            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plan.grouped[lv], False)
+        else:
+            out[lv], stats = scores(c, field, queries, lv, threshold)
+            spans[lv] = stats.pop("max_span")
+        if info is not None:
+            info[lv] = {**stats, "method": "groups" if lv in plan.grouped else "cache", "cached": plan.cached[lv]}
+    # the best level (select's choice) must be exact decoding's: where the maxima's
+    # intervals do not prove it, every level's possible maxima are decoded
+    for lv in _unsettled(spans, out, queries.num):
+        if lv in plan.grouped:
+            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plan.grouped[lv], True)
+        else:
+            out[lv], stats = scores(c, field, queries, lv, threshold, exact_max=True)
+            spans[lv] = stats.pop("max_span")
+        if info is not None:
+            info[lv].update(decoded_exactly=stats["decoded_exactly"])
+    return out
+
+
+def _exact(field: LangField, queries: Queries, levels: tuple[str, ...], info: dict | None) -> dict[str, np.ndarray]:
     out = {}
     for lv in levels:
         z = field.latents(lv)
-        idx = torch.nonzero(field.has_language(lv)).flatten()
-        rel = torch.zeros(field.num, queries.num, dtype=torch.float32, device=z.device)
-        for s in range(0, len(idx), batch_size):
-            part = idx[s:s + batch_size]
-            rel[part] = q.scores(decode(field.ae, z[part], batch_size=batch_size, normalize=True))
+        idx = np.flatnonzero(field.has_language(lv))
+        rel = np.zeros((field.num, queries.num), np.float32)
+        T, Q = queries.texts_matrix(), queries.num
+        for s in range(0, len(idx), BATCH):
+            part = idx[s:s + BATCH]
+            d = field.decoder.dots(z[part], T)
+            rel[part] = queries.scores_from_dots(d[:, :Q], d[:, Q:])
         out[lv] = rel
         if info is not None:
             info[lv] = {"latents": int(len(idx)), "decoded_exactly": int(len(idx))}
@@ -87,10 +114,10 @@ def _grouped(field, queries, threshold, tolerance, plan, exact_max):
     from genls_cli.query.groups import grouped_scores
 
     idx, zl, grouping = plan
-    rel = torch.zeros(field.num, queries.num, dtype=torch.float32)
-    r, stats, span = grouped_scores(field.ae, zl, queries, threshold, tolerance, grouping, exact_max=exact_max)
-    rel[idx.cpu()] = r
-    return rel.to(field.device), stats, span
+    rel = np.zeros((field.num, queries.num), np.float32)
+    r, stats, span = grouped_scores(field.decoder, zl, queries, threshold, tolerance, grouping, exact_max=exact_max)
+    rel[idx] = r
+    return rel, stats, span
 
 
 def _unsettled(spans: dict, out: dict, nq: int) -> list[str]:
@@ -131,7 +158,7 @@ class Selection:
 TIE = 1e-4  # levels whose maximum relevancy is within this of the top level's count as tied
 
 
-def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> list[Selection]:
+def select(rel: dict[str, np.ndarray], texts: list[str], threshold: float) -> list[Selection]:
     """Per query: the level with the highest maximum relevancy, and the Gaussians above
     ``threshold`` there. Levels whose maximum is within ``TIE`` of the highest are tied (float32
     rounding alone moves a maximum by ~1e-7; relevancy saturates near 1 at several levels): the
@@ -147,9 +174,9 @@ def select(rel: dict[str, torch.Tensor], texts: list[str], threshold: float) -> 
         tied = [lv for lv in levels if (float(rel[lv][:, qi].max()) if len(rel[lv]) else 0.0) >= top - TIE]
         best = max(tied, key=lambda lv: per[lv]["count"])  # the first of equal counts
         r = rel[best][:, qi]
-        idx = torch.nonzero(r > threshold).flatten()
+        idx = np.flatnonzero(r > threshold)
         sel = r[idx]
-        out.append(Selection(text, best, idx.cpu().numpy(), float(r.max()) if len(r) else 0.0,
+        out.append(Selection(text, best, idx, float(r.max()) if len(r) else 0.0,
                              float(sel.mean()) if len(sel) else 0.0, per))
     return out
 

@@ -35,7 +35,7 @@ class QueryResult:
     queries: object  # genls_cli.query.Queries
     levels: tuple[str, ...]  # the levels queried (all of the field's for "auto")
     threshold: float
-    rel: dict  # {level: (N, Q) tensor}, every Gaussian
+    rel: dict  # {level: (N, Q) float32 array}, every Gaussian
     selections: list  # genls_cli.query.selection.Selection per query
     seconds: float
 
@@ -106,8 +106,7 @@ class ViewSession:
         levels = self.query_levels(level)
         cache = self.ensure_cache()
         t = time.perf_counter()
-        queries = encode_queries(self.clip, texts, negatives=self.negatives, compete=self.compete,
-                                 device=self.field.device)
+        queries = encode_queries(self.clip, texts, negatives=self.negatives, compete=self.compete)
         rel = gaussian_relevancy(self.field, queries, levels, cache=cache, threshold=threshold)
         sels = select(rel, queries.texts, threshold)
         self.result = QueryResult(queries, levels, threshold, rel, sels, time.perf_counter() - t)
@@ -132,14 +131,14 @@ class ViewSession:
             if lv not in self._pca:
                 import torch
 
-                z = self.field.latents(lv)[torch.from_numpy(sp.index).to(self.field.latents(lv).device)]
+                z = torch.from_numpy(np.array(self.field.latents(lv)[sp.index], np.float32)).to(self.field.device)
                 self._pca[lv] = col.pca_colors(z, self.field.ae, self.seed)
             return self._pca[lv]
         if mode in ("relevancy", "selection") and self.result is not None and self.result.selections:
             qi = min(max(current, 0), len(self.result.selections) - 1)
             sel = self.result.selections[qi]
             if mode == "relevancy":
-                return col.relevancy_colors(self.result.rel[sel.level][:, qi].cpu().numpy()[sp.index])
+                return col.relevancy_colors(self.result.rel[sel.level][:, qi][sp.index])
             chosen = np.zeros(self.cloud.num, bool)
             chosen[sel.index] = True
             return col.selection_colors(sp.rgbs, chosen[sp.index])
