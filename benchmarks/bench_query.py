@@ -20,12 +20,16 @@ decoding of all N x 3 latents, timed on the subset and scaled (measured in the s
     python benchmarks/bench_query.py [--gaussians 1000000] [--subset 100000] [-o bench_query.json]
 
 Whole processes (``--whole FIELD.ply --ae AE``): ``genls query FIELD "white teapot"`` run as a
-shell pipeline runs it, cold (fresh cache folder: no sidecar, no grouping, no feature cache)
-and warm, 3 times each (medians), for this tree and for every ``--baseline TREE`` (another
-checkout, e.g. ``git worktree add /tmp/base <commit>``), wall and CPU seconds, and the
-selection of each compared with ``--exact`` (decoding every latent)::
+shell pipeline runs it, cold (fresh cache folder: no sidecar, no grouping, no feature cache, no
+stored text), warm (the same text again) and warm with a new text (CLIP loads), 3 times each
+(medians), for this tree and for every ``--baseline TREE`` (another checkout, e.g. ``git
+worktree add /tmp/base <commit>``), wall and CPU seconds, and the selection of each compared
+with ``--exact`` (decoding every latent). The fields: ``--make-field DIR`` writes the synthetic
+ones (``--cases``) with their autoencoder, ``--make-field DIR --tile LANG_PLY`` a real lift
+field tiled to a million Gaussians::
 
-    python benchmarks/bench_query.py --whole field.ply --ae ae.safetensors --baseline /tmp/base
+    python benchmarks/bench_query.py --make-field /tmp/f --cases scene --gaussians 1000000
+    python benchmarks/bench_query.py --whole /tmp/f/scene.ply --ae /tmp/f/ae.safetensors --baseline /tmp/base
 """
 
 from __future__ import annotations
@@ -137,7 +141,6 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
     from genls_cli.query import encode_queries, load_field
     from genls_cli.query.cache import get_cache, scores
     from genls_cli.query.selection import gaussian_relevancy, select
-    from genls_cli.query.maps import decode_map
 
     rng = np.random.default_rng([1, len(kind)])
     n = args.gaussians
@@ -169,25 +172,25 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
 
     # error against exact decoding on a subset (every level, 10 queries, compete)
     q = encode_queries(clip, QUERIES, compete=True)
-    idx = torch.from_numpy(np.sort(rng.choice(n, min(args.subset, n), replace=False)))
+    idx = np.sort(rng.choice(n, min(args.subset, n), replace=False))
     errs, flips, count, t_exact = [], 0, 0, 0.0
     for lv in ("s", "m", "l"):
         z = field.latents(lv)[idx]
-        has = z.abs().amax(1) > 0
+        has = np.abs(z).max(1) > 0
         t = time.perf_counter()
-        exact = torch.zeros(len(idx), q.num)
-        exact[has] = q.scores(decode_map(field.ae, z[has]))
+        exact = np.zeros((len(idx), q.num), np.float32)
+        exact[has] = q.scores(field.decoder(z[has]))
         t_exact += time.perf_counter() - t
         approx = scores(cache_warm, field, q, lv)[0][idx]  # no threshold: the cached scores only
         checked = scores(cache_warm, field, q, lv, threshold=0.5)[0][idx]
-        errs.append((exact - approx).abs()[has].flatten())
+        errs.append(np.abs(exact - approx)[has].ravel())
         flips += int(((exact > 0.5) != (checked > 0.5))[has].sum())
         count += int(has.sum()) * q.num
-    e = torch.cat(errs)
+    e = np.concatenate(errs)
     total_latents = sum(int(field.has_language(lv).sum()) for lv in ("s", "m", "l"))
     subset_latents = count // q.num
     row.update({"error_subset": len(idx), "max_abs_rel_error": float(e.max()), "mean_abs_rel_error": float(e.mean()),
-                "p99_abs_rel_error": float(e.quantile(0.99)), "selection_flips": flips / max(count, 1),
+                "p99_abs_rel_error": float(np.quantile(e, 0.99)), "selection_flips": flips / max(count, 1),
                 "exact_subset_s": t_exact,
                 "exact_all_s_extrapolated": t_exact * total_latents / max(subset_latents, 1)})
     ply.unlink()
@@ -225,18 +228,55 @@ def whole_processes(args) -> dict:
         for name, tree in trees:
             cold = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_{i}", texts) for i in range(args.repeat)]
             warm = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", texts) for i in range(args.repeat)]
+            # a later query with a text the store has never seen: CLIP is loaded for it
+            new = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", [QUERIES[1 + i]])
+                   for i in range(args.repeat)]
             med = lambda rs, k: float(np.median([r[k] for r in rs]))  # noqa: E731
             rows.append({"tree": name, "cold_wall_s": med(cold, "wall_s"), "cold_cpu_s": med(cold, "cpu_s"),
                          "warm_wall_s": med(warm, "wall_s"), "warm_cpu_s": med(warm, "cpu_s"),
+                         "warm_new_text_wall_s": med(new, "wall_s"), "warm_new_text_cpu_s": med(new, "cpu_s"),
                          "same_selection_as_exact": all(r["selections"] == exact["selections"] for r in cold + warm),
                          "log_cold": cold[0]["log"], "log_warm": warm[0]["log"]})
-    print(f"\n{'tree':30s} {'cold wall':>9s} {'cold cpu':>9s} {'warm wall':>9s} {'warm cpu':>9s}  same as --exact")
+    print(f"\n{'tree':30s} {'cold wall':>9s} {'cold cpu':>9s} {'warm wall':>9s} {'warm cpu':>9s} "
+          f"{'new text wall':>13s} {'cpu':>6s}  same as --exact")
     for r in rows:
         print(f"{r['tree']:30s} {r['cold_wall_s']:9.2f} {r['cold_cpu_s']:9.2f} {r['warm_wall_s']:9.2f} "
-              f"{r['warm_cpu_s']:9.2f}  {r['same_selection_as_exact']}")
+              f"{r['warm_cpu_s']:9.2f} {r['warm_new_text_wall_s']:13.2f} {r['warm_new_text_cpu_s']:6.2f}  "
+              f"{r['same_selection_as_exact']}")
     print(f"--exact: {exact['wall_s']:.2f} s wall, {exact['cpu_s']:.2f} s cpu; selections {exact['selections']}")
     return {"benchmark": "genls query, whole processes", "ply": str(args.whole), "queries": texts,
             "host": platform.node(), "exact": exact, "rows": rows}
+
+
+def make_fields(args) -> None:
+    """``--make-field DIR``: the fields ``--whole`` times, written once."""
+    from genls_cli.formats.ply import read_ply, write_ply
+    from genls_cli.models.autoencoder import autoencoder_sha256
+    from genls_cli.models.clip import load_clip
+
+    out = args.make_field
+    out.mkdir(parents=True, exist_ok=True)
+    if args.tile is not None:
+        src = read_ply(args.tile)
+        copies = -(-args.gaussians // src.num)
+        big = src.subset(np.tile(np.arange(src.num), copies))
+        span = float(np.ptp(src.means, axis=0).max()) * 1.2
+        g = np.arange(copies)
+        side = int(np.ceil(copies ** (1 / 3)))
+        grid = np.stack([g % side, (g // side) % side, g // side ** 2], 1) * span
+        big.means[:] = big.means + np.repeat(grid, src.num, 0).astype(np.float32)
+        write_ply(out / "tiled.ply", big)
+        print(f"wrote {out / 'tiled.ply'} ({big.num} Gaussians, {copies} copies of {args.tile})", file=sys.stderr)
+        return
+    clip = load_clip("genls-tiny", None)
+    ae_path, mask_latents = vocabulary_autoencoder(clip, out, args.ae_steps, "bench_query")
+    for kind in args.cases.split(","):
+        rng = np.random.default_rng([1, len(kind)])
+        lat = {lv: make_latents(kind, args.gaussians, mask_latents, rng) for lv in ("s", "m", "l")}
+        cloud = make_cloud(args.gaussians, lat, rng)
+        cloud.meta = {"ae_sha256": autoencoder_sha256(ae_path)}
+        write_ply(out / f"{kind}.ply", cloud)
+        print(f"wrote {out / f'{kind}.ply'} ({args.gaussians} Gaussians)", file=sys.stderr)
 
 
 def main() -> None:
@@ -251,6 +291,12 @@ def main() -> None:
     ap.add_argument("--cases", default="clustered,scene,uniform")
     ap.add_argument("--rank", type=int, default=128, help="rank of the cached features")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--make-field", type=Path, metavar="DIR",
+                    help="only write benchmark fields for --whole into DIR: <case>.ply of --gaussians Gaussians "
+                         "for each of --cases and their ae.safetensors, or with --tile tiled.ply")
+    ap.add_argument("--tile", type=Path, metavar="LANG_PLY",
+                    help="with --make-field: tile this language field (e.g. the demo's unseen/scene_lang.ply) "
+                         "to --gaussians Gaussians, copies side by side (query it with its own autoencoder)")
     ap.add_argument("-o", "--output", type=Path, default=ROOT / "benchmarks" / "results" / "bench_query.json")
     args = ap.parse_args()
     if args.whole is not None:
@@ -262,6 +308,9 @@ def main() -> None:
         return
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.make_field is not None:
+        make_fields(args)
+        return
     from genls_cli.models.clip import load_clip
 
     clip = load_clip("genls-tiny", None)
