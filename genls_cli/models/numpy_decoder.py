@@ -52,7 +52,7 @@ class NumpyDecoder:
         out = np.empty((len(z), self.feature_dim), np.float32)
         for s in range(0, len(z), BATCH):
             out[s:s + BATCH] = self.raw(unit(z[s:s + BATCH]) if normalize else z[s:s + BATCH])
-        n = np.linalg.norm(out, axis=1, keepdims=True)
+        n = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]  # (np.linalg.norm's temporary costs 4x)
         return np.divide(out, np.maximum(n, _EPS), out=out)
 
     def dots(self, z: np.ndarray, texts: np.ndarray) -> np.ndarray:

@@ -1,7 +1,9 @@
 """Fast 3D queries: every latent decoded once, kept as a low-rank code with an error bound.
 
-Decoding every latent of a million-Gaussian field (3 levels, the default decoder: 0.24 MMAC per
-latent, 0.7 TMAC in all) takes 10-20 s on a CPU: too slow per query, fine once per field. Then
+Decoding every latent of a million-Gaussian field (3 levels, 1.8M latents, the default decoder:
+0.24 MMAC per latent, 0.43 TMAC in all) takes about 7 s of a 2-core CPU (numpy), and the whole
+build about 16 s: too slow per query, fine once per field (where latents group, the grouped
+evaluation of :mod:`genls_cli.query.groups` needs neither). Then
 relevancy needs only dot products of the decoded features with a few texts, and those are linear
 in the feature. So the cache stores, for every latent, the feature decoded exactly and projected
 onto an r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float16
@@ -249,8 +251,8 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
             c = exact_c.astype(np.float16)
             # r = φ − μ − Bᵀc splits into r_⊥ = x − Bᵀ(Bx) (outside the basis) and r_∥ = Bx − c
             # (the float16 rounding): two products with the basis instead of four
-            resid[s:s + len(part), 0] = np.linalg.norm(x - exact_c @ basis, axis=1)
-            resid[s:s + len(part), 1] = np.linalg.norm(exact_c - c.astype(np.float32), axis=1)
+            resid[s:s + len(part), 0] = _row_norms(x - exact_c @ basis)
+            resid[s:s + len(part), 1] = _row_norms(exact_c - c.astype(np.float32))
             coeffs[s:s + len(part)] = c
             s += len(part)
     full = np.linalg.norm(resid, axis=1)
@@ -258,6 +260,10 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
              "mean_residual": float(full.mean()) if total else 0.0,
              "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
     return FeatureCache(levels, index, offset, mean.astype(np.float32), basis, coeffs, resid, stats)
+
+
+def _row_norms(x: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("ij,ij->i", x, x))  # (np.linalg.norm's temporary of x² costs 4x)
 
 
 def _gather(field: LangField, blocks, pick: np.ndarray) -> np.ndarray:
