@@ -6,12 +6,14 @@ build about 16 s: too slow per query, fine once per field (where latents group, 
 evaluation of :mod:`genls_cli.query.groups` needs neither). Then
 relevancy needs only dot products of the decoded features with a few texts, and those are linear
 in the feature. So the cache stores, for every latent, the feature decoded exactly and projected
-onto an r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float16
-coefficients c, plus the norms of the exact residual r = φ − (μ + Bᵀc) outside and inside the
-basis (inside: the float16 rounding).
+onto an r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float32
+coefficients c, plus the norm of the residual r = φ − (μ + Bᵀc), which lies outside the basis.
+(float32, not float16: numpy converts float16 at about 3 ns a value, which was two thirds of a
+warm query of 1.8M latents; the cache is twice as large on disk.)
 
 A query computes φ̂·t = μ·t + c·(B t) for the Q queries and M negatives: N·r·(Q+M) MACs. For a
-unit text t, |φ·t − φ̂·t| ≤ ε(t) = |r_⊥|·|t_⊥| + |r_∥|·|B t|, so a relevancy margin (φ·q − max
+unit text t, |φ·t − φ̂·t| = |r·t_⊥| ≤ ε(t) = |r|·|t_⊥| with t_⊥ the part of t outside the basis
+(float32 rounding of c itself is covered by a slack of 1e-4), so a relevancy margin (φ·q − max
 over negatives) is off by at most 2·max_t ε(t); with a threshold, every latent whose margin lies
 within that bound of the threshold's is decoded again exactly, so **the selection equals exact
 decoding's**; only the reported scores of the other latents are approximate, by at most the
@@ -45,7 +47,7 @@ from genls_cli.query.relevancy import Queries
 RANK = 128
 SAMPLE = 65_536
 BATCH = 8192  # rows at once: temporaries of a few MB (fresh 100 MB ones fault their pages in, slowly)
-CACHE_VERSION = 5
+CACHE_VERSION = 6
 _SLACK = 1e-4  # float32 arithmetic in the bound itself
 
 
@@ -56,21 +58,20 @@ class FeatureCache:
     offset: dict[str, int]  # level -> first row of its latents in coeffs / resid (rows are contiguous)
     mean: np.ndarray  # (D,)
     basis: np.ndarray  # (r, D), orthonormal rows
-    coeffs: np.ndarray  # (R, r) float16
-    resid: np.ndarray  # (R, 2) float32: |r_⊥| and |r_∥| of the residual r = φ − φ̂
+    coeffs: np.ndarray  # (R, r) float32
+    resid: np.ndarray  # (R,) float32: |r| of the residual r = φ − φ̂, outside the basis
     stats: dict = field(default_factory=dict)
 
     def margins(self, queries: Queries, level: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows with a latent (n,), approximate margins (n, Q), their error bound (n,)).
 
-        For a text t, r·t = r_⊥·t_⊥ + r_∥·(Bᵀ B t), so |r·t| ≤ |r_⊥| |t_⊥| + |r_∥| |B t|, with r_⊥
-        the part of the residual outside the basis (what rank r leaves out) and r_∥ the part
-        inside (float16 rounding of the coefficients); the margin is off by at most twice the
+        For a text t, r·t = r·t_⊥ (the residual lies outside the basis: what rank r leaves out),
+        so |r·t| ≤ |r| |t_⊥|; the margin is off by at most twice the
         largest of these over the texts."""
         T = queries.texts_matrix()
         proj, off = T @ self.basis.T, T @ self.mean  # (Q+M, r), (Q+M,)
-        t_in = np.linalg.norm(proj, axis=1)
-        t_out = np.sqrt(np.maximum(1.0 - t_in ** 2, 0.0))
+        # |t_⊥|² = |t|² − |B t|² (|t| is 1 up to the rounding of the text's normalisation)
+        t_out = np.sqrt(np.maximum((T * T).sum(1) - (proj * proj).sum(1), 0.0))
         idx, o = self.index[level], self.offset[level]
         n = len(idx)
         m = np.empty((n, queries.num), np.float32)
@@ -78,11 +79,9 @@ class FeatureCache:
         pt = np.ascontiguousarray(proj.T)
         for s in range(0, n, BATCH):
             e = min(s + BATCH, n)
-            dots = self.coeffs[o + s:o + e].astype(np.float32) @ pt + off
+            dots = self.coeffs[o + s:o + e] @ pt + off
             m[s:e] = queries.margins_from_dots(dots[:, :queries.num], dots[:, queries.num:])
-            res = np.asarray(self.resid[o + s:o + e])
-            per_text = res[:, :1] * t_out + res[:, 1:] * t_in  # (n, Q+M): bound on |φ·t − φ̂·t|
-            bound[s:e] = 2.0 * per_text.max(axis=1) + _SLACK
+            bound[s:e] = 2.0 * float(t_out.max()) * np.asarray(self.resid[o + s:o + e]) + _SLACK
         return idx, m, bound
 
 
@@ -238,8 +237,8 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
     else:
         basis = np.eye(D, dtype=np.float32)[:rank]
     t1 = time.perf_counter()
-    coeffs = np.empty((total, rank), np.float16)
-    resid = np.empty((total, 2), np.float32)
+    coeffs = np.empty((total, rank), np.float32)
+    resid = np.empty(total, np.float32)
     bt = np.ascontiguousarray(basis.T)
     s = 0
     for lv, nz in blocks:
@@ -247,17 +246,12 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
             x = dec(z[part]) - mean
-            exact_c = x @ bt
-            c = exact_c.astype(np.float16)
-            # r = φ − μ − Bᵀc splits into r_⊥ = x − Bᵀ(Bx) (outside the basis) and r_∥ = Bx − c
-            # (the float16 rounding): two products with the basis instead of four
-            resid[s:s + len(part), 0] = _row_norms(x - exact_c @ basis)
-            resid[s:s + len(part), 1] = _row_norms(exact_c - c.astype(np.float32))
+            c = x @ bt
+            resid[s:s + len(part)] = _row_norms(x - c @ basis)  # r = x − Bᵀ(Bx)
             coeffs[s:s + len(part)] = c
             s += len(part)
-    full = np.linalg.norm(resid, axis=1)
-    stats = {"latents": int(total), "rank": rank, "max_residual": float(full.max()) if total else 0.0,
-             "mean_residual": float(full.mean()) if total else 0.0,
+    stats = {"latents": int(total), "rank": rank, "max_residual": float(resid.max()) if total else 0.0,
+             "mean_residual": float(resid.mean()) if total else 0.0,
              "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
     return FeatureCache(levels, index, offset, mean.astype(np.float32), basis, coeffs, resid, stats)
 
@@ -304,7 +298,7 @@ def _load(path: Path, levels: tuple[str, ...]) -> FeatureCache:
     offset = {lv: int(o) for lv, o in zip(levels, doc["offsets"])}
     R, r = arr["coeffs"].shape
     D = arr["mean"].shape[0]
-    if (arr["basis"].shape != (r, D) or arr["resid"].shape != (R, 2) or arr["coeffs"].dtype != np.float16
+    if (arr["basis"].shape != (r, D) or arr["resid"].shape != (R,) or arr["coeffs"].dtype != np.float32
             or sum(len(v) for v in index.values()) != R
             or any(offset[lv] + len(index[lv]) > R for lv in levels)):
         raise ValueError("shapes")
