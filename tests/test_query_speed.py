@@ -263,3 +263,35 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
             for a, b in zip(ex, fast):
                 assert a.level == b.level and np.array_equal(a.index, b.index)
                 assert abs(a.max_score - b.max_score) <= TOLERANCE
+
+
+@pytest.mark.parametrize("damage", ["manifest", "coeffs", "truncate"])
+def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
+    """The rank-r feature cache is a folder of memory-mapped arrays: one that does not load whole
+    (bad manifest, a garbage or truncated array) is built again, never served."""
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.query import load_field
+    from genls_cli.query.cache import cache_dir, cache_key, get_cache
+
+    monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
+    torch.manual_seed(0)
+    ae_path = tmp_path / "ae.safetensors"
+    sha = save_autoencoder(ae_path, LanguageAutoencoder(in_dim=32, latent_dim=4, encoder_dims=[8], decoder_dims=[8]), {})
+    cloud = small_cloud(300, 4)
+    cloud.meta = {"ae_sha256": sha}
+    write_ply(tmp_path / "f.ply", cloud)
+    field = load_field(tmp_path / "f.ply", ae_path)
+    first = get_cache(field)
+    folder = cache_dir() / cache_key(field, field.levels, 128)
+    assert not first.stats.get("cached") and get_cache(field).stats.get("cached")
+    if damage == "manifest":
+        (folder / "manifest.json").write_text("{not json")
+    elif damage == "coeffs":
+        (folder / "coeffs.npy").write_bytes(b"garbage")
+    else:
+        p = folder / "resid.npy"
+        p.write_bytes(p.read_bytes()[:100])
+    again = get_cache(field)
+    assert not again.stats.get("cached")
+    np.testing.assert_array_equal(np.asarray(again.coeffs), np.asarray(first.coeffs))
+    assert get_cache(field).stats.get("cached")  # and stored whole again

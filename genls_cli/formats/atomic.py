@@ -192,3 +192,29 @@ class StagedFiles:
                 tmp.unlink()
         remove_dirs(self._created)
         self._pending, self._created = [], []
+
+
+def write_array_folder(where: str | Path, arrays: dict, manifest: dict) -> Path:
+    """``where/<name>.npy`` for each of ``arrays`` and ``where/manifest.json`` (``manifest`` as
+    JSON), built in a temporary folder beside it and renamed into place: a reader sees the whole
+    folder or none. A folder already at ``where`` (a damaged or stale one) is replaced."""
+    import json
+    import shutil
+    import tempfile
+
+    import numpy as np
+
+    where = Path(where)
+    where.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=where.parent))
+    try:
+        for name, a in arrays.items():
+            np.save(tmp / f"{name}.npy", np.ascontiguousarray(a), allow_pickle=False)  # one write when contiguous
+        (tmp / "manifest.json").write_text(json.dumps(manifest))
+        if where.exists():
+            shutil.rmtree(where, ignore_errors=True)
+        os.replace(tmp, where)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return where

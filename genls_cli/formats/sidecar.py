@@ -22,8 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,20 +114,11 @@ def _load(ply: Path, where: Path) -> Sidecar:
 
 
 def _save(car: Sidecar, where: Path) -> Path:
-    where.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=where.parent))
-    try:
-        # contiguous float32 already (read_query_arrays'): np.save writes each in one call, no copy
-        np.save(tmp / "means.npy", np.ascontiguousarray(car.means, np.float32), allow_pickle=False)
-        for lv, v in car.lang.items():
-            np.save(tmp / f"lang_{lv}.npy", np.ascontiguousarray(v, np.float32), allow_pickle=False)
-        doc = {"version": VERSION, "ply": str(car.path.resolve()), "digest": partial_digest(car.path),
-               "num": car.num, "lang_dim": car.lang_dim, "levels": list(car.lang), "meta": car.meta}
-        (tmp / "manifest.json").write_text(json.dumps(doc))
-        if where.exists():
-            shutil.rmtree(where, ignore_errors=True)  # a damaged one
-        os.replace(tmp, where)  # atomic: a reader sees the whole sidecar or none
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return where
+    from genls_cli.formats.atomic import write_array_folder
+
+    # contiguous float32 already (read_query_arrays'): np.save writes each in one call, no copy
+    arrays = {"means": np.asarray(car.means, np.float32), **{f"lang_{lv}": np.asarray(v, np.float32)
+                                                              for lv, v in car.lang.items()}}
+    return write_array_folder(where, arrays, {"version": VERSION, "ply": str(car.path.resolve()),
+                                              "digest": partial_digest(car.path), "num": car.num,
+                                              "lang_dim": car.lang_dim, "levels": list(car.lang), "meta": car.meta})

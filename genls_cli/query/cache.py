@@ -32,9 +32,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -270,22 +267,12 @@ def _gather(field: LangField, blocks, pick: np.ndarray) -> np.ndarray:
 
 
 def _save(path: Path, c: FeatureCache) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=path.parent))
-    try:
-        for lv in c.levels:
-            np.save(tmp / f"index_{lv}.npy", c.index[lv].astype(np.int32))
-        for name in ("mean", "basis", "coeffs", "resid"):
-            np.save(tmp / f"{name}.npy", np.ascontiguousarray(getattr(c, name)))
-        doc = {"version": CACHE_VERSION, "levels": list(c.levels), "offsets": [c.offset[lv] for lv in c.levels],
-               "stats": c.stats}
-        (tmp / "manifest.json").write_text(json.dumps(doc))
-        if path.exists():
-            shutil.rmtree(path, ignore_errors=True)  # a damaged one
-        os.replace(tmp, path)  # atomic: a reader sees the whole cache or none
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    from genls_cli.formats.atomic import write_array_folder
+
+    arrays = {f"index_{lv}": c.index[lv].astype(np.int32) for lv in c.levels}
+    arrays.update(mean=c.mean, basis=c.basis, coeffs=c.coeffs, resid=c.resid)
+    write_array_folder(path, arrays, {"version": CACHE_VERSION, "levels": list(c.levels),
+                                      "offsets": [c.offset[lv] for lv in c.levels], "stats": c.stats})
 
 
 def _load(path: Path, levels: tuple[str, ...]) -> FeatureCache:
