@@ -4,9 +4,9 @@ and query.json in 2D). The command parses flags into a request and reports; Pyth
 the same entry.
 
 The 3D path from the request to the decoder (docs/design.md, "Relevancy and queries"): this
-module → :mod:`~genls_cli.query.field` (open the field: sidecar, autoencoder, sha256 check) →
-:mod:`~genls_cli.query.relevancy` (encode the texts, cached) → :mod:`~genls_cli.query.selection`
-(score every Gaussian) → :mod:`~genls_cli.query.cache` (stored features, groupings) →
+module → :mod:`~genls_cli.query.relevancy` (the text store; new texts encoded in a child process
+meanwhile) → :mod:`~genls_cli.query.field` (open the field: sidecar, autoencoder, sha256 check) →
+:mod:`~genls_cli.query.selection` (score every Gaussian) → :mod:`~genls_cli.query.cache` (stored features, groupings) →
 :mod:`~genls_cli.query.groups` (grouped levels) → :mod:`genls_cli.models.numpy_decoder` (decode);
 tests/test_query_path.py measures it. The path is numpy: with the texts' embeddings stored, a 3D
 query imports no torch.
@@ -109,7 +109,8 @@ def _query_3d(field, queries, levels, plan, req: QueryRequest, log) -> list[dict
     else:
         cached = all(v["cached"] for v in info.values())
         kinds = sorted({"grouped latents" if v["method"] == "groups" else "rank-128 features" for v in info.values()})
-        how = (f"{'cached' if cached else 'new'} feature cache ({' + '.join(kinds)}), {redone} of "
+        made = "cached feature cache" if cached else f"new feature cache, made in {plan.seconds:.2f} s"
+        how = (f"{made} ({' + '.join(kinds)}), {redone} of "
                f"{sum(v['latents'] for v in info.values())} latents decoded exactly")
     log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
     return out

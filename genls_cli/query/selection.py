@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,7 @@ class Plan:
     grouped: dict  # level -> (rows with a latent, their latents, grouping) (query.cache.get_plan)
     cache: object | None  # a query.cache.FeatureCache over the other levels
     cached: dict  # level -> whether its stored grouping / cache was reused
+    seconds: float = 0.0  # spent making (or loading) the above
 
 
 def plan_levels(field: LangField, levels: tuple[str, ...] | None = None, cache=None) -> Plan:
@@ -34,6 +36,7 @@ def plan_levels(field: LangField, levels: tuple[str, ...] | None = None, cache=N
     from genls_cli.query.cache import find_cache, get_cache, get_plan
     from genls_cli.query.groups import MIN_COVERAGE
 
+    t = time.perf_counter()
     levels = field.check_levels(levels)
     stored = cache if cache is not None else find_cache(field, levels)
     grouped, rest, cached = {}, [], {}
@@ -50,7 +53,7 @@ def plan_levels(field: LangField, levels: tuple[str, ...] | None = None, cache=N
     if rest:
         c = stored if stored is not None else get_cache(field, tuple(rest))
         cached.update({lv: bool(c.stats.get("cached")) for lv in rest})
-    return Plan(levels, grouped, c, cached)
+    return Plan(levels, grouped, c, cached, time.perf_counter() - t)
 
 
 def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ...] | None = None,
