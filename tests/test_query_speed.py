@@ -295,3 +295,43 @@ def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
     assert not again.stats.get("cached")
     np.testing.assert_array_equal(np.asarray(again.coeffs), np.asarray(first.coeffs))
     assert get_cache(field).stats.get("cached")  # and stored whole again
+
+
+@pytest.mark.parametrize("damage", ["garbage", "scalar-index", "assign-past-centres", "radii-zeroed"])
+def test_a_damaged_stored_grouping_costs_speed_never_correctness(tmp_path, monkeypatch, damage):
+    """A stored grouping that does not fit the field is rebuilt; one whose radii were made too
+    small has them measured again, so every member still lies within its group's radius."""
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.query import load_field
+    from genls_cli.query.cache import cache_dir, cache_key, get_plan
+
+    monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
+    torch.manual_seed(0)
+    ae_path = tmp_path / "ae.safetensors"
+    sha = save_autoencoder(ae_path, LanguageAutoencoder(in_dim=32, latent_dim=8, encoder_dims=[8], decoder_dims=[8]), {})
+    cloud = small_cloud(600, 5)
+    cloud.lang = {"s": clustered_latents(20, 30, 1e-4, 6)}
+    cloud.meta = {"ae_sha256": sha}
+    write_ply(tmp_path / "f.ply", cloud)
+    field = load_field(tmp_path / "f.ply", ae_path)
+    idx, zl, (u, assign, centres, radii), cached = get_plan(field, "s")
+    assert not cached and get_plan(field, "s")[3]
+    path = cache_dir() / f"{cache_key(field, ('s',), 0)}.groups.npz"
+    with np.load(path) as f:
+        saved = dict(f)
+    if damage == "garbage":
+        path.write_bytes(b"garbage")
+    else:
+        if damage == "scalar-index":
+            saved["index"] = np.array(3, np.int32)
+        elif damage == "assign-past-centres":
+            saved["assign"] = saved["assign"] + len(saved["centres"])
+        else:
+            saved["radii"] = np.zeros_like(saved["radii"])
+        np.savez(path, **saved)
+    idx2, zl2, (u2, assign2, centres2, radii2), _ = get_plan(field, "s")
+    np.testing.assert_array_equal(idx2, idx)
+    np.testing.assert_array_equal(zl2, zl)
+    keep = assign2 >= 0
+    d = np.linalg.norm(u2[keep] - centres2[assign2[keep]], axis=1)
+    assert keep.sum() > 300 and (d <= radii2[assign2[keep]] + 1e-7).all()

@@ -93,10 +93,12 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
     exact = np.zeros(len(idx), bool)
     q = queries
 
+    T = q.texts_matrix()
+
     def redo(rows: np.ndarray) -> None:
         for s in range(0, len(rows), BATCH):
             part = rows[s:s + BATCH]
-            d = field.decoder.dots(field.latents(level)[idx[part]], q.texts_matrix())
+            d = field.decoder.dots(field.latents(level)[idx[part]], T)
             m[part] = q.margins_from_dots(d[:, :q.num], d[:, q.num:])
         exact[rows] = True
 
@@ -147,36 +149,16 @@ def find_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK) -> F
 def get_plan(field: LangField, level: str, use_cache: bool = True):
     """The grouping of ``level``'s latents (:func:`genls_cli.query.groups.plan`): (rows of the
     Gaussians with a latent, their latents, (unit latents, assign, centres, radii), cached?),
-    stored as ``<key>.groups.npz`` next to the feature caches. A stored grouping's radii are
-    measured again: a damaged file can cost speed, never correctness."""
+    stored as ``<key>.groups.npz`` next to the feature caches."""
     from genls_cli.query.groups import GRID, MAX_RADIUS, MIN_GROUP, plan
 
-    z = field.latents(level)
     path = cache_dir() / f"{cache_key(field, (level,), 0)}.groups.npz"
     ident = np.array([GRID, MAX_RADIUS, MIN_GROUP, field.num], np.float64)
-    if use_cache and path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                if np.array_equal(f["ident"], ident):
-                    idx = f["index"].astype(np.int64)
-                    assign = f["assign"].astype(np.int64)
-                    centres, radii = f["centres"], f["radii"]
-                    if (len(assign) == len(idx) and (not len(idx) or (idx[0] >= 0 and idx[-1] < field.num
-                                                                      and (np.diff(idx) > 0).all()))
-                            and centres.ndim == 2 and centres.shape[1] == z.shape[1] and len(radii) == len(centres)
-                            and (not len(assign) or int(assign.max()) < len(centres))):
-                        zl = np.asarray(z[idx], np.float32)
-                        if not len(zl) or (np.abs(zl).max(1) > 0).all():
-                            u = zl / np.maximum(np.linalg.norm(zl, axis=1, keepdims=True), 1e-9)
-                            keep = assign >= 0
-                            d = np.linalg.norm(u[keep] - centres[assign[keep]], axis=1)
-                            measured = np.zeros(len(centres), np.float32)
-                            np.maximum.at(measured, assign[keep], d.astype(np.float32))
-                            return idx, zl, (u, assign, centres, np.maximum(radii, measured)), True
-        except (OSError, ValueError, KeyError, IndexError):
-            pass
-    idx = np.flatnonzero(np.abs(z).max(axis=1) > 0) if len(z) else np.zeros(0, np.int64)
-    zl = np.asarray(z[idx], np.float32)
+    stored = _stored_plan(path, ident, field, level) if use_cache and path.is_file() else None
+    if stored is not None:
+        return (*stored, True)
+    idx = np.flatnonzero(field.has_language(level))
+    zl = np.asarray(field.latents(level)[idx], np.float32)
     grouping = plan(zl)
     if use_cache:
         from genls_cli.formats.atomic import atomic_path
@@ -189,6 +171,35 @@ def get_plan(field: LangField, level: str, use_cache: bool = True):
         except OSError:
             pass
     return idx, zl, grouping, False
+
+
+def _stored_plan(path: Path, ident: np.ndarray, field: LangField, level: str):
+    """(rows, latents, grouping) from a stored grouping that fits the field, else None. Its radii
+    are measured again: a damaged file can cost speed, never correctness."""
+    from genls_cli.models.numpy_decoder import unit
+
+    z = field.latents(level)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if not np.array_equal(f["ident"], ident):
+                return None
+            idx, assign = f["index"].astype(np.int64), f["assign"].astype(np.int64)
+            centres, radii = f["centres"], f["radii"]
+        rows_ok = not len(idx) or (idx[0] >= 0 and idx[-1] < field.num and (np.diff(idx) > 0).all())
+        if (len(assign) != len(idx) or not rows_ok or centres.ndim != 2 or centres.shape[1] != z.shape[1]
+                or len(radii) != len(centres) or (len(assign) and int(assign.max()) >= len(centres))):
+            return None
+    except (OSError, ValueError, KeyError, IndexError, TypeError):  # a damaged file
+        return None
+    zl = np.asarray(z[idx], np.float32)
+    if len(zl) and not (np.abs(zl).max(1) > 0).all():
+        return None
+    u = unit(zl)
+    keep = assign >= 0
+    d = np.linalg.norm(u[keep] - centres[assign[keep]], axis=1)
+    measured = np.zeros(len(centres), np.float32)
+    np.maximum.at(measured, assign[keep], d.astype(np.float32))
+    return idx, zl, (u, assign, centres, np.maximum(radii, measured))
 
 
 def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True,
