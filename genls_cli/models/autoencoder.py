@@ -228,7 +228,9 @@ def decode(model: LanguageAutoencoder, latents: np.ndarray | torch.Tensor, batch
         if isinstance(latents, torch.Tensor):
             latents = latents / latents.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         else:
-            latents = latents / np.maximum(np.linalg.norm(latents, axis=-1, keepdims=True), 1e-9)
+            from genls_cli.models.numpy_decoder import unit
+
+            latents = unit(latents)
     return _apply(model, model.decode, latents, model.latent_dim, model.in_dim, batch_size, device, half,
                   "latents")
 

@@ -43,7 +43,7 @@ import math
 
 import numpy as np
 
-from genls_cli.models.numpy_decoder import NumpyDecoder
+from genls_cli.models.numpy_decoder import NumpyDecoder, unit
 from genls_cli.query.relevancy import Queries
 
 GRID = 1e-3  # cell size of the grouping grid on the unit latent sphere
@@ -167,7 +167,7 @@ MIN_COVERAGE = 0.5  # below this share of grouped latents the rank-r feature cac
 
 def plan(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(unit latents, assign, centres, radii) of the nonzero latents z (n, k)."""
-    u = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-9)
+    u = unit(z)
     return (u, *group_latents(u))
 
 

@@ -72,6 +72,7 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     from genls_cli.query.selection import plan_levels
 
     rules = MapRules.of(req.maps)
+    in_3d = req.scene is None or req.output is not None  # the Gaussians are selected (2D: views only)
     encoder = text_encoder(req.clip_model, req.clip_pretrained, req.device, rules, store / "text")
     with encoder.prefetch([t for part in query_texts(req.texts, req.negatives) for t in part], rules.text_dtype):
         # while CLIP encodes new texts elsewhere: the field (3D: from its memory-mapped sidecar)
@@ -79,10 +80,10 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
         field = open_language_field(req.ply, req.ae, req.device, req.force, warn=lambda m: log(f"warning: {m}"),
                                     sidecar=store / "ply" if req.scene is None else None)
         levels = field.check_levels(req.levels)
-        plan = plan_levels(field, levels) if (req.scene is None or req.output is not None) and not req.exact else None
+        plan = plan_levels(field, levels) if in_3d and not req.exact else None
     queries = Queries.encode(encoder, req.texts, req.negatives or (), req.compete, rules.text_dtype)
     found = {}
-    if req.scene is None or req.output is not None:
+    if in_3d:
         found["gaussians"] = _query_3d(field, queries, levels, plan, req, log)
     if req.scene is not None:
         found["views"] = _query_2d(field, queries, levels, req, rules, log)

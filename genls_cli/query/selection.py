@@ -74,23 +74,25 @@ def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ..
     from genls_cli.query.cache import scores
 
     plan = plan if plan is not None else plan_levels(field, levels, cache)
-    out, spans, c = {}, {}, plan.cache
-    for lv in plan.levels:
+
+    def score(lv: str, exact_max: bool) -> dict:
+        """(level's relevancy into out, its maximum's interval into spans); returns the stats."""
         if lv in plan.grouped:
-            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plan.grouped[lv], False)
+            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plan.grouped[lv], exact_max)
         else:
-            out[lv], stats = scores(c, field, queries, lv, threshold)
+            out[lv], stats = scores(plan.cache, field, queries, lv, threshold, exact_max=exact_max)
             spans[lv] = stats.pop("max_span")
+        return stats
+
+    out, spans = {}, {}
+    for lv in plan.levels:
+        stats = score(lv, False)
         if info is not None:
             info[lv] = {**stats, "method": "groups" if lv in plan.grouped else "cache", "cached": plan.cached[lv]}
     # the best level (select's choice) must be exact decoding's: where the maxima's
     # intervals do not prove it, every level's possible maxima are decoded
     for lv in _unsettled(spans, out, queries.num):
-        if lv in plan.grouped:
-            out[lv], stats, spans[lv] = _grouped(field, queries, threshold, tolerance, plan.grouped[lv], True)
-        else:
-            out[lv], stats = scores(c, field, queries, lv, threshold, exact_max=True)
-            spans[lv] = stats.pop("max_span")
+        stats = score(lv, True)
         if info is not None:
             info[lv].update(decoded_exactly=stats["decoded_exactly"])
     return out
