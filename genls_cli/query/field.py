@@ -35,6 +35,7 @@ class LangField:
         self.sha_matches, self.sidecar = sha_matches, sidecar
         self._device, self._decoder, self._ae = device, decoder, ae
         self._cloud, self._gaussians = cloud, None
+        self._has: dict[str, np.ndarray] = {}
 
     @property
     def device(self) -> str:
@@ -106,8 +107,16 @@ class LangField:
         return self._src.lang[level]
 
     def has_language(self, level: str) -> np.ndarray:
-        """(N,) bool: the Gaussian carries a latent at ``level`` (fit-lang writes zeros where not)."""
-        return np.abs(self.latents(level)).max(axis=1) > 0
+        """(N,) bool, read-only: the Gaussian carries a latent at ``level`` (fit-lang writes zeros
+        where not). Worked out once per level, in blocks (a fresh (N, k) temporary costs more)."""
+        if level not in self._has:
+            z = self.latents(level)
+            has = np.empty(len(z), bool)
+            for s in range(0, len(z), 65536):
+                np.any(z[s:s + 65536] != 0, axis=1, out=has[s:s + 65536])
+            has.flags.writeable = False
+            self._has[level] = has
+        return self._has[level]
 
     def check_levels(self, levels: tuple[str, ...] | None) -> tuple[str, ...]:
         if levels is None:

@@ -56,18 +56,23 @@ TOLERANCE = 0.01  # default bound on |reported relevancy − exact relevancy|
 
 
 def group_latents(u: np.ndarray, grid: float = GRID, max_radius: float = MAX_RADIUS,
-                  min_size: int = MIN_GROUP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  min_size: int = MIN_GROUP, min_coverage: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(assign (n,) with −1 for latents left alone, centres (K, k), radii (K,)) for unit latents
     (n, k): latents in one cell of a grid of step ``grid`` form a group (a hash of the cell; a
     collision only merges cells, and the radius is measured), kept when it has ``min_size``
-    members within ``max_radius`` of their mean."""
+    members within ``max_radius`` of their mean. When the cells of ``min_size`` or more hold
+    under ``min_coverage`` of the latents, no group is kept (and no radius measured: on a field
+    whose latents do not group that is most of the work)."""
     n, k = u.shape
-    cells = np.round(u / grid).astype(np.int64)
     mult = np.random.default_rng(0).integers(1, 2**61, size=k, dtype=np.int64) | 1
+    key = np.empty(n, np.int64)
     with np.errstate(over="ignore"):
-        key = (cells * mult).sum(1)  # wraps modulo 2^64: a hash
+        for s in range(0, n, ROWS):  # in blocks: fresh (n, k) int64 temporaries fault in slowly
+            key[s:s + ROWS] = np.round(u[s:s + ROWS] / grid).astype(np.int64) @ mult  # wraps mod 2^64: a hash
     _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
+    if counts[counts >= min_size].sum() < min_coverage * n:
+        return np.full(n, -1, np.int64), np.zeros((0, k), np.float32), np.zeros(0, np.float32)
     x = u.astype(np.float64)
     sums = np.stack([np.bincount(inv, weights=x[:, j], minlength=len(counts)) for j in range(k)], 1)
     centres = sums.reshape(len(counts), k) / counts[:, None]
@@ -168,7 +173,7 @@ MIN_COVERAGE = 0.5  # below this share of grouped latents the rank-r feature cac
 def plan(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(unit latents, assign, centres, radii) of the nonzero latents z (n, k)."""
     u = unit(z)
-    return (u, *group_latents(u))
+    return (u, *group_latents(u, min_coverage=MIN_COVERAGE))
 
 
 def grouped_scores(decoder: NumpyDecoder, z: np.ndarray, queries: Queries, threshold: float | None,
