@@ -34,7 +34,7 @@ from genls_cli.models.autoencoder import LanguageAutoencoder, save_autoencoder
 
 ROOT = str(Path(genls_cli.__file__).resolve().parent) + os.sep
 NOT_COUNTED = {"errors.py", "choices.py", "lang_options.py", "cache_root.py", "output_guard.py"}
-DECODER = ("models/numpy_decoder.py", "__call__")
+DECODER = ("models/numpy_decoder.py", "hidden")  # every decode (features, dots, the cache) runs it
 TEXTS = ["red teapot", "brown cup"]
 
 

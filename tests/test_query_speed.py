@@ -71,6 +71,26 @@ def test_numpy_decoder_gives_the_torch_modules_features(tmp_path):
             load(path)
 
 
+@pytest.mark.parametrize("widths", [[16, 32, 64], [16, 128], [16]], ids=["span-smaller", "span-whole", "one-layer"])
+def test_decoding_in_the_output_span_equals_the_features(widths):
+    """Features and dot products through the last layer's output span (k = min(D, H + 1)
+    coordinates) against the full decode, for a decoder whose last layer's span is smaller than
+    its output (64 of 512-like), one where it is not, and a one-layer decoder."""
+    torch.manual_seed(3)
+    dec = NumpyDecoder.from_module(LanguageAutoencoder(in_dim=64, latent_dim=8, encoder_dims=[32],
+                                                       decoder_dims=widths[:-1] if len(widths) > 1 else []).eval())
+    z = np.random.default_rng(2).standard_normal((3000, 8)).astype(np.float32)
+    z[:2] = 0.0
+    U, A = dec.span
+    H = dec.layers[-1][0].shape[1]
+    assert U.shape == (64, min(64, H + 1)) and A.shape == (H + 1, U.shape[1])
+    np.testing.assert_allclose(U.T @ U, np.eye(U.shape[1]), atol=1e-5)
+    full = dec(z)
+    np.testing.assert_allclose(dec.span_features(z) @ U.T, full, atol=2e-6)
+    texts = unit_rows(np.random.default_rng(4).standard_normal((7, 64)))
+    np.testing.assert_allclose(dec.dots(z, texts), full @ texts.T, atol=2e-6)
+
+
 def test_remainder_bound_holds_against_the_decoder():
     """|t·f(u) − (t·f(v) + y_0·δ)| ≤ E_t and |f(u)| within E_f of the linear norm, for members
     anywhere in the ball, including its rim, where neurons switch."""
@@ -147,6 +167,30 @@ def test_grouping_measures_its_radii():
     d = np.linalg.norm(z[keep] - centres[assign[keep]], axis=1)
     assert int(keep.sum()) > 100
     assert (d <= radii[assign[keep]] + 1e-7).all()
+
+
+def test_grouping_gives_up_early_only_where_the_plan_would_not_group():
+    """With ``min_coverage``, a level whose grid cells cannot hold that share of the latents
+    gets no groups without its radii being measured; one that can gets the same groups."""
+    from genls_cli.query.groups import MIN_COVERAGE, plan
+
+    rng = np.random.default_rng(5)
+    noisy = unit_rows(rng.standard_normal((4000, 8)))
+    clustered = clustered_latents(20, 100, 1e-5, 6)
+    for z in (noisy, clustered, np.concatenate([noisy[:1000], clustered])):
+        u, *planned = plan(z)
+        plain = group_latents(u)
+        early = group_latents(u, min_coverage=MIN_COVERAGE)
+        covered = int((plain[0] >= 0).sum()) >= MIN_COVERAGE * len(z)
+        for a, b in zip(early, planned):
+            np.testing.assert_array_equal(a, b)
+        if covered:
+            for a, b in zip(plain, early):
+                np.testing.assert_array_equal(a, b)
+        else:
+            assert (early[0] == -1).all() and len(early[1]) == 0
+    assert (group_latents(noisy, min_coverage=MIN_COVERAGE)[0] == -1).all()
+    assert (group_latents(clustered, min_coverage=MIN_COVERAGE)[0] >= 0).mean() > 0.9
 
 
 # ---------------------------------------------------------------------------- sidecar
@@ -282,6 +326,7 @@ def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
     write_ply(tmp_path / "f.ply", cloud)
     field = load_field(tmp_path / "f.ply", ae_path)
     first = get_cache(field)
+    expected = np.array(first.coeffs)  # a copy: first's arrays map the files damaged in place below
     folder = cache_dir() / cache_key(field, field.levels, 128)
     assert not first.stats.get("cached") and get_cache(field).stats.get("cached")
     if damage == "manifest":
@@ -293,7 +338,7 @@ def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
         p.write_bytes(p.read_bytes()[:100])
     again = get_cache(field)
     assert not again.stats.get("cached")
-    np.testing.assert_array_equal(np.asarray(again.coeffs), np.asarray(first.coeffs))
+    np.testing.assert_array_equal(np.asarray(again.coeffs), expected)
     assert get_cache(field).stats.get("cached")  # and stored whole again
 
 
@@ -335,3 +380,41 @@ def test_a_damaged_stored_grouping_costs_speed_never_correctness(tmp_path, monke
     keep = assign2 >= 0
     d = np.linalg.norm(u2[keep] - centres2[assign2[keep]], axis=1)
     assert keep.sum() > 300 and (d <= radii2[assign2[keep]] + 1e-7).all()
+
+
+def test_feature_cache_is_built_in_its_folder_or_in_memory_when_the_disk_is_full(tmp_path, monkeypatch):
+    """The cache's coefficients are written straight into their memory-mapped files and the
+    folder appears whole; where the disk has no room (a full disk would kill the process through
+    a mapped page) the cache is built in memory, works the same, and nothing is stored."""
+    from genls_cli.formats.atomic import ArrayFolder
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.query import load_field
+    from genls_cli.query.cache import build_cache, cache_dir, cache_key, get_cache
+
+    monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
+    torch.manual_seed(1)
+    ae_path = tmp_path / "ae.safetensors"
+    sha = save_autoencoder(ae_path, LanguageAutoencoder(in_dim=32, latent_dim=4, encoder_dims=[8], decoder_dims=[8]), {})
+    cloud = small_cloud(400, 7)
+    cloud.meta = {"ae_sha256": sha}
+    write_ply(tmp_path / "f.ply", cloud)
+    field = load_field(tmp_path / "f.ply", ae_path)
+    reference = build_cache(field, field.levels)  # in memory
+    folder = cache_dir() / cache_key(field, field.levels, 128)
+
+    monkeypatch.setattr(ArrayFolder, "has_room", lambda self, nbytes: False)
+    full_disk = get_cache(field)
+    assert isinstance(full_disk.coeffs, np.ndarray) and not isinstance(full_disk.coeffs, np.memmap)
+    assert not folder.exists() and not list(folder.parent.glob(".tmp-*"))
+    monkeypatch.undo()
+    monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
+
+    built = get_cache(field)
+    assert isinstance(built.coeffs, np.memmap) and (folder / "manifest.json").is_file()
+    assert not list(folder.parent.glob(".tmp-*"))
+    loaded = get_cache(field)
+    assert loaded.stats.get("cached")
+    for c in (full_disk, built, loaded):
+        np.testing.assert_array_equal(np.asarray(c.coeffs), reference.coeffs)
+        np.testing.assert_array_equal(np.asarray(c.resid), reference.resid)
+        np.testing.assert_array_equal(c.span, reference.span)

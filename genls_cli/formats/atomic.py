@@ -194,27 +194,77 @@ class StagedFiles:
         self._pending, self._created = [], []
 
 
+class ArrayFolder:
+    """A folder of ``<name>.npy`` arrays and ``manifest.json``, built in a temporary folder beside
+    ``where`` and renamed into place by :meth:`commit`: a reader sees the whole folder or none. A
+    folder already at ``where`` (a damaged or stale one) is replaced; leaving the ``with`` block
+    without committing removes the temporary folder."""
+
+    def __init__(self, where: str | Path) -> None:
+        self.where = Path(where)
+        self.tmp: Path | None = None
+        self.made: set[str] = set()  # the arrays written (save, empty)
+
+    def open(self) -> "ArrayFolder":
+        """Make the temporary folder (OSError where the cache folder cannot be written)."""
+        import tempfile
+
+        self.where.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=self.where.parent))
+        return self
+
+    def close(self) -> None:
+        """Remove the temporary folder unless it was committed."""
+        import shutil
+
+        if self.tmp is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            self.tmp = None
+
+    def __enter__(self) -> "ArrayFolder":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def save(self, name: str, a) -> None:
+        import numpy as np
+
+        np.save(self.tmp / f"{name}.npy", np.ascontiguousarray(a), allow_pickle=False)  # one write when contiguous
+        self.made.add(name)
+
+    def empty(self, name: str, shape: tuple[int, ...], dtype):
+        """A new array of the folder, memory-mapped: filled in place, it is never copied (on a
+        machine whose fresh anonymous memory faults in slowly, several times faster than filling
+        an array and saving it). The caller checks the free space first (:meth:`has_room`): a
+        mapped page that the disk cannot hold kills the process (SIGBUS) instead of raising."""
+        import numpy as np
+
+        a = np.lib.format.open_memmap(self.tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+        self.made.add(name)
+        return a
+
+    def has_room(self, nbytes: int) -> bool:
+        """Whether the folder's file system has ``nbytes`` free, with a margin of 10% and 64 MiB."""
+        st = os.statvfs(self.tmp)
+        return st.f_bavail * st.f_frsize >= 1.1 * nbytes + (64 << 20)
+
+    def commit(self, manifest: dict) -> Path:
+        import json
+        import shutil
+
+        (self.tmp / "manifest.json").write_text(json.dumps(manifest))
+        if self.where.exists():
+            shutil.rmtree(self.where, ignore_errors=True)
+        os.replace(self.tmp, self.where)
+        self.tmp = None
+        return self.where
+
+
 def write_array_folder(where: str | Path, arrays: dict, manifest: dict) -> Path:
     """``where/<name>.npy`` for each of ``arrays`` and ``where/manifest.json`` (``manifest`` as
-    JSON), built in a temporary folder beside it and renamed into place: a reader sees the whole
-    folder or none. A folder already at ``where`` (a damaged or stale one) is replaced."""
-    import json
-    import shutil
-    import tempfile
-
-    import numpy as np
-
-    where = Path(where)
-    where.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=where.parent))
-    try:
+    JSON), atomically (:class:`ArrayFolder`)."""
+    with ArrayFolder(where) as folder:
         for name, a in arrays.items():
-            np.save(tmp / f"{name}.npy", np.ascontiguousarray(a), allow_pickle=False)  # one write when contiguous
-        (tmp / "manifest.json").write_text(json.dumps(manifest))
-        if where.exists():
-            shutil.rmtree(where, ignore_errors=True)
-        os.replace(tmp, where)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return where
+            folder.save(name, a)
+        return folder.commit(manifest)

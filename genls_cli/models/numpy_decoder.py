@@ -11,6 +11,7 @@ rounding (tests/test_query_speed.py compares them).
 
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -57,24 +58,53 @@ class NumpyDecoder:
 
     def dots(self, z: np.ndarray, texts: np.ndarray) -> np.ndarray:
         """(n, T) dot products of the unit features of the latents z (n, k), each rescaled to unit
-        length first, with the rows of ``texts`` (T, D), a batch at a time: the (n, D) features
-        are never held (a million of them would take 2 GB)."""
+        length first, with the rows of ``texts`` (T, D), a batch at a time, in the coordinates of
+        :attr:`span` (the same numbers to float32 rounding, at 0.18 of 0.24 MMAC a latent for the
+        default decoder): the (n, D) features are never held (a million would take 2 GB)."""
         z = np.asarray(z, np.float32)
-        tt = np.ascontiguousarray(np.asarray(texts, np.float32).T)
+        tt = np.ascontiguousarray((np.asarray(texts, np.float32) @ self.span[0]).T)  # (k, T)
         out = np.empty((len(z), tt.shape[1]), np.float32)
         for s in range(0, len(z), BATCH):
-            f = self(z[s:s + BATCH])
-            out[s:s + BATCH] = f @ tt
+            out[s:s + BATCH] = self.span_features(z[s:s + BATCH]) @ tt
         return out
+
+    @cached_property
+    def span(self) -> tuple[np.ndarray, np.ndarray]:
+        """(U (D, k), A (H + 1, k)): the last layer's outputs f = W h + b all lie in the span of U's
+        k = min(D, H + 1) orthonormal columns, f = U g with coordinates g = [h, 1] A (A = Rᵀ of
+        the QR factorisation [W, b] = U R). So |f| = |g| and f·t = g·(Uᵀt): a unit feature and
+        its dot products need k, not D, numbers (257 of 512 for the default decoder)."""
+        W, b = self.layers[-1]
+        D, H = W.shape
+        if H + 1 >= D:  # no smaller span: the coordinates are the features themselves
+            return np.eye(D, dtype=np.float32), np.ascontiguousarray(np.concatenate([W.T, b[None]]))
+        U, R = np.linalg.qr(np.concatenate([W, b[:, None]], 1).astype(np.float64))
+        return np.ascontiguousarray(U, np.float32), np.ascontiguousarray(R.T, np.float32)
+
+    def span_features(self, z: np.ndarray) -> np.ndarray:
+        """(n, k) unit features of the latents z (each rescaled to unit length first) in the
+        coordinates of :attr:`span`: ``span_features(z) @ span[0].T`` is ``self(z)`` to float32
+        rounding. Not batched: pass at most a few thousand rows."""
+        A = self.span[1]
+        g = self.hidden(unit(np.asarray(z, np.float32))) @ A[:-1]
+        g += A[-1]
+        n = np.sqrt(np.einsum("ij,ij->i", g, g))[:, None]
+        return np.divide(g, np.maximum(n, _EPS), out=g)
 
     def raw(self, z: np.ndarray) -> np.ndarray:
         """The last layer's output f(z), before the final L2 normalisation."""
+        h = self.hidden(z)
+        h = h @ self._wt[-1]
+        h += self.layers[-1][1]
+        return h
+
+    def hidden(self, z: np.ndarray) -> np.ndarray:
+        """The input of the last layer: the last ReLU's output (z itself for a one-layer decoder)."""
         h = z
-        for i, ((_, b), wt) in enumerate(zip(self.layers, self._wt)):
+        for (_, b), wt in zip(self.layers[:-1], self._wt[:-1]):
             h = h @ wt
             h += b
-            if i < len(self.layers) - 1:
-                np.maximum(h, 0.0, out=h)
+            np.maximum(h, 0.0, out=h)
         return h
 
 

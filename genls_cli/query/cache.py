@@ -1,18 +1,22 @@
 """Fast 3D queries: every latent decoded once, kept as a low-rank code with an error bound.
 
-Decoding every latent of a million-Gaussian field (3 levels, 1.8M latents, the default decoder:
-0.24 MMAC per latent, 0.43 TMAC in all) takes about 7 s of a 2-core CPU (numpy), and the whole
-build about 16 s: too slow per query, fine once per field (where latents group, the grouped
-evaluation of :mod:`genls_cli.query.groups` needs neither). Then
-relevancy needs only dot products of the decoded features with a few texts, and those are linear
-in the feature. So the cache stores, for every latent, the feature decoded exactly and projected
-onto an r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float32
-coefficients c, plus the norm of the residual r = φ − (μ + Bᵀc), which lies outside the basis.
+Decoding every latent of a million-Gaussian field (3 levels, 1.8M latents) is a one-off per
+field (where latents group, the grouped evaluation of :mod:`genls_cli.query.groups` needs none).
+Relevancy needs only dot products of the decoded features with a few texts, and those are linear
+in the feature. The features are decoded in the coordinates of the decoder's output span
+(:attr:`genls_cli.models.numpy_decoder.NumpyDecoder.span`: every output f = W h + b of the last
+layer is U g for k = H + 1 orthonormal columns U, 257 of 512 dimensions for the default decoder),
+which is exact and spares half of the last layer and of the projection below: 0.24 MMAC a
+latent instead of 0.37 (the default decoder is 0.24 MMAC in all, 0.43 TMAC for 1.8M latents).
+The cache stores, for every latent, the unit feature φ_g (coordinates in U) projected onto an
+r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float32
+coefficients c, plus the norm of the residual r = φ_g − (μ + Bᵀc), which lies outside the basis.
 (float32, not float16: numpy converts float16 at about 3 ns a value, which was two thirds of a
 warm query of 1.8M latents; the cache is twice as large on disk.)
 
-A query computes φ̂·t = μ·t + c·(B t) for the Q queries and M negatives: N·r·(Q+M) MACs. For a
-unit text t, |φ·t − φ̂·t| = |r·t_⊥| ≤ ε(t) = |r|·|t_⊥| with t_⊥ the part of t outside the basis
+A query computes φ̂·t = μ·t_g + c·(B t_g) with t_g = Uᵀt for the Q queries and M negatives:
+N·r·(Q+M) MACs (φ·t = φ_g·t_g: the part of t outside the span never meets a feature). For a
+unit text t, |φ·t − φ̂·t| = |r·t_⊥| ≤ ε(t) = |r|·|t_⊥| with t_⊥ the part of t_g outside the basis
 (float32 rounding of c itself is covered by a slack of 1e-4), so a relevancy margin (φ·q − max
 over negatives) is off by at most 2·max_t ε(t); with a threshold, every latent whose margin lies
 within that bound of the threshold's is decoded again exactly, so **the selection equals exact
@@ -43,8 +47,8 @@ from genls_cli.query.relevancy import Queries
 
 RANK = 128
 SAMPLE = 65_536
-BATCH = 8192  # rows at once: temporaries of a few MB (fresh 100 MB ones fault their pages in, slowly)
-CACHE_VERSION = 6
+BATCH = 4096  # rows at once: temporaries of a few MB (fresh 100 MB ones fault their pages in, slowly)
+CACHE_VERSION = 7
 _SLACK = 1e-4  # float32 arithmetic in the bound itself
 
 
@@ -53,10 +57,11 @@ class FeatureCache:
     levels: tuple[str, ...]
     index: dict[str, np.ndarray]  # level -> (n,) int64: the Gaussians with a latent there, ascending
     offset: dict[str, int]  # level -> first row of its latents in coeffs / resid (rows are contiguous)
-    mean: np.ndarray  # (D,)
-    basis: np.ndarray  # (r, D), orthonormal rows
+    span: np.ndarray  # (D, k): the decoder's output span (NumpyDecoder.span[0]); the rest is in its coordinates
+    mean: np.ndarray  # (k,)
+    basis: np.ndarray  # (r, k), orthonormal rows
     coeffs: np.ndarray  # (R, r) float32
-    resid: np.ndarray  # (R,) float32: |r| of the residual r = φ − φ̂, outside the basis
+    resid: np.ndarray  # (R,) float32: |r| of the residual r = φ_g − φ̂_g, outside the basis
     stats: dict = field(default_factory=dict)
 
     def margins(self, queries: Queries, level: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -65,9 +70,9 @@ class FeatureCache:
         For a text t, r·t = r·t_⊥ (the residual lies outside the basis: what rank r leaves out),
         so |r·t| ≤ |r| |t_⊥|; the margin is off by at most twice the
         largest of these over the texts."""
-        T = queries.texts_matrix()
+        T = queries.texts_matrix() @ self.span  # (Q+M, k): φ·t = φ_g·(Uᵀt), φ = U φ_g
         proj, off = T @ self.basis.T, T @ self.mean  # (Q+M, r), (Q+M,)
-        # |t_⊥|² = |t|² − |B t|² (|t| is 1 up to the rounding of the text's normalisation)
+        # |t_⊥|² = |Uᵀt|² − |B Uᵀt|² (the part of t outside the span never meets a feature)
         t_out = np.sqrt(np.maximum((T * T).sum(1) - (proj * proj).sum(1), 0.0))
         idx, o = self.index[level], self.offset[level]
         n = len(idx)
@@ -204,7 +209,10 @@ def _stored_plan(path: Path, ident: np.ndarray, field: LangField, level: str):
 
 def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True,
               seed: int = 0) -> FeatureCache:
-    """The field's feature cache: loaded when present, else built (and saved)."""
+    """The field's feature cache: loaded when present, else built (straight into its folder when
+    the cache folder can take it) and saved."""
+    from genls_cli.formats.atomic import ArrayFolder
+
     levels = field.check_levels(levels)
     path = cache_dir() / cache_key(field, levels, rank)
     if use_cache and path.is_dir():
@@ -212,16 +220,29 @@ def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int
             return _load(path, levels)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # a damaged entry is rebuilt
-    cache = build_cache(field, levels, rank, seed)
-    if use_cache:
+    if not use_cache:
+        return build_cache(field, levels, rank, seed)
+    folder = ArrayFolder(path)
+    try:
+        folder.open()
+    except OSError:  # an unwritable cache only costs the rebuild next time
+        return build_cache(field, levels, rank, seed)
+    try:
+        cache = build_cache(field, levels, rank, seed, folder=folder)
         try:
-            _save(path, cache)
+            _save(folder, cache)
         except OSError:
-            pass  # an unwritable cache only costs the rebuild next time
+            pass
+    finally:
+        folder.close()  # the temporary folder, when not committed
     return cache
 
 
-def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0) -> FeatureCache:
+def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0,
+                folder=None) -> FeatureCache:
+    """Decode every latent of ``levels`` once. With ``folder`` (a :class:`genls_cli.formats.atomic.
+    ArrayFolder` with room), the coefficients and residuals are written into its memory-mapped
+    files as they are made."""
     t0 = time.perf_counter()
     dec = field.decoder
     index, offset, blocks, start = {}, {}, [], 0
@@ -231,37 +252,50 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
         blocks.append((lv, nz))
         start += len(nz)
     total = start
-    D = dec.feature_dim
+    span = dec.span[0]
+    k = span.shape[1]  # features are decoded in the k coordinates of the decoder's output span
     # the PCA basis from a sample of decoded features
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.permutation(total)[:SAMPLE]) if total > SAMPLE else np.arange(total)
-    sample = dec(_gather(field, blocks, pick)) if len(pick) else np.zeros((0, D), np.float32)
-    mean = sample.mean(0) if len(sample) else np.zeros(D, np.float32)
-    rank = min(rank, D)
+    sample = _decode(dec, _gather(field, blocks, pick), k)
+    mean = sample.mean(0) if len(sample) else np.zeros(k, np.float32)
+    rank = min(rank, k)
     if len(sample) > 1:
         x = (sample - mean).astype(np.float64)
         _, vecs = np.linalg.eigh(x.T @ x / len(sample))
-        basis = np.ascontiguousarray(vecs[:, -rank:][:, ::-1].T, np.float32)  # (r, D), largest first
+        basis = np.ascontiguousarray(vecs[:, -rank:][:, ::-1].T, np.float32)  # (r, k), largest first
     else:
-        basis = np.eye(D, dtype=np.float32)[:rank]
+        basis = np.eye(k, dtype=np.float32)[:rank]
     t1 = time.perf_counter()
-    coeffs = np.empty((total, rank), np.float32)
-    resid = np.empty(total, np.float32)
+    if folder is not None and folder.has_room(total * (rank + 1) * 4):
+        coeffs, resid = folder.empty("coeffs", (total, rank), np.float32), folder.empty("resid", (total,), np.float32)
+    else:
+        coeffs, resid = np.empty((total, rank), np.float32), np.empty(total, np.float32)
     bt = np.ascontiguousarray(basis.T)
+    rec = np.empty((BATCH, k), np.float32)  # written in place: fresh temporaries cost a third more
     s = 0
     for lv, nz in blocks:
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b:b + BATCH]
-            x = dec(z[part]) - mean
-            c = x @ bt
-            resid[s:s + len(part)] = _row_norms(x - c @ basis)  # r = x − Bᵀ(Bx)
-            coeffs[s:s + len(part)] = c
-            s += len(part)
+            n = len(part)
+            x = dec.span_features(z[part])
+            x -= mean
+            c = np.matmul(x, bt, out=coeffs[s:s + n])
+            x -= np.matmul(c, basis, out=rec[:n])  # r = x − Bᵀ(Bx)
+            resid[s:s + n] = _row_norms(x)
+            s += n
     stats = {"latents": int(total), "rank": rank, "max_residual": float(resid.max()) if total else 0.0,
              "mean_residual": float(resid.mean()) if total else 0.0,
              "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
-    return FeatureCache(levels, index, offset, mean.astype(np.float32), basis, coeffs, resid, stats)
+    return FeatureCache(levels, index, offset, span, mean.astype(np.float32), basis, coeffs, resid, stats)
+
+
+def _decode(dec, z: np.ndarray, k: int) -> np.ndarray:
+    out = np.empty((len(z), k), np.float32)
+    for s in range(0, len(z), BATCH):
+        out[s:s + BATCH] = dec.span_features(z[s:s + BATCH])
+    return out
 
 
 def _row_norms(x: np.ndarray) -> np.ndarray:
@@ -277,13 +311,17 @@ def _gather(field: LangField, blocks, pick: np.ndarray) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, field.latent_dim), np.float32)
 
 
-def _save(path: Path, c: FeatureCache) -> None:
-    from genls_cli.formats.atomic import write_array_folder
-
-    arrays = {f"index_{lv}": c.index[lv].astype(np.int32) for lv in c.levels}
-    arrays.update(mean=c.mean, basis=c.basis, coeffs=c.coeffs, resid=c.resid)
-    write_array_folder(path, arrays, {"version": CACHE_VERSION, "levels": list(c.levels),
-                                      "offsets": [c.offset[lv] for lv in c.levels], "stats": c.stats})
+def _save(folder, c: FeatureCache) -> None:
+    """The cache into ``folder`` (an :class:`~genls_cli.formats.atomic.ArrayFolder`), committed;
+    nothing when its coefficients did not fit there."""
+    if not {"coeffs", "resid"} <= folder.made:
+        return
+    for lv in c.levels:
+        folder.save(f"index_{lv}", c.index[lv].astype(np.int32))
+    for name in ("span", "mean", "basis"):
+        folder.save(name, getattr(c, name))
+    folder.commit({"version": CACHE_VERSION, "levels": list(c.levels),
+                   "offsets": [c.offset[lv] for lv in c.levels], "stats": c.stats})
 
 
 def _load(path: Path, levels: tuple[str, ...]) -> FeatureCache:
@@ -291,16 +329,17 @@ def _load(path: Path, levels: tuple[str, ...]) -> FeatureCache:
     if doc.get("version") != CACHE_VERSION or doc.get("levels") != list(levels):
         raise ValueError("another version or other levels")
     arr = {name: np.load(path / f"{name}.npy", mmap_mode="r", allow_pickle=False)
-           for name in ("mean", "basis", "coeffs", "resid")}
+           for name in ("span", "mean", "basis", "coeffs", "resid")}
     index = {lv: np.load(path / f"index_{lv}.npy", allow_pickle=False).astype(np.int64) for lv in levels}
     offset = {lv: int(o) for lv, o in zip(levels, doc["offsets"])}
     R, r = arr["coeffs"].shape
-    D = arr["mean"].shape[0]
-    if (arr["basis"].shape != (r, D) or arr["resid"].shape != (R,) or arr["coeffs"].dtype != np.float32
+    k = arr["mean"].shape[0]
+    if (arr["basis"].shape != (r, k) or arr["span"].ndim != 2 or arr["span"].shape[1] != k
+            or arr["resid"].shape != (R,) or arr["coeffs"].dtype != np.float32
             or sum(len(v) for v in index.values()) != R
             or any(offset[lv] + len(index[lv]) > R for lv in levels)):
         raise ValueError("shapes")
-    cache = FeatureCache(levels, index, offset, np.asarray(arr["mean"]), np.asarray(arr["basis"]), arr["coeffs"],
-                         arr["resid"], dict(doc.get("stats", {})))
+    cache = FeatureCache(levels, index, offset, np.asarray(arr["span"]), np.asarray(arr["mean"]),
+                         np.asarray(arr["basis"]), arr["coeffs"], arr["resid"], dict(doc.get("stats", {})))
     cache.stats["cached"] = True
     return cache
