@@ -204,6 +204,22 @@ def small_cloud(n: int, seed: int) -> GaussianCloud:
                          meta={"ae_sha256": "x" * 64})
 
 
+def tiny_field(tmp_path, n: int, seed: int, latent_dim: int = 4, lang: dict | None = None):
+    """A small language field (``small_cloud``, or its latents replaced by ``lang``) with a tiny
+    random autoencoder, written as PLY and safetensors and opened as genls query opens one."""
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.query import load_field
+
+    torch.manual_seed(seed)
+    ae_path = tmp_path / "ae.safetensors"
+    ae = LanguageAutoencoder(in_dim=32, latent_dim=latent_dim, encoder_dims=[8], decoder_dims=[8])
+    cloud = small_cloud(n, seed)
+    cloud.lang = lang if lang is not None else cloud.lang
+    cloud.meta = {"ae_sha256": save_autoencoder(ae_path, ae, {})}
+    write_ply(tmp_path / "f.ply", cloud)
+    return load_field(tmp_path / "f.ply", ae_path)
+
+
 def test_sidecar_serves_the_ply_arrays_and_is_rebuilt_when_content_changes(tmp_path):
     ply, folder = tmp_path / "f.ply", tmp_path / "cache"
     a = small_cloud(500, 0)
@@ -313,18 +329,10 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
 def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
     """The rank-r feature cache is a folder of memory-mapped arrays: one that does not load whole
     (bad manifest, a garbage or truncated array) is built again, never served."""
-    from genls_cli.models.autoencoder import save_autoencoder
-    from genls_cli.query import load_field
     from genls_cli.query.cache import cache_dir, cache_key, get_cache
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
-    torch.manual_seed(0)
-    ae_path = tmp_path / "ae.safetensors"
-    sha = save_autoencoder(ae_path, LanguageAutoencoder(in_dim=32, latent_dim=4, encoder_dims=[8], decoder_dims=[8]), {})
-    cloud = small_cloud(300, 4)
-    cloud.meta = {"ae_sha256": sha}
-    write_ply(tmp_path / "f.ply", cloud)
-    field = load_field(tmp_path / "f.ply", ae_path)
+    field = tiny_field(tmp_path, 300, 4)
     first = get_cache(field)
     expected = np.array(first.coeffs)  # a copy: first's arrays map the files damaged in place below
     folder = cache_dir() / cache_key(field, field.levels, 128)
@@ -346,19 +354,10 @@ def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
 def test_a_damaged_stored_grouping_costs_speed_never_correctness(tmp_path, monkeypatch, damage):
     """A stored grouping that does not fit the field is rebuilt; one whose radii were made too
     small has them measured again, so every member still lies within its group's radius."""
-    from genls_cli.models.autoencoder import save_autoencoder
-    from genls_cli.query import load_field
     from genls_cli.query.cache import cache_dir, cache_key, get_plan
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
-    torch.manual_seed(0)
-    ae_path = tmp_path / "ae.safetensors"
-    sha = save_autoencoder(ae_path, LanguageAutoencoder(in_dim=32, latent_dim=8, encoder_dims=[8], decoder_dims=[8]), {})
-    cloud = small_cloud(600, 5)
-    cloud.lang = {"s": clustered_latents(20, 30, 1e-4, 6)}
-    cloud.meta = {"ae_sha256": sha}
-    write_ply(tmp_path / "f.ply", cloud)
-    field = load_field(tmp_path / "f.ply", ae_path)
+    field = tiny_field(tmp_path, 600, 5, latent_dim=8, lang={"s": clustered_latents(20, 30, 1e-4, 6)})
     idx, zl, (u, assign, centres, radii), cached = get_plan(field, "s")
     assert not cached and get_plan(field, "s")[3]
     path = cache_dir() / f"{cache_key(field, ('s',), 0)}.groups.npz"
@@ -387,18 +386,10 @@ def test_feature_cache_is_built_in_its_folder_or_in_memory_when_the_disk_is_full
     folder appears whole; where the disk has no room (a full disk would kill the process through
     a mapped page) the cache is built in memory, works the same, and nothing is stored."""
     from genls_cli.formats.atomic import ArrayFolder
-    from genls_cli.models.autoencoder import save_autoencoder
-    from genls_cli.query import load_field
     from genls_cli.query.cache import build_cache, cache_dir, cache_key, get_cache
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
-    torch.manual_seed(1)
-    ae_path = tmp_path / "ae.safetensors"
-    sha = save_autoencoder(ae_path, LanguageAutoencoder(in_dim=32, latent_dim=4, encoder_dims=[8], decoder_dims=[8]), {})
-    cloud = small_cloud(400, 7)
-    cloud.meta = {"ae_sha256": sha}
-    write_ply(tmp_path / "f.ply", cloud)
-    field = load_field(tmp_path / "f.ply", ae_path)
+    field = tiny_field(tmp_path, 400, 7)
     reference = build_cache(field, field.levels)  # in memory
     folder = cache_dir() / cache_key(field, field.levels, 128)
 
