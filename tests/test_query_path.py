@@ -22,6 +22,7 @@ import inspect
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -192,7 +193,8 @@ def test_3d_query_path_is_short_and_linear(tmp_path, monkeypatch, capsys, groupe
 def test_a_3d_query_process_never_imports_torch(tmp_path, grouped):
     """The 3D engine is numpy: a whole `genls query` process imports no torch (1.5 s of a 2-core
     machine). New texts are encoded by CLIP in a child process, which fills the text store while
-    the field opens; the next query reads the store and starts no child."""
+    the field opens and then stores CLIP's text tower; the next query reads the store and starts
+    no child, and one with a new text encodes it with that tower, in numpy."""
     from conftest import run_genls
 
     ply, ae = _field(tmp_path, grouped)
@@ -212,6 +214,17 @@ def test_a_3d_query_process_never_imports_torch(tmp_path, grouped):
     assert len(stored) == len(TEXTS) + 4
     assert sorted(store.glob("*.npy")) == stored
     assert json.loads(again.stdout)["gaussians"] == json.loads(first.stdout)["gaussians"]
+    # the child went on to store CLIP's text tower: a query with a new text loads no CLIP either
+    deadline = time.monotonic() + 120
+    while not list(store.glob("towers/*/manifest.json")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    new = run_genls("query", ply, "green apple", *args[2:], env=env)
+    assert "torch" not in imported(new) and "genls_cli.models.numpy_text" in imported(new)
+    (added,) = set(store.glob("*.npy")) - set(stored)
+    from genls_cli.models.clip import load_clip
+
+    ref = load_clip("genls-tiny", "none").encode_text(["green apple"])[0]
+    assert float(np.abs(np.load(added) - ref).max()) < 1e-5
 
 
 def test_a_failing_text_encoder_child_leaves_the_error_to_the_query(tmp_path):

@@ -10,10 +10,14 @@ torch versions). The weights' identity is the OpenCLIP tag (immutable), or a loc
 resolved path, size, mtime and ctime, or "random" with the seed (random weights are seeded).
 An entry that does not load as a finite float32 vector is ignored and rewritten.
 
-A query with texts the store lacks encodes them in a child process (:meth:`CachedTextEncoder.prefetch`) while it
-opens its field: CLIP's imports (torch, open_clip, torchvision) take about 3 s of one core, the
-field's sidecar and grouping use the other. The child only fills the store; the query then reads
-it, and if the child failed, loads CLIP itself, so errors are reported as before.
+A query with texts the store lacks encodes them with the stored numpy text tower of its CLIP
+(:mod:`genls_cli.models.numpy_text`: no torch, a fraction of a second). Without one, it encodes
+them in a child process (:meth:`CachedTextEncoder.prefetch`) while it opens its field: CLIP's
+imports (torch, open_clip, torchvision) take about 3 s of one core, the field's sidecar and
+grouping use the other. The child fills the store, says so on its stdout, and then writes the
+text tower for the next queries (once per CLIP model; the query does not wait for that part);
+the query reads the store, and if the child failed, loads CLIP itself, so errors are reported
+as before.
 """
 
 from __future__ import annotations
@@ -61,7 +65,9 @@ class CachedTextEncoder:
         self._ident = (f"{model}|{weights_identity(pretrained)}|{dev}|{precision}|"
                        f"open_clip {_version('open_clip_torch')}|torch {_version('torch')}")
         self.folder = folder
-        self.loaded = False
+        self.loaded = False  # whether CLIP itself was loaded
+        self._numpy_ok = dev == "cpu" and precision == "fp32"  # what the numpy text tower reproduces
+        self._tower = None
 
     def _path(self, text: str, normalize_in: str) -> Path:
         key = f"{self._ident}|{normalize_in}|{text}"
@@ -84,38 +90,81 @@ class CachedTextEncoder:
         rows = [self._get(t, normalize_in) for t in texts] if self.folder is not None else [None] * len(texts)
         miss = [i for i, r in enumerate(rows) if r is None]
         if miss:
-            if self._clip is None:
-                self._clip, self.loaded = self._load(), True
-            new = np.asarray(self._clip.encode_text([texts[i] for i in miss], normalize_in), np.float32)
+            enc = self._encoder(normalize_in)
+            new = np.asarray(enc.encode_text([texts[i] for i in miss], normalize_in), np.float32)
             for i, v in zip(miss, new):
                 rows[i] = v
                 self._put(texts[i], normalize_in, v)
         if len({len(r) for r in rows}) > 1:  # a stale entry of another width: start over
             self.folder, self._clip = None, self._clip or self._load()
+            self.loaded = True
             return np.asarray(self._clip.encode_text(list(texts), normalize_in), np.float32)
         return np.stack(rows)
+
+    def _encoder(self, normalize_in: str):
+        """What encodes a missing text: CLIP once loaded, else the stored numpy text tower, else
+        CLIP, loaded now (and its text tower stored for the next query)."""
+        if self._clip is None and normalize_in == "float32" and self.numpy_tower() is not None:
+            return self._tower
+        if self._clip is None:
+            self._clip, self.loaded = self._load(), True
+        return self._clip
+
+    def _tower_path(self) -> Path | None:
+        if self.folder is None or not self._numpy_ok:
+            return None
+        return self.folder / "towers" / hashlib.sha256(self._ident.encode()).hexdigest()[:32]
+
+    def numpy_tower(self):
+        """The stored :class:`genls_cli.models.numpy_text.NumpyTextTower` of this CLIP, or None."""
+        path = self._tower_path()
+        if self._tower is None and path is not None and path.is_dir():
+            from genls_cli.models.numpy_text import NumpyTextTower
+
+            try:
+                self._tower = NumpyTextTower.load(path)
+            except (OSError, ValueError, KeyError, TypeError):
+                self._tower = None
+        return self._tower
+
+    def store_tower(self) -> None:
+        """Write the loaded CLIP's text tower for the numpy encoder of later queries (where it is
+        one that encoder reproduces: :func:`genls_cli.models.numpy_text.export_text_tower`)."""
+        path = self._tower_path()
+        if self._clip is None or path is None or path.is_dir():
+            return
+        from genls_cli.models.numpy_text import export_text_tower
+
+        try:
+            export_text_tower(self._clip, path)
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+            pass  # an unwritable or unusual tower only costs loading CLIP next time
 
     @contextlib.contextmanager
     def prefetch(self, texts: Sequence[str], normalize_in: str = "float32") -> Iterator[None]:
         """Encode the ``texts`` the store lacks in a child process while the body runs; on exit
-        wait for it (and stop it if the body raised). Nothing runs when every text is stored or
-        there is no store."""
+        wait for it (and stop it if the body raised). Nothing runs when every text is stored,
+        there is no store, or the stored numpy text tower encodes them (in a fraction of a
+        second, in this process)."""
         todo = self.missing(texts, normalize_in)
-        if not todo or self.folder is None:
+        if not todo or self.folder is None or (normalize_in == "float32" and self.numpy_tower() is not None):
             yield
             return
         job = {**self._args, "folder": str(self.folder), "normalize_in": normalize_in, "texts": todo}
         root = str(Path(__file__).resolve().parents[2])  # the genls_cli package's parent, for the child's path
         env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
         child = subprocess.Popen([sys.executable, "-m", "genls_cli.query.textcache"], stdin=subprocess.PIPE,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+        done = False
         try:
             child.stdin.write(json.dumps(job).encode())
             child.stdin.close()
             yield
-            child.wait()
+            child.stdout.readline()  # "stored" once the embeddings are in the store (or EOF: it failed)
+            child.stdout.close()
+            done = True  # it may go on writing the text tower (once per CLIP model, atomic): not waited for
         finally:
-            if child.poll() is None:
+            if not done and child.poll() is None:
                 child.kill()
                 child.wait()
 
@@ -141,6 +190,9 @@ def _encode_job() -> int:
                                               precision=job["precision"]),
                             job["model"], job["pretrained"], job["device"], Path(job["folder"]), job["precision"])
     enc.encode_text(job["texts"], job["normalize_in"])
+    sys.stdout.write("stored\n")
+    sys.stdout.flush()
+    enc.store_tower()
     return 0
 
 
