@@ -106,6 +106,15 @@ def test_the_text_store_encodes_new_texts_with_the_stored_tower_and_never_loads_
     assert not later.loaded
     assert float(np.abs(got - tiny_clip.encode_text(["green apple", "red teapot", "tea set"])).max()) < 1e-5
     assert later.missing(["green apple", "tea set"]) == []  # stored for the next query
+    # a damaged tower is not used, and the next CLIP load writes it again
+    (tower_dir,) = (folder / "towers").iterdir()
+    (tower_dir / "token_embedding.npy").write_bytes(b"garbage")
+    assert CachedTextEncoder(no_clip, "genls-tiny", None, "cpu", folder).numpy_tower() is None
+    repair = CachedTextEncoder(lambda: tiny_clip, "genls-tiny", None, "cpu", folder)
+    repair.encode_text(["blue vase"])
+    assert repair.loaded
+    repair.store_tower()
+    assert CachedTextEncoder(no_clip, "genls-tiny", None, "cpu", folder).numpy_tower() is not None
     fp16 = CachedTextEncoder(no_clip, "genls-tiny", None, "cpu", folder, precision="fp16")
     assert fp16.numpy_tower() is None
     with pytest.raises(AssertionError, match="CLIP was loaded"):

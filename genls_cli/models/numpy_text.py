@@ -64,6 +64,7 @@ class ClipTokenizer:
     N_MERGES = 49152 - 256 - 2
 
     def __init__(self, merges_path: str | Path, context_length: int = 77) -> None:
+        import ftfy  # noqa: F401  (open_clip's own dependencies: missing ones fail here, at load)
         import regex
 
         lines = gzip.open(merges_path).read().decode("utf-8").split("\n")[1:self.N_MERGES + 1]

@@ -123,7 +123,7 @@ class CachedTextEncoder:
 
             try:
                 self._tower = NumpyTextTower.load(path)
-            except (OSError, ValueError, KeyError, TypeError):
+            except (OSError, ValueError, KeyError, TypeError, ImportError):  # CLIP loads instead
                 self._tower = None
         return self._tower
 
@@ -131,8 +131,8 @@ class CachedTextEncoder:
         """Write the loaded CLIP's text tower for the numpy encoder of later queries (where it is
         one that encoder reproduces: :func:`genls_cli.models.numpy_text.export_text_tower`)."""
         path = self._tower_path()
-        if self._clip is None or path is None or path.is_dir():
-            return
+        if self._clip is None or path is None or self.numpy_tower() is not None:
+            return  # (a damaged tower is written again)
         from genls_cli.models.numpy_text import export_text_tower
 
         try:
