@@ -21,8 +21,9 @@ decoding of all N x 3 latents, timed on the subset and scaled (measured in the s
 
 Whole processes (``--whole FIELD.ply --ae AE``): ``genls query FIELD "white teapot"`` run as a
 shell pipeline runs it, cold (fresh cache folder: no sidecar, no grouping, no feature cache, no
-stored text), warm (the same text again) and warm with a new text (CLIP loads), 3 times each
-(medians), for this tree and for every ``--baseline TREE`` (another checkout, e.g. ``git
+stored text or text tower), warm (the same text again), warm with a new text (encoded by the
+stored text tower, or by CLIP where the tree stores none), and a new field with a known CLIP
+(a fresh cache folder holding only the text tower), 3 times each (medians), for this tree and for every ``--baseline TREE`` (another checkout, e.g. ``git
 worktree add /tmp/base <commit>``), wall and CPU seconds, and the selection of each compared
 with ``--exact`` (decoding every latent). The fields: ``--make-field DIR`` writes the synthetic
 ones (``--cases``) with their autoencoder, ``--make-field DIR --tile LANG_PLY`` a real lift
@@ -38,6 +39,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -231,17 +233,29 @@ def whole_processes(args) -> dict:
             # a later query with a text the store has never seen: CLIP is loaded for it
             new = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", [QUERIES[1 + i]])
                    for i in range(args.repeat)]
+            # the first query of a field never seen before, with a CLIP model used before (its
+            # text tower stored, where the tree stores one: no CLIP child) and a text new to it
+            field = []
+            for i in range(args.repeat):
+                fresh, towers = Path(d) / f"{name}_field_{i}", Path(d) / f"{name}_0" / "text" / "towers"
+                if towers.is_dir():
+                    shutil.copytree(towers, fresh / "text" / "towers")
+                field.append(run_query(tree, args.whole, args.ae, fresh, texts))
             med = lambda rs, k: float(np.median([r[k] for r in rs]))  # noqa: E731
             rows.append({"tree": name, "cold_wall_s": med(cold, "wall_s"), "cold_cpu_s": med(cold, "cpu_s"),
                          "warm_wall_s": med(warm, "wall_s"), "warm_cpu_s": med(warm, "cpu_s"),
                          "warm_new_text_wall_s": med(new, "wall_s"), "warm_new_text_cpu_s": med(new, "cpu_s"),
-                         "same_selection_as_exact": all(r["selections"] == exact["selections"] for r in cold + warm),
+                         "new_field_known_clip_wall_s": med(field, "wall_s"),
+                         "new_field_known_clip_cpu_s": med(field, "cpu_s"),
+                         "same_selection_as_exact": all(r["selections"] == exact["selections"]
+                                                        for r in cold + warm + field),
                          "log_cold": cold[0]["log"], "log_warm": warm[0]["log"]})
     print(f"\n{'tree':30s} {'cold wall':>9s} {'cold cpu':>9s} {'warm wall':>9s} {'warm cpu':>9s} "
-          f"{'new text wall':>13s} {'cpu':>6s}  same as --exact")
+          f"{'new text wall':>13s} {'cpu':>6s} {'new field, known CLIP':>21s} {'cpu':>6s}  same as --exact")
     for r in rows:
         print(f"{r['tree']:30s} {r['cold_wall_s']:9.2f} {r['cold_cpu_s']:9.2f} {r['warm_wall_s']:9.2f} "
-              f"{r['warm_cpu_s']:9.2f} {r['warm_new_text_wall_s']:13.2f} {r['warm_new_text_cpu_s']:6.2f}  "
+              f"{r['warm_cpu_s']:9.2f} {r['warm_new_text_wall_s']:13.2f} {r['warm_new_text_cpu_s']:6.2f} "
+              f"{r['new_field_known_clip_wall_s']:21.2f} {r['new_field_known_clip_cpu_s']:6.2f}  "
               f"{r['same_selection_as_exact']}")
     print(f"--exact: {exact['wall_s']:.2f} s wall, {exact['cpu_s']:.2f} s cpu; selections {exact['selections']}")
     return {"benchmark": "genls query, whole processes", "ply": str(args.whole), "queries": texts,

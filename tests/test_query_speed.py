@@ -409,3 +409,26 @@ def test_feature_cache_is_built_in_its_folder_or_in_memory_when_the_disk_is_full
         np.testing.assert_array_equal(np.asarray(c.coeffs), reference.coeffs)
         np.testing.assert_array_equal(np.asarray(c.resid), reference.resid)
         np.testing.assert_array_equal(c.span, reference.span)
+
+
+def test_a_cache_folder_left_by_a_killed_process_is_removed_by_the_next_one(tmp_path):
+    """ArrayFolder's staging folders are named by host and pid: the next folder made beside them
+    removes those of dead processes on this host (a killed text-tower write is 243 MB) and leaves
+    those of live ones."""
+    import subprocess
+    import sys
+
+    from genls_cli.formats.atomic import ArrayFolder, _host
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".tmp-{_host()}-{dead.pid}-abc"
+    live = tmp_path / f".tmp-{_host()}-1-def"  # init: alive
+    for d in (stale, live):
+        d.mkdir()
+        (d / "coeffs.npy").write_bytes(b"partial")
+    with ArrayFolder(tmp_path / "entry") as folder:
+        folder.save("a", np.arange(3))
+        folder.commit({"ok": True})
+    assert not stale.exists() and live.exists()
+    assert (tmp_path / "entry" / "a.npy").is_file() and (tmp_path / "entry" / "manifest.json").is_file()

@@ -206,11 +206,20 @@ class ArrayFolder:
         self.made: set[str] = set()  # the arrays written (save, empty)
 
     def open(self) -> "ArrayFolder":
-        """Make the temporary folder (OSError where the cache folder cannot be written)."""
+        """Make the temporary folder, ``.tmp-<host>-<pid>-*`` (OSError where the cache folder
+        cannot be written), after removing those of dead processes on this host (killed mid-write:
+        a text tower's is 243 MB)."""
+        import shutil
         import tempfile
 
-        self.where.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=self.where.parent))
+        parent = self.where.parent
+        parent.mkdir(parents=True, exist_ok=True)
+        pattern = re.compile(re.escape(f".tmp-{_host()}-") + r"(\d+)-")
+        for e in os.scandir(parent):
+            m = pattern.match(e.name)
+            if m and e.is_dir(follow_symlinks=False) and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1))):
+                shutil.rmtree(e.path, ignore_errors=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{_host()}-{os.getpid()}-", dir=parent))
         return self
 
     def close(self) -> None:
