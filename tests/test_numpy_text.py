@@ -108,6 +108,8 @@ def test_the_text_store_encodes_new_texts_with_the_stored_tower_and_never_loads_
     assert later.missing(["green apple", "tea set"]) == []  # stored for the next query
     # a damaged tower is not used, and the next CLIP load writes it again
     (tower_dir,) = (folder / "towers").iterdir()
+    np.save(tower_dir / "block1.c_fc_wt.npy", np.zeros((3, 3), np.float32))  # a valid file, the wrong shape
+    assert CachedTextEncoder(no_clip, "genls-tiny", None, "cpu", folder).numpy_tower() is None
     (tower_dir / "token_embedding.npy").write_bytes(b"garbage")
     assert CachedTextEncoder(no_clip, "genls-tiny", None, "cpu", folder).numpy_tower() is None
     repair = CachedTextEncoder(lambda: tiny_clip, "genls-tiny", None, "cpu", folder)

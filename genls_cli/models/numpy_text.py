@@ -164,6 +164,7 @@ class NumpyTextTower:
         tok = ClipTokenizer(merges, int(meta["context_length"]))
         if tok.vocab_size != arrays["token_embedding"].shape[0]:
             raise ValueError("vocabulary size")
+        _check_shapes(arrays, int(meta["layers"]), tok.context_length)
         return cls(arrays, meta, tok)
 
     def _act(self, x: np.ndarray) -> np.ndarray:
@@ -205,6 +206,24 @@ class NumpyTextTower:
         emb = np.stack([self.embed(self.tokenizer.ids(str(t))) for t in texts]) if len(texts) else \
             np.zeros((0, dim), np.float32)
         return (emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _check_shapes(a: dict[str, np.ndarray], layers: int, context_length: int) -> None:
+    """ValueError unless the arrays fit one text transformer of ``layers`` blocks (float32)."""
+    V, W = a["token_embedding"].shape
+    M = a["block0.c_fc_b"].shape[0] if layers else 0
+    want = {"token_embedding": (V, W), "positional_embedding": (context_length, W), "ln_final_w": (W,),
+            "ln_final_b": (W,)}
+    for i in range(layers):
+        p = f"block{i}."
+        want.update({p + "ln_1_w": (W,), p + "ln_1_b": (W,), p + "ln_2_w": (W,), p + "ln_2_b": (W,),
+                     p + "in_proj_wt": (W, 3 * W), p + "in_proj_b": (3 * W,), p + "out_proj_wt": (W, W),
+                     p + "out_proj_b": (W,), p + "c_fc_wt": (W, M), p + "c_fc_b": (M,), p + "c_proj_wt": (M, W),
+                     p + "c_proj_b": (W,)})
+    proj = a["text_projection"]
+    bad = [k for k, shape in want.items() if a[k].shape != shape or a[k].dtype != np.float32]
+    if bad or proj.ndim != 2 or proj.shape[0] != W or proj.dtype != np.float32:
+        raise ValueError(f"text tower arrays of the wrong shape: {', '.join(bad) or 'text_projection'}")
 
 
 def tower_arrays(clip) -> tuple[dict[str, np.ndarray], dict] | None:

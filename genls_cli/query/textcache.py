@@ -103,7 +103,7 @@ class CachedTextEncoder:
 
     def _encoder(self, normalize_in: str):
         """What encodes a missing text: CLIP once loaded, else the stored numpy text tower, else
-        CLIP, loaded now (and its text tower stored for the next query)."""
+        CLIP, loaded now (the child of :meth:`prefetch` then stores its text tower)."""
         if self._clip is None and normalize_in == "float32" and self.numpy_tower() is not None:
             return self._tower
         if self._clip is None:
@@ -143,7 +143,8 @@ class CachedTextEncoder:
     @contextlib.contextmanager
     def prefetch(self, texts: Sequence[str], normalize_in: str = "float32") -> Iterator[None]:
         """Encode the ``texts`` the store lacks in a child process while the body runs; on exit
-        wait for it (and stop it if the body raised). Nothing runs when every text is stored,
+        wait until it has stored them (and stop it if the body raised), not for the text tower it
+        goes on to write. Nothing runs when every text is stored,
         there is no store, or the stored numpy text tower encodes them (in a fraction of a
         second, in this process)."""
         todo = self.missing(texts, normalize_in)
