@@ -41,6 +41,17 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _of_dead_processes(parent: Path, pattern: re.Pattern) -> list[os.DirEntry]:
+    """The entries of ``parent`` whose name ``pattern`` matches with a pid (its group 1) of a
+    process of this host that is gone, not this one."""
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return []
+    return [e for e in entries if (m := pattern.match(e.name)) and int(m.group(1)) != os.getpid()
+            and not _alive(int(m.group(1)))]
+
+
 def remove_stale_partials(path: str | Path) -> list[Path]:
     """Remove the temp files of earlier atomic writes of ``path`` on this host whose process is
     gone (killed mid-write); returns them. Temp files of running processes are left alone."""
@@ -48,16 +59,10 @@ def remove_stale_partials(path: str | Path) -> list[Path]:
     parent = p.parent if str(p.parent) else Path(".")
     pattern = re.compile(re.escape(f".{p.name}{PARTIAL}{_host()}-") + r"(\d+)(\.[A-Za-z0-9]+)?$")
     removed = []
-    try:
-        entries = list(os.scandir(parent))
-    except OSError:
-        return removed
-    for e in entries:
-        m = pattern.match(e.name)
-        if m and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1))):
-            with contextlib.suppress(OSError):
-                os.unlink(e.path)
-                removed.append(Path(e.path))
+    for e in _of_dead_processes(parent, pattern):
+        with contextlib.suppress(OSError):
+            os.unlink(e.path)
+            removed.append(Path(e.path))
     return removed
 
 
@@ -214,10 +219,8 @@ class ArrayFolder:
 
         parent = self.where.parent
         parent.mkdir(parents=True, exist_ok=True)
-        pattern = re.compile(re.escape(f".tmp-{_host()}-") + r"(\d+)-")
-        for e in os.scandir(parent):
-            m = pattern.match(e.name)
-            if m and e.is_dir(follow_symlinks=False) and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1))):
+        for e in _of_dead_processes(parent, re.compile(re.escape(f".tmp-{_host()}-") + r"(\d+)-")):
+            if e.is_dir(follow_symlinks=False):
                 shutil.rmtree(e.path, ignore_errors=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{_host()}-{os.getpid()}-", dir=parent))
         return self

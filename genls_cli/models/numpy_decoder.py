@@ -53,8 +53,7 @@ class NumpyDecoder:
         out = np.empty((len(z), self.feature_dim), np.float32)
         for s in range(0, len(z), BATCH):
             out[s:s + BATCH] = self.raw(unit(z[s:s + BATCH]) if normalize else z[s:s + BATCH])
-        n = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]  # (np.linalg.norm's temporary costs 4x)
-        return np.divide(out, np.maximum(n, _EPS), out=out)
+        return np.divide(out, np.maximum(row_norms(out), _EPS)[:, None], out=out)
 
     def dots(self, z: np.ndarray, texts: np.ndarray) -> np.ndarray:
         """(n, T) dot products of the unit features of the latents z (n, k), each rescaled to unit
@@ -88,8 +87,7 @@ class NumpyDecoder:
         A = self.span[1]
         g = self.hidden(unit(np.asarray(z, np.float32))) @ A[:-1]
         g += A[-1]
-        n = np.sqrt(np.einsum("ij,ij->i", g, g))[:, None]
-        return np.divide(g, np.maximum(n, _EPS), out=g)
+        return np.divide(g, np.maximum(row_norms(g), _EPS)[:, None], out=g)
 
     def raw(self, z: np.ndarray) -> np.ndarray:
         """The last layer's output f(z), before the final L2 normalisation."""
@@ -106,6 +104,11 @@ class NumpyDecoder:
             h += b
             np.maximum(h, 0.0, out=h)
         return h
+
+
+def row_norms(x: np.ndarray) -> np.ndarray:
+    """(n,) Euclidean norms of the rows of x (n, d) (np.linalg.norm's temporary of x² costs 4x)."""
+    return np.sqrt(np.einsum("ij,ij->i", x, x))
 
 
 def unit(z: np.ndarray) -> np.ndarray:

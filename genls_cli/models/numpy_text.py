@@ -239,13 +239,12 @@ def tower_arrays(clip) -> tuple[dict[str, np.ndarray], dict] | None:
             or getattr(getattr(tok, "clean_fn", None), "__name__", "") != "_clean_lower"):
         return None
     sd = {k: v.detach().float().cpu().numpy() for k, v in m.state_dict().items() if not k.startswith("visual.")}
-    acts = {type(b.mlp[1]).__name__ if len(b.mlp) == 3 else "?" for b in blocks}
+    acts = {(type(b.mlp[1]).__name__, getattr(b.mlp[1], "approximate", "none")) if len(b.mlp) == 3 else None
+            for b in blocks}
     eps = {float(getattr(b.ln_1, "eps", -1)) for b in blocks}
-    if len(acts) != 1 or acts.pop() not in ("GELU", "QuickGELU") or len(eps) != 1:
+    if acts not in ({("GELU", "none")}, {("QuickGELU", "none")}) or len(eps) != 1:  # erf GELU or QuickGELU
         return None
-    act = "quick_gelu" if type(blocks[0].mlp[1]).__name__ == "QuickGELU" else "gelu"
-    if act == "gelu" and getattr(blocks[0].mlp[1], "approximate", "none") != "none":
-        return None
+    act = "quick_gelu" if acts == {("QuickGELU", "none")} else "gelu"
     arrays = {"token_embedding": sd["token_embedding.weight"], "positional_embedding": sd["positional_embedding"],
               "ln_final_w": sd["ln_final.weight"], "ln_final_b": sd["ln_final.bias"]}
     proj = m.text_projection
@@ -279,7 +278,7 @@ def export_text_tower(clip, where: str | Path) -> bool:
     """Write ``clip``'s text tower to the folder ``where`` when it is one :class:`NumpyTextTower`
     reproduces: open_clip's embeddings and tokens of :data:`PROBES` (to :data:`TOLERANCE`).
     Returns whether it was written."""
-    from genls_cli.formats.atomic import ArrayFolder
+    from genls_cli.formats.atomic import write_array_folder
 
     got = tower_arrays(clip)
     merges = merges_file()
@@ -294,8 +293,5 @@ def export_text_tower(clip, where: str | Path) -> bool:
             return False
     if float(np.abs(tower.encode_text(PROBES) - clip.encode_text(PROBES)).max()) > TOLERANCE:
         return False
-    with ArrayFolder(where) as folder:
-        for name, a in arrays.items():
-            folder.save(name, a)
-        folder.commit(meta)
+    write_array_folder(where, arrays, meta)
     return True

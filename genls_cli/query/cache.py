@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from genls_cli.models.numpy_decoder import row_norms, unit
 from genls_cli.query.field import LangField
 from genls_cli.query.relevancy import Queries
 
@@ -181,8 +182,6 @@ def get_plan(field: LangField, level: str, use_cache: bool = True):
 def _stored_plan(path: Path, ident: np.ndarray, field: LangField, level: str):
     """(rows, latents, grouping) from a stored grouping that fits the field, else None. Its radii
     are measured again: a damaged file can cost speed, never correctness."""
-    from genls_cli.models.numpy_decoder import unit
-
     z = field.latents(level)
     try:
         with np.load(path, allow_pickle=False) as f:
@@ -283,7 +282,7 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
             x -= mean
             c = np.matmul(x, bt, out=coeffs[s:s + n])
             x -= np.matmul(c, basis, out=rec[:n])  # r = x − Bᵀ(Bx)
-            resid[s:s + n] = _row_norms(x)
+            resid[s:s + n] = row_norms(x)
             s += n
     stats = {"latents": int(total), "rank": rank, "max_residual": float(resid.max()) if total else 0.0,
              "mean_residual": float(resid.mean()) if total else 0.0,
@@ -296,10 +295,6 @@ def _decode(dec, z: np.ndarray, k: int) -> np.ndarray:
     for s in range(0, len(z), BATCH):
         out[s:s + BATCH] = dec.span_features(z[s:s + BATCH])
     return out
-
-
-def _row_norms(x: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("ij,ij->i", x, x))  # (np.linalg.norm's temporary of x² costs 4x)
 
 
 def _gather(field: LangField, blocks, pick: np.ndarray) -> np.ndarray:

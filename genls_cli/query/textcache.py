@@ -104,7 +104,7 @@ class CachedTextEncoder:
     def _encoder(self, normalize_in: str):
         """What encodes a missing text: CLIP once loaded, else the stored numpy text tower, else
         CLIP, loaded now (the child of :meth:`prefetch` then stores its text tower)."""
-        if self._clip is None and normalize_in == "float32" and self.numpy_tower() is not None:
+        if self._clip is None and self._tower_for(normalize_in) is not None:
             return self._tower
         if self._clip is None:
             self._clip, self.loaded = self._load(), True
@@ -114,6 +114,10 @@ class CachedTextEncoder:
         if self.folder is None or not self._numpy_ok:
             return None
         return self.folder / "towers" / hashlib.sha256(self._ident.encode()).hexdigest()[:32]
+
+    def _tower_for(self, normalize_in: str):
+        """The stored numpy text tower where it can encode (it normalises in float32 only)."""
+        return self.numpy_tower() if normalize_in == "float32" else None
 
     def numpy_tower(self):
         """The stored :class:`genls_cli.models.numpy_text.NumpyTextTower` of this CLIP, or None."""
@@ -148,7 +152,7 @@ class CachedTextEncoder:
         there is no store, or the stored numpy text tower encodes them (in a fraction of a
         second, in this process)."""
         todo = self.missing(texts, normalize_in)
-        if not todo or self.folder is None or (normalize_in == "float32" and self.numpy_tower() is not None):
+        if not todo or self.folder is None or self._tower_for(normalize_in) is not None:
             yield
             return
         job = {**self._args, "folder": str(self.folder), "normalize_in": normalize_in, "texts": todo}
