@@ -37,7 +37,7 @@ def bench_train_step(batch: int, norm: str, device: str, seconds: float) -> dict
     data = unit_rows(max(batch * 4, 8192)).to(device)
 
     def step(i: int) -> None:
-        x = data[(i * batch) % (len(data) - batch + 1):][:batch]
+        x = data[(i * batch) % (len(data) - batch + 1) :][:batch]
         recon, _ = model(x)
         loss = loss_terms(recon, x, "l1", 0.1)[0].mean()
         opt.zero_grad(set_to_none=True)
@@ -91,11 +91,21 @@ def bench_pipeline(device: str, epochs: int = 2) -> dict:
         val = write_synthetic_scenes(tmp, 1, intrinsic_dim=8, images=4, masks_per_image=512, seed=1, prefix="val")
         cfg = TrainConfig(epochs=epochs, batch_size=4096, buffer_rows=16384)  # pool < data: really streamed
         t0 = time.perf_counter()
-        res = train_autoencoder(scan_scenes(train), scan_scenes(val), cfg, Path(tmp) / "ae.safetensors",
-                                dist=Dist(device=torch.device(device)))
+        res = train_autoencoder(
+            scan_scenes(train),
+            scan_scenes(val),
+            cfg,
+            Path(tmp) / "ae.safetensors",
+            dist=Dist(device=torch.device(device)),
+        )
         wall = time.perf_counter() - t0
-    return {"samples_per_s": res.samples_per_s, "wall_s": wall, "epochs": epochs,
-            "training_rows": 8 * 8 * 512, "heldout_cosine": res.heldout["cosine"]}
+    return {
+        "samples_per_s": res.samples_per_s,
+        "wall_s": wall,
+        "epochs": epochs,
+        "training_rows": 8 * 8 * 512,
+        "heldout_cosine": res.heldout["cosine"],
+    }
 
 
 def main() -> None:
@@ -113,7 +123,10 @@ def main() -> None:
         rows.append({"case": name, **r})
         print(f"  {name}: {r['samples_per_s']:,.0f} samples/s", file=sys.stderr, flush=True)
 
-    add("train step, batch 64 (LangSplat per-scene; reference)", bench_train_step(64, "layer", args.device, args.seconds))
+    add(
+        "train step, batch 64 (LangSplat per-scene; reference)",
+        bench_train_step(64, "layer", args.device, args.seconds),
+    )
     add("train step, batch 4096, LayerNorm (default)", bench_train_step(4096, "layer", args.device, args.seconds))
     add("train step, batch 4096, BatchNorm", bench_train_step(4096, "batch", args.device, args.seconds))
     add("ae-pretrain loop from NPZ, batch 4096 (streamed)", bench_pipeline(args.device))
@@ -123,13 +136,21 @@ def main() -> None:
     for r in rows:
         r["ratio_to_reference"] = r["samples_per_s"] / ref
 
-    print(f"\ngenls autoencoder (512-256-128-64-32-16, decoder 16-...-512), device {args.device}, "
-          f"{args.threads} thread(s), {platform.processor() or platform.machine()}")
+    print(
+        f"\ngenls autoencoder (512-256-128-64-32-16, decoder 16-...-512), device {args.device}, "
+        f"{args.threads} thread(s), {platform.processor() or platform.machine()}"
+    )
     print(f"{'case':<54} {'samples/s':>12} {'x ref':>7}")
     for r in rows:
         print(f"{r['case']:<54} {r['samples_per_s']:>12,.0f} {r['ratio_to_reference']:>7.2f}")
-    doc = {"benchmark": "bench_ae", "device": args.device, "threads": args.threads, "torch": torch.__version__,
-           "machine": platform.machine(), "rows": rows}
+    doc = {
+        "benchmark": "bench_ae",
+        "device": args.device,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "rows": rows,
+    }
     Path(args.output).write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {args.output}")
 

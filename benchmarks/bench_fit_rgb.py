@@ -36,10 +36,24 @@ def main() -> None:
     genls = [sys.executable, "-m", "genls_cli"]
     with tempfile.TemporaryDirectory() as tmp:
         scene = Path(tmp) / "demo"
-        subprocess.run(genls + ["synth", str(scene), "--preset", "demo", "--seed", str(a.seed)], check=True, env=env,
-                       capture_output=True)
-        cmd = ["fit-rgb", str(scene), "-o", str(scene / "scene.ply"), "--iterations", str(a.iterations), "--eval",
-               "--test-every", str(a.test_every), "--json"]
+        subprocess.run(
+            genls + ["synth", str(scene), "--preset", "demo", "--seed", str(a.seed)],
+            check=True,
+            env=env,
+            capture_output=True,
+        )
+        cmd = [
+            "fit-rgb",
+            str(scene),
+            "-o",
+            str(scene / "scene.ply"),
+            "--iterations",
+            str(a.iterations),
+            "--eval",
+            "--test-every",
+            str(a.test_every),
+            "--json",
+        ]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run(genls + cmd, check=True, env=env, capture_output=True, text=True)
@@ -47,13 +61,22 @@ def main() -> None:
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
     doc = json.loads(proc.stdout)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    result = {"command": "genls " + " ".join(cmd).replace(str(scene), "DEMO"), "iterations": a.iterations,
-              "test_psnr": doc["test"]["psnr"], "test_ssim": doc["test"]["ssim"], "gaussians": doc["gaussians"],
-              "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "evaluations": doc.get("evaluations", [])}
+    result = {
+        "command": "genls " + " ".join(cmd).replace(str(scene), "DEMO"),
+        "iterations": a.iterations,
+        "test_psnr": doc["test"]["psnr"],
+        "test_ssim": doc["test"]["ssim"],
+        "gaussians": doc["gaussians"],
+        "wall_s": round(wall, 1),
+        "cpu_s": round(cpu, 1),
+        "evaluations": doc.get("evaluations", []),
+    }
     print(f"demo scene (160x120, 24 train / 4 test views), {a.iterations} iterations")
     for e in result["evaluations"]:
         print(f"  iteration {e['iteration']:>6}: test PSNR {e['psnr']:.2f} dB  SSIM {e['ssim']:.4f}")
-    print(f"final: test PSNR {result['test_psnr']:.2f} dB, SSIM {result['test_ssim']:.4f}, {result['gaussians']} Gaussians")
+    print(
+        f"final: test PSNR {result['test_psnr']:.2f} dB, SSIM {result['test_ssim']:.4f}, {result['gaussians']} Gaussians"
+    )
     print(f"time: {result['wall_s']} s wall, {result['cpu_s']} s CPU (user+sys, all threads)")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(result, indent=2) + "\n")

@@ -55,8 +55,9 @@ def random_masks(n: int, h: int, w: int, seed: int) -> tuple[torch.Tensor, torch
     return torch.from_numpy(masks.astype(bool)), scores
 
 
-def loop_mask_nms(masks: torch.Tensor, scores: torch.Tensor, iou_thr=IOU_THR, score_thr=SCORE_THR,
-                  inner_thr=INNER_THR) -> torch.Tensor:
+def loop_mask_nms(
+    masks: torch.Tensor, scores: torch.Tensor, iou_thr=IOU_THR, score_thr=SCORE_THR, inner_thr=INNER_THR
+) -> torch.Tensor:
     """LangSplat's algorithm: a Python double loop over full-resolution masks."""
     scores, idx = scores.sort(dim=0, descending=True, stable=True)
     n = idx.shape[0]
@@ -114,23 +115,45 @@ def main() -> None:
         t_vec, got = median_of(lambda: mask_filter(masks, scores), args.repeats)
         t_float, got_f = median_of(lambda: mask_filter(masks, scores, method="float"), max(1, args.repeats // 2))
         same = torch.equal(ref, got) and torch.equal(ref, got_f)
-        rows.append({"masks": n, "height": args.height, "width": args.width, "kept": int(len(ref)),
-                     "loop_s": t_loop, "vectorised_s": t_vec, "vectorised_float_s": t_float,
-                     "speedup": t_loop / t_vec, "speedup_float": t_loop / t_float, "same_kept": bool(same)})
+        rows.append(
+            {
+                "masks": n,
+                "height": args.height,
+                "width": args.width,
+                "kept": int(len(ref)),
+                "loop_s": t_loop,
+                "vectorised_s": t_vec,
+                "vectorised_float_s": t_float,
+                "speedup": t_loop / t_vec,
+                "speedup_float": t_loop / t_float,
+                "same_kept": bool(same),
+            }
+        )
         if not same:
             print(f"MISMATCH at {n} masks: loop kept {ref.tolist()}, vectorised {got.tolist()}", file=sys.stderr)
 
-    print(f"mask filter, {args.height}x{args.width} masks, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
-    print(f"{'masks':>6} {'kept':>5} {'loop (s)':>10} {'vectorised (s)':>15} {'speed-up':>9} "
-          f"{'float path (s)':>15} {'speed-up':>9} {'same':>5}")
+    print(
+        f"mask filter, {args.height}x{args.width} masks, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}"
+    )
+    print(
+        f"{'masks':>6} {'kept':>5} {'loop (s)':>10} {'vectorised (s)':>15} {'speed-up':>9} "
+        f"{'float path (s)':>15} {'speed-up':>9} {'same':>5}"
+    )
     for r in rows:
-        print(f"{r['masks']:>6} {r['kept']:>5} {r['loop_s']:>10.3f} {r['vectorised_s']:>15.4f} {r['speedup']:>8.0f}x "
-              f"{r['vectorised_float_s']:>15.4f} {r['speedup_float']:>8.0f}x {str(r['same_kept']):>5}")
+        print(
+            f"{r['masks']:>6} {r['kept']:>5} {r['loop_s']:>10.3f} {r['vectorised_s']:>15.4f} {r['speedup']:>8.0f}x "
+            f"{r['vectorised_float_s']:>15.4f} {r['speedup_float']:>8.0f}x {str(r['same_kept']):>5}"
+        )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "mask_filter", "torch": torch.__version__,
-                               "threads": torch.get_num_threads(), "rows": rows}, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {"benchmark": "mask_filter", "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows},
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"wrote {out}")
     if not all(r["same_kept"] for r in rows):
         sys.exit(1)

@@ -44,6 +44,7 @@ _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 # ---------------------------------------------------------------------------- captures
 
+
 def colmap_to_blender(colmap_dir: Path, out: Path) -> None:
     """Write the COLMAP scene ``colmap_dir`` (one centred PINHOLE camera with fx = fy) as a
     Blender-style scene without points, with the same train/test split (genls's every 8th view)."""
@@ -58,19 +59,22 @@ def colmap_to_blender(colmap_dir: Path, out: Path) -> None:
         frames = []
         for i, cam in enumerate(cams):
             K = cam.K
-            assert abs(K[0, 0] - K[1, 1]) < 1e-6 * K[0, 0] and abs(K[0, 2] - cam.width / 2) < 1e-6, \
+            assert abs(K[0, 0] - K[1, 1]) < 1e-6 * K[0, 0] and abs(K[0, 2] - cam.width / 2) < 1e-6, (
                 "the Blender dialect has one field of view and a centred principal point"
+            )
             img = cv2.imread(str(cam.image_path), cv2.IMREAD_UNCHANGED)
             cv2.imwrite(str(out / split / f"r_{i}.png"), img)
             c2w = np.linalg.inv(cam.viewmat) @ _GL_TO_CV
             frames.append({"file_path": f"./{split}/r_{i}", "rotation": 0.0, "transform_matrix": c2w.tolist()})
         angle_x = 2.0 * math.atan(cams[0].width / (2.0 * cams[0].K[0, 0]))
-        (out / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": angle_x, "frames": frames},
-                                                                 indent=1))
+        (out / f"transforms_{split}.json").write_text(
+            json.dumps({"camera_angle_x": angle_x, "frames": frames}, indent=1)
+        )
 
 
-def photo_capture(out: Path, seed: int = 0, views: int = 48, width: int = 240, height: int = 180,
-                  points: int = 20_000) -> None:
+def photo_capture(
+    out: Path, seed: int = 0, views: int = 48, width: int = 240, height: int = 180, points: int = 20_000
+) -> None:
     """A COLMAP scene of the demo layout with photo-like textures: every surface gets fine noise
     (16 cosine waves, wavelengths 1-2x a period of 1.5-3 cm, crisp tanh edges, strong contrast)."""
     import cv2
@@ -90,14 +94,24 @@ def photo_capture(out: Path, seed: int = 0, views: int = 48, width: int = 240, h
     def photo(tex: Texture) -> Texture:
         period = rng.uniform(0.015, 0.03)
         other = np.clip(tex.color2 if np.abs(tex.color2 - tex.color).max() > 0.2 else 0.35 * tex.color, 0, 1)
-        return Texture("noise", tex.color, other, amount=0.9, period=period, sharpness=4.0,
-                       waves=random_waves(rng, period, count=16), origin=tex.origin, yaw=tex.yaw)
+        return Texture(
+            "noise",
+            tex.color,
+            other,
+            amount=0.9,
+            period=period,
+            sharpness=4.0,
+            waves=random_waves(rng, period, count=16),
+            origin=tex.origin,
+            yaw=tex.yaw,
+        )
 
     for obj in scene.objects:
         for part in obj.parts:
             part.shapes = [(shape, photo(tex)) for shape, tex in part.shapes]
-    scene = SynthScene(scene.objects, scene.groups, scene.ground, photo(scene.ground_texture), scene.background,
-                       scene.lighting)  # rebuilt: the scene indexes its shapes and textures when made
+    scene = SynthScene(
+        scene.objects, scene.groups, scene.ground, photo(scene.ground_texture), scene.background, scene.lighting
+    )  # rebuilt: the scene indexes its shapes and textures when made
     distance = 1.15 * (2.0 * layout.place_radius + 0.3)
     cams = orbit_views(views, width, height, distance, layout.target, np.random.default_rng([seed, 1]))
     (out / "images").mkdir(parents=True)
@@ -117,6 +131,7 @@ def photo_capture(out: Path, seed: int = 0, views: int = 48, width: int = 240, h
 
 # ---------------------------------------------------------------------------- fitting
 
+
 def fit(scene_dir: Path, start: str, iterations: int) -> dict:
     """Fit ``scene_dir`` from ``start`` (a --start value, or "frusta" for the earlier start)."""
     from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, train
@@ -134,10 +149,15 @@ def fit(scene_dir: Path, start: str, iterations: int) -> dict:
     trainer = RGBTrainer(scene, cfg, eval=True, start=given)
     start_s = time.perf_counter() - t0  # the start, the Gaussians made from it, the images loaded
     fit_s = train(trainer, iterations)
-    return {"start": trainer.start.describe(), "points": len(trainer.start.points), "start_s": round(start_s, 2),
-            "train_psnr": round(trainer.evaluate(trainer.train_cams)["psnr"], 2),
-            "test_psnr": round(trainer.evaluate()["psnr"], 2), "fit_s": round(fit_s, 1),
-            "gaussians": trainer.gaussians.num}
+    return {
+        "start": trainer.start.describe(),
+        "points": len(trainer.start.points),
+        "start_s": round(start_s, 2),
+        "train_psnr": round(trainer.evaluate(trainer.train_cams)["psnr"], 2),
+        "test_psnr": round(trainer.evaluate()["psnr"], 2),
+        "fit_s": round(fit_s, 1),
+        "gaussians": trainer.gaussians.num,
+    }
 
 
 def run_fit(a) -> None:
@@ -161,28 +181,43 @@ def run_fit(a) -> None:
         for name, colmap in captures.items():
             blender = tmp / f"{name}_blender"
             colmap_to_blender(colmap, blender)
-            runs = [("COLMAP + points", colmap, "points"), ("Blender", blender, "triangulate"),
-                    ("Blender", blender, "random"), ("Blender", blender, "frusta")]
+            runs = [
+                ("COLMAP + points", colmap, "points"),
+                ("Blender", blender, "triangulate"),
+                ("Blender", blender, "random"),
+                ("Blender", blender, "frusta"),
+            ]
             for label, path, start in runs:
                 if start not in a.starts:
                     continue
                 r = fit(path, start, a.iterations)
                 r["scene"] = f"{name} {label}"
                 rows.append(r)
-                print(f"  {r['scene']:<22} {r['start']:<44} {r['test_psnr']:6.2f} dB test ({r['fit_s']} s)",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"  {r['scene']:<22} {r['start']:<44} {r['test_psnr']:6.2f} dB test ({r['fit_s']} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
     total = time.perf_counter() - t_all
-    head = f"{'scene':<22} | {'start used':<44} | {'points':>7} | {'start s':>7} | {'train PSNR':>10} | {'test PSNR':>9}"
+    head = (
+        f"{'scene':<22} | {'start used':<44} | {'points':>7} | {'start s':>7} | {'train PSNR':>10} | {'test PSNR':>9}"
+    )
     print(f"{a.iterations} iterations each, {a.threads} torch threads, {total:.0f} s in all")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['scene']:<22} | {r['start']:<44} | {r['points']:>7} | {r['start_s']:>7.2f} | "
-              f"{r['train_psnr']:>10.2f} | {r['test_psnr']:>9.2f}")
+        print(
+            f"{r['scene']:<22} | {r['start']:<44} | {r['points']:>7} | {r['start_s']:>7.2f} | "
+            f"{r['train_psnr']:>10.2f} | {r['test_psnr']:>9.2f}"
+        )
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"iterations": a.iterations, "threads": a.threads,
-                                            "seconds": round(total, 1), "rows": rows}, indent=2) + "\n")
+        Path(a.json).write_text(
+            json.dumps(
+                {"iterations": a.iterations, "threads": a.threads, "seconds": round(total, 1), "rows": rows}, indent=2
+            )
+            + "\n"
+        )
 
 
 # ---------------------------------------------------------------------------- knn
@@ -208,8 +243,10 @@ def run_knn(a) -> None:
     for n in a.points:
         code = _KNN_CHILD.format(root=str(ROOT), n=n, threads=a.threads)
         out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
-        print(f"{n:>9} | {float(out[0]):>7.2f} | {float(out[1]):>7.2f} | {int(out[2]) / 1024:>13.0f} | "
-              f"{int(out[3]) / 1024:>11.0f}")
+        print(
+            f"{n:>9} | {float(out[0]):>7.2f} | {float(out[1]):>7.2f} | {int(out[2]) / 1024:>13.0f} | "
+            f"{int(out[3]) / 1024:>11.0f}"
+        )
 
 
 def main() -> None:

@@ -48,18 +48,56 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import genls_cli  # noqa: E402,F401
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+import genls_cli  # noqa: E402,F401
+
 COLORS = ("red", "orange", "yellow", "green", "teal", "blue", "purple", "pink", "white", "grey", "brown")
-NOUNS = ("ball", "cup", "mug", "teapot", "book", "block", "lamp", "vase", "bowl", "bottle", "potted plant",
-         "soda can", "apple")
-PARTS = ("mug body", "mug handle", "teapot body", "teapot lid", "teapot spout", "teapot handle", "lamp base",
-         "lamp pole", "lamp shade", "bottle body", "bottle neck", "bottle cap", "plant pot", "plant leaves")
+NOUNS = (
+    "ball",
+    "cup",
+    "mug",
+    "teapot",
+    "book",
+    "block",
+    "lamp",
+    "vase",
+    "bowl",
+    "bottle",
+    "potted plant",
+    "soda can",
+    "apple",
+)
+PARTS = (
+    "mug body",
+    "mug handle",
+    "teapot body",
+    "teapot lid",
+    "teapot spout",
+    "teapot handle",
+    "lamp base",
+    "lamp pole",
+    "lamp shade",
+    "bottle body",
+    "bottle neck",
+    "bottle cap",
+    "plant pot",
+    "plant leaves",
+)
 GROUPS = ("tea set", "book stack", "fruit bowl", "toy blocks")
-QUERIES = ["red teapot", "teapot lid", "tea set", "green apple", "blue vase", "lamp shade", "toy blocks",
-           "white mug", "fruit bowl", "grey soda can"]
+QUERIES = [
+    "red teapot",
+    "teapot lid",
+    "tea set",
+    "green apple",
+    "blue vase",
+    "lamp shade",
+    "toy blocks",
+    "white mug",
+    "fruit bowl",
+    "grey soda can",
+]
 
 
 def vocabulary() -> list[str]:
@@ -121,11 +159,14 @@ def make_latents(kind: str, n: int, mask_latents: np.ndarray, rng: np.random.Gen
 def make_cloud(n: int, latents: dict, rng: np.random.Generator):
     from genls_cli.formats.ply import GaussianCloud
 
-    return GaussianCloud(means=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-                         sh=(0.3 * rng.standard_normal((n, 16, 3))).astype(np.float32),
-                         opacity_logits=rng.standard_normal(n).astype(np.float32),
-                         log_scales=rng.uniform(-5, -3, (n, 3)).astype(np.float32),
-                         quats=rng.standard_normal((n, 4)).astype(np.float32), lang=latents)
+    return GaussianCloud(
+        means=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+        sh=(0.3 * rng.standard_normal((n, 16, 3))).astype(np.float32),
+        opacity_logits=rng.standard_normal(n).astype(np.float32),
+        log_scales=rng.uniform(-5, -3, (n, 3)).astype(np.float32),
+        quats=rng.standard_normal((n, 4)).astype(np.float32),
+        lang=latents,
+    )
 
 
 def timed(fn, repeat: int = 1):
@@ -158,9 +199,17 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
     cache_cold, t_cold = timed(lambda: get_cache(field, rank=args.rank))
     cache_warm, t_warm = timed(lambda: get_cache(field, rank=args.rank))
     assert cache_warm.stats.get("cached")
-    row = {"latents": kind, "gaussians": n, "ply_mb": round(ply.stat().st_size / 2**20, 1),
-           "write_s": t_write, "read_ply_s": t_read, "load_field_s": t_load,
-           "cache_build_s": t_cold, "cache_load_s": t_warm, "cache": cache_cold.stats}
+    row = {
+        "latents": kind,
+        "gaussians": n,
+        "ply_mb": round(ply.stat().st_size / 2**20, 1),
+        "write_s": t_write,
+        "read_ply_s": t_read,
+        "load_field_s": t_load,
+        "cache_build_s": t_cold,
+        "cache_load_s": t_warm,
+        "cache": cache_cold.stats,
+    }
     for nq in (1, 10):
         texts = QUERIES[:nq]
         info: dict = {}
@@ -191,10 +240,17 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
     e = np.concatenate(errs)
     total_latents = sum(int(field.has_language(lv).sum()) for lv in ("s", "m", "l"))
     subset_latents = count // q.num
-    row.update({"error_subset": len(idx), "max_abs_rel_error": float(e.max()), "mean_abs_rel_error": float(e.mean()),
-                "p99_abs_rel_error": float(np.quantile(e, 0.99)), "selection_flips": flips / max(count, 1),
-                "exact_subset_s": t_exact,
-                "exact_all_s_extrapolated": t_exact * total_latents / max(subset_latents, 1)})
+    row.update(
+        {
+            "error_subset": len(idx),
+            "max_abs_rel_error": float(e.max()),
+            "mean_abs_rel_error": float(e.mean()),
+            "p99_abs_rel_error": float(np.quantile(e, 0.99)),
+            "selection_flips": flips / max(count, 1),
+            "exact_subset_s": t_exact,
+            "exact_all_s_extrapolated": t_exact * total_latents / max(subset_latents, 1),
+        }
+    )
     ply.unlink()
     return row
 
@@ -204,8 +260,20 @@ def run_query(tree: Path, ply: Path, ae: Path, cache: Path, texts: list[str], ex
     import subprocess
 
     env = {**os.environ, "PYTHONPATH": str(tree), "GENLS_QUERY_CACHE": str(cache)}
-    cmd = [sys.executable, "-m", "genls_cli", "query", str(ply), *texts, "--ae", str(ae), "--clip-model", "genls-tiny",
-           "--clip-pretrained", "none"] + (["--exact"] if exact else [])
+    cmd = [
+        sys.executable,
+        "-m",
+        "genls_cli",
+        "query",
+        str(ply),
+        *texts,
+        "--ae",
+        str(ae),
+        "--clip-model",
+        "genls-tiny",
+        "--clip-pretrained",
+        "none",
+    ] + (["--exact"] if exact else [])
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tree)  # -m puts the cwd first
@@ -214,9 +282,12 @@ def run_query(tree: Path, ply: Path, ae: Path, cache: Path, texts: list[str], ex
     if proc.returncode:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr}")
     doc = json.loads(proc.stdout)
-    return {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
-            "selections": [(g["best_level"], g["count"]) for g in doc["gaussians"]],
-            "log": [line for line in proc.stderr.splitlines() if "3D query" in line or "feature cache" in line]}
+    return {
+        "wall_s": wall,
+        "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+        "selections": [(g["best_level"], g["count"]) for g in doc["gaussians"]],
+        "log": [line for line in proc.stderr.splitlines() if "3D query" in line or "feature cache" in line],
+    }
 
 
 def whole_processes(args) -> dict:
@@ -231,8 +302,10 @@ def whole_processes(args) -> dict:
             cold = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_{i}", texts) for i in range(args.repeat)]
             warm = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", texts) for i in range(args.repeat)]
             # a later query with a text the store has never seen: CLIP is loaded for it
-            new = [run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", [QUERIES[1 + i]])
-                   for i in range(args.repeat)]
+            new = [
+                run_query(tree, args.whole, args.ae, Path(d) / f"{name}_0", [QUERIES[1 + i]])
+                for i in range(args.repeat)
+            ]
             # the first query of a field never seen before, with a CLIP model used before (its
             # text tower stored, where the tree stores one: no CLIP child) and a text new to it
             field = []
@@ -242,24 +315,42 @@ def whole_processes(args) -> dict:
                     shutil.copytree(towers, fresh / "text" / "towers")
                 field.append(run_query(tree, args.whole, args.ae, fresh, texts))
             med = lambda rs, k: float(np.median([r[k] for r in rs]))  # noqa: E731
-            rows.append({"tree": name, "cold_wall_s": med(cold, "wall_s"), "cold_cpu_s": med(cold, "cpu_s"),
-                         "warm_wall_s": med(warm, "wall_s"), "warm_cpu_s": med(warm, "cpu_s"),
-                         "warm_new_text_wall_s": med(new, "wall_s"), "warm_new_text_cpu_s": med(new, "cpu_s"),
-                         "new_field_known_clip_wall_s": med(field, "wall_s"),
-                         "new_field_known_clip_cpu_s": med(field, "cpu_s"),
-                         "same_selection_as_exact": all(r["selections"] == exact["selections"]
-                                                        for r in cold + warm + field),
-                         "log_cold": cold[0]["log"], "log_warm": warm[0]["log"]})
-    print(f"\n{'tree':30s} {'cold wall':>9s} {'cold cpu':>9s} {'warm wall':>9s} {'warm cpu':>9s} "
-          f"{'new text wall':>13s} {'cpu':>6s} {'new field, known CLIP':>21s} {'cpu':>6s}  same as --exact")
+            rows.append(
+                {
+                    "tree": name,
+                    "cold_wall_s": med(cold, "wall_s"),
+                    "cold_cpu_s": med(cold, "cpu_s"),
+                    "warm_wall_s": med(warm, "wall_s"),
+                    "warm_cpu_s": med(warm, "cpu_s"),
+                    "warm_new_text_wall_s": med(new, "wall_s"),
+                    "warm_new_text_cpu_s": med(new, "cpu_s"),
+                    "new_field_known_clip_wall_s": med(field, "wall_s"),
+                    "new_field_known_clip_cpu_s": med(field, "cpu_s"),
+                    "same_selection_as_exact": all(r["selections"] == exact["selections"] for r in cold + warm + field),
+                    "log_cold": cold[0]["log"],
+                    "log_warm": warm[0]["log"],
+                }
+            )
+    print(
+        f"\n{'tree':30s} {'cold wall':>9s} {'cold cpu':>9s} {'warm wall':>9s} {'warm cpu':>9s} "
+        f"{'new text wall':>13s} {'cpu':>6s} {'new field, known CLIP':>21s} {'cpu':>6s}  same as --exact"
+    )
     for r in rows:
-        print(f"{r['tree']:30s} {r['cold_wall_s']:9.2f} {r['cold_cpu_s']:9.2f} {r['warm_wall_s']:9.2f} "
-              f"{r['warm_cpu_s']:9.2f} {r['warm_new_text_wall_s']:13.2f} {r['warm_new_text_cpu_s']:6.2f} "
-              f"{r['new_field_known_clip_wall_s']:21.2f} {r['new_field_known_clip_cpu_s']:6.2f}  "
-              f"{r['same_selection_as_exact']}")
+        print(
+            f"{r['tree']:30s} {r['cold_wall_s']:9.2f} {r['cold_cpu_s']:9.2f} {r['warm_wall_s']:9.2f} "
+            f"{r['warm_cpu_s']:9.2f} {r['warm_new_text_wall_s']:13.2f} {r['warm_new_text_cpu_s']:6.2f} "
+            f"{r['new_field_known_clip_wall_s']:21.2f} {r['new_field_known_clip_cpu_s']:6.2f}  "
+            f"{r['same_selection_as_exact']}"
+        )
     print(f"--exact: {exact['wall_s']:.2f} s wall, {exact['cpu_s']:.2f} s cpu; selections {exact['selections']}")
-    return {"benchmark": "genls query, whole processes", "ply": str(args.whole), "queries": texts,
-            "host": platform.node(), "exact": exact, "rows": rows}
+    return {
+        "benchmark": "genls query, whole processes",
+        "ply": str(args.whole),
+        "queries": texts,
+        "host": platform.node(),
+        "exact": exact,
+        "rows": rows,
+    }
 
 
 def make_fields(args) -> None:
@@ -277,7 +368,7 @@ def make_fields(args) -> None:
         span = float(np.ptp(src.means, axis=0).max()) * 1.2
         g = np.arange(copies)
         side = int(np.ceil(copies ** (1 / 3)))
-        grid = np.stack([g % side, (g // side) % side, g // side ** 2], 1) * span
+        grid = np.stack([g % side, (g // side) % side, g // side**2], 1) * span
         big.means[:] = big.means + np.repeat(grid, src.num, 0).astype(np.float32)
         write_ply(out / "tiled.ply", big)
         print(f"wrote {out / 'tiled.ply'} ({big.num} Gaussians, {copies} copies of {args.tile})", file=sys.stderr)
@@ -305,12 +396,20 @@ def main() -> None:
     ap.add_argument("--cases", default="clustered,scene,uniform")
     ap.add_argument("--rank", type=int, default=128, help="rank of the cached features")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    ap.add_argument("--make-field", type=Path, metavar="DIR",
-                    help="only write benchmark fields for --whole into DIR: <case>.ply of --gaussians Gaussians "
-                         "for each of --cases and their ae.safetensors, or with --tile tiled.ply")
-    ap.add_argument("--tile", type=Path, metavar="LANG_PLY",
-                    help="with --make-field: tile this language field (e.g. the demo's unseen/scene_lang.ply) "
-                         "to --gaussians Gaussians, copies side by side (query it with its own autoencoder)")
+    ap.add_argument(
+        "--make-field",
+        type=Path,
+        metavar="DIR",
+        help="only write benchmark fields for --whole into DIR: <case>.ply of --gaussians Gaussians "
+        "for each of --cases and their ae.safetensors, or with --tile tiled.ply",
+    )
+    ap.add_argument(
+        "--tile",
+        type=Path,
+        metavar="LANG_PLY",
+        help="with --make-field: tile this language field (e.g. the demo's unseen/scene_lang.ply) "
+        "to --gaussians Gaussians, copies side by side (query it with its own autoencoder)",
+    )
     ap.add_argument("-o", "--output", type=Path, default=ROOT / "benchmarks" / "results" / "bench_query.json")
     args = ap.parse_args()
     if args.whole is not None:
@@ -333,20 +432,32 @@ def main() -> None:
         ae_path, mask_latents = vocabulary_autoencoder(clip, tmp, args.ae_steps, "bench_query")
         rows = [run_case(kind, args, ae_path, clip, mask_latents, tmp) for kind in args.cases.split(",")]
 
-    print(f"\n{'latents':9s} {'N':>9s} {'read PLY':>9s} {'load':>6s} {'cache':>7s} {'cached':>7s} "
-          f"{'1 query':>8s} {'10 q':>7s} {'exact (ref)':>11s} {'x':>5s} {'max |dr|':>9s} {'p99':>8s} "
-          f"{'mean |dr|':>10s} {'flips':>6s} {'redecoded 1q/10q':>17s}")
+    print(
+        f"\n{'latents':9s} {'N':>9s} {'read PLY':>9s} {'load':>6s} {'cache':>7s} {'cached':>7s} "
+        f"{'1 query':>8s} {'10 q':>7s} {'exact (ref)':>11s} {'x':>5s} {'max |dr|':>9s} {'p99':>8s} "
+        f"{'mean |dr|':>10s} {'flips':>6s} {'redecoded 1q/10q':>17s}"
+    )
     for r in rows:
-        print(f"{r['latents']:9s} {r['gaussians']:9d} {r['read_ply_s']:9.2f} {r['load_field_s']:6.2f} "
-              f"{r['cache_build_s']:7.2f} {r['cache_load_s']:7.2f} {r['query_1_s']:8.3f} {r['query_10_s']:7.3f} "
-              f"{r['exact_all_s_extrapolated']:11.1f} {r['exact_all_s_extrapolated'] / r['query_1_s']:5.0f} "
-              f"{r['max_abs_rel_error']:9.4f} {r['p99_abs_rel_error']:8.4f} {r['mean_abs_rel_error']:10.5f} "
-              f"{r['selection_flips']:6.4f} {r['query_1_decoded_exactly']:8d}/{r['query_10_decoded_exactly']:<8d}")
-    print("(seconds; load = load_field: PLY + autoencoder + checks; cache = build (cold), cached = load (warm); "
-          "x = exact time / 1-query time; errors of the cached scores on a random subset, every level, 10 "
-          "competing queries; flips = selections at 0.5 that differ from exact decoding)")
-    doc = {"benchmark": "genls query, 3D mode", "host": platform.node(), "torch": torch.__version__,
-           "threads": torch.get_num_threads(), "rank": args.rank, "rows": rows}
+        print(
+            f"{r['latents']:9s} {r['gaussians']:9d} {r['read_ply_s']:9.2f} {r['load_field_s']:6.2f} "
+            f"{r['cache_build_s']:7.2f} {r['cache_load_s']:7.2f} {r['query_1_s']:8.3f} {r['query_10_s']:7.3f} "
+            f"{r['exact_all_s_extrapolated']:11.1f} {r['exact_all_s_extrapolated'] / r['query_1_s']:5.0f} "
+            f"{r['max_abs_rel_error']:9.4f} {r['p99_abs_rel_error']:8.4f} {r['mean_abs_rel_error']:10.5f} "
+            f"{r['selection_flips']:6.4f} {r['query_1_decoded_exactly']:8d}/{r['query_10_decoded_exactly']:<8d}"
+        )
+    print(
+        "(seconds; load = load_field: PLY + autoencoder + checks; cache = build (cold), cached = load (warm); "
+        "x = exact time / 1-query time; errors of the cached scores on a random subset, every level, 10 "
+        "competing queries; flips = selections at 0.5 that differ from exact decoding)"
+    )
+    doc = {
+        "benchmark": "genls query, 3D mode",
+        "host": platform.node(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "rank": args.rank,
+        "rows": rows,
+    }
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {args.output}", file=sys.stderr)

@@ -52,10 +52,15 @@ def time_backend(backend: str, channels: int, repeats: int) -> dict:
         fwd.append(1000 * (t1 - t0))
         total.append(1000 * (t2 - t0))
     fwd, total = fwd[1:], total[1:]
-    return {"backend": backend, "channels": channels, "forward_ms": statistics.median(fwd),
-            "forward_backward_ms": statistics.median(total), "runs": repeats,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "visible": int((out.radii[:, 0] > 0).sum())}
+    return {
+        "backend": backend,
+        "channels": channels,
+        "forward_ms": statistics.median(fwd),
+        "forward_backward_ms": statistics.median(total),
+        "runs": repeats,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "visible": int((out.radii[:, 0] > 0).sum()),
+    }
 
 
 def cpu_stages(channels: int, repeats: int) -> dict:
@@ -75,17 +80,32 @@ def cpu_stages(channels: int, repeats: int) -> dict:
             times.append(1000 * (time.perf_counter() - t0))
         return r, statistics.median(times[1:])
 
-    (m2, con, dep, rad, op), t_proj = best(lambda: mod.project_forward(means, quats, scales, opac, viewmat, K, w, h, False))
+    (m2, con, dep, rad, op), t_proj = best(
+        lambda: mod.project_forward(means, quats, scales, opac, viewmat, K, w, h, False)
+    )
     (toff, gids, slot, goff), t_bin = best(lambda: mod.bin_tiles(m2, rad, dep, w, h))
     (img, tf, last), t_fwd = best(lambda: mod.rasterize_forward(m2, con, op, feats, bg, rad, toff, gids, w, h))
     v_img = torch.ones_like(img)
     v_alpha = torch.zeros(h, w)
-    (vm2, vcon, vop, vf), t_bwd = best(lambda: mod.rasterize_backward(m2, con, op, feats, bg, rad, toff, gids, slot, goff,
-                                                                       tf, last, v_img, v_alpha, w, h))
-    _, t_pbwd = best(lambda: mod.project_backward(means, quats, scales, opac, viewmat, K, w, h, False, rad, vm2, vcon,
-                                                  torch.zeros_like(dep), vop))
-    return {"channels": channels, "keys": int(gids.numel()), "project_ms": t_proj, "bin_sort_ms": t_bin,
-            "composite_forward_ms": t_fwd, "composite_backward_ms": t_bwd, "project_backward_ms": t_pbwd}
+    (vm2, vcon, vop, vf), t_bwd = best(
+        lambda: mod.rasterize_backward(
+            m2, con, op, feats, bg, rad, toff, gids, slot, goff, tf, last, v_img, v_alpha, w, h
+        )
+    )
+    _, t_pbwd = best(
+        lambda: mod.project_backward(
+            means, quats, scales, opac, viewmat, K, w, h, False, rad, vm2, vcon, torch.zeros_like(dep), vop
+        )
+    )
+    return {
+        "channels": channels,
+        "keys": int(gids.numel()),
+        "project_ms": t_proj,
+        "bin_sort_ms": t_bin,
+        "composite_forward_ms": t_fwd,
+        "composite_backward_ms": t_bwd,
+        "project_backward_ms": t_pbwd,
+    }
 
 
 def run_child(args: list[str], threads: int) -> dict:
@@ -119,23 +139,33 @@ def main() -> None:
     rows, stages = [], []
     for channels in (3, 48):
         cpu = run_child(["--threads", str(a.threads), "--child", "cpu", str(channels), str(a.repeats)], a.threads)
-        ref = run_child(["--threads", str(a.threads), "--child", "torch", str(channels), str(a.torch_repeats)], a.threads)
+        ref = run_child(
+            ["--threads", str(a.threads), "--child", "torch", str(channels), str(a.torch_repeats)], a.threads
+        )
         cpu["speedup_vs_torch_fwd"] = ref["forward_ms"] / cpu["forward_ms"]
         cpu["speedup_vs_torch_fwd_bwd"] = ref["forward_backward_ms"] / cpu["forward_backward_ms"]
         rows += [ref, cpu]
-        stages.append(run_child(["--threads", str(a.threads), "--stages", str(channels), "--repeats", str(a.repeats)],
-                                a.threads))
+        stages.append(
+            run_child(["--threads", str(a.threads), "--stages", str(channels), "--repeats", str(a.repeats)], a.threads)
+        )
     print(f"garden, 111,785 Gaussians, 648x420, {a.threads} threads", file=sys.stderr)
     print(f"{'backend':8} {'C':>3} {'fwd ms':>9} {'fwd+bwd ms':>11} {'peak MB':>8} {'speed-up fwd / fwd+bwd':>24}")
     for r in rows:
-        sp = (f"{r['speedup_vs_torch_fwd']:.0f}x / {r['speedup_vs_torch_fwd_bwd']:.0f}x"
-              if "speedup_vs_torch_fwd" in r else "1x (reference)")
-        print(f"{r['backend']:8} {r['channels']:>3} {r['forward_ms']:>9.1f} {r['forward_backward_ms']:>11.1f} "
-              f"{r['peak_rss_mb']:>8.0f} {sp:>24}")
+        sp = (
+            f"{r['speedup_vs_torch_fwd']:.0f}x / {r['speedup_vs_torch_fwd_bwd']:.0f}x"
+            if "speedup_vs_torch_fwd" in r
+            else "1x (reference)"
+        )
+        print(
+            f"{r['backend']:8} {r['channels']:>3} {r['forward_ms']:>9.1f} {r['forward_backward_ms']:>11.1f} "
+            f"{r['peak_rss_mb']:>8.0f} {sp:>24}"
+        )
     print("\nCPU kernel stages (ms): project | bin+sort | composite fwd | composite bwd | project bwd")
     for s in stages:
-        print(f"  C={s['channels']:>2}  {s['project_ms']:7.1f} | {s['bin_sort_ms']:8.1f} | {s['composite_forward_ms']:13.1f}"
-              f" | {s['composite_backward_ms']:13.1f} | {s['project_backward_ms']:11.1f}   ({s['keys']} tile keys)")
+        print(
+            f"  C={s['channels']:>2}  {s['project_ms']:7.1f} | {s['bin_sort_ms']:8.1f} | {s['composite_forward_ms']:13.1f}"
+            f" | {s['composite_backward_ms']:13.1f} | {s['project_backward_ms']:11.1f}   ({s['keys']} tile keys)"
+        )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps({"threads": a.threads, "rows": rows, "cpu_stages": stages}, indent=2) + "\n")
     print(f"\nwrote {a.json}", file=sys.stderr)

@@ -32,7 +32,6 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from bench_query import QUERIES, make_cloud, make_latents, vocabulary_autoencoder  # noqa: E402
 
 
@@ -108,18 +107,29 @@ def main() -> None:
         tmp = Path(d)
         ae_path, mask_latents = vocabulary_autoencoder(load_clip("genls-tiny", None), tmp, args.ae_steps, "bench_view")
         rows = [run_size(int(n), args, ae_path, mask_latents, tmp) for n in args.sizes.split(",")]
-    print(f"\n{'N':>9s} {'shown':>7s} {'load':>6s} {'(open':>6s} {'display':>7s} {'server)':>7s} {'cache':>7s} "
-          f"{'cached':>7s} {'query':>6s} {'q->recolour':>11s} {'mode':>6s} {'MB':>5s}")
+    print(
+        f"\n{'N':>9s} {'shown':>7s} {'load':>6s} {'(open':>6s} {'display':>7s} {'server)':>7s} {'cache':>7s} "
+        f"{'cached':>7s} {'query':>6s} {'q->recolour':>11s} {'mode':>6s} {'MB':>5s}"
+    )
     for r in rows:
-        print(f"{r['gaussians']:9d} {min(r['gaussians'], r['max_splats']):7d} {r['load_s']:6.2f} "
-              f"{r['open_session_s']:6.2f} {r['display_s']:7.2f} {r['server_s']:7.2f} {r['cache_build_s']:7.2f} "
-              f"{r['cache_load_s']:7.2f} {r['query_s']:6.3f} {r['query_to_recolour_s']:11.3f} "
-              f"{r['mode_switch_s']:6.3f} {r['splat_message_mb']:5.1f}")
-    print("(seconds; load = open_session (PLY, autoencoder, CLIP) + display subsample + viser server with the "
-          "splats; cache = built once per field (cold), cached = loaded (warm); q->recolour = query over all "
-          "Gaussians + heatmap colours + splat update, median; MB = the splat buffer sent to a browser)")
-    doc = {"benchmark": "genls view", "host": platform.node(), "torch": torch.__version__,
-           "threads": torch.get_num_threads(), "rows": rows}
+        print(
+            f"{r['gaussians']:9d} {min(r['gaussians'], r['max_splats']):7d} {r['load_s']:6.2f} "
+            f"{r['open_session_s']:6.2f} {r['display_s']:7.2f} {r['server_s']:7.2f} {r['cache_build_s']:7.2f} "
+            f"{r['cache_load_s']:7.2f} {r['query_s']:6.3f} {r['query_to_recolour_s']:11.3f} "
+            f"{r['mode_switch_s']:6.3f} {r['splat_message_mb']:5.1f}"
+        )
+    print(
+        "(seconds; load = open_session (PLY, autoencoder, CLIP) + display subsample + viser server with the "
+        "splats; cache = built once per field (cold), cached = loaded (warm); q->recolour = query over all "
+        "Gaussians + heatmap colours + splat update, median; MB = the splat buffer sent to a browser)"
+    )
+    doc = {
+        "benchmark": "genls view",
+        "host": platform.node(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "rows": rows,
+    }
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(doc, indent=2) + "\n")
 

@@ -15,7 +15,6 @@ import typer
 from genls_cli import __version__, signals
 from genls_cli.errors import GenlsError
 
-
 # (command name, module under genls_cli.commands, function name). A command is listed here only
 # once it works end to end.
 COMMANDS: list[tuple[str, str, str]] = [
@@ -53,8 +52,9 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def root(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                 help="Print the version and exit."),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
 ) -> None:
     """Build and query open-vocabulary 3D language fields with Gaussian Splatting (Gen-LangSplat)."""
 

@@ -47,6 +47,7 @@ class Level(Choice):
 
 LEVELS = tuple(lv.value for lv in Level)  # the language levels s, m, l, in this order everywhere
 
+
 class Method(Choice):
     """``fit-lang --method`` (genls_cli.fitting.lang)."""
 

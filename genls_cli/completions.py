@@ -73,17 +73,21 @@ def _esc_single(s: str) -> str:
 
 
 def bash_script(cmds: list[Cmd]) -> str:
-    out = [f"# genls bash completion ({HEADER})", "# Install: source this file, or copy it to ~/.local/share/bash-completion/completions/genls", "_genls() {",
-           '    local cur="${COMP_WORDS[COMP_CWORD]}" prev="${COMP_WORDS[COMP_CWORD-1]}" cmd="" i',
-           '    for ((i = 1; i < COMP_CWORD; i++)); do',
-           '        case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac',
-           "    done",
-           '    if [[ -z "$cmd" ]]; then',
-           f'        COMPREPLY=($(compgen -W "{" ".join(c.name for c in cmds)} --help --version" -- "$cur"))',
-           "        return",
-           "    fi",
-           '    local opts=""',
-           '    case "$cmd" in']
+    out = [
+        f"# genls bash completion ({HEADER})",
+        "# Install: source this file, or copy it to ~/.local/share/bash-completion/completions/genls",
+        "_genls() {",
+        '    local cur="${COMP_WORDS[COMP_CWORD]}" prev="${COMP_WORDS[COMP_CWORD-1]}" cmd="" i',
+        "    for ((i = 1; i < COMP_CWORD; i++)); do",
+        '        case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac',
+        "    done",
+        '    if [[ -z "$cmd" ]]; then',
+        f'        COMPREPLY=($(compgen -W "{" ".join(c.name for c in cmds)} --help --version" -- "$cur"))',
+        "        return",
+        "    fi",
+        '    local opts=""',
+        '    case "$cmd" in',
+    ]
     for c in cmds:
         words = " ".join(n for o in c.options for n in o.names)
         out.append(f"        {c.name})")
@@ -92,33 +96,46 @@ def bash_script(cmds: list[Cmd]) -> str:
         if with_choices:
             out.append('            case "$prev" in')
             for o in with_choices:
-                out.append(f'                {"|".join(o.names)}) COMPREPLY=($(compgen -W "{" ".join(o.choices)}" -- "$cur")); return ;;')
+                out.append(
+                    f'                {"|".join(o.names)}) COMPREPLY=($(compgen -W "{" ".join(o.choices)}" -- "$cur")); return ;;'
+                )
             out.append("            esac")
         out.append("            ;;")
-    out += ["    esac",
-            '    if [[ "$cur" == -* ]]; then',
-            '        COMPREPLY=($(compgen -W "$opts" -- "$cur"))',
-            "    else",
-            '        COMPREPLY=($(compgen -f -- "$cur"))',
-            "    fi",
-            "}",
-            "complete -o filenames -F _genls genls",
-            ""]
+    out += [
+        "    esac",
+        '    if [[ "$cur" == -* ]]; then',
+        '        COMPREPLY=($(compgen -W "$opts" -- "$cur"))',
+        "    else",
+        '        COMPREPLY=($(compgen -f -- "$cur"))',
+        "    fi",
+        "}",
+        "complete -o filenames -F _genls genls",
+        "",
+    ]
     return "\n".join(out)
 
 
 def zsh_script(cmds: list[Cmd]) -> str:
-    out = ["#compdef genls", f"# genls zsh completion ({HEADER})", "# Install: put this file in a directory on $fpath (e.g. ~/.zfunc) and run compinit", "",
-           "_genls() {", "    local -a commands", "    commands=("]
+    out = [
+        "#compdef genls",
+        f"# genls zsh completion ({HEADER})",
+        "# Install: put this file in a directory on $fpath (e.g. ~/.zfunc) and run compinit",
+        "",
+        "_genls() {",
+        "    local -a commands",
+        "    commands=(",
+    ]
     for c in cmds:
         out.append(f"        '{c.name}:{_esc_single(c.help).replace(':', chr(92) + ':')}'")
-    out += ["    )",
-            "    if (( CURRENT == 2 )); then",
-            "        _describe -t commands 'genls command' commands",
-            "        _arguments '--help[Show help]' '--version[Print the version]'",
-            "        return",
-            "    fi",
-            "    case $words[2] in"]
+    out += [
+        "    )",
+        "    if (( CURRENT == 2 )); then",
+        "        _describe -t commands 'genls command' commands",
+        "        _arguments '--help[Show help]' '--version[Print the version]'",
+        "        return",
+        "    fi",
+        "    case $words[2] in",
+    ]
     for c in cmds:
         out.append(f"        {c.name})")
         out.append("            _arguments \\")
@@ -141,9 +158,12 @@ def zsh_script(cmds: list[Cmd]) -> str:
 
 
 def fish_script(cmds: list[Cmd]) -> str:
-    out = [f"# genls fish completion ({HEADER})", "# Install: copy to ~/.config/fish/completions/genls.fish",
-           "complete -c genls -f -n '__fish_use_subcommand' -l help -s h -d 'Show help'",
-           "complete -c genls -f -n '__fish_use_subcommand' -l version -d 'Print the version'"]
+    out = [
+        f"# genls fish completion ({HEADER})",
+        "# Install: copy to ~/.config/fish/completions/genls.fish",
+        "complete -c genls -f -n '__fish_use_subcommand' -l help -s h -d 'Show help'",
+        "complete -c genls -f -n '__fish_use_subcommand' -l version -d 'Print the version'",
+    ]
     for c in cmds:
         out.append(f"complete -c genls -f -n '__fish_use_subcommand' -a {c.name} -d '{_esc_fish(c.help)}'")
     for c in cmds:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
-from genls_cli.errors import GenlsError
 from genls_cli.choices import LEVELS
+from genls_cli.errors import GenlsError
 
 
 def parse_levels(text: str) -> tuple[str, ...]:
@@ -30,7 +30,7 @@ def clean_queries(texts: Sequence[str]) -> list[str]:
     for i, t in enumerate(texts):
         s = " ".join(str(t).split())
         if not s:
-            raise GenlsError(f"query {i + 1} is empty: give a non-empty text, e.g. \"red teapot\"")
+            raise GenlsError(f'query {i + 1} is empty: give a non-empty text, e.g. "red teapot"')
         out.append(s)
     if not out:
         raise GenlsError("no query text given (pass TEXT arguments or --stdin)")

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import fnmatch
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.atomic import check_dir_writable, check_writable
@@ -56,9 +56,13 @@ def _within(path: Path, folder: Path) -> bool:
     return path == folder or folder in path.parents
 
 
-def check_outputs(files: Iterable[str | Path | None] = (), dirs: Iterable[str | Path | None] = (),
-                  reads: Iterable[str | Path | None] = (), protect: Iterable[str | Path | None] = (),
-                  own: Iterable[str | Path] = ()) -> None:
+def check_outputs(
+    files: Iterable[str | Path | None] = (),
+    dirs: Iterable[str | Path | None] = (),
+    reads: Iterable[str | Path | None] = (),
+    protect: Iterable[str | Path | None] = (),
+    own: Iterable[str | Path] = (),
+) -> None:
     """Refuse outputs that would overwrite an input (see the module docstring). ``files`` are
     output files, ``dirs`` output folders (files are written inside), ``reads`` the files the
     command reads, ``protect`` its input folders, ``own`` the scene folders the command exists to
@@ -77,8 +81,9 @@ def check_outputs(files: Iterable[str | Path | None] = (), dirs: Iterable[str | 
             src = read_ino.get(_inode(out))
         if src is not None:
             same = "" if str(src) == str(out) else f" ({src})"
-            raise GenlsError(f"{out}: is an input of this command{same}; refusing to overwrite it, "
-                             "choose another output path")
+            raise GenlsError(
+                f"{out}: is an input of this command{same}; refusing to overwrite it, choose another output path"
+            )
         for d_real, d in guarded:
             if _within(real, d_real):
                 raise GenlsError(f"{out}: inside the input folder {d}; write outputs elsewhere")

@@ -24,9 +24,9 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from genls_cli.errors import GenlsError
 
@@ -123,8 +123,13 @@ class Runner:
         args = [str(a) for a in args]
         stage.commands.append("genls " + " ".join(_quote(a) for a in args))
         self.on_start(f"{stage.name}: genls {args[0]}")
-        proc = subprocess.run([sys.executable, "-m", "genls_cli", *args], env=self.env, text=True,
-                              stdout=subprocess.PIPE, stderr=None if self.cfg.verbose else subprocess.PIPE)
+        proc = subprocess.run(
+            [sys.executable, "-m", "genls_cli", *args],
+            env=self.env,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=None if self.cfg.verbose else subprocess.PIPE,
+        )
         if proc.returncode != 0:
             tail = (proc.stderr or "").strip().splitlines()
             why = next((ln for ln in reversed(tail) if ln.startswith("genls: error:")), tail[-1] if tail else "")
@@ -132,7 +137,9 @@ class Runner:
                 from genls_cli.errors import Interrupted
 
                 raise Interrupted(f"demo interrupted during {stage.name}; rerun with --overwrite")
-            raise GenlsError(f"demo stage {stage.name} failed ({' '.join(args[:2])}): {why.replace('genls: error: ', '')}")
+            raise GenlsError(
+                f"demo stage {stage.name} failed ({' '.join(args[:2])}): {why.replace('genls: error: ', '')}"
+            )
         if not json_out:
             return {}
         out = proc.stdout.strip()
@@ -212,8 +219,19 @@ def stage_scenes(d: DemoRun, st: Stage) -> None:
         d.train_dirs.append(sd)
     if cfg.real_features:
         for sd in [d.unseen, *d.train_dirs]:
-            d.run.genls(st, "preprocess", sd, "--sam-checkpoint", cfg.sam_checkpoint, "--sam-model", cfg.sam_model,
-                        *cfg.clip_args, "--device", cfg.device, "--json")
+            d.run.genls(
+                st,
+                "preprocess",
+                sd,
+                "--sam-checkpoint",
+                cfg.sam_checkpoint,
+                "--sam-model",
+                cfg.sam_model,
+                *cfg.clip_args,
+                "--device",
+                cfg.device,
+                "--json",
+            )
         st.result["features"] = "real (SAM + CLIP preprocess)"
     else:
         from genls_cli.models.clip import load_clip
@@ -223,8 +241,9 @@ def stage_scenes(d: DemoRun, st: Stage) -> None:
             plant_features(sd, embed)
         st.commands = [c + " --plant-features " + " ".join(TINY_CLIP) for c in st.commands]
         st.result["features"] = "planted (CLIP text embeddings of the ground-truth names, random-weight tiny CLIP)"
-    st.result.update({"unseen": str(d.unseen), "training_scenes": [str(x) for x in d.train_dirs],
-                      "unseen_names": len(names)})
+    st.result.update(
+        {"unseen": str(d.unseen), "training_scenes": [str(x) for x in d.train_dirs], "unseen_names": len(names)}
+    )
     st.metric = f"1 unseen + {len(d.train_dirs)} training scenes, {len(names)} names to learn"
 
 
@@ -232,9 +251,27 @@ def stage_ae_pretrain(d: DemoRun, st: Stage) -> None:
     """3. ONE autoencoder across the training scenes."""
     dims = ["--encoder-dims", "128,64", "--decoder-dims", "64,128"] if not d.cfg.real_features else []
     epochs = "60" if d.cfg.quick else "80"
-    doc = st.result = d.run.genls(st, "ae-pretrain", *d.train_dirs, "-o", d.ae, "--latent-dim", "16", *dims,
-                                  "--epochs", epochs, "--batch-size", "128", "--lr", "2e-3", "--seed", str(d.cfg.seed),
-                                  "--device", d.cfg.device, "--json")
+    doc = st.result = d.run.genls(
+        st,
+        "ae-pretrain",
+        *d.train_dirs,
+        "-o",
+        d.ae,
+        "--latent-dim",
+        "16",
+        *dims,
+        "--epochs",
+        epochs,
+        "--batch-size",
+        "128",
+        "--lr",
+        "2e-3",
+        "--seed",
+        str(d.cfg.seed),
+        "--device",
+        d.cfg.device,
+        "--json",
+    )
     rows = sum(sc.get("features", 0) for sc in doc.get("training_scenes", []))
     st.metric = f"latent 16, {rows} features from {len(d.train_dirs)} scenes, cosine {doc['train']['cosine']:.3f}"
 
@@ -249,17 +286,49 @@ def stage_ae_eval(d: DemoRun, st: Stage) -> None:
 def stage_fit_rgb(d: DemoRun, st: Stage) -> None:
     """5. Geometry."""
     it = d.cfg.rgb_iterations
-    doc = st.result = d.run.genls(st, "fit-rgb", d.unseen, "-o", d.rgb, "--iterations", it, "--sh-degree", "1",
-                                  "--densify-from", "100", "--densify-until", str(int(it * 0.8)), "--eval",
-                                  "--save-renders", d.out / "renders", "--seed", d.cfg.seed, "--device", d.cfg.device,
-                                  "--json")
+    doc = st.result = d.run.genls(
+        st,
+        "fit-rgb",
+        d.unseen,
+        "-o",
+        d.rgb,
+        "--iterations",
+        it,
+        "--sh-degree",
+        "1",
+        "--densify-from",
+        "100",
+        "--densify-until",
+        str(int(it * 0.8)),
+        "--eval",
+        "--save-renders",
+        d.out / "renders",
+        "--seed",
+        d.cfg.seed,
+        "--device",
+        d.cfg.device,
+        "--json",
+    )
     st.metric = f"test PSNR {doc['test']['psnr']:.2f} dB, {doc['gaussians']} Gaussians"
 
 
 def stage_fit_lang(d: DemoRun, st: Stage) -> None:
     """6. The language field, by lift: nothing trained per scene but the geometry."""
-    doc = st.result = d.run.genls(st, "fit-lang", d.unseen, d.rgb, "--ae", d.ae, "-o", d.lang, "--method", "lift",
-                                  "--device", d.cfg.device, "--json")
+    doc = st.result = d.run.genls(
+        st,
+        "fit-lang",
+        d.unseen,
+        d.rgb,
+        "--ae",
+        d.ae,
+        "-o",
+        d.lang,
+        "--method",
+        "lift",
+        "--device",
+        d.cfg.device,
+        "--json",
+    )
     st.metric = f"lift, {doc.get('seconds', '?')} s"
 
 
@@ -273,37 +342,87 @@ def stage_query(d: DemoRun, st: Stage) -> None:
     negatives = [] if d.cfg.real_features else [a for n in names if n not in texts for a in ("--negative", n)]
     common = [d.lang, *texts, "--ae", d.ae, *d.cfg.clip_args, *d.compete, *negatives]
     q3 = d.run.genls(st, "query", *common, "-o", d.out / "query" / "selected.ply", "--device", d.cfg.device)
-    q2 = d.run.genls(st, "query", *common, "--scene", d.unseen, "--views", d.view, "--out-dir", d.out / "query",
-                     "--device", d.cfg.device, "--json")
+    q2 = d.run.genls(
+        st,
+        "query",
+        *common,
+        "--scene",
+        d.unseen,
+        "--views",
+        d.view,
+        "--out-dir",
+        d.out / "query",
+        "--device",
+        d.cfg.device,
+        "--json",
+    )
     st.result = {"3d": q3, "2d": q2, "queries": queries}
     st.metric = "; ".join(f"{g['query']!r} {g['count']} ({g['best_level']})" for g in q3.get("gaussians", []))
 
 
 def stage_eval(d: DemoRun, st: Stage) -> None:
     """8. The LERF-OVS protocol on the held-out views."""
-    doc = st.result = d.run.genls(st, "eval", d.lang, "--scene", d.unseen, "--ae", d.ae, *d.cfg.clip_args,
-                                  *SCALED_FILTERS, *d.compete, "--csv", d.out / "eval" / "pairs.csv",
-                                  "--save-vis", d.out / "eval", "--device", d.cfg.device, "--json")
+    doc = st.result = d.run.genls(
+        st,
+        "eval",
+        d.lang,
+        "--scene",
+        d.unseen,
+        "--ae",
+        d.ae,
+        *d.cfg.clip_args,
+        *SCALED_FILTERS,
+        *d.compete,
+        "--csv",
+        d.out / "eval" / "pairs.csv",
+        "--save-vis",
+        d.out / "eval",
+        "--device",
+        d.cfg.device,
+        "--json",
+    )
     s = doc["summary"]
     st.metric = f"LERF-OVS localization {100 * s['localization']:.1f}%, IoU {100 * s['iou']:.1f}% ({s['pairs']} pairs)"
 
 
 def stage_pca_viz(d: DemoRun, st: Stage) -> None:
     """9. A picture of the language field."""
-    st.result = d.run.genls(st, "pca-viz", d.lang, "--ae", d.ae, "--scene", d.unseen, "--views", d.view,
-                            "--level", "m", "-o", d.out / "pca", "--device", d.cfg.device, "--json")
+    st.result = d.run.genls(
+        st,
+        "pca-viz",
+        d.lang,
+        "--ae",
+        d.ae,
+        "--scene",
+        d.unseen,
+        "--views",
+        d.view,
+        "--level",
+        "m",
+        "-o",
+        d.out / "pca",
+        "--device",
+        d.cfg.device,
+        "--json",
+    )
     st.metric = f"{d.out / 'pca'}"
 
 
 STAGES: list[tuple[str, Callable[[DemoRun, Stage], None]]] = [
-    ("scenes", stage_scenes), ("ae-pretrain", stage_ae_pretrain), ("ae-eval", stage_ae_eval),
-    ("fit-rgb", stage_fit_rgb), ("fit-lang", stage_fit_lang), ("query", stage_query), ("eval", stage_eval),
+    ("scenes", stage_scenes),
+    ("ae-pretrain", stage_ae_pretrain),
+    ("ae-eval", stage_ae_eval),
+    ("fit-rgb", stage_fit_rgb),
+    ("fit-lang", stage_fit_lang),
+    ("query", stage_query),
+    ("eval", stage_eval),
     ("pca-viz", stage_pca_viz),
 ]
 
 
-def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
-             on_done: Callable[[Stage], None]) -> dict:
+def run_demo(
+    cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None], on_done: Callable[[Stage], None]
+) -> dict:
     """Every stage of :data:`STAGES` in order, then the overview picture and ``demo.json``."""
     check_config(cfg, overwrite)
     out = Path(cfg.out_dir)
@@ -320,12 +439,20 @@ def run_demo(cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None],
         stages.append(st)
         on_done(st)
     overview = out / "overview.png"
-    write_overview(overview, d.view, [
-        ("ground truth", d.unseen / "images" / d.view),
-        ("fit-rgb render", out / "renders" / d.view),
-        ("language field (PCA, level m)", out / "pca" / "m" / d.view),
-        *[(f"relevancy of {q['query']!r}", Path(q["heatmap"])) for q in d.results["query"]["2d"]["views"][0]["queries"]],
-    ], blend_from=3)
+    write_overview(
+        overview,
+        d.view,
+        [
+            ("ground truth", d.unseen / "images" / d.view),
+            ("fit-rgb render", out / "renders" / d.view),
+            ("language field (PCA, level m)", out / "pca" / "m" / d.view),
+            *[
+                (f"relevancy of {q['query']!r}", Path(q["heatmap"]))
+                for q in d.results["query"]["2d"]["views"][0]["queries"]
+            ],
+        ],
+        blend_from=3,
+    )
     result = summarize(d, stages, overview, round(time.perf_counter() - t_start, 1))
     (out / (MARKER + ".partial")).unlink(missing_ok=True)
     (out / MARKER).write_text(json.dumps(result, indent=2) + "\n")
@@ -347,15 +474,20 @@ def summarize(d: DemoRun, stages: list[Stage], overview: Path, total: float) -> 
         "PCA pictures and coloured PLY": str(out / "pca"),
     }
     return {
-        "out_dir": str(out), "mode": "quick" if d.cfg.quick else "full", "seed": d.cfg.seed,
-        "features": res["scenes"]["features"], "total_seconds": total,
+        "out_dir": str(out),
+        "mode": "quick" if d.cfg.quick else "full",
+        "seed": d.cfg.seed,
+        "features": res["scenes"]["features"],
+        "total_seconds": total,
         "stages": [{"name": x.name, "seconds": x.seconds, "metric": x.metric, "commands": x.commands} for x in stages],
         "summary": {
             "unseen_scene_cosine": _find_number(res["ae-eval"], "cosine"),
             "test_psnr": res["fit-rgb"]["test"]["psnr"],
             "gaussians": res["fit-rgb"]["gaussians"],
-            "queries": [{"text": g["query"], "count": g["count"], "level": g["best_level"]}
-                        for g in res["query"]["3d"].get("gaussians", [])],
+            "queries": [
+                {"text": g["query"], "count": g["count"], "level": g["best_level"]}
+                for g in res["query"]["3d"].get("gaussians", [])
+            ],
             "localization": res["eval"]["summary"]["localization"],
             "iou": res["eval"]["summary"]["iou"],
         },
@@ -386,14 +518,24 @@ def write_overview(path: Path, view: str, tiles: list[tuple[str, Path]], blend_f
     if not imgs:
         return
     h, w = max(i.shape[0] for i in imgs), max(i.shape[1] for i in imgs)
-    imgs = [cv2.copyMakeBorder(i, 0, h - i.shape[0], 0, w - i.shape[1], cv2.BORDER_CONSTANT, value=(255, 255, 255))
-            for i in imgs]
+    imgs = [
+        cv2.copyMakeBorder(i, 0, h - i.shape[0], 0, w - i.shape[1], cv2.BORDER_CONSTANT, value=(255, 255, 255))
+        for i in imgs
+    ]
     cols = 3
     imgs += [np.full_like(imgs[0], 255)] * (-len(imgs) % cols)
-    rows = [np.hstack(imgs[r:r + cols]) for r in range(0, len(imgs), cols)]
+    rows = [np.hstack(imgs[r : r + cols]) for r in range(0, len(imgs), cols)]
     title = np.full((28, rows[0].shape[1], 3), 255, np.uint8)
-    cv2.putText(title, f"genls demo: unseen scene, test view {view}", (4, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
-                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        title,
+        f"genls demo: unseen scene, test view {view}",
+        (4, 20),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.55,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
     write_png(path, np.vstack([title, *rows]), bgr=True)
 
 
@@ -411,8 +553,12 @@ def report(result: dict) -> list:
     files = Table(title="where everything is", show_header=False)
     for what, path in result["files"].items():
         files.add_row(what, path)
-    return [Text.from_markup(f"\n[bold]Features:[/bold] {result['features']}."), table, files,
-            Text(f"Every command the demo ran is in {Path(result['out_dir']) / MARKER} (stages[].commands).")]
+    return [
+        Text.from_markup(f"\n[bold]Features:[/bold] {result['features']}."),
+        table,
+        files,
+        Text(f"Every command the demo ran is in {Path(result['out_dir']) / MARKER} (stages[].commands)."),
+    ]
 
 
 def _find_number(doc, key: str):

@@ -21,11 +21,11 @@ import contextlib
 import ctypes
 import signal
 import threading
-from typing import Iterator
+from collections.abc import Iterator
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _last = signal.SIGINT  # the signal that stopped the run (SIGINT also for a KeyboardInterrupt from elsewhere)
-_stop: "Stop | None" = None  # the innermost deferred() region, if any
+_stop: Stop | None = None  # the innermost deferred() region, if any
 
 
 def _handler(signum, frame) -> None:

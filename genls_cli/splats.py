@@ -66,8 +66,19 @@ class Gaussians:
         from genls_cli.ops import rasterize
 
         viewmat, K = cam.tensors(self.device)
-        return rasterize(self.means, self.quats, self.scales(), self.opacities(), features, viewmat, K,
-                         cam.width, cam.height, background=background, backend=backend)
+        return rasterize(
+            self.means,
+            self.quats,
+            self.scales(),
+            self.opacities(),
+            features,
+            viewmat,
+            K,
+            cam.width,
+            cam.height,
+            background=background,
+            backend=backend,
+        )
 
     def keep(self, mask: torch.Tensor) -> None:
         """Keep only the rows ``mask`` selects (a bool mask or indices), in place: every parameter and
@@ -76,27 +87,36 @@ class Gaussians:
             setattr(self, name, getattr(self, name).detach()[mask].contiguous())
         self.lang = {lv: z.detach()[mask].contiguous() for lv, z in self.lang.items()}
 
-    def detached(self) -> "Gaussians":
+    def detached(self) -> Gaussians:
         """The same Gaussians with every tensor detached and contiguous (frozen for rendering)."""
         d = lambda x: x.detach().contiguous()  # noqa: E731
-        return Gaussians(**{name: d(getattr(self, name)) for name in PARAMS},
-                         lang={lv: d(z) for lv, z in self.lang.items()})
+        return Gaussians(
+            **{name: d(getattr(self, name)) for name in PARAMS}, lang={lv: d(z) for lv, z in self.lang.items()}
+        )
 
     @classmethod
-    def from_cloud(cls, cloud: GaussianCloud, device: str | torch.device = "cpu") -> "Gaussians":
+    def from_cloud(cls, cloud: GaussianCloud, device: str | torch.device = "cpu") -> Gaussians:
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)  # noqa: E731
         return cls(
-            means=t(cloud.means), sh_dc=t(cloud.sh[:, :1]), sh_rest=t(cloud.sh[:, 1:]),
-            opacity_logits=t(cloud.opacity_logits), log_scales=t(cloud.log_scales), quats=t(cloud.quats),
+            means=t(cloud.means),
+            sh_dc=t(cloud.sh[:, :1]),
+            sh_rest=t(cloud.sh[:, 1:]),
+            opacity_logits=t(cloud.opacity_logits),
+            log_scales=t(cloud.log_scales),
+            quats=t(cloud.quats),
             lang={k: t(v) for k, v in cloud.lang.items()},
         )
 
     def to_cloud(self, meta: dict[str, str] | None = None) -> GaussianCloud:
         n = lambda x: x.detach().float().cpu().numpy()  # noqa: E731
         return GaussianCloud(
-            means=n(self.means), sh=np.concatenate([n(self.sh_dc), n(self.sh_rest)], 1),
-            opacity_logits=n(self.opacity_logits), log_scales=n(self.log_scales), quats=n(self.quats),
-            lang={k: n(v) for k, v in self.lang.items()}, meta=dict(meta or {}),
+            means=n(self.means),
+            sh=np.concatenate([n(self.sh_dc), n(self.sh_rest)], 1),
+            opacity_logits=n(self.opacity_logits),
+            log_scales=n(self.log_scales),
+            quats=n(self.quats),
+            lang={k: n(v) for k, v in self.lang.items()},
+            meta=dict(meta or {}),
         )
 
 

@@ -30,8 +30,14 @@ def _limit_memory(limit: int):
     return apply
 
 
-def run_genls(*args: str, input: str | None = None, timeout: float = 600, env: dict | None = None,
-              cwd: str | Path | None = None, memory_limit: int | None = None) -> subprocess.CompletedProcess:
+def run_genls(
+    *args: str,
+    input: str | None = None,
+    timeout: float = 600,
+    env: dict | None = None,
+    cwd: str | Path | None = None,
+    memory_limit: int | None = None,
+) -> subprocess.CompletedProcess:
     """Run ``python -m genls_cli ARGS`` in a subprocess; returns the CompletedProcess (text).
 
     ``memory_limit`` (bytes) caps what the process may allocate (see MEMORY_LIMIT): an input that
@@ -41,9 +47,16 @@ def run_genls(*args: str, input: str | None = None, timeout: float = 600, env: d
     full_env.setdefault("COLUMNS", "200")
     if env:
         full_env.update(env)
-    return subprocess.run([sys.executable, "-m", "genls_cli", *map(str, args)], capture_output=True,
-                          text=True, input=input, timeout=timeout, env=full_env, cwd=cwd,
-                          preexec_fn=_limit_memory(memory_limit) if memory_limit else None)
+    return subprocess.run(
+        [sys.executable, "-m", "genls_cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        input=input,
+        timeout=timeout,
+        env=full_env,
+        cwd=cwd,
+        preexec_fn=_limit_memory(memory_limit) if memory_limit else None,
+    )
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:

@@ -24,15 +24,15 @@ fitted field (fit-rgb + fit-lang) is scored by `test_lerf_acceptance_on_the_fit_
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 
 from genls_cli.formats.ply import GaussianCloud, write_ply
-from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.models.autoencoder import LanguageAutoencoder, encode, save_autoencoder
+from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.scenes import load_scene
 from genls_cli.synth.writer import read_manifest
 
@@ -72,8 +72,15 @@ def train_ae(features: np.ndarray, path: Path, seed: int, steps: int = 300) -> s
     return save_autoencoder(path, model, {"note": "test scaffolding: fitted to planted features"})
 
 
-def planted_cloud(scene_dir: Path, views: Sequence[str], names: Sequence[str], latents: np.ndarray,
-                  ae_sha: str | None, scale: float = 0.1, shell: int = 3000) -> GaussianCloud:
+def planted_cloud(
+    scene_dir: Path,
+    views: Sequence[str],
+    names: Sequence[str],
+    latents: np.ndarray,
+    ae_sha: str | None,
+    scale: float = 0.1,
+    shell: int = 3000,
+) -> GaussianCloud:
     """Gaussians at the pixel centres of ``views`` with planted latents (module docstring)."""
     m = read_manifest(scene_dir)
     scene = load_scene(scene_dir)
@@ -96,7 +103,7 @@ def planted_cloud(scene_dir: Path, views: Sequence[str], names: Sequence[str], l
     ctr = xyz.mean(0)
     radius = 2.5 * float(np.linalg.norm(centers - ctr, axis=1).max())
     k = np.arange(shell) + 0.5
-    phi, th = np.arccos(1 - 2 * k / shell), np.pi * (1 + 5 ** 0.5) * k
+    phi, th = np.arccos(1 - 2 * k / shell), np.pi * (1 + 5**0.5) * k
     sphere = ctr + radius * np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
     n = len(xyz) + shell
     log_scale = np.concatenate([np.log(scale * fp), np.full(shell, np.log(radius * np.sqrt(4 * np.pi / shell)))])
@@ -108,9 +115,14 @@ def planted_cloud(scene_dir: Path, views: Sequence[str], names: Sequence[str], l
     quats[:, 0] = 1.0
     meta = {"ae_sha256": ae_sha} if ae_sha else {}
     return GaussianCloud(
-        means=np.concatenate([xyz, sphere]).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32),
+        means=np.concatenate([xyz, sphere]).astype(np.float32),
+        sh=np.zeros((n, 1, 3), np.float32),
         opacity_logits=np.full(n, np.log(0.95 / 0.05), np.float32),
-        log_scales=np.repeat(log_scale[:, None], 3, 1).astype(np.float32), quats=quats, lang=lang, meta=meta)
+        log_scales=np.repeat(log_scale[:, None], 3, 1).astype(np.float32),
+        quats=quats,
+        lang=lang,
+        meta=meta,
+    )
 
 
 def build(scene_dir: Path, clip, out: Path, views: Sequence[str], seed: int = 0) -> dict:

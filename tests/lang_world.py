@@ -32,8 +32,14 @@ import numpy as np
 
 HELD_OUT = {"preset": "quick", "seed": 0}  # tiny's layout for seed 0 at 160x120, 24 views
 RGB_ITERATIONS = 1000
-AE = {"latent_dim": 16, "encoder_dims": (128, 64), "decoder_dims": (64, 128), "epochs": 60, "batch_size": 128,
-      "lr": 2e-3}
+AE = {
+    "latent_dim": 16,
+    "encoder_dims": (128, 64),
+    "decoder_dims": (64, 128),
+    "epochs": 60,
+    "batch_size": 128,
+    "lr": 2e-3,
+}
 
 
 @dataclass
@@ -174,16 +180,31 @@ def build_lang_world(root: Path) -> LangWorld:
 
     t = time.perf_counter()
     ae_path = root / "ae.safetensors"
-    cfg = TrainConfig(latent_dim=AE["latent_dim"], encoder_dims=AE["encoder_dims"], decoder_dims=AE["decoder_dims"],
-                      epochs=AE["epochs"], batch_size=AE["batch_size"], lr=AE["lr"], patience=0, seed=0)
+    cfg = TrainConfig(
+        latent_dim=AE["latent_dim"],
+        encoder_dims=AE["encoder_dims"],
+        decoder_dims=AE["decoder_dims"],
+        epochs=AE["epochs"],
+        batch_size=AE["batch_size"],
+        lr=AE["lr"],
+        patience=0,
+        seed=0,
+    )
     with torch_threads(1):
         train_autoencoder(scan_scenes(ae_scenes), [], cfg, ae_path)
     timings["autoencoder"] = time.perf_counter() - t
 
     t = time.perf_counter()
     scene = load_scene(scene_dir)
-    rgb_cfg = RGBConfig(iterations=RGB_ITERATIONS, sh_degree=1, sh_interval=100, densify_from=100,
-                        densify_until=800, densify_interval=100, seed=0)
+    rgb_cfg = RGBConfig(
+        iterations=RGB_ITERATIONS,
+        sh_degree=1,
+        sh_interval=100,
+        densify_from=100,
+        densify_until=800,
+        densify_interval=100,
+        seed=0,
+    )
     trainer = RGBTrainer(scene, rgb_cfg, eval=True)
     with torch_threads(1):
         train(trainer, RGB_ITERATIONS)
@@ -201,6 +222,7 @@ def build_lang_world(root: Path) -> LangWorld:
 
 
 # ---------------------------------------------------------------------------- scoring against the ground truth
+
 
 def mask_width(mask: np.ndarray) -> float:
     """Mean width of a pixel region: 2 x area / perimeter (perimeter = 4-neighbour edges to the

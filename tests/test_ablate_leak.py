@@ -9,8 +9,8 @@ import json
 from pathlib import Path
 
 import pytest
-
 from conftest import assert_one_line_error, run_genls
+
 from genls_cli.ae.data import expand_scene_args, label_scenes, scan_scenes, split_scenes
 from genls_cli.ae.synthetic import write_synthetic_scenes
 from genls_cli.errors import GenlsError
@@ -49,12 +49,14 @@ def test_the_shell_expanded_glob_is_refused(tree, cmd):
 def test_a_training_scene_beside_a_held_out_one_needs_the_flag(tree):
     with pytest.raises(GenlsError, match="training scene in .*val.*allow-shared-parent"):
         split_scenes([tree / "train" / "scene000", tree / "val" / "val001"], [str(tree / "val" / "val000")])
-    train, val = split_scenes([tree / "train" / "scene000", tree / "val" / "val001"], [str(tree / "val" / "val000")],
-                              allow_shared_parent=True)
+    train, val = split_scenes(
+        [tree / "train" / "scene000", tree / "val" / "val001"], [str(tree / "val" / "val000")], allow_shared_parent=True
+    )
     assert [s.name for s in train] == ["scene000", "val001"] and [s.name for s in val] == ["val000"]
     with pytest.raises(GenlsError, match="both a training and a validation"):  # the same scene: never
-        split_scenes([tree / "val" / "val000" / "language_features"], [str(tree / "val" / "val000")],
-                     allow_shared_parent=True)
+        split_scenes(
+            [tree / "val" / "val000" / "language_features"], [str(tree / "val" / "val000")], allow_shared_parent=True
+        )
 
 
 def test_held_out_values_comma_list_quoted_glob_and_repeats(tree, tmp_path):
@@ -62,8 +64,10 @@ def test_held_out_values_comma_list_quoted_glob_and_repeats(tree, tmp_path):
     assert expand_scene_args([f"{v0},{v1}"]) == [v0, v1]
     assert expand_scene_args([str(tree / "val" / "*")]) == [v0, v1]
     assert expand_scene_args([str(v1), str(v0)]) == [v1, v0]  # repeated flag: given order
-    assert expand_scene_args([f"{tree / 'other' / '*' / 'scene000'}"]) == [tree / "other" / "garden" / "scene000",
-                                                                           tree / "other" / "kitchen" / "scene000"]
+    assert expand_scene_args([f"{tree / 'other' / '*' / 'scene000'}"]) == [
+        tree / "other" / "garden" / "scene000",
+        tree / "other" / "kitchen" / "scene000",
+    ]
     odd = tmp_path / "a,b"
     odd.mkdir()
     assert expand_scene_args([str(odd)]) == [odd]  # an existing path is taken whole
@@ -74,16 +78,35 @@ def test_held_out_values_comma_list_quoted_glob_and_repeats(tree, tmp_path):
 
 
 def test_labels_are_the_shortest_unique_path_suffix(tree):
-    scenes = scan_scenes([tree / "train" / "scene000", tree / "train" / "scene001",
-                          tree / "other" / "kitchen" / "scene000", tree / "other" / "garden" / "scene000"])
+    scenes = scan_scenes(
+        [
+            tree / "train" / "scene000",
+            tree / "train" / "scene001",
+            tree / "other" / "kitchen" / "scene000",
+            tree / "other" / "garden" / "scene000",
+        ]
+    )
     assert [s.name for s in scenes] == ["train/scene000", "scene001", "kitchen/scene000", "garden/scene000"]
     label_scenes(scenes[1:2])
     assert scenes[1].name == "scene001"
 
 
 def test_quoted_glob_trains_on_training_scenes_only_and_labels_are_unique(tree):
-    proc = run_genls("ae-ablate", "train/scene000", "train/scene001", "--val-scenes", "other/*/scene000",
-                     "--dims", "2", "-o", "abl", *SMALL, "--json", cwd=tree, env=THREADS)
+    proc = run_genls(
+        "ae-ablate",
+        "train/scene000",
+        "train/scene001",
+        "--val-scenes",
+        "other/*/scene000",
+        "--dims",
+        "2",
+        "-o",
+        "abl",
+        *SMALL,
+        "--json",
+        cwd=tree,
+        env=THREADS,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["heldout_scenes"] == ["garden/scene000", "kitchen/scene000"]
@@ -98,8 +121,21 @@ def test_quoted_glob_trains_on_training_scenes_only_and_labels_are_unique(tree):
 
 
 def test_ae_pretrain_takes_a_comma_list(tree):
-    proc = run_genls("ae-pretrain", "train/scene000", "train/scene001", "--val", "val/val000,val/val001",
-                     "-o", "ae.safetensors", "--latent-dim", "2", *SMALL, "--json", cwd=tree, env=THREADS)
+    proc = run_genls(
+        "ae-pretrain",
+        "train/scene000",
+        "train/scene001",
+        "--val",
+        "val/val000,val/val001",
+        "-o",
+        "ae.safetensors",
+        "--latent-dim",
+        "2",
+        *SMALL,
+        "--json",
+        cwd=tree,
+        env=THREADS,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert [s["name"] for s in doc["heldout_scenes"]] == ["val000", "val001"]

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import ROOT, run_genls
+
 from genls_cli.ae.synthetic import write_synthetic_scenes
 from genls_cli.formats.features import read_features
 from genls_cli.models.autoencoder import decode, encode, load_autoencoder
@@ -49,8 +49,9 @@ def metrics(checkpoint: Path, x: np.ndarray) -> tuple[float, float]:
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("manifold8")
     train = write_synthetic_scenes(root, 6, intrinsic_dim=D_STAR, images=4, masks_per_image=250, seed=0)
-    val = write_synthetic_scenes(root / "heldout", 2, intrinsic_dim=D_STAR, images=4, masks_per_image=250, seed=1,
-                                 prefix="val")  # held-out scenes in their own folder
+    val = write_synthetic_scenes(
+        root / "heldout", 2, intrinsic_dim=D_STAR, images=4, masks_per_image=250, seed=1, prefix="val"
+    )  # held-out scenes in their own folder
     return root, train, val
 
 
@@ -58,8 +59,21 @@ def data(tmp_path_factory):
 def ablation(data):
     root, train, val = data
     out = root / "ablation"
-    proc = run_genls("ae-ablate", *train, "--val-scenes", val[0], "--val-scenes", val[1], "--dims",
-                     ",".join(map(str, DIMS)), "-o", out, *TRAIN, "--json", env=ENV)
+    proc = run_genls(
+        "ae-ablate",
+        *train,
+        "--val-scenes",
+        val[0],
+        "--val-scenes",
+        val[1],
+        "--dims",
+        ",".join(map(str, DIMS)),
+        "-o",
+        out,
+        *TRAIN,
+        "--json",
+        env=ENV,
+    )
     assert proc.returncode == 0, proc.stderr
     return out, json.loads(proc.stdout), proc.stderr
 
@@ -109,8 +123,9 @@ def test_pretrained_autoencoder_generalizes_to_an_unseen_scene(data, ablation):
     # LangSplat's way: an autoencoder trained on the scene itself (given more steps than the
     # generalized one: small batches, more epochs)
     own = root / "own.safetensors"
-    proc = run_genls("ae-pretrain", unseen, "-o", own, "--latent-dim", "16", *TRAIN, "--batch-size", "64",
-                     "--epochs", "40", env=ENV)
+    proc = run_genls(
+        "ae-pretrain", unseen, "-o", own, "--latent-dim", "16", *TRAIN, "--batch-size", "64", "--epochs", "40", env=ENV
+    )
     assert proc.returncode == 0, proc.stderr
     x = scene_rows(unseen)
     _, cos_own = metrics(own, x)
@@ -134,10 +149,35 @@ def test_torchrun_two_processes_match_one_process(data, ablation):
     one = next(r for r in doc["rows"] if r["latent_dim"] == 16)  # the same flags, one process
     ddp = root / "ddp.safetensors"
     env = {**os.environ, **ENV, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "genls_cli", "ae-pretrain",
-                           *map(str, train), "--val-scenes", str(val[0]), "--val-scenes", str(val[1]), "-o", str(ddp),
-                           "--latent-dim", "16", *TRAIN, "--device", "cpu", "--json"],
-                          capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            torchrun,
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "genls_cli",
+            "ae-pretrain",
+            *map(str, train),
+            "--val-scenes",
+            str(val[0]),
+            "--val-scenes",
+            str(val[1]),
+            "-o",
+            str(ddp),
+            "--latent-dim",
+            "16",
+            *TRAIN,
+            "--device",
+            "cpu",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout)  # one JSON document: only rank 0 prints
     assert res["world_size"] == 2

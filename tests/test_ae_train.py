@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from conftest import assert_one_line_error, run_genls
+
 from genls_cli.ae.ablate import knee, widen
-from genls_cli.ae.data import partition, read_rows, scan_scene, scan_scenes, shuffled_batches, FeatureFile
+from genls_cli.ae.data import FeatureFile, partition, read_rows, scan_scene, scan_scenes, shuffled_batches
 from genls_cli.ae.synthetic import make_manifold, write_synthetic_scenes
 from genls_cli.ae.train import TrainConfig, loss_terms, resume_path, train_autoencoder
 from genls_cli.errors import GenlsError
@@ -28,8 +28,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     train = write_synthetic_scenes(root, 3, intrinsic_dim=4, images=3, masks_per_image=100)
-    val = write_synthetic_scenes(root / "heldout", 1, intrinsic_dim=4, images=2, masks_per_image=100, seed=5,
-                                 prefix="val")  # held-out scenes in their own folder
+    val = write_synthetic_scenes(
+        root / "heldout", 1, intrinsic_dim=4, images=2, masks_per_image=100, seed=5, prefix="val"
+    )  # held-out scenes in their own folder
     return train, val
 
 
@@ -48,6 +49,7 @@ def numpy_metrics(model, x):
 
 # ----------------------------------------------------------------------------- closed forms
 
+
 def test_loss_terms_closed_form():
     d = 512
     x = torch.zeros(2, d)
@@ -58,7 +60,7 @@ def test_loss_terms_closed_form():
     s = 1 / math.sqrt(2)
     l1, mse, cos = loss_terms(r, x, "l1", 0.5)
     torch.testing.assert_close(cos, torch.tensor([s, 1.0]))
-    torch.testing.assert_close(mse, torch.tensor([((1 - s) ** 2 + s ** 2) / d, 0.0]))
+    torch.testing.assert_close(mse, torch.tensor([((1 - s) ** 2 + s**2) / d, 0.0]))
     torch.testing.assert_close(l1, torch.tensor([((1 - s) + s) / d + 0.5 * (1 - s), 0.0]))
     l2, _, _ = loss_terms(r, x, "l2", 0.0)
     torch.testing.assert_close(l2, mse)
@@ -74,6 +76,7 @@ def test_knee_rule_and_widening():
 
 
 # ----------------------------------------------------------------------------- data
+
 
 def test_scan_reads_headers_and_accepts_langsplat_files(tmp_path, scenes):
     train, _ = scenes
@@ -147,6 +150,7 @@ def test_shuffled_batches_stream_within_the_memory_bound():
 
 # ----------------------------------------------------------------------------- training
 
+
 def _cfg(**kw):
     base = dict(latent_dim=4, encoder_dims=(64,), decoder_dims=(64,), batch_size=128, lr=2e-3, epochs=4, seed=0)
     base.update(kw)
@@ -179,8 +183,9 @@ def test_training_reports_true_heldout_metrics_and_is_deterministic(tmp_path, sc
 def test_early_stopping_keeps_the_best_epoch(tmp_path, scenes):
     train, val = scenes
     # a huge learning rate makes the held-out loss wander; patience 1 stops at the first miss
-    res = train_autoencoder(scan_scenes(train), scan_scenes(val), _cfg(lr=0.3, epochs=30, patience=1),
-                            tmp_path / "ae.safetensors")
+    res = train_autoencoder(
+        scan_scenes(train), scan_scenes(val), _cfg(lr=0.3, epochs=30, patience=1), tmp_path / "ae.safetensors"
+    )
     losses = [h["heldout"]["loss"] for h in res.history]
     best = int(np.argmin(losses))
     assert res.best_epoch == best + 1 and res.heldout["loss"] == min(losses)
@@ -214,8 +219,24 @@ def test_interrupted_run_keeps_last_good_checkpoint_and_resumes_exactly(tmp_path
     with pytest.raises(GenlsError, match="different run.*lr"):
         train_autoencoder(tr, va, _cfg(epochs=3, patience=0, lr=1e-3), out, resume=True)
     # the CLI continues it and ends where the uninterrupted run ended
-    proc = run_genls("ae-pretrain", *train, "--val-scenes", val[0], "-o", out, "--latent-dim", "4", *SMALL,
-                     "--epochs", "3", "--patience", "0", "--resume", "--json", env=THREADS)
+    proc = run_genls(
+        "ae-pretrain",
+        *train,
+        "--val-scenes",
+        val[0],
+        "-o",
+        out,
+        "--latent-dim",
+        "4",
+        *SMALL,
+        "--epochs",
+        "3",
+        "--patience",
+        "0",
+        "--resume",
+        "--json",
+        env=THREADS,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["resumed_from_epoch"] == 1 and doc["epochs_run"] == 3
@@ -225,11 +246,25 @@ def test_interrupted_run_keeps_last_good_checkpoint_and_resumes_exactly(tmp_path
 
 # ----------------------------------------------------------------------------- CLI
 
+
 def test_ae_pretrain_and_ae_eval_cli(tmp_path, scenes):
     train, val = scenes
     out = tmp_path / "ae.safetensors"
-    proc = run_genls("ae-pretrain", *train, "--val", val[0], "-o", out, "--latent-dim", "4", *SMALL,
-                     "--epochs", "2", "--json", env=THREADS)
+    proc = run_genls(
+        "ae-pretrain",
+        *train,
+        "--val",
+        val[0],
+        "-o",
+        out,
+        "--latent-dim",
+        "4",
+        *SMALL,
+        "--epochs",
+        "2",
+        "--json",
+        env=THREADS,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)  # stdout holds the JSON document only
     assert doc["output"] == str(out) and doc["latent_dim"] == 4 and doc["world_size"] == 1
@@ -251,8 +286,10 @@ def test_ae_pretrain_input_errors(tmp_path, scenes):
     empty = tmp_path / "empty"
     empty.mkdir()
     narrow = tmp_path / "narrow"
-    write_features(narrow / "language_features" / "a.npz",
-                   make_features(np.ones((4, 256), np.float32), np.zeros((4, 1, 1), np.int32)))
+    write_features(
+        narrow / "language_features" / "a.npz",
+        make_features(np.ones((4, 256), np.float32), np.zeros((4, 1, 1), np.int32)),
+    )
     nan = tmp_path / "nan" / "language_features"
     nan.mkdir(parents=True)
     x = make_manifold(4).features(np.zeros((6, 4)))

@@ -15,12 +15,15 @@ COMMANDS = PKG / "commands"
 MAX_BODY = 40  # lines of a function body in genls_cli/commands/, signature and docstring not counted
 
 
-
 def body_lines(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
     """Lines from the first statement after the docstring to the end of the function."""
     body = fn.body
-    if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
-            and isinstance(body[0].value.value, str):
+    if (
+        body
+        and isinstance(body[0], ast.Expr)
+        and isinstance(body[0].value, ast.Constant)
+        and isinstance(body[0].value.value, str)
+    ):
         body = body[1:]
     return body[-1].end_lineno - body[0].lineno + 1 if body else 0
 
@@ -39,8 +42,10 @@ def test_command_functions_are_thin():
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and body_lines(node) > MAX_BODY:
                 offenders.append(f"commands/{path.name}:{node.lineno} {node.name}: {body_lines(node)} lines")
-    assert not offenders, (f"function bodies in genls_cli/commands/ over {MAX_BODY} lines (move the logic into "
-                           "the library, docs/design.md \"Layers\"):\n" + "\n".join(offenders))
+    assert not offenders, (
+        f"function bodies in genls_cli/commands/ over {MAX_BODY} lines (move the logic into "
+        'the library, docs/design.md "Layers"):\n' + "\n".join(offenders)
+    )
 
 
 def _names() -> dict[str, set[str]]:

@@ -9,11 +9,18 @@ import pickle
 import numpy as np
 import pytest
 import torch
-
 from conftest import assert_one_line_error, run_genls
+
 from genls_cli.errors import GenlsError
-from genls_cli.models.autoencoder import (LanguageAutoencoder, autoencoder_sha256, decode, encode, load_autoencoder,
-                                          save_autoencoder, weights_sha256)
+from genls_cli.models.autoencoder import (
+    LanguageAutoencoder,
+    autoencoder_sha256,
+    decode,
+    encode,
+    load_autoencoder,
+    save_autoencoder,
+    weights_sha256,
+)
 
 THREADS = {"OMP_NUM_THREADS": "1"}
 
@@ -41,6 +48,7 @@ def trained_model(norm="layer", k=16, seed=0):
 
 
 # ----------------------------------------------------------------------------- architecture
+
 
 def _linear_widths(seq):
     return [(m.in_features, m.out_features) for m in seq if isinstance(m, torch.nn.Linear)]
@@ -78,6 +86,7 @@ def test_bad_architecture_is_a_clear_error():
 
 # ----------------------------------------------------------------------------- encode / decode
 
+
 def _numpy_forward(state, arch, x):
     """Independent numpy reference of the documented architecture (Linear, norm, ReLU; L2 norms)."""
     sd = {k: v.detach().double().numpy() for k, v in state.items()}
@@ -93,8 +102,9 @@ def _numpy_forward(state, arch, x):
                     h = (h - mu) / np.sqrt(var + 1e-5) * sd[f"{prefix}.{i}.weight"] + sd[f"{prefix}.{i}.bias"]
                     i += 1
                 elif norm == "batch":  # eval mode: running statistics
-                    h = ((h - sd[f"{prefix}.{i}.running_mean"]) / np.sqrt(sd[f"{prefix}.{i}.running_var"] + 1e-5)
-                         * sd[f"{prefix}.{i}.weight"] + sd[f"{prefix}.{i}.bias"])
+                    h = (h - sd[f"{prefix}.{i}.running_mean"]) / np.sqrt(sd[f"{prefix}.{i}.running_var"] + 1e-5) * sd[
+                        f"{prefix}.{i}.weight"
+                    ] + sd[f"{prefix}.{i}.bias"]
                     i += 1
                 h = np.maximum(h, 0)
                 i += 1
@@ -151,6 +161,7 @@ def test_encode_rejects_wrong_width_and_nan():
 
 # ----------------------------------------------------------------------------- checkpoint
 
+
 def _reference_sha(path):
     """The digest recipe of the module docstring, recomputed with hashlib from the raw file."""
     from safetensors.numpy import load_file
@@ -176,10 +187,12 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path, norm):
     m = trained_model(norm)
     if norm == "batch":  # the eval-mode statistics must have moved and must be saved
         assert not torch.allclose(m.encoder[1].running_mean, torch.zeros(256))
-    meta_in = {"loss": {"reconstruction": "l1", "cos_weight": 0.1},
-               "training": {"scenes": [{"name": "a", "features": 64}]},
-               "metrics": {"heldout": {"mse": 1e-4, "cosine": 0.95}},
-               "architecture": {"bogus": True}}  # overridden by the model's own
+    meta_in = {
+        "loss": {"reconstruction": "l1", "cos_weight": 0.1},
+        "training": {"scenes": [{"name": "a", "features": 64}]},
+        "metrics": {"heldout": {"mse": 1e-4, "cosine": 0.95}},
+        "architecture": {"bogus": True},
+    }  # overridden by the model's own
     path = tmp_path / "ae.safetensors"
     sha = save_autoencoder(path, m, meta_in)
     loaded, meta = load_autoencoder(path)
@@ -189,8 +202,14 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path, norm):
     np.testing.assert_array_equal(decode(loaded, encode(m, x)), decode(m, encode(m, x)))
     for k, v in m.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
-    assert meta["architecture"] == {"in_dim": 512, "latent_dim": 16, "encoder_dims": [256, 128, 64, 32],
-                                    "decoder_dims": [32, 64, 128, 256, 256], "norm": norm, "activation": "relu"}
+    assert meta["architecture"] == {
+        "in_dim": 512,
+        "latent_dim": 16,
+        "encoder_dims": [256, 128, 64, 32],
+        "decoder_dims": [32, 64, 128, 256, 256],
+        "norm": norm,
+        "activation": "relu",
+    }
     assert meta["normalisation"] == {"latent": "l2", "output": "l2"}
     assert meta["loss"] == meta_in["loss"] and meta["training"] == meta_in["training"]
     assert meta["metrics"] == meta_in["metrics"]
@@ -243,16 +262,27 @@ def _not_autoencoders(tmp_path):
     empty = tmp_path / "empty.safetensors"
     empty.write_bytes(b"")
     missing_arch = tmp_path / "noarch.safetensors"
-    save_file({"w": np.zeros(2, np.float32)}, str(missing_arch),
-              metadata={"format": "genls-autoencoder", "format_version": "1", "genls": "{}"})
+    save_file(
+        {"w": np.zeros(2, np.float32)},
+        str(missing_arch),
+        metadata={"format": "genls-autoencoder", "format_version": "1", "genls": "{}"},
+    )
     wrong = tmp_path / "wrong.safetensors"
     arch = LanguageAutoencoder(latent_dim=8).config()
-    save_file({"w": np.zeros(2, np.float32)}, str(wrong),
-              metadata={"format": "genls-autoencoder", "format_version": "1",
-                        "genls": json.dumps({"architecture": arch})})
-    return [(plain, "not a genls autoencoder"), (rnd, "not a safetensors file"), (pkl, "pickle"),
-            (pt, "never unpickles"), (empty, "empty file"), (missing_arch, "no architecture"),
-            (wrong, "do not fit the recorded architecture")]
+    save_file(
+        {"w": np.zeros(2, np.float32)},
+        str(wrong),
+        metadata={"format": "genls-autoencoder", "format_version": "1", "genls": json.dumps({"architecture": arch})},
+    )
+    return [
+        (plain, "not a genls autoencoder"),
+        (rnd, "not a safetensors file"),
+        (pkl, "pickle"),
+        (pt, "never unpickles"),
+        (empty, "empty file"),
+        (missing_arch, "no architecture"),
+        (wrong, "do not fit the recorded architecture"),
+    ]
 
 
 def test_files_that_are_not_genls_autoencoders_give_one_line_errors(tmp_path):
@@ -268,8 +298,18 @@ def test_files_that_are_not_genls_autoencoders_give_one_line_errors(tmp_path):
 
 def test_ae_info_prints_the_metadata(tmp_path):
     path = tmp_path / "ae.safetensors"
-    sha = save_autoencoder(path, trained_model(), {"training": {"scenes": [{"name": "kitchen", "features": 64}],
-                                                                "features": 64, "best_epoch": 3, "epochs_run": 5}})
+    sha = save_autoencoder(
+        path,
+        trained_model(),
+        {
+            "training": {
+                "scenes": [{"name": "kitchen", "features": 64}],
+                "features": 64,
+                "best_epoch": 3,
+                "epochs_run": 5,
+            }
+        },
+    )
     proc = run_genls("ae-info", path, "--json", env=THREADS)
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)

@@ -39,7 +39,9 @@ def _bad_paths(d: Path, lang_ply: Path) -> dict[str, Path]:
     p["empty"].write_bytes(b"")
     data = lang_ply.read_bytes()
     p["corrupt_ply"].write_bytes(data[: len(data) // 2])  # header intact, body truncated
-    p["garbage_ply"].write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n" + os.urandom(64))
+    p["garbage_ply"].write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n" + os.urandom(64)
+    )
     p["garbage_ae"].write_bytes(os.urandom(256))
     p["empty_scene"].mkdir(exist_ok=True)
     p["corrupt_scene"].mkdir(exist_ok=True)
@@ -69,10 +71,22 @@ def _cases(w, p: dict[str, Path], out: Path) -> list[dict]:
     case("synth-bad-preset", ["synth", o("s1"), "--preset", "huge"], "huge", output=o("s1"))
     case("synth-bad-seed", ["synth", o("s2"), "--seed", "x"], "--seed", output=o("s2"))
     # preprocess
-    case("preprocess-missing-scene", ["preprocess", p["missing_dir"], "--sam-checkpoint", p["garbage_ae"]], p["missing_dir"])
+    case(
+        "preprocess-missing-scene",
+        ["preprocess", p["missing_dir"], "--sam-checkpoint", p["garbage_ae"]],
+        p["missing_dir"],
+    )
     case("preprocess-scene-is-a-file", ["preprocess", p["empty"], "--sam-checkpoint", p["garbage_ae"]], p["empty"])
-    case("preprocess-empty-scene", ["preprocess", p["empty_scene"], "--sam-checkpoint", p["garbage_ae"]], p["empty_scene"])
-    case("preprocess-corrupt-scene", ["preprocess", p["corrupt_scene"], "--sam-checkpoint", p["garbage_ae"]], "transforms.json")
+    case(
+        "preprocess-empty-scene",
+        ["preprocess", p["empty_scene"], "--sam-checkpoint", p["garbage_ae"]],
+        p["empty_scene"],
+    )
+    case(
+        "preprocess-corrupt-scene",
+        ["preprocess", p["corrupt_scene"], "--sam-checkpoint", p["garbage_ae"]],
+        "transforms.json",
+    )
     case("preprocess-missing-checkpoint", ["preprocess", S, "--sam-checkpoint", p["missing"], *TINY_CLIP], p["missing"])
     case("preprocess-checkpoint-is-a-dir", ["preprocess", S, "--sam-checkpoint", p["dir"], *TINY_CLIP], p["dir"])
     case("preprocess-empty-checkpoint", ["preprocess", S, "--sam-checkpoint", p["empty"], *TINY_CLIP], p["empty"])
@@ -82,11 +96,19 @@ def _cases(w, p: dict[str, Path], out: Path) -> list[dict]:
         case(f"{cmd}-missing-dir", [cmd, p["missing_dir"], *val, "-o", o(cmd)], p["missing_dir"], output=o(cmd))
         case(f"{cmd}-file-not-dir", [cmd, p["empty"], *val, "-o", o(cmd)], p["empty"], output=o(cmd))
         case(f"{cmd}-empty-dir", [cmd, p["dir"], *val, "-o", o(cmd)], p["dir"], output=o(cmd))
-        case(f"{cmd}-corrupt-features", [cmd, p["corrupt_features"], *val, "-o", o(cmd)], "frame_00000.npz",
-             output=o(cmd))
+        case(
+            f"{cmd}-corrupt-features",
+            [cmd, p["corrupt_features"], *val, "-o", o(cmd)],
+            "frame_00000.npz",
+            output=o(cmd),
+        )
         case(f"{cmd}-bad-flag", [cmd, F, *val, "-o", o(cmd), flag, "4,zero"], flag, output=o(cmd))
-    case("ae-ablate-val-missing", ["ae-ablate", F, "--val-scenes", p["missing_dir"], "-o", o("abl")], p["missing_dir"],
-         output=o("abl"))
+    case(
+        "ae-ablate-val-missing",
+        ["ae-ablate", F, "--val-scenes", p["missing_dir"], "-o", o("abl")],
+        p["missing_dir"],
+        output=o("abl"),
+    )
     case("ae-pretrain-latent-0", ["ae-pretrain", F, "-o", o("ae0"), "--latent-dim", "0"], "latent", output=o("ae0"))
     for cmd, extra in (("ae-info", []), ("ae-eval", [F])):
         case(f"{cmd}-missing", [cmd, p["missing"], *extra], p["missing"])
@@ -100,11 +122,21 @@ def _cases(w, p: dict[str, Path], out: Path) -> list[dict]:
     case("fit-rgb-missing", ["fit-rgb", p["missing_dir"], "-o", o("r1.ply")], p["missing_dir"], output=o("r1.ply"))
     case("fit-rgb-file-not-dir", ["fit-rgb", p["empty"], "-o", o("r2.ply")], p["empty"], output=o("r2.ply"))
     case("fit-rgb-empty-scene", ["fit-rgb", p["empty_scene"], "-o", o("r3.ply")], p["empty_scene"], output=o("r3.ply"))
-    case("fit-rgb-corrupt-scene", ["fit-rgb", p["corrupt_scene"], "-o", o("r4.ply")], "transforms.json",
-         output=o("r4.ply"))
-    case("fit-rgb-bad-flag", ["fit-rgb", S, "-o", o("r5.ply"), "--iterations", "-1"], "--iterations", output=o("r5.ply"))
-    case("fit-rgb-bad-resume", ["fit-rgb", S, "-o", o("r6.ply"), "--resume", "--checkpoint", p["garbage_ae"]],
-         p["garbage_ae"], output=o("r6.ply"))
+    case(
+        "fit-rgb-corrupt-scene",
+        ["fit-rgb", p["corrupt_scene"], "-o", o("r4.ply")],
+        "transforms.json",
+        output=o("r4.ply"),
+    )
+    case(
+        "fit-rgb-bad-flag", ["fit-rgb", S, "-o", o("r5.ply"), "--iterations", "-1"], "--iterations", output=o("r5.ply")
+    )
+    case(
+        "fit-rgb-bad-resume",
+        ["fit-rgb", S, "-o", o("r6.ply"), "--resume", "--checkpoint", p["garbage_ae"]],
+        p["garbage_ae"],
+        output=o("r6.ply"),
+    )
     # fit-lang
     fl = lambda scene, ply, ae, name: ["fit-lang", scene, ply, "--ae", ae, "-o", o(name)]  # noqa: E731
     for kind in ("missing", "dir", "empty", "corrupt_ply", "garbage_ply"):
@@ -130,18 +162,32 @@ def _cases(w, p: dict[str, Path], out: Path) -> list[dict]:
         case(f"{cmd}-bad-flag", [*argv(L, A), "--no-such-flag"], "--no-such-flag", output=written[cmd])
     case("query-no-text", ["query", L, "--ae", A, *TINY_CLIP], "query")
     case("query-bad-level", ["query", L, "red teapot", "--ae", A, *TINY_CLIP, "--level", "q"], "level")
-    case("query-scene-missing", ["query", L, "red teapot", "--ae", A, *TINY_CLIP, "--scene", p["missing_dir"]],
-         p["missing_dir"])
-    case("query-unknown-view", ["query", L, "red teapot", "--ae", A, *TINY_CLIP, "--scene", S, "--views", "nope.png",
-                                "--out-dir", o("qv")], "nope.png", output=o("qv"))
+    case(
+        "query-scene-missing",
+        ["query", L, "red teapot", "--ae", A, *TINY_CLIP, "--scene", p["missing_dir"]],
+        p["missing_dir"],
+    )
+    case(
+        "query-unknown-view",
+        ["query", L, "red teapot", "--ae", A, *TINY_CLIP, "--scene", S, "--views", "nope.png", "--out-dir", o("qv")],
+        "nope.png",
+        output=o("qv"),
+    )
     case("eval-scene-missing", ["eval", L, "--scene", p["missing_dir"], "--ae", A, *TINY_CLIP], p["missing_dir"])
-    case("eval-labels-missing", ["eval", L, "--scene", S, "--ae", A, *TINY_CLIP, "--labels", p["missing_dir"]],
-         p["missing_dir"])
+    case(
+        "eval-labels-missing",
+        ["eval", L, "--scene", S, "--ae", A, *TINY_CLIP, "--labels", p["missing_dir"]],
+        p["missing_dir"],
+    )
     case("pca-viz-bad-level", ["pca-viz", L, "--ae", A, "-o", o("pv"), "--level", "z"], "level", output=o("pv"))
     # demo
     case("demo-out-is-a-file", ["demo", p["empty"]], p["empty"])
-    case("demo-missing-sam", ["demo", o("d"), "--sam-checkpoint", p["missing"], "--clip-pretrained", "openai"],
-         p["missing"], output=o("d"))
+    case(
+        "demo-missing-sam",
+        ["demo", o("d"), "--sam-checkpoint", p["missing"], "--clip-pretrained", "openai"],
+        p["missing"],
+        output=o("d"),
+    )
     case("demo-bad-flag", ["demo", o("d2"), "--quick=maybe"], "--quick", output=o("d2"))
     # the root
     case("root-unknown-command", ["fit-everything"], "fit-everything")
@@ -158,8 +204,13 @@ def sweep(lang_world, tmp_path_factory):
     cases = _cases(lang_world, p, out)
     (d / "cases.json").write_text(json.dumps(cases))
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), COLUMNS="200")
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "bad_input_driver.py"), str(d / "cases.json"),
-                           str(d / "results.json")], capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tests" / "bad_input_driver.py"), str(d / "cases.json"), str(d / "results.json")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((d / "results.json").read_text())
     return {c["id"]: (c, results[c["id"]]) for c in cases}
@@ -171,8 +222,22 @@ def _ids():
         scene_dir = ae_path = lang_ply = rgb_ply = Path("x")
         ae_scenes = [Path("x")]
 
-    fake = {k: Path(k) for k in ("missing", "missing_dir", "dir", "empty", "corrupt_ply", "garbage_ply",
-                                 "garbage_ae", "empty_scene", "corrupt_scene", "corrupt_features", "no_lang_ply")}
+    fake = {
+        k: Path(k)
+        for k in (
+            "missing",
+            "missing_dir",
+            "dir",
+            "empty",
+            "corrupt_ply",
+            "garbage_ply",
+            "garbage_ae",
+            "empty_scene",
+            "corrupt_scene",
+            "corrupt_features",
+            "no_lang_ply",
+        )
+    }
     return [c["id"] for c in _cases(W, fake, Path("out"))]
 
 

@@ -25,11 +25,13 @@ def test_help_lists_every_registered_command():
 
 
 def test_help_is_fast_and_does_not_import_torch():
-    code = ("import sys, time; t = time.perf_counter(); sys.argv = ['genls', '--help']\n"
-            "from genls_cli.app import main\n"
-            "try:\n    main()\nexcept SystemExit:\n    pass\n"
-            "heavy = [m for m in ('torch', 'cv2', 'open_clip', 'segment_anything', 'matplotlib') if m in sys.modules]\n"
-            "sys.stderr.write(f'HEAVY={heavy} T={time.perf_counter() - t}\\n')")
+    code = (
+        "import sys, time; t = time.perf_counter(); sys.argv = ['genls', '--help']\n"
+        "from genls_cli.app import main\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        "heavy = [m for m in ('torch', 'cv2', 'open_clip', 'segment_anything', 'matplotlib') if m in sys.modules]\n"
+        "sys.stderr.write(f'HEAVY={heavy} T={time.perf_counter() - t}\\n')"
+    )
     best = None
     for _ in range(5):
         start = time.perf_counter()
@@ -64,9 +66,11 @@ def test_bash_completion_script_is_valid_bash():
 def _bash_complete(*words: str) -> list[str]:
     """What the committed bash script offers for ``genls WORDS`` (the last word is being typed)."""
     line = " ".join(["genls", *words])
-    script = (f"source {ROOT / 'completions' / 'genls.bash'}\n"
-              f"COMP_WORDS=(genls {' '.join(repr(w) for w in words)}); COMP_CWORD={len(words)}\n"
-              "_genls; printf '%s\\n' \"${COMPREPLY[@]}\"\n")
+    script = (
+        f"source {ROOT / 'completions' / 'genls.bash'}\n"
+        f"COMP_WORDS=(genls {' '.join(repr(w) for w in words)}); COMP_CWORD={len(words)}\n"
+        "_genls; printf '%s\\n' \"${COMPREPLY[@]}\"\n"
+    )
     proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True)
     assert proc.returncode == 0, (line, proc.stderr)
     return proc.stdout.split()
@@ -110,11 +114,13 @@ def test_unknown_command_and_flag_fail_cleanly():
 
 def test_library_errors_are_one_line(tmp_path):
     # the main() wrapper turns GenlsError into one line; exercise it through a tiny entry script
-    code = ("import sys; from genls_cli import app\n"
-            "from genls_cli.errors import GenlsError\n"
-            "@app.app.command('boom')\n"
-            "def boom():\n    raise GenlsError('scene.ply: the PLY contains\\nno Gaussians')\n"
-            "sys.argv = ['genls', 'boom']; app.main()")
+    code = (
+        "import sys; from genls_cli import app\n"
+        "from genls_cli.errors import GenlsError\n"
+        "@app.app.command('boom')\n"
+        "def boom():\n    raise GenlsError('scene.ply: the PLY contains\\nno Gaussians')\n"
+        "sys.argv = ['genls', 'boom']; app.main()"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert_one_line_error(proc, "scene.ply: the PLY contains no Gaussians")
     assert proc.returncode == 2

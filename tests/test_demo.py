@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import pytest
-
 from conftest import assert_one_line_error, run_genls
 
 pytestmark = pytest.mark.slow
@@ -25,8 +24,16 @@ def test_quick_demo_runs_every_stage_in_under_two_minutes(demo):
     doc = json.loads(proc.stdout)
     assert doc == json.loads((out / "demo.json").read_text())
     assert not (out / "demo.json.partial").exists()
-    assert [s["name"] for s in doc["stages"]] == ["scenes", "ae-pretrain", "ae-eval", "fit-rgb", "fit-lang", "query",
-                                                  "eval", "pca-viz"]
+    assert [s["name"] for s in doc["stages"]] == [
+        "scenes",
+        "ae-pretrain",
+        "ae-eval",
+        "fit-rgb",
+        "fit-lang",
+        "query",
+        "eval",
+        "pca-viz",
+    ]
     assert doc["mode"] == "quick" and doc["total_seconds"] < 120, doc["total_seconds"]
     for st in doc["stages"]:
         assert st["commands"] and all(c.startswith("genls ") for c in st["commands"]), st

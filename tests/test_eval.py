@@ -16,8 +16,7 @@ from genls_cli.errors import GenlsError
 from genls_cli.evaluation.filters import majority_filter, mean_filter
 from genls_cli.evaluation.frames import match_frames
 from genls_cli.evaluation.lerf import lerf_iou, localize
-from genls_cli.evaluation.ovs import (dynamic_threshold, gradient, last_stable_run, median5, ovs_iou,
-                                      thresholds)
+from genls_cli.evaluation.ovs import dynamic_threshold, gradient, last_stable_run, median5, ovs_iou, thresholds
 from genls_cli.evaluation.paper import aggregate, load_results, render_markdown
 from genls_cli.formats.labels import LabelFrame, LabelObject
 from genls_cli.scenes import Camera
@@ -26,6 +25,7 @@ T = torch.from_numpy
 
 
 # ---------------------------------------------------------------------------- filters
+
 
 @pytest.mark.parametrize("h,w,k", [(40, 50, 30), (17, 13, 30), (5, 7, 4), (48, 64, 5), (3, 2, 30), (1, 9, 3)])
 def test_mean_filter_matches_opencv_filter2d(h, w, k):
@@ -53,7 +53,7 @@ def smooth_reference(mask: np.ndarray, scale: int = 3) -> np.ndarray:
     out = mask.copy()
     for i in range(h):
         for j in range(w):
-            sq = mask[max(0, i - scale):min(i + scale + 1, h - 1), max(0, j - scale):min(j + scale + 1, w - 1)]
+            sq = mask[max(0, i - scale) : min(i + scale + 1, h - 1), max(0, j - scale) : min(j + scale + 1, w - 1)]
             out[i, j] = np.argmax(np.bincount(sq.reshape(-1), minlength=1)) if sq.size else 0
     return out
 
@@ -89,11 +89,12 @@ def test_majority_filter_on_a_square_erodes_the_corners_in_closed_form():
 
 # ---------------------------------------------------------------------------- LERF localization
 
+
 def blob_map(h=120, w=160, peaks=(), base=0.5):
     """(h, w) map: ``base`` plus constant squares (row, col, size, value)."""
     a = np.full((h, w), base, np.float32)
     for r, c, s, v in peaks:
-        a[r:r + s, c:c + s] = v
+        a[r : r + s, c : c + s] = v
     return a
 
 
@@ -143,12 +144,18 @@ def test_localization_takes_the_level_with_the_highest_filtered_maximum():
 
 # ---------------------------------------------------------------------------- LERF IoU
 
+
 def test_iou_label_with_two_polygons_is_scored_against_their_union():
-    frame = LabelFrame("frame_00001.jpg", 100, 80, [
-        LabelObject("mug", (10, 10, 29, 29), np.array([[10, 10], [29, 10], [29, 29], [10, 29]], float)),
-        LabelObject("mug", (60, 40, 79, 59), np.array([[60, 40], [79, 40], [79, 59], [60, 59]], float)),
-        LabelObject("cup", (40, 60, 49, 69), np.array([[40, 60], [49, 60], [49, 69], [40, 69]], float)),
-    ])
+    frame = LabelFrame(
+        "frame_00001.jpg",
+        100,
+        80,
+        [
+            LabelObject("mug", (10, 10, 29, 29), np.array([[10, 10], [29, 10], [29, 29], [10, 29]], float)),
+            LabelObject("mug", (60, 40, 79, 59), np.array([[60, 40], [79, 40], [79, 59], [60, 59]], float)),
+            LabelObject("cup", (40, 60, 49, 69), np.array([[40, 60], [49, 60], [49, 69], [40, 69]], float)),
+        ],
+    )
     gt = T(frame.mask("mug"))
     assert int(gt.sum()) == 2 * 20 * 20
     one = np.zeros((80, 100), np.float32)
@@ -174,7 +181,7 @@ def lerf_iou_reference(raw: np.ndarray, gt: np.ndarray, thresh=0.4) -> float:
 def test_iou_default_protocol_matches_a_langsplat_transcription():
     yy, xx = np.mgrid[0:90, 0:120]
     raw = (0.5 + 0.45 * np.exp(-((yy - 40) ** 2 + (xx - 70) ** 2) / 300.0)).astype(np.float32)
-    gt = (yy - 40) ** 2 + (xx - 70) ** 2 < 18 ** 2
+    gt = (yy - 40) ** 2 + (xx - 70) ** 2 < 18**2
     res = lerf_iou(T(raw)[None], T(gt))
     assert res.iou == pytest.approx(lerf_iou_reference(raw, gt), abs=2e-3)
     assert 0.3 < res.iou < 1.0
@@ -191,6 +198,7 @@ def test_iou_level_is_the_one_with_the_highest_smoothed_maximum_not_the_best_iou
 
 
 # ---------------------------------------------------------------------------- 3D-OVS
+
 
 def test_gradient_and_median_helpers():
     t = thresholds()
@@ -221,7 +229,7 @@ def ramp_map(object_frac=0.2, ramp_values=60, per_value=0.01, n=10_000):
     v[:k] = 1.0
     c = int(per_value * n)
     for i in range(ramp_values):
-        v[k + i * c:k + (i + 1) * c] = 0.005 + 0.01 * i
+        v[k + i * c : k + (i + 1) * c] = 0.005 + 0.01 * i
     return v.reshape(100, 100)
 
 
@@ -268,6 +276,7 @@ def test_ovs_iou_uses_the_queried_class_alone_and_a_fixed_threshold_option():
 
 # ---------------------------------------------------------------------------- frame matching
 
+
 def cams(*names):
     return [Camera(n, Path(n), np.eye(4), np.eye(3), 10, 10) for n in names]
 
@@ -275,9 +284,11 @@ def cams(*names):
 def test_frames_are_matched_by_name_not_by_sorted_position():
     cs = cams("frame_00001.jpg", "frame_00002.jpg", "frame_00007.jpg")
     found, missing = match_frames(["frame_00007.jpg", "frame_00002.png", "images/frame_00001.jpg"], cs)
-    assert [(n, c.name) for n, c in found] == [("frame_00007.jpg", "frame_00007.jpg"),
-                                               ("frame_00002.png", "frame_00002.jpg"),
-                                               ("images/frame_00001.jpg", "frame_00001.jpg")]
+    assert [(n, c.name) for n, c in found] == [
+        ("frame_00007.jpg", "frame_00007.jpg"),
+        ("frame_00002.png", "frame_00002.jpg"),
+        ("images/frame_00001.jpg", "frame_00001.jpg"),
+    ]
     ovs = cams("00.jpg", "12.jpg")
     found, _ = match_frames(["12", "0"], ovs)  # view folder names; numeric fallback for "0"
     assert [c.name for _, c in found] == ["12.jpg", "00.jpg"]
@@ -294,6 +305,7 @@ def test_missing_frames_are_an_error_or_a_reported_skip():
 
 
 # ---------------------------------------------------------------------------- paper tables
+
 
 def test_aggregator_puts_results_beside_the_paper(tmp_path):
     lerf = {"ramen": (0.70, 0.50), "figurines": (0.80, 0.40), "teatime": (0.90, 0.60), "waldo_kitchen": (1.0, 0.5)}
@@ -337,11 +349,19 @@ def test_paper_tables_script_prints_and_writes_the_tables(tmp_path):
     p = tmp_path / "teatime.json"
     p.write_text(json.dumps({"scene": "teatime", "protocol": "lerf", "summary": {"localization": 0.9, "iou": 0.6}}))
     md = tmp_path / "tables.md"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "paper_tables.py"), str(p), "--markdown", str(md)],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "paper_tables.py"), str(p), "--markdown", str(md)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "| teatime | 90.0 | 88.1 | 88.9 |" in proc.stdout and md.read_text().strip() == proc.stdout.strip()
     assert "missing: ramen, figurines, waldo_kitchen" in proc.stdout
-    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "paper_tables.py"), str(tmp_path / "nope.json")],
-                         capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "paper_tables.py"), str(tmp_path / "nope.json")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "unreadable eval result" in bad.stderr

@@ -17,7 +17,6 @@ import shutil
 import numpy as np
 import pytest
 import torch
-
 from conftest import assert_one_line_error, run_genls
 
 VIEW = "frame_00001.png"
@@ -57,8 +56,9 @@ def eval_args(p, *extra, ae=None):
 
 def test_lerf_acceptance_on_planted_features(planted, tmp_path):
     out_csv, vis = tmp_path / "pairs.csv", tmp_path / "vis"
-    proc = run_genls(*eval_args(planted, "--labels", planted["labels"], *SCALED, "--json", "--csv", out_csv,
-                                "--save-vis", vis))
+    proc = run_genls(
+        *eval_args(planted, "--labels", planted["labels"], *SCALED, "--json", "--csv", out_csv, "--save-vis", vis)
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     from genls_cli.formats.labels import read_lerf_labels
@@ -84,8 +84,9 @@ def test_lerf_acceptance_on_planted_features(planted, tmp_path):
 def test_a_wrong_autoencoder_is_refused_and_with_force_scores_low(planted):
     proc = run_genls(*eval_args(planted, "--labels", planted["labels"], *SCALED, ae=planted["wrong_ae"]))
     assert_one_line_error(proc, "--force")
-    proc = run_genls(*eval_args(planted, "--labels", planted["labels"], *SCALED, "--force", "--json",
-                                ae=planted["wrong_ae"]))
+    proc = run_genls(
+        *eval_args(planted, "--labels", planted["labels"], *SCALED, "--force", "--json", ae=planted["wrong_ae"])
+    )
     assert proc.returncode == 0, proc.stderr
     s = json.loads(proc.stdout)["summary"]
     assert s["localization"] <= 0.5 and s["iou"] < 0.3, s
@@ -93,15 +94,18 @@ def test_a_wrong_autoencoder_is_refused_and_with_force_scores_low(planted):
 
 
 def test_3dovs_miou_with_reported_skips(planted):
-    proc = run_genls(*eval_args(planted, "--protocol", "3dovs", "--labels", planted["seg"], "--smooth-filter", "3",
-                                "--json"))
+    proc = run_genls(
+        *eval_args(planted, "--protocol", "3dovs", "--labels", planted["seg"], "--smooth-filter", "3", "--json")
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     s = doc["summary"]
     assert s["pairs"] == 6 and s["miou"] >= 0.75, s
     reasons = {(k["label"], k["reason"]) for k in doc["skipped"]}
-    assert reasons == {("purple vase", "no mask PNG for this class in this view"),
-                       ("grey ball", "mask is empty (class not visible)")}
+    assert reasons == {
+        ("purple vase", "no mask PNG for this class in this view"),
+        ("grey ball", "mask is empty (class not visible)"),
+    }
     assert doc["params"]["threshold"].startswith("dynamic") and doc["params"]["stability"] == 0.4
     assert s["miou"] == pytest.approx(np.mean([p["iou"] for p in doc["pairs"]]), abs=1e-5)
 
@@ -115,25 +119,38 @@ def test_bad_label_inputs_fail_with_one_clear_line(planted, tmp_path):
     (labels / "frame_00999.json").write_text(json.dumps(doc))
     assert_one_line_error(run_genls(*eval_args(planted, "--labels", labels)), "frame_00999.jpg", "--skip-missing")
     # with --skip-missing and nothing else left: still an error, never a silent 0
-    assert_one_line_error(run_genls(*eval_args(planted, "--labels", labels, "--skip-missing")),
-                          "image not in the scene")
+    assert_one_line_error(
+        run_genls(*eval_args(planted, "--labels", labels, "--skip-missing")), "image not in the scene"
+    )
     empty = tmp_path / "empty"
     empty.mkdir()
     assert_one_line_error(run_genls(*eval_args(planted, "--labels", empty)), "no LERF-OVS label files")
-    assert_one_line_error(run_genls(*eval_args(planted, "--labels", planted["labels"], "--smooth-filter", "4")),
-                          "odd")
+    assert_one_line_error(run_genls(*eval_args(planted, "--labels", planted["labels"], "--smooth-filter", "4")), "odd")
 
 
 def test_pca_viz_colours_match_a_numpy_pca(planted, tmp_path):
     import cv2
 
     from genls_cli.formats.ply import read_ply
-    from genls_cli.ops.sh import SH_C0
     from genls_cli.models.autoencoder import decode, load_autoencoder
+    from genls_cli.ops.sh import SH_C0
 
     out = tmp_path / "pca"
-    proc = run_genls("pca-viz", planted["ply"], "--ae", planted["ae"], "--level", "m", "--scene", planted["scene"],
-                     "--views", VIEW, "-o", out, "--json")
+    proc = run_genls(
+        "pca-viz",
+        planted["ply"],
+        "--ae",
+        planted["ae"],
+        "--level",
+        "m",
+        "--scene",
+        planted["scene"],
+        "--views",
+        VIEW,
+        "-o",
+        out,
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout)["levels"]["m"]
     src = read_ply(planted["ply"])
@@ -188,6 +205,7 @@ def test_pca_viz_latent_space_needs_no_autoencoder(planted, tmp_path):
 
 # ---------------------------------------------------------------------------- the real pipeline
 
+
 def test_lerf_acceptance_on_the_fit_lang_field(lang_world, tmp_path):
     """The acceptance on a field made by the real pipeline: planted features of a held-out
     synthetic scene, an autoencoder pretrained on other scenes, fit-rgb, fit-lang (lift). All
@@ -209,8 +227,13 @@ def test_lerf_acceptance_on_the_fit_lang_field(lang_world, tmp_path):
     # a deliberately wrong autoencoder (same shape, other weights) is refused, and scores low when forced
     model, meta = load_autoencoder(w.ae_path)
     torch.manual_seed(123)
-    wrong = LanguageAutoencoder(model.in_dim, model.latent_dim, meta["architecture"]["encoder_dims"],
-                                meta["architecture"]["decoder_dims"], meta["architecture"]["norm"])
+    wrong = LanguageAutoencoder(
+        model.in_dim,
+        model.latent_dim,
+        meta["architecture"]["encoder_dims"],
+        meta["architecture"]["decoder_dims"],
+        meta["architecture"]["norm"],
+    )
     wrong_path = tmp_path / "wrong.safetensors"
     save_autoencoder(wrong_path, wrong, {})
     wrong_args = ["eval", w.lang_ply, "--scene", w.scene_dir, "--ae", wrong_path, *TINY_CLIP, *SCALED, "--compete"]
@@ -252,9 +275,23 @@ def test_eval_help_lists_the_choices():
 def test_query_2d_takes_the_same_map_rules(planted, tmp_path):
     docs = {}
     for rules in ("genls", "langsplat"):
-        proc = run_genls("query", planted["ply"], planted["names"][0], "--ae", planted["ae"], *TINY_CLIP,
-                         "--scene", planted["scene"], "--views", VIEW, "--out-dir", tmp_path / rules, "--maps", rules,
-                         "--json")
+        proc = run_genls(
+            "query",
+            planted["ply"],
+            planted["names"][0],
+            "--ae",
+            planted["ae"],
+            *TINY_CLIP,
+            "--scene",
+            planted["scene"],
+            "--views",
+            VIEW,
+            "--out-dir",
+            tmp_path / rules,
+            "--maps",
+            rules,
+            "--json",
+        )
         assert proc.returncode == 0, proc.stderr
         docs[rules] = json.loads(proc.stdout)
         assert docs[rules]["maps"] == rules

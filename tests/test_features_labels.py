@@ -8,10 +8,24 @@ import numpy as np
 import pytest
 
 from genls_cli.errors import GenlsError
-from genls_cli.formats.features import (FEATURE_LEVELS, export_langsplat, import_langsplat, langsplat_stems,
-                                        make_features, read_features, write_features)
-from genls_cli.formats.labels import (LabelFrame, OvsLabels, mask_to_objects, read_3dovs, read_lerf_labels,
-                                      write_3dovs, write_lerf_frame)
+from genls_cli.formats.features import (
+    FEATURE_LEVELS,
+    export_langsplat,
+    import_langsplat,
+    langsplat_stems,
+    make_features,
+    read_features,
+    write_features,
+)
+from genls_cli.formats.labels import (
+    LabelFrame,
+    OvsLabels,
+    mask_to_objects,
+    read_3dovs,
+    read_lerf_labels,
+    write_3dovs,
+    write_lerf_frame,
+)
 
 
 def sample_features(m=7, h=9, w=11, seed=0):
@@ -102,7 +116,10 @@ def test_lerf_bad_files(tmp_path):
 
 def test_3dovs_round_trip(tmp_path):
     rng = np.random.default_rng(0)
-    views = {"00": {"bed": rng.random((8, 9)) > 0.5, "lamp": rng.random((8, 9)) > 0.5}, "05": {"bed": rng.random((8, 9)) > 0.5}}
+    views = {
+        "00": {"bed": rng.random((8, 9)) > 0.5, "lamp": rng.random((8, 9)) > 0.5},
+        "05": {"bed": rng.random((8, 9)) > 0.5},
+    }
     write_3dovs(tmp_path / "segmentations", OvsLabels(["bed", "lamp"], views))
     back = read_3dovs(tmp_path)  # the scene folder that contains segmentations/
     assert back.classes == ["bed", "lamp"]

@@ -19,15 +19,16 @@ from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.init_points import init_from_points, knn_mean_sq_dist
 from genls_cli.fitting.metrics import SSIM_C1, psnr, ssim, ssim_map
 from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, expon_lr, train
-from genls_cli.splats import Gaussians, inverse_sigmoid
 from genls_cli.formats.ply import read_ply
 from genls_cli.scenes import load_scene
+from genls_cli.splats import Gaussians, inverse_sigmoid
 
 
 def test_short_fit_raises_test_psnr(tiny_scene):
     scene = load_scene(tiny_scene)
-    trainer = RGBTrainer(scene, RGBConfig(iterations=300, densify_from=100, densify_until=250, densify_interval=50),
-                         eval=True)
+    trainer = RGBTrainer(
+        scene, RGBConfig(iterations=300, densify_from=100, densify_until=250, densify_interval=50), eval=True
+    )
     before = trainer.evaluate()["psnr"]
     train(trainer, 300)
     after = trainer.evaluate()
@@ -73,7 +74,8 @@ def crafted(n_small_hot=1, n_big_hot=1, n_cold=1, n_clear=1, extent=10.0):
     n = len(rows)
     g = Gaussians(
         means=torch.arange(n, dtype=torch.float32)[:, None].repeat(1, 3),
-        sh_dc=torch.rand(n, 1, 3), sh_rest=torch.zeros(n, 15, 3),
+        sh_dc=torch.rand(n, 1, 3),
+        sh_rest=torch.zeros(n, 15, 3),
         opacity_logits=inverse_sigmoid(torch.tensor([r[2] for r in rows])),
         log_scales=torch.log(torch.tensor([r[1] for r in rows]))[:, None].repeat(1, 3),
         quats=torch.tensor([[1.0, 0, 0, 0]] * n),
@@ -137,9 +139,16 @@ def test_densify_stats_use_ndc_scaled_gradient_norms():
 
 def test_resume_continues_to_the_same_state(tiny_scene, tmp_path):
     scene = load_scene(tiny_scene)
-    cfg = RGBConfig(iterations=40, densify_from=5, densify_until=40, densify_interval=10, opacity_reset_interval=25,
-                    sh_interval=15,
-                    random_background=True, seed=3)
+    cfg = RGBConfig(
+        iterations=40,
+        densify_from=5,
+        densify_until=40,
+        densify_interval=10,
+        opacity_reset_interval=25,
+        sh_interval=15,
+        random_background=True,
+        seed=3,
+    )
     straight = RGBTrainer(scene, cfg, eval=True)
     train(straight, 40)
     first = RGBTrainer(scene, cfg, eval=True)
@@ -170,8 +179,20 @@ def test_ssim_hand_checked():
 
 def test_cli_fit_writes_a_3dgs_ply_and_json(tiny_scene, tmp_path):
     out = tmp_path / "scene.ply"
-    proc = run_genls("fit-rgb", tiny_scene, "-o", out, "--iterations", "60", "--eval", "--sh-degree", "1",
-                     "--save-renders", tmp_path / "renders", "--json")
+    proc = run_genls(
+        "fit-rgb",
+        tiny_scene,
+        "-o",
+        out,
+        "--iterations",
+        "60",
+        "--eval",
+        "--sh-degree",
+        "1",
+        "--save-renders",
+        tmp_path / "renders",
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["iterations"] == 60 and doc["test"]["views"] == 2 and doc["test"]["psnr"] > 10
@@ -182,10 +203,17 @@ def test_cli_fit_writes_a_3dgs_ply_and_json(tiny_scene, tmp_path):
 
 def test_ctrl_c_saves_a_checkpoint_and_a_ply_then_resumes(tiny_scene, tmp_path):
     out = tmp_path / "scene.ply"
-    env_code = ("import sys; sys.argv = ['genls', 'fit-rgb', sys.argv[1], '-o', sys.argv[2], '--iterations', '100000'];"
-                "from genls_cli.app import main; main()")
-    proc = subprocess.Popen([sys.executable, "-c", env_code, str(tiny_scene), str(out)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env_code = (
+        "import sys; sys.argv = ['genls', 'fit-rgb', sys.argv[1], '-o', sys.argv[2], '--iterations', '100000'];"
+        "from genls_cli.app import main; main()"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", env_code, str(tiny_scene), str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     seen = ""
     while "fit-rgb:" not in seen and proc.poll() is None:  # training starts after this line
         seen += proc.stderr.readline()

@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import MEMORY_LIMIT, ROOT, _limit_memory, assert_one_line_error, run_genls
 
 TINY_CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]
 
 
 # ---------------------------------------------------------------------------- crafting by hand
+
 
 def ply_parts(path: Path) -> tuple[bytes, list[str], np.ndarray]:
     """(header bytes, property names, (N, P) float32 rows) of a binary little-endian float PLY."""
@@ -65,7 +65,7 @@ def npy_parts(raw: bytes) -> tuple[dict, bytes]:
     fh = io.BytesIO(raw)
     np.lib.format.read_magic(fh)
     shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
-    return {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": fortran, "shape": shape}, raw[fh.tell():]
+    return {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": fortran, "shape": shape}, raw[fh.tell() :]
 
 
 def npz_with_shape(src: Path, dst: Path, member: str, shape: tuple[int, ...]) -> None:
@@ -82,7 +82,7 @@ def npz_with_shape(src: Path, dst: Path, member: str, shape: tuple[int, ...]) ->
 def safetensors_parts(path: Path) -> tuple[dict, bytes]:
     raw = path.read_bytes()
     (n,) = struct.unpack("<Q", raw[:8])
-    return json.loads(raw[8:8 + n]), raw[8 + n:]
+    return json.loads(raw[8 : 8 + n]), raw[8 + n :]
 
 
 def safetensors_with_header(src: Path, dst: Path, edit) -> None:
@@ -99,6 +99,7 @@ def claim_encoder_width(width: int):
         doc = json.loads(header["__metadata__"]["genls"])
         doc["architecture"]["encoder_dims"][0] = width
         header["__metadata__"]["genls"] = json.dumps(doc)
+
     return edit
 
 
@@ -107,6 +108,7 @@ def claim_tensor_shape(name: str, shape: list[int]):
         begin = header[name]["data_offsets"][0]
         header[name]["shape"] = shape
         header[name]["data_offsets"] = [begin, begin + int(np.prod(shape)) * 4]
+
     return edit
 
 
@@ -135,6 +137,7 @@ def sha_tree(*paths: Path) -> dict[str, str]:
 
 # ---------------------------------------------------------------------------- the cases
 
+
 def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
     """(capped cases run one process each, cases run in one shared process)."""
     S, A, L, R = w.scene_dir, w.ae_path, w.lang_ply, w.rgb_ply
@@ -146,8 +149,15 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
         o = out / cid
         o.mkdir(parents=True)
         argv = [str(a).replace("{out}", str(o)) for a in argv]
-        group.append({"id": cid, "argv": argv, "inputs": [str(i) for i in inputs], "out": str(o),
-                      "needles": [str(n) for n in needles]})
+        group.append(
+            {
+                "id": cid,
+                "argv": argv,
+                "inputs": [str(i) for i in inputs],
+                "out": str(o),
+                "needles": [str(n) for n in needles],
+            }
+        )
 
     def fit_lang(scene, ply, ae=A):
         return ["fit-lang", scene, ply, "--ae", ae, "-o", "{out}/lang.ply"]
@@ -157,7 +167,7 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
 
     # PLY: a vertex count of 10^12 with the body of 13k vertices
     p = inp / "count.ply"
-    ply_with_count(R, p, 10 ** 12)
+    ply_with_count(R, p, 10**12)
     case(own, "ply-count", fit_lang(S, p), [p, S, A], p, "1000000000000 vertex")
     # PLY values: a log scale whose exp overflows; a NaN latent; a NaN opacity; a zero quaternion
     p = inp / "huge_scale.ply"
@@ -177,7 +187,7 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
 
     # the autoencoder: claimed widths of 1e9 and 2e6, a width the tensors do not have, a tensor
     # shape whose bytes the file does not hold
-    for width in (10 ** 9, 2 * 10 ** 6):
+    for width in (10**9, 2 * 10**6):
         p = inp / f"ae_width_{width}.safetensors"
         safetensors_with_header(A, p, claim_encoder_width(width))
         case(own, f"ae-width-{width}", query(L, p), [p, L], p, str(width))
@@ -185,7 +195,7 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
     safetensors_with_header(A, p, claim_encoder_width(4096))
     case(shared, "ae-width-4096", query(L, p), [p, L], p, "encoder.0.weight", "4096")
     p = inp / "ae_tensor_1e9.safetensors"
-    safetensors_with_header(A, p, claim_tensor_shape("encoder.0.weight", [10 ** 9, 512]))
+    safetensors_with_header(A, p, claim_tensor_shape("encoder.0.weight", [10**9, 512]))
     case(own, "ae-tensor-beyond-file", query(L, p), [p, L], p, "encoder.0.weight", "outside")
 
     # feature NPZs: 10^12 rows declared (fit-lang, ae-pretrain); integer and non-unit features
@@ -197,16 +207,30 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
         make(S / "language_features" / frame, sd / "language_features" / frame)
         return sd
 
-    rows_1e12 = lambda src, dst: npz_with_shape(src, dst, "features", (10 ** 12, 512))  # noqa: E731
+    rows_1e12 = lambda src, dst: npz_with_shape(src, dst, "features", (10**12, 512))  # noqa: E731
     sd = scene_with("scene_rows", rows_1e12)
-    case(own, "npz-rows-fit-lang", fit_lang(sd, R), [sd, R, A], sd / "language_features" / frame,
-         "features", "1000000000000")
+    case(
+        own,
+        "npz-rows-fit-lang",
+        fit_lang(sd, R),
+        [sd, R, A],
+        sd / "language_features" / frame,
+        "features",
+        "1000000000000",
+    )
     fd = inp / "ae_rows" / "language_features"
     shutil.copytree(w.ae_scenes[0] / "language_features", fd)
     first = sorted(fd.glob("*.npz"))[0]
     rows_1e12(w.ae_scenes[0] / "language_features" / first.name, first)
-    case(own, "npz-rows-ae-pretrain", ["ae-pretrain", fd.parent, "-o", "{out}/ae.safetensors"], [fd], first,
-         "features", "1000000000000")
+    case(
+        own,
+        "npz-rows-ae-pretrain",
+        ["ae-pretrain", fd.parent, "-o", "{out}/ae.safetensors"],
+        [fd],
+        first,
+        "features",
+        "1000000000000",
+    )
     ld = inp / "ae_langsplat"
     ld.mkdir()
     with np.load(sorted(fd.glob("*.npz"))[1]) as z:
@@ -215,9 +239,16 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
         np.save(ld / f"frame_{i:05d}_f.npy", feats)
     forged = ld / "frame_00001_f.npy"
     header, data = npy_parts(forged.read_bytes())
-    forged.write_bytes(npy_bytes({**header, "shape": (10 ** 12, 512)}, data))
-    case(own, "npy-rows-ae-pretrain", ["ae-pretrain", ld, "-o", "{out}/ae.safetensors"], [ld], forged,
-         "features", "1000000000000")
+    forged.write_bytes(npy_bytes({**header, "shape": (10**12, 512)}, data))
+    case(
+        own,
+        "npy-rows-ae-pretrain",
+        ["ae-pretrain", ld, "-o", "{out}/ae.safetensors"],
+        [ld],
+        forged,
+        "features",
+        "1000000000000",
+    )
 
     def int_features(src, dst):
         with np.load(src) as z:
@@ -229,20 +260,61 @@ def _build(w, d: Path) -> tuple[list[dict], list[dict]]:
             np.savez_compressed(dst, features=z["features"] * np.float16(3), seg_maps=z["seg_maps"])
 
     sd = scene_with("scene_int", int_features)
-    case(shared, "npz-int-features", fit_lang(sd, R), [sd, R, A], sd / "language_features" / frame,
-         "features", "int64", "floats")
+    case(
+        shared,
+        "npz-int-features",
+        fit_lang(sd, R),
+        [sd, R, A],
+        sd / "language_features" / frame,
+        "features",
+        "int64",
+        "floats",
+    )
     sd = scene_with("scene_scaled", scaled_features)
-    case(shared, "npz-non-unit-features", fit_lang(sd, R), [sd, R, A], sd / "language_features" / frame,
-         "features row 0", "L2 norm", "0.01")
+    case(
+        shared,
+        "npz-non-unit-features",
+        fit_lang(sd, R),
+        [sd, R, A],
+        sd / "language_features" / frame,
+        "features row 0",
+        "L2 norm",
+        "0.01",
+    )
 
     # the fit-rgb checkpoint: made by fit-rgb itself, then a tensor dropped or zeroed
     good = d / "made" / "good.ckpt.safetensors"
-    proc = run_genls("fit-rgb", S, "-o", d / "made" / "r.ply", "--iterations", "2", "--sh-degree", "1",
-                     "--save-every", "2", "--checkpoint", good, memory_limit=MEMORY_LIMIT)
+    proc = run_genls(
+        "fit-rgb",
+        S,
+        "-o",
+        d / "made" / "r.ply",
+        "--iterations",
+        "2",
+        "--sh-degree",
+        "1",
+        "--save-every",
+        "2",
+        "--checkpoint",
+        good,
+        memory_limit=MEMORY_LIMIT,
+    )
     assert proc.returncode == 0 and good.is_file(), proc.stderr
+
     def resume(ck, sh_degree=1):
-        return ["fit-rgb", S, "-o", "{out}/r.ply", "--sh-degree", sh_degree, "--iterations", "4", "--resume",
-                "--checkpoint", ck]
+        return [
+            "fit-rgb",
+            S,
+            "-o",
+            "{out}/r.ply",
+            "--sh-degree",
+            sh_degree,
+            "--iterations",
+            "4",
+            "--resume",
+            "--checkpoint",
+            ck,
+        ]
 
     p = inp / "no_sh_dc.ckpt.safetensors"
     checkpoint_without(good, p, drop="param.sh_dc")
@@ -271,21 +343,42 @@ def hostile(lang_world, tmp_path_factory):
         p = run_genls(*c["argv"], memory_limit=MEMORY_LIMIT, env=env, timeout=300)
         results[c["id"]] = _result(p.returncode, p.stdout, p.stderr)
     (d / "cases.json").write_text(json.dumps(shared))
-    full_env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                    COLUMNS="200", **env)
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "bad_input_driver.py"), str(d / "cases.json"),
-                           str(d / "results.json")], capture_output=True, text=True, env=full_env, timeout=600,
-                          preexec_fn=_limit_memory(MEMORY_LIMIT))
+    full_env = dict(
+        os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), COLUMNS="200", **env
+    )
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tests" / "bad_input_driver.py"), str(d / "cases.json"), str(d / "results.json")],
+        capture_output=True,
+        text=True,
+        env=full_env,
+        timeout=600,
+        preexec_fn=_limit_memory(MEMORY_LIMIT),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     for cid, r in json.loads((d / "results.json").read_text()).items():
         results[cid] = _result(r["code"], r["stdout"], r["stderr"])
     return {c["id"]: (c, results[c["id"]], before[c["id"]]) for c in own + shared}
 
 
-CASES = ["ply-count", "ply-huge-scale", "ply-nan-latent", "ply-nan-opacity", "ply-zero-quaternion",
-         f"ae-width-{10 ** 9}", f"ae-width-{2 * 10 ** 6}", "ae-width-4096", "ae-tensor-beyond-file",
-         "npz-rows-fit-lang", "npz-rows-ae-pretrain", "npy-rows-ae-pretrain", "npz-int-features",
-         "npz-non-unit-features", "ckpt-missing-tensor", "ckpt-zero-quaternions", "ckpt-other-sh-degree"]
+CASES = [
+    "ply-count",
+    "ply-huge-scale",
+    "ply-nan-latent",
+    "ply-nan-opacity",
+    "ply-zero-quaternion",
+    f"ae-width-{10**9}",
+    f"ae-width-{2 * 10**6}",
+    "ae-width-4096",
+    "ae-tensor-beyond-file",
+    "npz-rows-fit-lang",
+    "npz-rows-ae-pretrain",
+    "npy-rows-ae-pretrain",
+    "npz-int-features",
+    "npz-non-unit-features",
+    "ckpt-missing-tensor",
+    "ckpt-zero-quaternions",
+    "ckpt-other-sh-degree",
+]
 
 
 def test_every_case_is_listed(hostile):
@@ -303,17 +396,33 @@ def test_hostile_input_is_one_clear_line(hostile, case_id):
 
 # ---------------------------------------------------------------------------- queries in any script
 
-@pytest.mark.parametrize("texts,names", [
-    (["théière", "赤いティーポット"], ["sel_théière.ply", "sel_赤いティーポット.ply"]),
-    (["Crème brûlée / 2"], ["sel.ply"]),
-])
+
+@pytest.mark.parametrize(
+    "texts,names",
+    [
+        (["théière", "赤いティーポット"], ["sel_théière.ply", "sel_赤いティーポット.ply"]),
+        (["Crème brûlée / 2"], ["sel.ply"]),
+    ],
+)
 def test_non_ascii_queries_work(lang_world, tmp_path, texts, names):
     from genls_cli.formats.ply import read_ply
 
     env = {"GENLS_QUERY_CACHE": str(tmp_path / "cache")}
     w = lang_world
-    proc = run_genls("query", w.lang_ply, *texts, "--ae", w.ae_path, *TINY_CLIP, "-o", tmp_path / "sel.ply",
-                     "--threshold", "0", memory_limit=MEMORY_LIMIT, env=env)
+    proc = run_genls(
+        "query",
+        w.lang_ply,
+        *texts,
+        "--ae",
+        w.ae_path,
+        *TINY_CLIP,
+        "-o",
+        tmp_path / "sel.ply",
+        "--threshold",
+        "0",
+        memory_limit=MEMORY_LIMIT,
+        env=env,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["queries"] == texts
@@ -321,13 +430,25 @@ def test_non_ascii_queries_work(lang_world, tmp_path, texts, names):
     for text, name in zip(texts, names):
         path = tmp_path / name
         raw = path.read_bytes()
-        header = raw[:raw.index(b"end_header\n")]
+        header = raw[: raw.index(b"end_header\n")]
         header.decode("ascii")  # PLY headers are ASCII
         assert f"comment genls query={json.dumps(text)}".encode() in header  # JSON \u escapes
         assert read_ply(path).meta["query"] == text
         # genls query reads the selection back (its comment decoded) and writes the same text again
-        again = run_genls("query", path, text, "--ae", w.ae_path, *TINY_CLIP, "-o", tmp_path / f"again_{name}",
-                          "--threshold", "0", memory_limit=MEMORY_LIMIT, env=env)
+        again = run_genls(
+            "query",
+            path,
+            text,
+            "--ae",
+            w.ae_path,
+            *TINY_CLIP,
+            "-o",
+            tmp_path / f"again_{name}",
+            "--threshold",
+            "0",
+            memory_limit=MEMORY_LIMIT,
+            env=env,
+        )
         assert again.returncode == 0, again.stderr
         assert json.loads(again.stdout)["queries"] == [text]
         assert read_ply(tmp_path / f"again_{name}").meta["query"] == text
@@ -348,8 +469,9 @@ def test_slug_keeps_letters_of_any_script():
     assert [slug(t, taken) for t in ("Tea cup", "tea-cup", "tea cup")] == ["tea_cup", "tea_cup_2", "tea_cup_3"]
 
 
-@pytest.mark.parametrize("value", ["plain", "théière", "赤い", '"quoted"', " padded ", "tab\there", "", "a=b",
-                                   "line\nbreak", "\\u00e9"])
+@pytest.mark.parametrize(
+    "value", ["plain", "théière", "赤い", '"quoted"', " padded ", "tab\there", "", "a=b", "line\nbreak", "\\u00e9"]
+)
 def test_meta_values_round_trip(value):
     from genls_cli.formats.ply import decode_meta_value, encode_meta_value
 
@@ -362,6 +484,7 @@ def test_meta_values_round_trip(value):
 
 # ---------------------------------------------------------------------------- the checks in process
 
+
 def test_autoencoder_shapes_from_the_meta_device_match_a_real_module():
     import torch
 
@@ -371,8 +494,9 @@ def test_autoencoder_shapes_from_the_meta_device_match_a_real_module():
         cfg = {"in_dim": 512, "latent_dim": 8, "encoder_dims": [64, 32], "decoder_dims": [32, 64], "norm": norm}
         meta = build_autoencoder(cfg, device="meta").state_dict()
         real = build_autoencoder(cfg).state_dict()
-        assert {k: (tuple(v.shape), v.dtype) for k, v in meta.items()} == \
-               {k: (tuple(v.shape), v.dtype) for k, v in real.items()}
+        assert {k: (tuple(v.shape), v.dtype) for k, v in meta.items()} == {
+            k: (tuple(v.shape), v.dtype) for k, v in real.items()
+        }
         assert all(v.device.type == "meta" for v in meta.values()) and next(iter(real.values())).device.type == "cpu"
     assert torch.get_default_device().type == "cpu"  # the meta context did not leak
 
@@ -391,7 +515,7 @@ def test_safetensors_header_checks(tmp_path):
     bad = tmp_path / "b.safetensors"
     cases = {
         "shorter than": raw[:5],
-        "more than the file": struct.pack("<Q", 10 ** 12) + raw[8:],
+        "more than the file": struct.pack("<Q", 10**12) + raw[8:],
         "not JSON": raw[:8] + b"{" * (len(raw) - 8),
     }
     for needle, data in cases.items():
@@ -433,10 +557,10 @@ def test_npz_member_checks(tmp_path):
     npz_with_shape(src, dst, "x", (4, 3))
     data = bytearray(dst.read_bytes())
     entry = data.index(b"PK\x01\x02")
-    while data[entry + 46:entry + 51] != b"x.npy":
+    while data[entry + 46 : entry + 51] != b"x.npy":
         entry = data.index(b"PK\x01\x02", entry + 4)
-    compressed = struct.unpack("<I", data[entry + 20:entry + 24])[0]
-    data[entry + 24:entry + 28] = struct.pack("<I", compressed * 2000)
+    compressed = struct.unpack("<I", data[entry + 20 : entry + 24])[0]
+    data[entry + 24 : entry + 28] = struct.pack("<I", compressed * 2000)
     dst.write_bytes(bytes(data))
     with pytest.raises(GenlsError, match="more than its"):
         npz_headers(dst, spec)
@@ -446,14 +570,29 @@ def test_ascii_ply_counts_are_checked(tmp_path):
     from genls_cli.errors import GenlsError
     from genls_cli.formats.ply import read_ply
 
-    names = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
-             "rot_0", "rot_1", "rot_2", "rot_3"]
+    names = [
+        "x",
+        "y",
+        "z",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     body = "\n".join(" ".join(["0"] * 10 + ["1", "0", "0", "0"]) for _ in range(2)) + "\n"
-    head = "ply\nformat ascii 1.0\nelement vertex {}\n" + "".join(f"property float {n}\n" for n in names) + \
-        "end_header\n"
+    head = (
+        "ply\nformat ascii 1.0\nelement vertex {}\n" + "".join(f"property float {n}\n" for n in names) + "end_header\n"
+    )
     p = tmp_path / "a.ply"
     p.write_text(head.format(2) + body)
     assert read_ply(p).num == 2
-    p.write_text(head.format(10 ** 9) + body)
+    p.write_text(head.format(10**9) + body)
     with pytest.raises(GenlsError, match="1000000000 vertex elements"):
         read_ply(p)

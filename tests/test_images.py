@@ -59,11 +59,15 @@ def _cloud(sha=None, lang=True):
     from genls_cli.formats.ply import GaussianCloud
 
     n = 4
-    return GaussianCloud(means=np.zeros((n, 3), np.float32), sh=np.zeros((n, 1, 3), np.float32),
-                         opacity_logits=np.zeros(n, np.float32), log_scales=np.zeros((n, 3), np.float32),
-                         quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
-                         lang={"m": np.ones((n, 3), np.float32)} if lang else {},
-                         meta={"ae_sha256": sha} if sha else {})
+    return GaussianCloud(
+        means=np.zeros((n, 3), np.float32),
+        sh=np.zeros((n, 1, 3), np.float32),
+        opacity_logits=np.zeros(n, np.float32),
+        log_scales=np.zeros((n, 3), np.float32),
+        quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+        lang={"m": np.ones((n, 3), np.float32)} if lang else {},
+        meta={"ae_sha256": sha} if sha else {},
+    )
 
 
 def test_check_autoencoder_is_the_one_check_of_load_field_and_pca_viz(tmp_path):

@@ -17,11 +17,11 @@ from genls_cli.fitting.lang_gradient import GradientFitter, masked_losses
 from genls_cli.fitting.lang_targets import FrozenGeometry, ViewTargets
 from genls_cli.fitting.lift import lift_sums
 from genls_cli.formats.ply import read_ply
-from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps
 from genls_cli.query.cache import build_cache, scores
-from genls_cli.query.selection import gaussian_relevancy
 from genls_cli.query.outputs import localization_point
+from genls_cli.query.relevancy import CANONICAL_PHRASES
+from genls_cli.query.selection import gaussian_relevancy
 from genls_cli.scenes import make_camera
 from genls_cli.splats import Gaussians
 
@@ -32,10 +32,14 @@ CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]
 def random_gaussians(n: int, seed: int = 0) -> Gaussians:
     g = torch.Generator().manual_seed(seed)
     means = torch.rand(n, 3, generator=g) * torch.tensor([1.6, 1.2, 0.6]) - torch.tensor([0.8, 0.6, 0.3])
-    return Gaussians(means=means, sh_dc=torch.zeros(n, 1, 3), sh_rest=torch.zeros(n, 0, 3),
-                     opacity_logits=torch.randn(n, generator=g),
-                     log_scales=torch.log(0.05 + 0.1 * torch.rand(n, 3, generator=g)),
-                     quats=torch.randn(n, 4, generator=g))
+    return Gaussians(
+        means=means,
+        sh_dc=torch.zeros(n, 1, 3),
+        sh_rest=torch.zeros(n, 0, 3),
+        opacity_logits=torch.randn(n, generator=g),
+        log_scales=torch.log(0.05 + 0.1 * torch.rand(n, 3, generator=g)),
+        quats=torch.randn(n, 4, generator=g),
+    )
 
 
 def camera_at(z: float, x: float, width: int, height: int):
@@ -46,6 +50,7 @@ def camera_at(z: float, x: float, width: int, height: int):
 
 
 # ---------------------------------------------------------------------------- lift
+
 
 def test_lift_sums_equal_a_direct_computation_of_the_weights():
     """Σ_p w_ip·target_p, Σ_p w_ip·mask_p and Σ_p w_ip from one backward, against the weights
@@ -89,9 +94,14 @@ def test_gradient_and_lift_agree_on_separated_gaussians():
     W, H, k = 40, 20, 4
     centres = torch.tensor([[-0.6, 0.0, 0.0], [0.0, 0.0, 0.0], [0.6, 0.0, 0.0]])
     n = len(centres)
-    g = Gaussians(means=centres, sh_dc=torch.zeros(n, 1, 3), sh_rest=torch.zeros(n, 0, 3),
-                  opacity_logits=torch.full((n,), 4.0), log_scales=torch.full((n, 3), math.log(0.06)),
-                  quats=torch.tensor([[1.0, 0, 0, 0]] * n))
+    g = Gaussians(
+        means=centres,
+        sh_dc=torch.zeros(n, 1, 3),
+        sh_rest=torch.zeros(n, 0, 3),
+        opacity_logits=torch.full((n,), 4.0),
+        log_scales=torch.full((n, 3), math.log(0.06)),
+        quats=torch.tensor([[1.0, 0, 0, 0]] * n),
+    )
     cam = camera_at(2.0, 0.0, W, H)
     latents = torch.nn.functional.normalize(torch.tensor([[1.0, 0.2, 0, 0], [0, 1.0, 0.5, 0], [0.1, 0, 0, 1.0]]), dim=1)
     seg = torch.full((1, H, W), -1, dtype=torch.int32)
@@ -132,6 +142,7 @@ def test_masked_losses_use_covered_pixels_only():
 
 # ---------------------------------------------------------------------------- the relevancy rule
 
+
 def test_relevancy_is_lerfs_min_over_pairwise_softmax():
     rng = np.random.default_rng(0)
     unit = lambda a: a / np.linalg.norm(a, axis=-1, keepdims=True)  # noqa: E731
@@ -141,8 +152,9 @@ def test_relevancy_is_lerfs_min_over_pairwise_softmax():
         got = q.scores(feats.astype(np.float32))
         for qi in range(3):
             others = [neg[j] for j in range(4)] + ([pos[j] for j in range(3) if j != qi] if compete else [])
-            pairs = [np.exp(10 * feats @ pos[qi]) / (np.exp(10 * feats @ pos[qi]) + np.exp(10 * feats @ o))
-                     for o in others]
+            pairs = [
+                np.exp(10 * feats @ pos[qi]) / (np.exp(10 * feats @ pos[qi]) + np.exp(10 * feats @ o)) for o in others
+            ]
             np.testing.assert_allclose(got[:, qi], np.min(pairs, axis=0), rtol=1e-5, atol=1e-6)
     # a text given twice does not compete with itself
     twice = queries_from_embeddings(["a", "b", "c", "a"], np.vstack([pos, pos[:1]]), neg, compete=True)
@@ -173,9 +185,11 @@ def test_localization_is_the_argmax_of_the_30x30_mean():
 
 # ---------------------------------------------------------------------------- acceptance
 
+
 def _report(scores) -> str:
-    return "\n".join(f"  {s.name:16s} {s.level}  IoU {s.iou:.3f}  ({s.pixels} px, mean width {s.width:.1f} px)"
-                     for s in scores)
+    return "\n".join(
+        f"  {s.name:16s} {s.level}  IoU {s.iou:.3f}  ({s.pixels} px, mean width {s.width:.1f} px)" for s in scores
+    )
 
 
 THIN = 2.0  # px of effective width 2·area/perimeter; see test_queries_select_each_entity_on_heldout_views
@@ -227,7 +241,7 @@ def test_canonical_phrases_alone_suffice_where_the_embedding_separates_names(lan
         emb = w.embed(w.levels[lv])
         ideal = queries_from_embeddings(w.levels[lv], emb, canon).scores(emb)  # rows: pixel's true name
         for i, name in enumerate(w.levels[lv]):
-            others = np.concatenate([ideal[:i, i], ideal[i + 1:, i]])
+            others = np.concatenate([ideal[:i, i], ideal[i + 1 :, i]])
             if others.size == 0 or float(others.max()) < 0.5:
                 separable.add((name, lv))
     print("\n" + _report(scores), "\n  separable:", sorted(separable))
@@ -257,8 +271,10 @@ def test_3d_selection_finds_each_entitys_gaussians(lang_world):
             precision = (labels[sel, li] == e).mean()
             recall = sel[mine].mean()
             share_known = sel.sum() / (rel[lv][:, w.names.index(name)] > 0.5).sum()
-            print(f"  {name:16s} {lv}: {sel.sum():5d} selected with ground truth ({share_known:.0%}), "
-                  f"precision {precision:.3f}, recall {recall:.3f}")
+            print(
+                f"  {name:16s} {lv}: {sel.sum():5d} selected with ground truth ({share_known:.0%}), "
+                f"precision {precision:.3f}, recall {recall:.3f}"
+            )
             assert share_known > 0.6 and precision >= 0.9 and recall >= 0.8, (name, lv, precision, recall)
 
 
@@ -290,13 +306,15 @@ def test_cached_features_give_exact_selections_and_bounded_scores(lang_world):
 
 # ---------------------------------------------------------------------------- fit-lang CLI
 
+
 def test_fit_lang_cli_writes_latents_header_and_report(lang_world, tmp_path):
     from genls_cli.models.autoencoder import autoencoder_sha256
 
     w = lang_world
     out = tmp_path / "lang.ply"
-    proc = run_genls("fit-lang", w.scene_dir, w.rgb_ply, "--ae", w.ae_path, "-o", out, "--prune-unseen", "--json",
-                     env=ENV)
+    proc = run_genls(
+        "fit-lang", w.scene_dir, w.rgb_ply, "--ae", w.ae_path, "-o", out, "--prune-unseen", "--json", env=ENV
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     cloud, ref = read_ply(out), read_ply(w.lang_ply)
@@ -330,8 +348,21 @@ def test_gradient_fitting_reaches_lifts_iou(lang_world, tmp_path):
 
     w = lang_world
     out = tmp_path / "grad.ply"
-    proc = run_genls("fit-lang", w.scene_dir, w.rgb_ply, "--ae", w.ae_path, "-o", out, "--method", "gradient",
-                     "--iterations", "120", "--json", env=ENV)
+    proc = run_genls(
+        "fit-lang",
+        w.scene_dir,
+        w.rgb_ply,
+        "--ae",
+        w.ae_path,
+        "-o",
+        out,
+        "--method",
+        "gradient",
+        "--iterations",
+        "120",
+        "--json",
+        env=ENV,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["method"] == "gradient" and doc["iterations"] == 120 and read_ply(out).meta["lang_method"] == "gradient"
@@ -360,13 +391,26 @@ def test_fit_lang_names_missing_feature_files(lang_world, tmp_path):
 
 # ---------------------------------------------------------------------------- query CLI
 
+
 def test_query_cli_3d_writes_the_selection_and_a_summary(lang_world, tmp_path):
     w = lang_world
     texts = ["white teapot"] + [n for n in w.names if n != "white teapot"]
     out = tmp_path / "sel.ply"
     env = {**ENV, "GENLS_QUERY_CACHE": str(tmp_path / "cache")}
-    proc = run_genls("query", w.lang_ply, texts[0], "--ae", w.ae_path, *CLIP, "--compete", "--stdin", "-o", out,
-                     input="\n" + "\n".join(texts[1:]) + "\n", env=env)
+    proc = run_genls(
+        "query",
+        w.lang_ply,
+        texts[0],
+        "--ae",
+        w.ae_path,
+        *CLIP,
+        "--compete",
+        "--stdin",
+        "-o",
+        out,
+        input="\n" + "\n".join(texts[1:]) + "\n",
+        env=env,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["queries"] == texts and doc["compete"] and doc["negatives"] == list(CANONICAL_PHRASES)
@@ -402,8 +446,23 @@ def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):
     w = lang_world
     cam = w.test_cams[1]
     texts = list(w.names)
-    proc = run_genls("query", w.lang_ply, *texts, "--ae", w.ae_path, *CLIP, "--compete", "--scene", w.scene_dir,
-                     "--views", cam.stem, "--out-dir", tmp_path / "q", "--json", env=ENV)
+    proc = run_genls(
+        "query",
+        w.lang_ply,
+        *texts,
+        "--ae",
+        w.ae_path,
+        *CLIP,
+        "--compete",
+        "--scene",
+        w.scene_dir,
+        "--views",
+        cam.stem,
+        "--out-dir",
+        tmp_path / "q",
+        "--json",
+        env=ENV,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert json.loads((tmp_path / "q" / "query.json").read_text())["views"] == doc["views"]
@@ -426,7 +485,7 @@ def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):
             x, y = (int(c) for c in q["point"])
             visible = (ids[1] == e).sum()
             if visible >= 100:
-                near = ids[1][max(0, y - 3):y + 4, max(0, x - 3):x + 4]
+                near = ids[1][max(0, y - 3) : y + 4, max(0, x - 3) : x + 4]
                 assert (near == e).any(), (q["query"], q["point"])
 
 

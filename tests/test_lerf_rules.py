@@ -20,7 +20,7 @@ from genls_cli.evaluation.lerf import lerf_iou
 from genls_cli.evaluation.paper import aggregate, render_markdown, write_csv
 from genls_cli.evaluation.run import evaluate_lerf
 from genls_cli.formats.labels import LabelFrame, LabelObject, read_lerf_labels
-from genls_cli.query.relevancy import CANONICAL_PHRASES, MAP_RULES, Maps, MapRules, embed_texts
+from genls_cli.query.relevancy import CANONICAL_PHRASES, MAP_RULES, MapRules, Maps, embed_texts
 from genls_cli.scenes import Camera
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -43,16 +43,24 @@ def write_label(path: Path, objects: list[dict], w: int = 16, h: int = 12, name:
 
 # ---------------------------------------------------------------------------- short polygons
 
-@pytest.mark.parametrize("points", [
-    [[3.7, 2.2]],                           # one vertex: its pixel
-    [[1.2, 1.9], [13.8, 9.4]],              # two vertices: the segment between them
-    [[14.9, 0.5], [2.1, 10.99]],            # a segment the other way
-    [[5.5, 5.5], [5.9, 5.1]],               # two vertices on the same pixel
-    [[1, 1], [10, 2], [6, 9]],              # a triangle (unchanged rule)
-])
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        [[3.7, 2.2]],  # one vertex: its pixel
+        [[1.2, 1.9], [13.8, 9.4]],  # two vertices: the segment between them
+        [[14.9, 0.5], [2.1, 10.99]],  # a segment the other way
+        [[5.5, 5.5], [5.9, 5.1]],  # two vertices on the same pixel
+        [[1, 1], [10, 2], [6, 9]],  # a triangle (unchanged rule)
+    ],
+)
 def test_short_polygons_are_drawn_as_langsplat_draws_them(tmp_path, points):
-    f = read_lerf_labels(write_label(tmp_path / "label" / "frame_00001.json",
-                                     [{"category": "cup", "bbox": [0, 0, 15, 11], "segmentation": points}]).parent)[0]
+    f = read_lerf_labels(
+        write_label(
+            tmp_path / "label" / "frame_00001.json",
+            [{"category": "cup", "bbox": [0, 0, 15, 11], "segmentation": points}],
+        ).parent
+    )[0]
     ref = polygon_to_mask((12, 16), points).astype(bool)
     got = f.mask("cup")
     assert got.any() and np.array_equal(got, ref)
@@ -61,10 +69,12 @@ def test_short_polygons_are_drawn_as_langsplat_draws_them(tmp_path, points):
 
 
 def test_a_category_mask_is_the_union_of_short_and_long_polygons():
-    objs = [LabelObject("cup", (0, 0, 9, 9), np.array([[2.5, 3.5]])),
-            LabelObject("cup", (0, 0, 9, 9), np.array([[0.0, 8.0], [9.0, 8.0]])),
-            LabelObject("cup", (0, 0, 9, 9), np.array([[5.0, 0.0], [9.0, 0.0], [9.0, 4.0]])),
-            LabelObject("cup", (0, 0, 9, 9), np.zeros((0, 2)))]  # no vertex: draws nothing
+    objs = [
+        LabelObject("cup", (0, 0, 9, 9), np.array([[2.5, 3.5]])),
+        LabelObject("cup", (0, 0, 9, 9), np.array([[0.0, 8.0], [9.0, 8.0]])),
+        LabelObject("cup", (0, 0, 9, 9), np.array([[5.0, 0.0], [9.0, 0.0], [9.0, 4.0]])),
+        LabelObject("cup", (0, 0, 9, 9), np.zeros((0, 2))),
+    ]  # no vertex: draws nothing
     f = LabelFrame("frame_00001.jpg", 10, 10, objs)
     ref = np.zeros((10, 10), np.uint8)
     for o in objs[:3]:
@@ -73,6 +83,7 @@ def test_a_category_mask_is_the_union_of_short_and_long_polygons():
 
 
 # ---------------------------------------------------------------------------- unscorable labels
+
 
 class MapScorer:
     """Hand-made relevancy maps per label text, in place of a rendered field (the input of the
@@ -90,7 +101,7 @@ class MapScorer:
 def blob(h, w, y0, y1, x0, x1) -> np.ndarray:
     m = np.full((h, w), 0.3, np.float32)
     m[y0:y1, x0:x1] = 0.9
-    m[y0 + 1:y1 - 1, x0 + 1:x1 - 1] = 0.95
+    m[y0 + 1 : y1 - 1, x0 + 1 : x1 - 1] = 0.95
     return m
 
 
@@ -98,20 +109,25 @@ def test_labels_with_a_nan_box_or_vertex_are_skipped_and_named(tmp_path):
     h, w = 24, 32
     cup = {"category": "cup", "bbox": [4, 4, 12, 12], "segmentation": [[4, 4], [12, 4], [12, 12], [4, 12]]}
     # the same object twice, once with a NaN vertex: before, the NaN became INT32_MIN and moved the mask
-    plate = [{"category": "plate", "bbox": [16, 10, 28, 20], "segmentation": [[16, 10], [28, 10], [28, 20], [16, 20]]},
-             {"category": "plate", "bbox": [16, 10, 28, 20], "segmentation": [[16, 10], [float("nan"), 10], [28, 20]]}]
+    plate = [
+        {"category": "plate", "bbox": [16, 10, 28, 20], "segmentation": [[16, 10], [28, 10], [28, 20], [16, 20]]},
+        {"category": "plate", "bbox": [16, 10, 28, 20], "segmentation": [[16, 10], [float("nan"), 10], [28, 20]]},
+    ]
     lamp = {"category": "lamp", "bbox": [1, float("nan"), 6, 6], "segmentation": [[1, 1], [6, 1], [6, 6]]}
     path = write_label(tmp_path / "label" / "frame_00001.json", [cup, *plate, lamp], w, h)
     frames = read_lerf_labels(path.parent)
     cams = [Camera("frame_00001.jpg", Path("frame_00001.jpg"), np.eye(4), np.eye(3), w, h)]
-    scorer = MapScorer({"cup": blob(h, w, 5, 12, 5, 12), "plate": blob(h, w, 10, 20, 16, 28),
-                        "lamp": blob(h, w, 1, 6, 1, 6)})
+    scorer = MapScorer(
+        {"cup": blob(h, w, 5, 12, 5, 12), "plate": blob(h, w, 10, 20, 16, 28), "lamp": blob(h, w, 1, 6, 1, 6)}
+    )
     doc = evaluate_lerf(scorer, frames, cams, skip_missing=False)
     assert [p["label"] for p in doc["pairs"]] == ["cup"]
     skipped = {s["label"]: s for s in doc["skipped"]}
     assert set(skipped) == {"plate", "lamp"}
     assert all(s["file"] == str(path) and s["frame"] == "frame_00001.jpg" for s in skipped.values())
-    assert "object 2 of 2: polygon vertex 2" in skipped["plate"]["reason"] and "not finite" in skipped["plate"]["reason"]
+    assert (
+        "object 2 of 2: polygon vertex 2" in skipped["plate"]["reason"] and "not finite" in skipped["plate"]["reason"]
+    )
     assert "bbox" in skipped["lamp"]["reason"] and "not finite" in skipped["lamp"]["reason"]
     # the scored pair is exactly what it is alone
     gt = torch.from_numpy(polygon_to_mask((h, w), cup["segmentation"]).astype(bool))
@@ -125,6 +141,7 @@ def test_labels_with_a_nan_box_or_vertex_are_skipped_and_named(tmp_path):
 
 
 # ---------------------------------------------------------------------------- --maps rules
+
 
 def _numpy_decoder(ae: torch.nn.Module, z: np.ndarray) -> np.ndarray:
     """The decoder MLP (Linear / ReLU) in float32 numpy, output L2-normalised as LangSplat does."""
@@ -153,7 +170,7 @@ def _langsplat_relevancy(embed: np.ndarray, pos: np.ndarray, neg: np.ndarray) ->
     probability; (P, Q) float32."""
     out = []
     for q in range(len(pos)):
-        p = np.concatenate([pos[q:q + 1], neg])
+        p = np.concatenate([pos[q : q + 1], neg])
         dots = embed @ p.T  # (P, 1 + M)
         sims = np.stack([np.repeat(dots[:, :1], len(neg), 1), dots[:, 1:]], -1) * 10.0
         e = np.exp(sims - sims.max(-1, keepdims=True))
@@ -184,10 +201,15 @@ def tiny_field(tmp_path_factory):
     lang["s"][::4] = 0  # no language at s for every fourth Gaussian
     quats = np.zeros((n, 4), np.float32)
     quats[:, 0] = 1
-    cloud = GaussianCloud(means=means, sh=np.zeros((n, 1, 3), np.float32),
-                          opacity_logits=np.log(op / (1 - op)).astype(np.float32),
-                          log_scales=np.full((n, 3), np.log(0.12), np.float32), quats=quats, lang=lang,
-                          meta={"ae_sha256": sha})
+    cloud = GaussianCloud(
+        means=means,
+        sh=np.zeros((n, 1, 3), np.float32),
+        opacity_logits=np.log(op / (1 - op)).astype(np.float32),
+        log_scales=np.full((n, 3), np.log(0.12), np.float32),
+        quats=quats,
+        lang=lang,
+        meta={"ae_sha256": sha},
+    )
     write_ply(root / "f.ply", cloud)
     field = load_field(root / "f.ply", root / "ae.safetensors")
     K = np.array([[14.0, 0, 12], [0, 14.0, 9], [0, 0, 1]])
@@ -244,7 +266,7 @@ def test_langsplat_text_embeddings_are_normalised_in_fp16():
     texts = ["red teapot", "object", "a very long query about a chair"]
     e16 = embed_texts(clip16, texts, "float16")
     ref = _langsplat_text(clip16, texts)
-    np.testing.assert_allclose(e16, ref, rtol=2.0 ** -10, atol=0)  # at most one fp16 ulp (norm rounding)
+    np.testing.assert_allclose(e16, ref, rtol=2.0**-10, atol=0)  # at most one fp16 ulp (norm rounding)
     assert np.array_equal(e16, e16.astype(np.float16).astype(np.float32))  # fp16 values, widened
     e32 = embed_texts(clip16, texts, "float32")
     assert np.allclose(np.linalg.norm(e32, axis=1), 1, atol=1e-6) and not np.array_equal(e16, e32)
@@ -257,17 +279,26 @@ def test_map_rules_table_names_every_choice():
 
 # ---------------------------------------------------------------------------- per scene and pooled
 
+
 def test_localization_is_reported_per_scene_and_pooled(tmp_path):
     # scene a: 3 hits of 4 queries, IoU 0.5 over 4; scene b: 9 hits of 10, IoU 0.8 over 8 (two unscored)
-    docs = [{"scene": "a", "protocol": "lerf", "summary": {"localization": 3 / 4, "hits": 3, "pairs": 4,
-                                                            "iou": 0.5, "iou_pairs": 4}},
-            {"scene": "b", "protocol": "lerf", "summary": {"localization": 9 / 10, "hits": 9, "pairs": 10,
-                                                            "iou": 0.8, "iou_pairs": 8}}]
+    docs = [
+        {
+            "scene": "a",
+            "protocol": "lerf",
+            "summary": {"localization": 3 / 4, "hits": 3, "pairs": 4, "iou": 0.5, "iou_pairs": 4},
+        },
+        {
+            "scene": "b",
+            "protocol": "lerf",
+            "summary": {"localization": 9 / 10, "hits": 9, "pairs": 10, "iou": 0.8, "iou_pairs": 8},
+        },
+    ]
     agg = aggregate(docs)
     loc = {r["scene"]: r for r in agg["lerf"]["tables"]["localization"]}
     assert loc["a"]["queries"] == 4 and loc["b"]["queries"] == 10
-    assert loc["mean"]["genls"] == pytest.approx((75.0 + 90.0) / 2)          # 82.5
-    assert loc["pooled"]["genls"] == pytest.approx(100.0 * 12 / 14)           # 85.71
+    assert loc["mean"]["genls"] == pytest.approx((75.0 + 90.0) / 2)  # 82.5
+    assert loc["pooled"]["genls"] == pytest.approx(100.0 * 12 / 14)  # 85.71
     assert loc["pooled"]["queries"] == 14 and loc["pooled"]["LangSplat"] is None
     iou = {r["scene"]: r for r in agg["lerf"]["tables"]["iou"]}
     assert iou["mean"]["genls"] == pytest.approx(65.0)

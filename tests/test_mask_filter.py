@@ -54,13 +54,15 @@ def reference_keep(masks: np.ndarray, scores, iou_thr=0.8, score_thr=0.7, inner_
 
 
 def run(masks: np.ndarray, scores, method="auto", **kw) -> list[int]:
-    keep = mask_filter(torch.from_numpy(np.asarray(masks, bool)), torch.tensor(scores, dtype=torch.float64),
-                       method=method, **kw)
+    keep = mask_filter(
+        torch.from_numpy(np.asarray(masks, bool)), torch.tensor(scores, dtype=torch.float64), method=method, **kw
+    )
     assert keep.dtype == torch.int64
     return keep.tolist()
 
 
 # ---------------------------------------------------------------------------- hand-made cases
+
 
 def rect(h, w, y0, y1, x0, x1):
     m = np.zeros((h, w), bool)
@@ -170,6 +172,7 @@ def test_blob_masks_like_sam_output():
 
 
 # ---------------------------------------------------------------------------- property test
+
 
 @st.composite
 def mask_sets(draw):

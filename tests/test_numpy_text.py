@@ -9,10 +9,26 @@ import pytest
 from genls_cli.models.clip import ClipEncoder, load_clip
 from genls_cli.models.numpy_text import ClipTokenizer, NumpyTextTower, export_text_tower, merges_file, tower_arrays
 
-TEXTS = ["red teapot", "Ramen BOWL", "a photo of a ramen bowl on a wooden table", "über-cool café's 3rd mug",
-         "naïve  crêpes\tand\nwaffles", "&amp; &lt;b&gt; html", "it's they're we've I'm you'll he'd", "😀 🍜 emoji",
-         "<end_of_text> inside", "<start_of_text>", "1234567 digits", "snake_case-and.dots", "   ", "",
-         "word " * 120, "日本語のテキスト", "Ελληνικά κείμενα", "ﬁ ligature and ½"]
+TEXTS = [
+    "red teapot",
+    "Ramen BOWL",
+    "a photo of a ramen bowl on a wooden table",
+    "über-cool café's 3rd mug",
+    "naïve  crêpes\tand\nwaffles",
+    "&amp; &lt;b&gt; html",
+    "it's they're we've I'm you'll he'd",
+    "😀 🍜 emoji",
+    "<end_of_text> inside",
+    "<start_of_text>",
+    "1234567 digits",
+    "snake_case-and.dots",
+    "   ",
+    "",
+    "word " * 120,
+    "日本語のテキスト",
+    "Ελληνικά κείμενα",
+    "ﬁ ligature and ½",
+]
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +43,7 @@ def test_tokenizer_gives_open_clips_tokens(tiny_clip):
     for row, text in zip(theirs, TEXTS):
         ids = mine.ids(text)
         assert len(ids) <= 77 and ids[0] == mine.start and ids[-1] == mine.end
-        assert list(row[:len(ids)]) == ids and not row[len(ids):].any(), text
+        assert list(row[: len(ids)]) == ids and not row[len(ids) :].any(), text
 
 
 @pytest.mark.parametrize("quick_gelu", [False, True], ids=["gelu", "quick-gelu"])
@@ -41,9 +57,18 @@ def test_numpy_tower_gives_open_clips_embeddings(tiny_clip, tmp_path, quick_gelu
 
         torch.manual_seed(1)
         model = open_clip.create_model("genls-tiny", pretrained=None, force_quick_gelu=True).eval()
-        clip = ClipEncoder(model=model, tokenizer=tiny_clip.tokenizer, name="genls-tiny", pretrained=None,
-                           device="cpu", dtype=torch.float32, dim=512, image_size=224, mean=tiny_clip.mean,
-                           std=tiny_clip.std)
+        clip = ClipEncoder(
+            model=model,
+            tokenizer=tiny_clip.tokenizer,
+            name="genls-tiny",
+            pretrained=None,
+            device="cpu",
+            dtype=torch.float32,
+            dim=512,
+            image_size=224,
+            mean=tiny_clip.mean,
+            std=tiny_clip.std,
+        )
     assert export_text_tower(clip, tmp_path / "tower")
     tower = NumpyTextTower.load(tmp_path / "tower")
     assert tower.meta["act"] == ("quick_gelu" if quick_gelu else "gelu")
@@ -77,8 +102,7 @@ def test_a_tower_the_numpy_encoder_does_not_reproduce_is_not_written(tiny_clip, 
     assert not any(tmp_path.iterdir())
 
 
-def test_the_text_store_encodes_new_texts_with_the_stored_tower_and_never_loads_clip(tiny_clip, tmp_path,
-                                                                                     monkeypatch):
+def test_the_text_store_encodes_new_texts_with_the_stored_tower_and_never_loads_clip(tiny_clip, tmp_path, monkeypatch):
     """Once a CLIP load has stored the tower, a new text is encoded by numpy: no CLIP load, no
     child process, open_clip's embedding to 1e-5; without a tower (or for fp16) CLIP is loaded."""
     import subprocess

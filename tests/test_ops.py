@@ -3,14 +3,13 @@ differences and hand-computed cases, bad inputs, and the CUDA build."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
 
 from genls_cli.ops import RasterOutput, check_inputs, kernels, rasterize, torch_backend
-from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.ops import constants as C
+from genls_cli.ops.build import load_cpu_kernels, load_cuda_kernels, nvcc_available
 from genls_cli.selfcheck.workloads import garden_npz, random_scene
 from genls_cli.selfcheck.workloads import test_camera as camera
 
@@ -18,14 +17,17 @@ CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")
 
 
-def rasterize_with(mod, means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
-                   antialias=False):
+def rasterize_with(
+    mod, means, quats, scales, opacities, features, viewmat, K, width, height, background=None, antialias=False
+):
     """What ``rasterize`` does for a kernel backend, with the kernel module given: the host emulation of
     the CUDA sources (tests/cuda_emu) has no backend name."""
-    means2d, conics, depths, radii, opac = kernels.project(mod, means, quats, scales, opacities, viewmat.float(),
-                                                          K.float(), width, height, antialias)
-    image, alpha = kernels.rasterize_pixels(mod, means2d, conics, opac, features, background, radii, depths,
-                                            width, height)
+    means2d, conics, depths, radii, opac = kernels.project(
+        mod, means, quats, scales, opacities, viewmat.float(), K.float(), width, height, antialias
+    )
+    image, alpha = kernels.rasterize_pixels(
+        mod, means2d, conics, opac, features, background, radii, depths, width, height
+    )
     return RasterOutput(image, alpha, radii, means2d, depths, conics, opac, "module")
 
 
@@ -50,8 +52,13 @@ def grads_of(backend, scene, viewmat, K, width, height, background=None, antiali
     loss.backward()
     grads = [t.grad for t in ins] + ([bg.grad] if bg is not None else [])
     if device != "cpu":
-        out = RasterOutput(*[getattr(out, f).detach().cpu() for f in ("image", "alpha", "radii", "means2d", "depths",
-                                                                      "conics", "opacities")], out.backend)
+        out = RasterOutput(
+            *[
+                getattr(out, f).detach().cpu()
+                for f in ("image", "alpha", "radii", "means2d", "depths", "conics", "opacities")
+            ],
+            out.backend,
+        )
         grads = [None if t is None else t.cpu() for t in grads]
     return out, grads
 
@@ -63,10 +70,13 @@ def assert_grad_close(a, b, name, rtol=1e-3):
         assert b.abs().max().item() == 0, name
         return
     assert ((a - b).norm() / a.norm()).item() < rtol, f"{name}: rel L2 {((a - b).norm() / a.norm()).item():.2e}"
-    assert (a - b).abs().max().item() <= rtol * scale, f"{name}: max abs {(a - b).abs().max().item():.2e} vs {scale:.2e}"
+    assert (a - b).abs().max().item() <= rtol * scale, (
+        f"{name}: max abs {(a - b).abs().max().item():.2e} vs {scale:.2e}"
+    )
 
 
 # ---------------------------------------------------------------------------- cpu vs torch
+
 
 @needs_cpu
 # 16: channel-major buffers both ways; 19: pixel-major backward with a scalar channel tail; 37 and
@@ -124,8 +134,7 @@ def test_garden_stagewise_exact_and_end_to_end(garden_path):
     a = [t.clone().requires_grad_(True) for t in inputs]
     b = [t.clone().requires_grad_(True) for t in inputs]
     img_t, alpha_t = torch_backend.rasterize_pixels(*a, None, ref.radii, ref.depths.detach(), width, height)
-    img_c, alpha_c = kernels.rasterize_pixels(CPU, *b, None, ref.radii, ref.depths.detach().contiguous(),
-                                              width, height)
+    img_c, alpha_c = kernels.rasterize_pixels(CPU, *b, None, ref.radii, ref.depths.detach().contiguous(), width, height)
     assert (img_t - img_c).abs().max().item() < 1e-5
     assert (alpha_t - alpha_c).abs().max().item() < 1e-5
     w = torch.rand(img_t.shape, generator=torch.Generator().manual_seed(3))
@@ -146,6 +155,7 @@ def test_garden_stagewise_exact_and_end_to_end(garden_path):
 
 # ---------------------------------------------------------------------------- the reference itself
 
+
 def test_torch_backend_matches_finite_differences():
     torch.manual_seed(0)
     width = height = 8
@@ -158,13 +168,20 @@ def test_torch_backend_matches_finite_differences():
     feats = torch.randn(3, 2, dtype=torch.float64)
     bg = torch.tensor([0.3, -0.2], dtype=torch.float64)
     for antialias in (False, True):
+
         def f(m, q, s, o, c, b):
-            out = rasterize(m, q, s, o, c, viewmat, K, width, height, background=b, backend="torch",
-                            antialias=antialias)
+            out = rasterize(
+                m, q, s, o, c, viewmat, K, width, height, background=b, backend="torch", antialias=antialias
+            )
             return out.image, out.alpha
 
-        assert torch.autograd.gradcheck(f, [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, feats, bg)],
-                                        eps=1e-6, atol=1e-6, rtol=1e-4)
+        assert torch.autograd.gradcheck(
+            f,
+            [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, feats, bg)],
+            eps=1e-6,
+            atol=1e-6,
+            rtol=1e-4,
+        )
 
 
 def composite_by_hand(alphas, colors, background):
@@ -248,8 +265,17 @@ def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
     where the inputs enter, not per render."""
     viewmat, K = camera(10, 10)
     means, quats, scales, opac, feats = random_scene(n=5, channels=3, mix=False)
-    good = dict(means=means, quats=quats, scales=scales, opacities=opac, features=feats, viewmat=viewmat, K=K,
-                width=10, height=10)
+    good = dict(
+        means=means,
+        quats=quats,
+        scales=scales,
+        opacities=opac,
+        features=feats,
+        viewmat=viewmat,
+        K=K,
+        width=10,
+        height=10,
+    )
     shape_cases = [
         (dict(quats=quats[:4]), "quats"),
         (dict(scales=scales[:, :2]), "scales"),
@@ -272,8 +298,19 @@ def test_bad_inputs_raise_value_errors_naming_the_argument(backend):
 
     def call(fn, change, **kw):
         a = {**good, **change}
-        return fn(a["means"], a["quats"], a["scales"], a["opacities"], a["features"], a["viewmat"], a["K"],
-                  a["width"], a["height"], background=a.get("background"), **kw)
+        return fn(
+            a["means"],
+            a["quats"],
+            a["scales"],
+            a["opacities"],
+            a["features"],
+            a["viewmat"],
+            a["K"],
+            a["width"],
+            a["height"],
+            background=a.get("background"),
+            **kw,
+        )
 
     for change, needle in shape_cases:
         with pytest.raises(ValueError, match=needle):
@@ -315,7 +352,7 @@ def test_genls_exp_is_accurate():
     x = torch.linspace(-87, 0, 200_001)
     y = torch_backend._exp(x).double()
     ref = torch.exp(x.double())
-    assert (((y - ref) / ref).abs().max() < 2 ** -23).item()
+    assert (((y - ref) / ref).abs().max() < 2**-23).item()
     assert torch_backend._exp(torch.zeros(1)).item() == 1.0
 
 
@@ -354,8 +391,7 @@ def cuda_interface(kind):
     return mod, mod, "cpu"
 
 
-@pytest.mark.skipif(torch.version.cuda is None or not nvcc_available(),
-                    reason="needs nvcc and a CUDA build of torch")
+@pytest.mark.skipif(torch.version.cuda is None or not nvcc_available(), reason="needs nvcc and a CUDA build of torch")
 def test_cuda_extension_compiles():
     mod = load_cuda_kernels(required=True)
     for name in KERNEL_FUNCTIONS:
@@ -391,8 +427,9 @@ def check_against_references(kind, channels, size, with_background):
     # Stage 3, compositing the same inputs: the same decisions, so t_final and last are identical.
     bgk = bg if bg is not None else feats.new_zeros(0)
     f_cpu = CPU.rasterize_forward(m2d, con, op, feats, bgk, rad, bins_cpu[0], bins_cpu[1], width, height)
-    f_mod = back(mod.rasterize_forward(*map(on, (m2d, con, op, feats, bgk, rad, bins_cpu[0], bins_cpu[1])),
-                                       width, height))
+    f_mod = back(
+        mod.rasterize_forward(*map(on, (m2d, con, op, feats, bgk, rad, bins_cpu[0], bins_cpu[1])), width, height)
+    )
     assert torch.equal(f_mod[1], f_cpu[1]), "t_final"
     assert torch.equal(f_mod[2], f_cpu[2]), "last"
     assert (f_mod[0] - f_cpu[0]).abs().max().item() <= 1e-6
@@ -400,8 +437,7 @@ def check_against_references(kind, channels, size, with_background):
     a = [t.clone().requires_grad_(True) for t in (m2d, con, op, feats)]
     b = [on(t).requires_grad_(True) for t in (m2d, con, op, feats)]
     img_t, alpha_t = torch_backend.rasterize_pixels(*a, bg, rad, dep, width, height)
-    img_m, alpha_m = kernels.rasterize_pixels(mod, *b, None if bg is None else on(bg), on(rad), on(dep),
-                                              width, height)
+    img_m, alpha_m = kernels.rasterize_pixels(mod, *b, None if bg is None else on(bg), on(rad), on(dep), width, height)
     assert (img_t - img_m.detach().cpu()).abs().max().item() < 1e-5
     assert (alpha_t - alpha_m.detach().cpu()).abs().max().item() < 1e-5
     g = torch.Generator().manual_seed(3)
@@ -433,9 +469,17 @@ def test_cuda_matches_torch(channels, size, with_background):
 # Every channel path once: exact capacities 1 and 3, 19 in the 32-capacity path, 48, the generic
 # path (70); the partial edge tiles of 17x9 and 67x45; with and without background.
 @needs_cpu
-@pytest.mark.parametrize("channels,size,with_background", [
-    (1, (17, 9), True), (3, (67, 45), True), (16, (17, 9), False), (19, (67, 45), False), (48, (17, 9), True),
-    (70, (40, 24), True)])
+@pytest.mark.parametrize(
+    "channels,size,with_background",
+    [
+        (1, (17, 9), True),
+        (3, (67, 45), True),
+        (16, (17, 9), False),
+        (19, (67, 45), False),
+        (48, (17, 9), True),
+        (70, (40, 24), True),
+    ],
+)
 def test_cuda_sources_emulated_on_host_match_torch(channels, size, with_background):
     check_against_references("emulated", channels, size, with_background)
 
@@ -532,5 +576,11 @@ def test_cuda_rejects_host_tensors_and_wrong_dtypes():
     with pytest.raises(RuntimeError, match="float32"):
         mod.project_forward(means.cuda().double(), quats.cuda(), scales.cuda(), opac.cuda(), viewmat, K, 10, 10, False)
     with pytest.raises(ValueError, match="float32"):
-        rasterize(*[t.cuda().double() for t in random_scene(n=5, channels=3, mix=False)], viewmat.cuda(), K.cuda(),
-                  10, 10, backend="cuda")
+        rasterize(
+            *[t.cuda().double() for t in random_scene(n=5, channels=3, mix=False)],
+            viewmat.cuda(),
+            K.cuda(),
+            10,
+            10,
+            backend="cuda",
+        )

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import MEMORY_LIMIT, assert_one_line_error, run_genls
+
 from genls_cli.errors import GenlsError
 from genls_cli.formats.atomic import StagedFiles, atomic_path, partial_path, remove_stale_partials
 from genls_cli.output_guard import check_outputs
@@ -67,35 +67,61 @@ def refused(d: Path, *args: str, needle: str = "") -> None:
 
 def test_fit_lang_onto_its_input_ply(world):
     d, scene = world
-    refused(d, "fit-lang", scene, d / "in.ply", "--ae", d / "ae.safetensors", "-o", d / "in.ply",
-            needle="is an input")
+    refused(d, "fit-lang", scene, d / "in.ply", "--ae", d / "ae.safetensors", "-o", d / "in.ply", needle="is an input")
 
 
 def test_query_onto_its_input_ply(world):
     d, _ = world
-    refused(d, "query", d / "in.ply", "red cup", "--ae", d / "ae.safetensors", *TINY_CLIP, "-o", d / "in.ply",
-            needle="is an input")
+    refused(
+        d,
+        "query",
+        d / "in.ply",
+        "red cup",
+        "--ae",
+        d / "ae.safetensors",
+        *TINY_CLIP,
+        "-o",
+        d / "in.ply",
+        needle="is an input",
+    )
     # several queries write OUTPUT_<query>.ply: here one of them is the input
     shutil.copy(d / "in.ply", d / "in_cup.ply")
     try:
-        refused(d, "query", d / "in_cup.ply", "cup", "bowl", "--ae", d / "ae.safetensors", *TINY_CLIP,
-                "-o", d / "in.ply", needle="in_cup.ply: is an input")
+        refused(
+            d,
+            "query",
+            d / "in_cup.ply",
+            "cup",
+            "bowl",
+            "--ae",
+            d / "ae.safetensors",
+            *TINY_CLIP,
+            "-o",
+            d / "in.ply",
+            needle="in_cup.ply: is an input",
+        )
     finally:
         (d / "in_cup.ply").unlink()
 
 
 def test_ae_pretrain_onto_a_feature_file(world):
     d, scene = world
-    refused(d, "ae-pretrain", scene, "-o", scene / "language_features" / "frame_00001.npz", "--epochs", "1",
-            needle="is an input")
+    refused(
+        d,
+        "ae-pretrain",
+        scene,
+        "-o",
+        scene / "language_features" / "frame_00001.npz",
+        "--epochs",
+        "1",
+        needle="is an input",
+    )
 
 
 def test_fit_rgb_into_the_images(world):
     d, scene = world
-    refused(d, "fit-rgb", scene, "-o", scene / "images" / "frame_00001.png", "--iterations", "1",
-            needle="input folder")
-    refused(d, "fit-rgb", scene, "-o", scene / "sparse" / "0" / "new.ply", "--iterations", "1",
-            needle="input folder")
+    refused(d, "fit-rgb", scene, "-o", scene / "images" / "frame_00001.png", "--iterations", "1", needle="input folder")
+    refused(d, "fit-rgb", scene, "-o", scene / "sparse" / "0" / "new.ply", "--iterations", "1", needle="input folder")
 
 
 def test_symlinked_output(world):
@@ -108,8 +134,18 @@ def test_symlinked_output(world):
         (d / "imgs").symlink_to(scene / "images")
         refused(d, "fit-rgb", scene, "-o", d / "imgs" / "new.ply", "--iterations", "1", needle="input folder")
         # .. in the path
-        refused(d, "query", d / "in.ply", "red cup", "--ae", d / "ae.safetensors", *TINY_CLIP,
-                "-o", scene / "images" / ".." / ".." / "in.ply", needle="is an input")
+        refused(
+            d,
+            "query",
+            d / "in.ply",
+            "red cup",
+            "--ae",
+            d / "ae.safetensors",
+            *TINY_CLIP,
+            "-o",
+            scene / "images" / ".." / ".." / "in.ply",
+            needle="is an input",
+        )
     finally:
         link.unlink()
         (d / "imgs").unlink(missing_ok=True)
@@ -122,8 +158,17 @@ def test_hard_linked_output(world):
     try:
         refused(d, "fit-lang", scene, d / "in.ply", "--ae", d / "ae.safetensors", "-o", hard, needle="is an input")
         os.link(d / "ae.safetensors", d / "ae_link")
-        refused(d, "fit-lang", scene, d / "in.ply", "--ae", d / "ae.safetensors", "-o", d / "ae_link",
-                needle="ae.safetensors")
+        refused(
+            d,
+            "fit-lang",
+            scene,
+            d / "in.ply",
+            "--ae",
+            d / "ae.safetensors",
+            "-o",
+            d / "ae_link",
+            needle="ae.safetensors",
+        )
     finally:
         hard.unlink()
         (d / "ae_link").unlink(missing_ok=True)
@@ -134,10 +179,29 @@ def test_other_writing_commands_refuse_scene_folders(world, lang_world):
     refused(d, "pca-viz", d / "in.ply", "--space", "latent", "-o", scene / "images", needle="input folder")
     refused(d, "preprocess", scene, "--to-langsplat", scene / "language_features", needle="input folder")
     refused(d, "synth", scene / "label" / "new", needle="input folder")
-    refused(d, "eval", d / "in.ply", "--scene", scene, "--ae", d / "ae.safetensors", *TINY_CLIP,
-            "--csv", scene / "label" / "x.csv", needle="input folder")
-    refused(d, "ae-ablate", scene, "--val-scenes", lang_world.ae_scenes[0], "-o", scene / "language_features",
-            needle="input folder")
+    refused(
+        d,
+        "eval",
+        d / "in.ply",
+        "--scene",
+        scene,
+        "--ae",
+        d / "ae.safetensors",
+        *TINY_CLIP,
+        "--csv",
+        scene / "label" / "x.csv",
+        needle="input folder",
+    )
+    refused(
+        d,
+        "ae-ablate",
+        scene,
+        "--val-scenes",
+        lang_world.ae_scenes[0],
+        "-o",
+        scene / "language_features",
+        needle="input folder",
+    )
     refused(d, "demo", scene / "sparse", needle="input folder")
 
 
@@ -145,8 +209,19 @@ def test_a_legitimate_output_beside_the_inputs_is_written(world, tmp_path):
     d, _ = world
     out = tmp_path / "cup.ply"
     before = sha(d / "in.ply")
-    proc = run_genls("query", d / "in.ply", "red cup", "--ae", d / "ae.safetensors", *TINY_CLIP, "-o", out,
-                     "--threshold", "0", memory_limit=MEMORY_LIMIT)
+    proc = run_genls(
+        "query",
+        d / "in.ply",
+        "red cup",
+        "--ae",
+        d / "ae.safetensors",
+        *TINY_CLIP,
+        "-o",
+        out,
+        "--threshold",
+        "0",
+        memory_limit=MEMORY_LIMIT,
+    )
     assert proc.returncode == 0, proc.stderr
     assert out.is_file() and sha(d / "in.ply") == before
 
@@ -163,6 +238,7 @@ def test_check_outputs_unit(tmp_path):
 
 
 # ---------------------------------------------------------------------------- partial outputs
+
 
 def test_from_langsplat_with_a_bad_second_file_leaves_nothing(tmp_path):
     from genls_cli.formats.features import export_langsplat, make_features
@@ -195,12 +271,33 @@ def test_save_renders_into_an_impossible_folder_leaves_nothing(world, tmp_path):
     _, scene = world
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    refused(tmp_path, "fit-rgb", scene, "-o", tmp_path / "o.ply", "--iterations", "2", "--save-renders",
-            blocker / "renders", needle="not a directory")
+    refused(
+        tmp_path,
+        "fit-rgb",
+        scene,
+        "-o",
+        tmp_path / "o.ply",
+        "--iterations",
+        "2",
+        "--save-renders",
+        blocker / "renders",
+        needle="not a directory",
+    )
     renders = tmp_path / "renders"
     (renders / "frame_00001.png").mkdir(parents=True)  # a render's name taken by a folder
-    refused(tmp_path, "fit-rgb", scene, "-o", tmp_path / "o.ply", "--iterations", "2", "--eval",
-            "--save-renders", renders, needle="frame_00001.png")
+    refused(
+        tmp_path,
+        "fit-rgb",
+        scene,
+        "-o",
+        tmp_path / "o.ply",
+        "--iterations",
+        "2",
+        "--eval",
+        "--save-renders",
+        renders,
+        needle="frame_00001.png",
+    )
 
 
 def test_staged_files_all_or_nothing(tmp_path):
@@ -221,6 +318,7 @@ def test_staged_files_all_or_nothing(tmp_path):
 
 # ---------------------------------------------------------------------------- debris of killed writes
 
+
 def test_stale_partial_of_a_dead_process_is_removed_by_the_next_write(world, tmp_path):
     d, _ = world
     out = tmp_path / "cup.ply"
@@ -230,8 +328,19 @@ def test_stale_partial_of_a_dead_process_is_removed_by_the_next_write(world, tmp
     live = partial_path(out, pid=os.getpid())  # a running process's write: left alone
     live.write_bytes(b"in progress")
     assert stale.name.startswith(".cup.ply.genls-partial-")
-    proc = run_genls("query", d / "in.ply", "red cup", "--ae", d / "ae.safetensors", *TINY_CLIP, "-o", out,
-                     "--threshold", "0", memory_limit=MEMORY_LIMIT)
+    proc = run_genls(
+        "query",
+        d / "in.ply",
+        "red cup",
+        "--ae",
+        d / "ae.safetensors",
+        *TINY_CLIP,
+        "-o",
+        out,
+        "--threshold",
+        "0",
+        memory_limit=MEMORY_LIMIT,
+    )
     assert proc.returncode == 0, proc.stderr
     assert not stale.exists() and live.exists()
     assert out.read_bytes()[:3] == b"ply"

@@ -16,8 +16,13 @@ def random_cloud(n=50, degree=3, levels=(), k=0, seed=0) -> GaussianCloud:
     rng = np.random.default_rng(seed)
     f = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
     return GaussianCloud(
-        means=f(n, 3), sh=f(n, (degree + 1) ** 2, 3), opacity_logits=f(n), log_scales=f(n, 3),
-        quats=f(n, 4), lang={lv: f(n, k) for lv in levels}, meta={"ae_sha256": "ab" * 32} if levels else {},
+        means=f(n, 3),
+        sh=f(n, (degree + 1) ** 2, 3),
+        opacity_logits=f(n),
+        log_scales=f(n, 3),
+        quats=f(n, 4),
+        lang={lv: f(n, k) for lv in levels},
+        meta={"ae_sha256": "ab" * 32} if levels else {},
     )
 
 
@@ -53,7 +58,7 @@ def test_plyfile_sees_3dgs_order_and_channel_major_rest(tmp_path):
     ply = PlyData.read(str(path))
     names = [p.name for p in ply["vertex"].properties]
     assert names[: len(threedgs_names(3))] == threedgs_names(3)
-    assert names[len(threedgs_names(3)):] == [f"lang_{lv}_{i}" for lv in "sml" for i in range(4)]
+    assert names[len(threedgs_names(3)) :] == [f"lang_{lv}_{i}" for lv in "sml" for i in range(4)]
     assert all(p.val_dtype in ("f4", "float32", "float") for p in ply["vertex"].properties)
     v = ply["vertex"].data
     # f_rest is channel-major: f_rest_0..14 are the red coefficients 1..15.
@@ -114,13 +119,16 @@ def _write_with(tmp_path, names, dtype="f4", n=4):
     return path
 
 
-@pytest.mark.parametrize("case,needle", [
-    ("missing", "missing properties"),
-    ("rest", "f_rest"),
-    ("type", "expected float"),
-    ("level", "unknown level"),
-    ("gap", "not numbered"),
-])
+@pytest.mark.parametrize(
+    "case,needle",
+    [
+        ("missing", "missing properties"),
+        ("rest", "f_rest"),
+        ("type", "expected float"),
+        ("level", "unknown level"),
+        ("gap", "not numbered"),
+    ],
+)
 def test_bad_properties_are_named(tmp_path, case, needle):
     names = threedgs_names(0)
     dtype = "f4"

@@ -24,9 +24,15 @@ from genls_cli.formats.sidecar import load_sidecar
 def random_cloud(n=60, degree=3, levels=("s", "m", "l"), k=16, seed=0) -> GaussianCloud:
     rng = np.random.default_rng(seed)
     f = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
-    return GaussianCloud(means=f(n, 3), sh=f(n, (degree + 1) ** 2, 3), opacity_logits=f(n), log_scales=f(n, 3),
-                         quats=f(n, 4), lang={lv: f(n, k) for lv in levels},
-                         meta={"ae_sha256": "ab" * 32, "query": "théière rouge"} if levels else {})
+    return GaussianCloud(
+        means=f(n, 3),
+        sh=f(n, (degree + 1) ** 2, 3),
+        opacity_logits=f(n),
+        log_scales=f(n, 3),
+        quats=f(n, 4),
+        lang={lv: f(n, k) for lv in levels},
+        meta={"ae_sha256": "ab" * 32, "query": "théière rouge"} if levels else {},
+    )
 
 
 def threedgs_names(degree: int) -> list[str]:
@@ -36,14 +42,20 @@ def threedgs_names(degree: int) -> list[str]:
     return names + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
 
 
-def plyfile_write(path: Path, columns: dict[str, np.ndarray], text: bool = False, byte_order: str = "<",
-                  comments: tuple[str, ...] = ()) -> Path:
+def plyfile_write(
+    path: Path,
+    columns: dict[str, np.ndarray],
+    text: bool = False,
+    byte_order: str = "<",
+    comments: tuple[str, ...] = (),
+) -> Path:
     """A vertex element of these columns (their dtypes kept), written by plyfile."""
     data = np.empty(len(next(iter(columns.values()))), [(name, c.dtype) for name, c in columns.items()])
     for name, c in columns.items():
         data[name] = c
-    PlyData([PlyElement.describe(data, "vertex")], text=text, byte_order=byte_order,
-            comments=list(comments)).write(str(path))
+    PlyData([PlyElement.describe(data, "vertex")], text=text, byte_order=byte_order, comments=list(comments)).write(
+        str(path)
+    )
     return path
 
 
@@ -88,6 +100,7 @@ def assert_same_fast(path: Path, reference) -> None:
 
 
 # ---------------------------------------------------------------------------- same arrays
+
 
 @pytest.mark.parametrize("degree,levels,k", [(3, ("s", "m", "l"), 16), (0, ("m",), 3), (1, ("s", "l"), 1)])
 def test_genls_written_ply(tmp_path, no_fallback, degree, levels, k):
@@ -173,6 +186,7 @@ def test_other_plys_go_through_read_ply(tmp_path, monkeypatch, how):
 
 # ---------------------------------------------------------------------------- same errors
 
+
 def _genls_file(tmp_path: Path) -> tuple[Path, bytes, int]:
     path = tmp_path / "good.ply"
     write_ply(path, random_cloud(n=25, degree=1, levels=("s", "m"), k=4, seed=5))
@@ -188,35 +202,58 @@ def _edit_value(raw: bytes, body: int, names: list[str], row: int, prop: str, va
 
 HOSTILE = {
     "truncated body": (lambda raw, body, names: raw[:-37], "the header declares"),
-    "forged vertex count": (lambda raw, body, names: raw.replace(b"element vertex 25\n", b"element vertex 2500000\n"),
-                            "2500000 vertex elements"),
-    "NaN in a latent": (lambda raw, body, names: _edit_value(raw, body, names, 11, "lang_m_3", np.nan),
-                        "vertex 11: lang_m_3 = nan is not finite"),
+    "forged vertex count": (
+        lambda raw, body, names: raw.replace(b"element vertex 25\n", b"element vertex 2500000\n"),
+        "2500000 vertex elements",
+    ),
+    "NaN in a latent": (
+        lambda raw, body, names: _edit_value(raw, body, names, 11, "lang_m_3", np.nan),
+        "vertex 11: lang_m_3 = nan is not finite",
+    ),
     "inf in a mean": (lambda raw, body, names: _edit_value(raw, body, names, 4, "y", -np.inf), "vertex 4: y = -inf"),
-    "NaN before another NaN": (lambda raw, body, names: _edit_value(
-        _edit_value(raw, body, names, 9, "lang_s_0", np.nan), body, names, 3, "z", np.nan), "vertex 3: z = nan"),
-    "missing lang index": (lambda raw, body, names: raw.replace(b"property float lang_s_1\n",
-                                                                b"property float lang_s_9\n"),
-                           "lang_s_* properties are not numbered 0..3"),
-    "unknown level": (lambda raw, body, names: raw.replace(b"property float lang_m_0\n", b"property float lang_q_0\n"),
-                      "unknown level 'q'"),
-    "latent sizes differ": (lambda raw, body, names: raw.replace(b"property float lang_m_3\n", b"property float nz2\n"),
-                            "different latent sizes [3, 4]"),
-    "header lang_dim": (lambda raw, body, names: raw.replace(b"genls lang_dim=4", b"genls lang_dim=8"),
-                        "header says lang_dim=8"),
-    "missing required": (lambda raw, body, names: raw.replace(b"property float opacity\n",
-                                                              b"property float opacityx\n"),
-                         "missing properties opacity"),
-    "f_rest count": (lambda raw, body, names: raw.replace(b"property float f_rest_8\n", b"property float g_rest_8\n"),
-                     "8 f_rest properties"),
-    "f_rest numbering": (lambda raw, body, names: raw.replace(b"property float f_rest_0\n",
-                                                              b"property float f_rest_9\n"),
-                         "f_rest properties are not numbered 0..8"),
-    "no vertices": (lambda raw, body, names: raw[:body].replace(b"element vertex 25\n", b"element vertex 0\n"),
-                    "no Gaussians"),
+    "NaN before another NaN": (
+        lambda raw, body, names: _edit_value(
+            _edit_value(raw, body, names, 9, "lang_s_0", np.nan), body, names, 3, "z", np.nan
+        ),
+        "vertex 3: z = nan",
+    ),
+    "missing lang index": (
+        lambda raw, body, names: raw.replace(b"property float lang_s_1\n", b"property float lang_s_9\n"),
+        "lang_s_* properties are not numbered 0..3",
+    ),
+    "unknown level": (
+        lambda raw, body, names: raw.replace(b"property float lang_m_0\n", b"property float lang_q_0\n"),
+        "unknown level 'q'",
+    ),
+    "latent sizes differ": (
+        lambda raw, body, names: raw.replace(b"property float lang_m_3\n", b"property float nz2\n"),
+        "different latent sizes [3, 4]",
+    ),
+    "header lang_dim": (
+        lambda raw, body, names: raw.replace(b"genls lang_dim=4", b"genls lang_dim=8"),
+        "header says lang_dim=8",
+    ),
+    "missing required": (
+        lambda raw, body, names: raw.replace(b"property float opacity\n", b"property float opacityx\n"),
+        "missing properties opacity",
+    ),
+    "f_rest count": (
+        lambda raw, body, names: raw.replace(b"property float f_rest_8\n", b"property float g_rest_8\n"),
+        "8 f_rest properties",
+    ),
+    "f_rest numbering": (
+        lambda raw, body, names: raw.replace(b"property float f_rest_0\n", b"property float f_rest_9\n"),
+        "f_rest properties are not numbered 0..8",
+    ),
+    "no vertices": (
+        lambda raw, body, names: raw[:body].replace(b"element vertex 25\n", b"element vertex 0\n"),
+        "no Gaussians",
+    ),
     "not a PLY": (lambda raw, body, names: b"plx\n" + raw[4:], "not a valid PLY file"),
-    "bad format": (lambda raw, body, names: raw.replace(b"binary_little_endian 1.0", b"binary_little_endian 2.0"),
-                   "not a valid PLY file"),
+    "bad format": (
+        lambda raw, body, names: raw.replace(b"binary_little_endian 1.0", b"binary_little_endian 2.0"),
+        "not a valid PLY file",
+    ),
 }
 
 
@@ -264,6 +301,7 @@ def test_columns_a_3d_query_does_not_read_are_left_to_read_ply(tmp_path):
 
 
 # ---------------------------------------------------------------------------- the sidecar
+
 
 def test_sidecar_and_query_field_serve_read_plys_arrays(tmp_path):
     from genls_cli.query.field import open_language_field

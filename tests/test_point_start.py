@@ -14,13 +14,20 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from conftest import assert_one_line_error, run_genls
+
 from genls_cli.errors import GenlsError
 from genls_cli.fitting.init_points import knn_mean_sq_dist
 from genls_cli.scenes import load_scene, make_camera
-from genls_cli.scenes.points import (FAR, NEAR, camera_spread, in_region, initial_points, random_in_frusta,
-                                     region_min_views)
+from genls_cli.scenes.points import (
+    FAR,
+    NEAR,
+    camera_spread,
+    in_region,
+    initial_points,
+    random_in_frusta,
+    region_min_views,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -30,6 +37,7 @@ def own_cache(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------- scenes
+
 
 def textured_capture(root, views=16, size=(128, 96), flat=False, seed=0, distance=1.1):
     """A COLMAP scene without points of a ray-cast table with a box and a ball wearing fine noise
@@ -44,13 +52,36 @@ def textured_capture(root, views=16, size=(128, 96), flat=False, seed=0, distanc
     rng = np.random.default_rng(seed)
 
     def tex(c1, c2, period):
-        return Texture("noise", np.array(c1), np.array(c2), amount=0.9, period=period, sharpness=4.0,
-                       waves=random_waves(rng, period, count=16))
+        return Texture(
+            "noise",
+            np.array(c1),
+            np.array(c2),
+            amount=0.9,
+            period=period,
+            sharpness=4.0,
+            waves=random_waves(rng, period, count=16),
+        )
 
-    objects = [SceneObject("box", [Part("box", [(Box(np.array([0.15, 0.1, 0.12]), np.array([0.12, 0.1, 0.12]), 0.4),
-                                                   tex((0.8, 0.3, 0.2), (0.2, 0.1, 0.6), 0.03))])]),
-               SceneObject("ball", [Part("ball", [(Sphere(np.array([-0.2, -0.1, 0.1]), 0.1),
-                                                    tex((0.2, 0.7, 0.3), (0.9, 0.9, 0.2), 0.025))])])]
+    objects = [
+        SceneObject(
+            "box",
+            [
+                Part(
+                    "box",
+                    [
+                        (
+                            Box(np.array([0.15, 0.1, 0.12]), np.array([0.12, 0.1, 0.12]), 0.4),
+                            tex((0.8, 0.3, 0.2), (0.2, 0.1, 0.6), 0.03),
+                        )
+                    ],
+                )
+            ],
+        ),
+        SceneObject(
+            "ball",
+            [Part("ball", [(Sphere(np.array([-0.2, -0.1, 0.1]), 0.1), tex((0.2, 0.7, 0.3), (0.9, 0.9, 0.2), 0.025))])],
+        ),
+    ]
     scene = SynthScene(objects, [], Ground(0.7, 0.6), tex((0.8, 0.7, 0.5), (0.3, 0.2, 0.1), 0.03))
     cams = orbit_views(views, size[0], size[1], distance, np.array([0.0, 0.0, 0.05]), np.random.default_rng(1))
     (root / "images").mkdir(parents=True)
@@ -101,6 +132,7 @@ def views_of(cameras, pts):
 
 # ---------------------------------------------------------------------------- knn
 
+
 def test_knn_equals_brute_force():
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(1500, 3)).astype(np.float32)
@@ -127,6 +159,7 @@ def test_knn_small_clouds():
 
 
 # ---------------------------------------------------------------------------- random in region
+
 
 def test_random_points_lie_in_the_shared_region():
     cams = orbit_cameras()
@@ -162,6 +195,7 @@ def test_one_camera_without_points_or_bounds_is_an_error():
 
 # ---------------------------------------------------------------------------- triangulation
 
+
 def test_triangulated_points_lie_on_the_true_surfaces(tmp_path):
     from scipy.spatial import cKDTree
 
@@ -196,6 +230,7 @@ def test_textureless_images_fall_back_to_random_and_say_so(tmp_path):
 
 # ---------------------------------------------------------------------------- fit-rgb
 
+
 def test_fit_rgb_json_reports_the_start(tmp_path):
     from genls_cli.synth import generate
 
@@ -205,8 +240,18 @@ def test_fit_rgb_json_reports_the_start(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["start"] == "scene points (1,500 points)"
     assert "start: scene points (1,500 points)" in proc.stderr
-    proc = run_genls("fit-rgb", tmp_path / "tiny", "-o", tmp_path / "b.ply", "--iterations", "2", "--json",
-                     "--start", "random", env=env)
+    proc = run_genls(
+        "fit-rgb",
+        tmp_path / "tiny",
+        "-o",
+        tmp_path / "b.ply",
+        "--iterations",
+        "2",
+        "--json",
+        "--start",
+        "random",
+        env=env,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["start"] == "random in region (100,000 points)" and doc["gaussians"] == 100_000

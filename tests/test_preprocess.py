@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from conftest import assert_one_line_error, run_genls
+
 from genls_cli.errors import GenlsError
 from genls_cli.formats.features import read_features
 from genls_cli.preprocess.batch import parse_shard, select_cameras
@@ -30,9 +30,28 @@ W, H = 64, 48
 LEVELS = ("default", "s", "m", "l")
 # Tiny models, and SAM's filters relaxed so that random weights still give several masks per level
 # (random heads predict IoU ~0 and stability 0). The mask filter keeps LangSplat's IoU and inner rules.
-TINY = ["--sam-model", "tiny", "--clip-model", "genls-tiny", "--clip-pretrained", "none", "--device", "cpu",
-        "--points-per-side", "8", "--pred-iou-thresh", "0", "--stability-score-thresh", "0",
-        "--box-nms-thresh", "1", "--crop-nms-thresh", "1", "--nms-score-thr", "-1"]
+TINY = [
+    "--sam-model",
+    "tiny",
+    "--clip-model",
+    "genls-tiny",
+    "--clip-pretrained",
+    "none",
+    "--device",
+    "cpu",
+    "--points-per-side",
+    "8",
+    "--pred-iou-thresh",
+    "0",
+    "--stability-score-thresh",
+    "0",
+    "--box-nms-thresh",
+    "1",
+    "--crop-nms-thresh",
+    "1",
+    "--nms-score-thr",
+    "-1",
+]
 ENV = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}  # tiny ops run faster on one thread
 
 
@@ -86,6 +105,7 @@ def copy_scene(src: Path, dst: Path, with_features: bool) -> Path:
 
 # ---------------------------------------------------------------------------- outputs
 
+
 def test_outputs_shapes_dtypes_and_level_order(done_scene):
     scene, doc = done_scene
     assert doc["images"] == {"selected": 3, "done": 3, "skipped": 0, "failed": 0}
@@ -138,6 +158,7 @@ def test_zero_masks_give_minus_one_maps_and_empty_features(tmp_path):
 
 
 # ---------------------------------------------------------------------------- resume and shards
+
 
 def test_resume_skips_valid_and_redoes_corrupt(done_scene, tmp_path):
     scene = copy_scene(done_scene[0], tmp_path / "scene", with_features=True)
@@ -201,6 +222,7 @@ def test_shard_and_glob_parsing():
 
 # ---------------------------------------------------------------------------- LangSplat files
 
+
 def test_langsplat_round_trip(done_scene, tmp_path):
     scene, _ = done_scene
     out = tmp_path / "langsplat"
@@ -228,13 +250,18 @@ def test_langsplat_round_trip(done_scene, tmp_path):
 
 # ---------------------------------------------------------------------------- errors
 
+
 def test_missing_sam_checkpoint_names_flag_and_download(tmp_path):
     scene = make_scene(tmp_path / "scene", n=1)
     t = time.perf_counter()
     proc = run_genls("preprocess", str(scene), env=ENV)
     assert time.perf_counter() - t < 20
-    assert_one_line_error(proc, "--sam-checkpoint", "sam_vit_h_4b8939.pth",
-                          "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth")
+    assert_one_line_error(
+        proc,
+        "--sam-checkpoint",
+        "sam_vit_h_4b8939.pth",
+        "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth",
+    )
     proc = run_genls("preprocess", str(scene), "--sam-model", "vit_b", "--sam-checkpoint", str(tmp_path / "x.pth"))
     assert_one_line_error(proc, "--sam-checkpoint", "x.pth", "file not found", "sam_vit_b_01ec64.pth")
     assert not (scene / "language_features").exists()
@@ -246,8 +273,9 @@ def test_offline_clip_tag_fails_fast_naming_the_flag(tmp_path):
     t = time.perf_counter()
     proc = run_genls("preprocess", str(scene), *args, env=ENV)
     assert time.perf_counter() - t < 30
-    assert_one_line_error(proc, "--clip-pretrained", "open_clip_pytorch_model.bin",
-                          "huggingface.co/laion/CLIP-ViT-B-16-laion2B-s34B-b88K")
+    assert_one_line_error(
+        proc, "--clip-pretrained", "open_clip_pytorch_model.bin", "huggingface.co/laion/CLIP-ViT-B-16-laion2B-s34B-b88K"
+    )
 
 
 def test_corrupt_and_wrong_size_images_are_reported_and_others_done(tmp_path):
@@ -272,6 +300,7 @@ def test_help_does_not_import_torch():
 
 
 # ---------------------------------------------------------------------------- crops and maps
+
 
 def test_crop_tall_mask_hand_made():
     rng = np.random.default_rng(0)
@@ -309,15 +338,15 @@ def test_level_map_later_masks_win_and_offset():
     m[0, :2, :3] = True
     m[1, 1:3, 2:5] = True
     m[2, 0, 0] = True
-    expected = torch.tensor([[12, 10, 10, -1, -1],
-                             [10, 10, 11, 11, 11],
-                             [-1, -1, 11, 11, 11],
-                             [-1, -1, -1, -1, -1]], dtype=torch.int32)
+    expected = torch.tensor(
+        [[12, 10, 10, -1, -1], [10, 10, 11, 11, 11], [-1, -1, 11, 11, 11], [-1, -1, -1, -1, -1]], dtype=torch.int32
+    )
     assert torch.equal(level_map(m, offset=10), expected)
     assert (level_map(m[:0]) == -1).all()
 
 
 # ---------------------------------------------------------------------------- library pipeline
+
 
 @pytest.fixture(scope="module")
 def tiny_models():
@@ -344,8 +373,15 @@ def test_levels_are_the_three_multimask_outputs(tiny_models):
 
     sam, _ = tiny_models
     img = scene_image()
-    settings = GeneratorSettings(points_per_side=4, points_per_batch=5, pred_iou_thresh=0, stability_score_thresh=0,
-                                 box_nms_thresh=1.0, crop_n_layers=0, min_mask_region_area=0)
+    settings = GeneratorSettings(
+        points_per_side=4,
+        points_per_batch=5,
+        pred_iou_thresh=0,
+        stability_score_thresh=0,
+        box_nms_thresh=1.0,
+        crop_n_layers=0,
+        min_mask_region_area=0,
+    )
     levels = HierarchicalMaskGenerator(sam, settings).generate(img)
 
     pred = SamPredictor(sam)
@@ -369,8 +405,9 @@ def test_preprocessor_rows_maps_and_crops(tiny_models):
     from genls_cli.preprocess.sam_levels import GeneratorSettings
 
     sam, clip = tiny_models
-    gen = GeneratorSettings(points_per_side=8, pred_iou_thresh=0, stability_score_thresh=0, box_nms_thresh=1.0,
-                            crop_nms_thresh=1.0)
+    gen = GeneratorSettings(
+        points_per_side=8, pred_iou_thresh=0, stability_score_thresh=0, box_nms_thresh=1.0, crop_nms_thresh=1.0
+    )
     pre = Preprocessor(sam, clip, gen, FilterSettings(score_thr=-1), clip_batch_size=3)
     img = scene_image()
     res = pre.process(img.astype(np.float32) / 255.0, keep_masks=True)
@@ -400,8 +437,9 @@ def test_preprocessor_keeps_what_mask_filter_keeps(tiny_models):
     from genls_cli.preprocess.sam_levels import GeneratorSettings, HierarchicalMaskGenerator
 
     sam, clip = tiny_models
-    gen = GeneratorSettings(points_per_side=6, pred_iou_thresh=0, stability_score_thresh=0, box_nms_thresh=1.0,
-                            crop_nms_thresh=1.0)
+    gen = GeneratorSettings(
+        points_per_side=6, pred_iou_thresh=0, stability_score_thresh=0, box_nms_thresh=1.0, crop_nms_thresh=1.0
+    )
     img = scene_image()
     res = Preprocessor(sam, clip, gen, FilterSettings()).process(img, keep_masks=True)
     levels = HierarchicalMaskGenerator(sam, gen).generate(img)
@@ -442,16 +480,19 @@ def test_generator_iou_and_stability_thresholds(tiny_models):
 
     sam, _ = tiny_models
     img = scene_image()
-    base = dict(points_per_side=4, crop_n_layers=0, box_nms_thresh=1.0, min_mask_region_area=0,
-                stability_score_offset=0.01)  # random logits are ~0.1: a small offset spreads the random model's stability scores
-    everything = HierarchicalMaskGenerator(sam, GeneratorSettings(**base, pred_iou_thresh=0,
-                                                                  stability_score_thresh=0)).generate(img)
+    base = dict(
+        points_per_side=4, crop_n_layers=0, box_nms_thresh=1.0, min_mask_region_area=0, stability_score_offset=0.01
+    )  # random logits are ~0.1: a small offset spreads the random model's stability scores
+    everything = HierarchicalMaskGenerator(
+        sam, GeneratorSettings(**base, pred_iou_thresh=0, stability_score_thresh=0)
+    ).generate(img)
     pool = everything["default"]
     t1 = float(np.median(pool.predicted_iou))
     t2 = float(np.median(pool.stability_score))
     assert 0 < t2 < 1
-    filtered = HierarchicalMaskGenerator(sam, GeneratorSettings(**base, pred_iou_thresh=t1,
-                                                                stability_score_thresh=t2)).generate(img)
+    filtered = HierarchicalMaskGenerator(
+        sam, GeneratorSettings(**base, pred_iou_thresh=t1, stability_score_thresh=t2)
+    ).generate(img)
     for level in LEVELS:
         allm = everything[level]
         sel = (allm.predicted_iou > t1) & (allm.stability_score >= t2)
@@ -470,15 +511,22 @@ def test_default_level_is_the_official_generator_output(tiny_models, min_area):
 
     sam, _ = tiny_models
     img = scene_image()
-    kw = dict(points_per_side=6, points_per_batch=16, pred_iou_thresh=0.0, stability_score_thresh=0.1,
-              stability_score_offset=0.01, box_nms_thresh=1.0, crop_n_layers=1, crop_nms_thresh=1.0,
-              min_mask_region_area=min_area)
+    kw = dict(
+        points_per_side=6,
+        points_per_batch=16,
+        pred_iou_thresh=0.0,
+        stability_score_thresh=0.1,
+        stability_score_offset=0.01,
+        box_nms_thresh=1.0,
+        crop_n_layers=1,
+        crop_nms_thresh=1.0,
+        min_mask_region_area=min_area,
+    )
     ours = HierarchicalMaskGenerator(sam, GeneratorSettings(**kw)).generate(img)["default"]
     official = SamAutomaticMaskGenerator(sam, **kw).generate(img)
     assert len(official) > 3
     assert len(ours) == len(official)
-    for mask, box, iou, stab, ref in zip(ours.masks(), ours.boxes, ours.predicted_iou, ours.stability_score,
-                                         official):
+    for mask, box, iou, stab, ref in zip(ours.masks(), ours.boxes, ours.predicted_iou, ours.stability_score, official):
         assert np.array_equal(mask, ref["segmentation"])
         assert [box[0], box[1], box[2] - box[0], box[3] - box[1]] == ref["bbox"]
         assert iou == pytest.approx(ref["predicted_iou"], abs=1e-6)

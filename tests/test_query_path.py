@@ -41,7 +41,7 @@ TEXTS = ["red teapot", "brown cup"]
 
 def _rel(code) -> str | None:
     f = code.co_filename
-    return f[len(ROOT):] if f.startswith(ROOT) else None
+    return f[len(ROOT) :] if f.startswith(ROOT) else None
 
 
 def _genls_caller(frame):
@@ -126,10 +126,15 @@ def _field(tmp: Path, grouped: bool) -> tuple[Path, Path]:
     else:  # scattered: the rank-128 feature cache serves them
         lat = rng.standard_normal((n, 8))
     lat = (lat / np.linalg.norm(lat, axis=1, keepdims=True)).astype(np.float32)
-    cloud = GaussianCloud(means=rng.standard_normal((n, 3)).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32),
-                          opacity_logits=np.zeros(n, np.float32), log_scales=np.zeros((n, 3), np.float32),
-                          quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), lang={"s": lat, "m": -lat},
-                          meta={"ae_sha256": sha})
+    cloud = GaussianCloud(
+        means=rng.standard_normal((n, 3)).astype(np.float32),
+        sh=np.zeros((n, 1, 3), np.float32),
+        opacity_logits=np.zeros(n, np.float32),
+        log_scales=np.zeros((n, 3), np.float32),
+        quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+        lang={"s": lat, "m": -lat},
+        meta={"ae_sha256": sha},
+    )
     write_ply(tmp / "f.ply", cloud)
     return tmp / "f.ply", ae_path
 
@@ -154,7 +159,7 @@ def _reference_counts(ply: Path, ae_path: Path, threshold: float) -> dict:
     for qi, text in enumerate(TEXTS):
         per = {}
         for lv, f in feats.items():
-            rel = 1 / (1 + np.exp(-10 * (f @ t[qi] - (f @ t[len(TEXTS):].T).max(1))))
+            rel = 1 / (1 + np.exp(-10 * (f @ t[qi] - (f @ t[len(TEXTS) :].T).max(1))))
             per[lv] = (rel.max(), int((rel > threshold).sum()))
         top = max(m for m, _ in per.values())
         tied = [lv for lv in feats if per[lv][0] >= top - 1e-4]  # ties go to the larger selection
@@ -171,14 +176,17 @@ def test_3d_query_path_is_short_and_linear(tmp_path, monkeypatch, capsys, groupe
     threshold = 0.5
 
     def run():
-        query(ply, list(TEXTS), ae=ae, clip_model="genls-tiny", clip_pretrained="none", threshold=threshold,
-              device="cpu")
+        query(
+            ply, list(TEXTS), ae=ae, clip_model="genls-tiny", clip_pretrained="none", threshold=threshold, device="cpu"
+        )
 
     got = trace_path(run)
     doc = json.loads(capsys.readouterr().out)
     path = got["path"]
-    sys.stderr.write(f"\npath ({len(path)} files): {' -> '.join(path)}\nside trips: {got['side']}\n"
-                     f"raw: {len(got['raw'])} segments, {len(set(got['raw']))} files\n")
+    sys.stderr.write(
+        f"\npath ({len(path)} files): {' -> '.join(path)}\nside trips: {got['side']}\n"
+        f"raw: {len(got['raw'])} segments, {len(set(got['raw']))} files\n"
+    )
     assert path[0] == "commands/query.py" and path[-1] == "models/numpy_decoder.py"
     assert len(set(path)) == len(path), f"the path comes back to a file it left: {path}"
     assert len(path) <= 8, path
@@ -234,7 +242,17 @@ def test_a_failing_text_encoder_child_leaves_the_error_to_the_query(tmp_path):
 
     ply, ae = _field(tmp_path, True)
     missing = tmp_path / "nowhere" / "open_clip_pytorch_model.bin"
-    proc = run_genls("query", ply, *TEXTS, "--ae", ae, "--clip-model", "genls-tiny", "--clip-pretrained", missing,
-                     env={"GENLS_QUERY_CACHE": str(tmp_path / "cache")})
+    proc = run_genls(
+        "query",
+        ply,
+        *TEXTS,
+        "--ae",
+        ae,
+        "--clip-model",
+        "genls-tiny",
+        "--clip-pretrained",
+        missing,
+        env={"GENLS_QUERY_CACHE": str(tmp_path / "cache")},
+    )
     assert_one_line_error(proc, "--clip-pretrained", str(missing))
     assert not list((tmp_path / "cache").glob("text/*.npy"))

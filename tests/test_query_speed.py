@@ -42,8 +42,9 @@ def exact_margins(dec, z, q):
 
 def queries(seed: int, compete: bool = False):
     rng = np.random.default_rng(seed)
-    return queries_from_embeddings(["a", "b", "c"], rng.standard_normal((3, 64)), rng.standard_normal((4, 64)),
-                                   compete=compete)
+    return queries_from_embeddings(
+        ["a", "b", "c"], rng.standard_normal((3, 64)), rng.standard_normal((4, 64)), compete=compete
+    )
 
 
 def test_numpy_decoder_gives_the_torch_modules_features(tmp_path):
@@ -77,8 +78,11 @@ def test_decoding_in_the_output_span_equals_the_features(widths):
     coordinates) against the full decode, for a decoder whose last layer's span is smaller than
     its output (64 of 512-like), one where it is not, and a one-layer decoder."""
     torch.manual_seed(3)
-    dec = NumpyDecoder.from_module(LanguageAutoencoder(in_dim=64, latent_dim=8, encoder_dims=[32],
-                                                       decoder_dims=widths[:-1] if len(widths) > 1 else []).eval())
+    dec = NumpyDecoder.from_module(
+        LanguageAutoencoder(
+            in_dim=64, latent_dim=8, encoder_dims=[32], decoder_dims=widths[:-1] if len(widths) > 1 else []
+        ).eval()
+    )
     z = np.random.default_rng(2).standard_normal((3000, 8)).astype(np.float32)
     z[:2] = 0.0
     U, A = dec.span
@@ -195,13 +199,19 @@ def test_grouping_gives_up_early_only_where_the_plan_would_not_group():
 
 # ---------------------------------------------------------------------------- sidecar
 
+
 def small_cloud(n: int, seed: int) -> GaussianCloud:
     rng = np.random.default_rng(seed)
     lat = rng.standard_normal((n, 4)).astype(np.float32)
-    return GaussianCloud(means=rng.standard_normal((n, 3)).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32),
-                         opacity_logits=np.zeros(n, np.float32), log_scales=np.zeros((n, 3), np.float32),
-                         quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), lang={"s": lat, "m": -lat},
-                         meta={"ae_sha256": "x" * 64})
+    return GaussianCloud(
+        means=rng.standard_normal((n, 3)).astype(np.float32),
+        sh=np.zeros((n, 1, 3), np.float32),
+        opacity_logits=np.zeros(n, np.float32),
+        log_scales=np.zeros((n, 3), np.float32),
+        quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+        lang={"s": lat, "m": -lat},
+        meta={"ae_sha256": "x" * 64},
+    )
 
 
 def tiny_field(tmp_path, n: int, seed: int, latent_dim: int = 4, lang: dict | None = None):
@@ -308,8 +318,9 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
     field = load_field(tmp_path / "f.ply", ae_path, sidecar=tmp_path / "cache" / "ply")
     rng = np.random.default_rng(13)
     for compete in (False, True):
-        q = queries_from_embeddings(["a", "b", "c"], rng.standard_normal((3, 32)), rng.standard_normal((4, 32)),
-                                    compete=compete)
+        q = queries_from_embeddings(
+            ["a", "b", "c"], rng.standard_normal((3, 32)), rng.standard_normal((4, 32)), compete=compete
+        )
         exact = gaussian_relevancy(field, q, exact=True)
         for thr in (0.5, 0.35):
             # float32 decoding itself differs in the last bits with the batch it runs in: keep the

@@ -37,28 +37,40 @@ def look_at_c2w_gl(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarra
 
 
 def ring_c2w(n: int, radius: float = 3.0) -> list[np.ndarray]:
-    return [look_at_c2w_gl([radius * math.cos(2 * math.pi * i / n), radius * math.sin(2 * math.pi * i / n), 1.0])
-            for i in range(n)]
+    return [
+        look_at_c2w_gl([radius * math.cos(2 * math.pi * i / n), radius * math.sin(2 * math.pi * i / n), 1.0])
+        for i in range(n)
+    ]
 
 
 from test_scenes import quat_wxyz_from_R as quat_wxyz  # noqa: E402  (rotation to COLMAP's quaternion, written independently)
 
 
-def write_colmap_text(root: Path, cameras: list[tuple[str, int, int, tuple]], images: list[tuple[str, int]],
-                      poses: list[np.ndarray] | None = None, sparse: str = "sparse/0") -> None:
+def write_colmap_text(
+    root: Path,
+    cameras: list[tuple[str, int, int, tuple]],
+    images: list[tuple[str, int]],
+    poses: list[np.ndarray] | None = None,
+    sparse: str = "sparse/0",
+) -> None:
     """cameras.txt / images.txt / empty points3D.txt as COLMAP writes them.
 
     ``cameras``: (model, w, h, params) with ids 1..; ``images``: (name, camera id);
     ``poses``: world-to-camera 4x4 (OpenCV axes) per image (default: a small sideways step)."""
     model_dir = root / sparse
     model_dir.mkdir(parents=True, exist_ok=True)
-    lines = [f"{i} {m} {w} {h} {' '.join(repr(float(p)) for p in params)}"
-             for i, (m, w, h, params) in enumerate(cameras, start=1)]
+    lines = [
+        f"{i} {m} {w} {h} {' '.join(repr(float(p)) for p in params)}"
+        for i, (m, w, h, params) in enumerate(cameras, start=1)
+    ]
     (model_dir / "cameras.txt").write_text("# Camera list\n" + "\n".join(lines) + "\n")
     out = ["# Image list"]
     for i, (name, cid) in enumerate(images, start=1):
-        w2c = poses[i - 1] if poses is not None else np.array(
-            [[1, 0, 0, 0.1 * i], [0, 1, 0, 0], [0, 0, 1, 3.0], [0, 0, 0, 1]], np.float64)
+        w2c = (
+            poses[i - 1]
+            if poses is not None
+            else np.array([[1, 0, 0, 0.1 * i], [0, 1, 0, 0], [0, 0, 1, 3.0], [0, 0, 0, 1]], np.float64)
+        )
         q, t = quat_wxyz(w2c[:3, :3]), w2c[:3, 3]
         out += [f"{i} {' '.join(repr(float(v)) for v in (*q, *t))} {cid} {name}", ""]
     (model_dir / "images.txt").write_text("\n".join(out) + "\n")
@@ -155,8 +167,24 @@ def test_dialect_files_follow_each_tool(dialects):
 
     root = dialects["instant-ngp"][0]
     doc = json.loads((root / "transforms.json").read_text())
-    for key in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "k1", "k2", "k3", "k4", "p1", "p2",
-                "is_fisheye", "cx", "cy", "w", "h", "aabb_scale"):
+    for key in (
+        "camera_angle_x",
+        "camera_angle_y",
+        "fl_x",
+        "fl_y",
+        "k1",
+        "k2",
+        "k3",
+        "k4",
+        "p1",
+        "p2",
+        "is_fisheye",
+        "cx",
+        "cy",
+        "w",
+        "h",
+        "aabb_scale",
+    ):
         assert key in doc, key
     frame = next(f for f in doc["frames"] if f["file_path"] == f"./images/{view['name']}")
     assert frame["sharpness"] > 0
@@ -213,8 +241,10 @@ def test_missing_frames_are_skipped_with_one_warning(tmp_path):
     warn = Warnings()
     scene = load_scene(tmp_path, warn=warn)
     assert [c.name for c in scene.cameras] == ["images/0001.jpg", "images/0003.jpg", "images/0006.jpg"]
-    assert warn == [f"{tmp_path / 'transforms.json'}: 3 of 6 frames have no image file and are skipped "
-                    "(images/0002.jpg, images/0004.jpg, images/0005.jpg)"]
+    assert warn == [
+        f"{tmp_path / 'transforms.json'}: 3 of 6 frames have no image file and are skipped "
+        "(images/0002.jpg, images/0004.jpg, images/0005.jpg)"
+    ]
     assert scene.info["frames_missing"] == 3 and scene.info["frames_listed"] == 6
     for n in ("0001.jpg", "0003.jpg", "0006.jpg"):
         (tmp_path / "images" / n).unlink()
@@ -235,8 +265,10 @@ def test_extensionless_and_backslash_paths(tmp_path):
     c2w = ring_c2w(2)
     noise_image(tmp_path / "train" / "r_0.png", 10, 10)
     noise_image(tmp_path / "sub" / "dir" / "b.jpg", 10, 10, 1)
-    frames = [{"file_path": "./train/r_0", "transform_matrix": c2w[0].tolist()},
-              {"file_path": "sub\\dir\\b.jpg", "transform_matrix": c2w[1].tolist()}]
+    frames = [
+        {"file_path": "./train/r_0", "transform_matrix": c2w[0].tolist()},
+        {"file_path": "sub\\dir\\b.jpg", "transform_matrix": c2w[1].tolist()},
+    ]
     write_transforms(tmp_path, {"camera_angle_x": 1.0, "frames": frames})
     scene = load_scene(tmp_path)
     assert [c.name for c in scene.cameras] == ["sub/dir/b.jpg", "train/r_0.png"]
@@ -244,8 +276,10 @@ def test_extensionless_and_backslash_paths(tmp_path):
 
 def test_camera_angle_x_only_takes_the_size_from_the_image(tmp_path):
     noise_image(tmp_path / "a.png", 30, 20)
-    write_transforms(tmp_path, {"camera_angle_x": 2 * math.atan(0.75),
-                                "frames": [{"file_path": "a", "transform_matrix": np.eye(4).tolist()}]})
+    write_transforms(
+        tmp_path,
+        {"camera_angle_x": 2 * math.atan(0.75), "frames": [{"file_path": "a", "transform_matrix": np.eye(4).tolist()}]},
+    )
     cam = load_scene(tmp_path).cameras[0]
     assert (cam.width, cam.height) == (30, 20)
     np.testing.assert_allclose(cam.K, [[20, 0, 15], [0, 20, 10], [0, 0, 1]])  # fx = 15 / 0.75, fy = fx
@@ -255,11 +289,23 @@ def test_per_frame_intrinsics_override_the_global_ones(tmp_path):
     c2w = ring_c2w(2)
     noise_image(tmp_path / "images" / "a.png", 40, 30)
     noise_image(tmp_path / "images" / "b.png", 20, 16)
-    frames = [{"file_path": "images/a.png", "transform_matrix": c2w[0].tolist()},
-              {"file_path": "images/b.png", "transform_matrix": c2w[1].tolist(),
-               "w": 20, "h": 16, "fl_x": 11.0, "fl_y": 12.0, "cx": 9.5, "cy": 8.5}]
-    write_transforms(tmp_path, {"w": 40, "h": 30, "fl_x": 30.0, "fl_y": 31.0, "cx": 20, "cy": 15,
-                                "camera_model": "OPENCV", "frames": frames})
+    frames = [
+        {"file_path": "images/a.png", "transform_matrix": c2w[0].tolist()},
+        {
+            "file_path": "images/b.png",
+            "transform_matrix": c2w[1].tolist(),
+            "w": 20,
+            "h": 16,
+            "fl_x": 11.0,
+            "fl_y": 12.0,
+            "cx": 9.5,
+            "cy": 8.5,
+        },
+    ]
+    write_transforms(
+        tmp_path,
+        {"w": 40, "h": 30, "fl_x": 30.0, "fl_y": 31.0, "cx": 20, "cy": 15, "camera_model": "OPENCV", "frames": frames},
+    )
     a, b = load_scene(tmp_path).cameras
     np.testing.assert_allclose(a.K, [[30, 0, 20], [0, 31, 15], [0, 0, 1]])
     np.testing.assert_allclose(b.K, [[11, 0, 9.5], [0, 12, 8.5], [0, 0, 1]])
@@ -277,10 +323,26 @@ def test_instant_ngp_distortion_matches_colmap_opencv(tmp_path):
     ngp = tmp_path / "ngp"
     noise_image(ngp / "images" / "a.png", w, h)
     fx, fy, cx, cy, k1, k2, p1, p2 = params
-    write_transforms(ngp, {"fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": float(w), "h": float(h), "k1": k1,
-                           "k2": k2, "k3": 0, "k4": 0, "p1": p1, "p2": p2, "is_fisheye": False, "aabb_scale": 16,
-                           "frames": [{"file_path": "./images/a.png", "sharpness": 30.0,
-                                       "transform_matrix": ring_c2w(1)[0].tolist()}]})
+    write_transforms(
+        ngp,
+        {
+            "fl_x": fx,
+            "fl_y": fy,
+            "cx": cx,
+            "cy": cy,
+            "w": float(w),
+            "h": float(h),
+            "k1": k1,
+            "k2": k2,
+            "k3": 0,
+            "k4": 0,
+            "p1": p1,
+            "p2": p2,
+            "is_fisheye": False,
+            "aabb_scale": 16,
+            "frames": [{"file_path": "./images/a.png", "sharpness": 30.0, "transform_matrix": ring_c2w(1)[0].tolist()}],
+        },
+    )
     a, b = load_scene(colmap).cameras[0], load_scene(ngp).cameras[0]
     np.testing.assert_allclose(b.viewmat, a.viewmat, atol=1e-9)
     np.testing.assert_allclose(b.K, a.K, atol=1e-9)
@@ -342,11 +404,21 @@ def test_nerfstudio_fisheye_and_instant_ngp_is_fisheye(tmp_path):
     w, h = 120, 90
     fx, fy, cx, cy, *k = MODELS["OPENCV_FISHEYE"]
     c2w = ring_c2w(1)[0]
-    lens = {"fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k[0], "k2": k[1], "k3": k[2],
-            "k4": k[3]}
+    lens = {"fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k[0], "k2": k[1], "k3": k[2], "k4": k[3]}
     noise_image(tmp_path / "ns" / "images" / "a.png", w, h)
-    write_transforms(tmp_path / "ns", {"frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist(),
-                                                   "camera_model": "OPENCV_FISHEYE", **lens}]})
+    write_transforms(
+        tmp_path / "ns",
+        {
+            "frames": [
+                {
+                    "file_path": "images/a.png",
+                    "transform_matrix": c2w.tolist(),
+                    "camera_model": "OPENCV_FISHEYE",
+                    **lens,
+                }
+            ]
+        },
+    )
     cam = load_scene(tmp_path / "ns").cameras[0]
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
 
@@ -358,8 +430,16 @@ def test_nerfstudio_fisheye_and_instant_ngp_is_fisheye(tmp_path):
     assert np.linalg.norm(found - expected) < 0.75, (found, expected)
     assert np.linalg.norm(uv - (K @ [0.9, -0.6, 1.0])[:2]) > 2.0
     noise_image(tmp_path / "ngp" / "images" / "a.png", w, h)
-    write_transforms(tmp_path / "ngp", {**lens, "is_fisheye": True, "p1": 0.0, "p2": 0.0,
-                                        "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}]})
+    write_transforms(
+        tmp_path / "ngp",
+        {
+            **lens,
+            "is_fisheye": True,
+            "p1": 0.0,
+            "p2": 0.0,
+            "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}],
+        },
+    )
     other = load_scene(tmp_path / "ngp").cameras[0]
     assert other.fisheye
     np.testing.assert_allclose(other.K, cam.K)
@@ -381,16 +461,19 @@ def test_rgba_is_composited_on_the_background(tmp_path):
     img[1, 2] = (0, 100, 200, 128)  # BGRA: red 200, green 100, blue 0, alpha 128
     (tmp_path / "train").mkdir()
     cv2.imwrite(str(tmp_path / "train" / "r_0.png"), img)
-    write_transforms(tmp_path, {"camera_angle_x": 1.0, "frames": [{"file_path": "./train/r_0",
-                                                                   "transform_matrix": np.eye(4).tolist()}]},
-                     "transforms_train.json")
+    write_transforms(
+        tmp_path,
+        {"camera_angle_x": 1.0, "frames": [{"file_path": "./train/r_0", "transform_matrix": np.eye(4).tolist()}]},
+        "transforms_train.json",
+    )
     a = 128 / 255
     white = load_scene(tmp_path, background=(1.0, 1.0, 1.0)).cameras[0].load_image()
     np.testing.assert_allclose(white[1, 2], [200 / 255 * a + 1 - a, 100 / 255 * a + 1 - a, 1 - a], atol=1e-6)
     np.testing.assert_allclose(white[0, 0], [1, 1, 1])
     grey = load_scene(tmp_path, background=(0.5, 0.25, 0.0)).cameras[0].load_image()
-    np.testing.assert_allclose(grey[1, 2], [200 / 255 * a + 0.5 * (1 - a), 100 / 255 * a + 0.25 * (1 - a), 0],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        grey[1, 2], [200 / 255 * a + 0.5 * (1 - a), 100 / 255 * a + 0.25 * (1 - a), 0], atol=1e-6
+    )
 
 
 @pytest.mark.slow
@@ -399,8 +482,18 @@ def test_fit_rgb_background_reaches_rgba_images(tmp_path):
     ones (a nerfstudio scene with sparse points, one frame's image missing: one warning line)."""
     c2ws = ring_c2w(4)
     pts = np.random.default_rng(0).uniform(-0.5, 0.5, (60, 3))
-    ply = ["ply", "format ascii 1.0", "element vertex 60", "property float x", "property float y",
-           "property float z", "property uint8 red", "property uint8 green", "property uint8 blue", "end_header"]
+    ply = [
+        "ply",
+        "format ascii 1.0",
+        "element vertex 60",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uint8 red",
+        "property uint8 green",
+        "property uint8 blue",
+        "end_header",
+    ]
     ply += [f"{x:8f} {y:8f} {z:8f} 128 128 128" for x, y, z in pts]
     for kind, pixel in (("rgba", (0, 0, 0, 0)), ("white", (255, 255, 255, 255))):
         root = tmp_path / kind
@@ -411,12 +504,36 @@ def test_fit_rgb_background_reaches_rgba_images(tmp_path):
                 cv2.imwrite(str(root / "images" / f"{i}.png"), np.full((12, 16, 4), pixel, np.uint8))
             frames.append({"file_path": f"images/{i}.png", "transform_matrix": c.tolist()})
         (root / "sparse_pc.ply").write_text("\n".join(ply) + "\n")
-        write_transforms(root, {"w": 16, "h": 12, "fl_x": 14.0, "fl_y": 14.0, "cx": 8.0, "cy": 6.0,
-                                "camera_model": "OPENCV", "ply_file_path": "sparse_pc.ply", "frames": frames})
+        write_transforms(
+            root,
+            {
+                "w": 16,
+                "h": 12,
+                "fl_x": 14.0,
+                "fl_y": 14.0,
+                "cx": 8.0,
+                "cy": 6.0,
+                "camera_model": "OPENCV",
+                "ply_file_path": "sparse_pc.ply",
+                "frames": frames,
+            },
+        )
     out = {}
     for kind in ("rgba", "white"):
-        proc = run_genls("fit-rgb", tmp_path / kind, "-o", tmp_path / f"{kind}.ply", "--iterations", "3",
-                         "--background", "1,1,1", "--sh-degree", "0", "--json", env={"OMP_NUM_THREADS": "1"})
+        proc = run_genls(
+            "fit-rgb",
+            tmp_path / kind,
+            "-o",
+            tmp_path / f"{kind}.ply",
+            "--iterations",
+            "3",
+            "--background",
+            "1,1,1",
+            "--sh-degree",
+            "0",
+            "--json",
+            env={"OMP_NUM_THREADS": "1"},
+        )
         assert proc.returncode == 0, proc.stderr
         warnings = [line for line in proc.stderr.splitlines() if "warning" in line.lower()]
         assert len(warnings) == 1 and "1 of 4 frames have no image file and are skipped (images/2.png)" in warnings[0]
@@ -444,7 +561,7 @@ def exif_jpeg(path: Path, w: int, h: int, orientation: int) -> None:
 
     img = np.zeros((h, w, 3), np.uint8)
     img[:, : w // 2] = (255, 0, 0)  # left half red, right half blue: rotation is visible
-    img[:, w // 2:] = (0, 0, 255)
+    img[:, w // 2 :] = (0, 0, 255)
     img[0, 0] = (0, 255, 0)
     path.parent.mkdir(parents=True, exist_ok=True)
     im = Image.fromarray(img)
@@ -459,25 +576,36 @@ def test_exif_rotated_jpeg_is_upright_in_transforms_and_stored_in_colmap(tmp_pat
     path = tmp_path / "t" / "images" / "a.jpg"
     exif_jpeg(path, 32, 20, 6)
     upright = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) / 255.0
-    stored = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION),
-                          cv2.COLOR_BGR2RGB) / 255.0
+    stored = (
+        cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION), cv2.COLOR_BGR2RGB) / 255.0
+    )
     assert upright.shape == (32, 20, 3) and stored.shape == (20, 32, 3)
-    write_transforms(tmp_path / "t", {"camera_angle_x": 1.0, "frames": [{"file_path": "images/a.jpg",
-                                                                         "transform_matrix": np.eye(4).tolist()}]})
+    write_transforms(
+        tmp_path / "t",
+        {"camera_angle_x": 1.0, "frames": [{"file_path": "images/a.jpg", "transform_matrix": np.eye(4).tolist()}]},
+    )
     cam = load_scene(tmp_path / "t").cameras[0]
     assert (cam.width, cam.height) == (20, 32)  # no w/h in the json: the upright size
     np.testing.assert_allclose(cam.load_image(), upright, atol=1e-6)
     # w/h of the stored grid (a tool that ignored the tag): the stored pixels
-    write_transforms(tmp_path / "t", {"fl_x": 20.0, "w": 32, "h": 20, "frames": [
-        {"file_path": "images/a.jpg", "transform_matrix": np.eye(4).tolist()}]})
+    write_transforms(
+        tmp_path / "t",
+        {
+            "fl_x": 20.0,
+            "w": 32,
+            "h": 20,
+            "frames": [{"file_path": "images/a.jpg", "transform_matrix": np.eye(4).tolist()}],
+        },
+    )
     np.testing.assert_allclose(load_scene(tmp_path / "t").cameras[0].load_image(), stored, atol=1e-6)
     # COLMAP: its camera is the stored size, and with a 180-degree tag (same size) it stays stored
     col = tmp_path / "c"
     exif_jpeg(col / "images" / "a.jpg", 32, 20, 3)
     write_colmap_text(col, [("PINHOLE", 32, 20, (20, 20, 16, 10))], [("a.jpg", 1)])
     raw = cv2.imread(str(col / "images" / "a.jpg"), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    np.testing.assert_allclose(load_scene(col).cameras[0].load_image(),
-                               cv2.cvtColor(raw, cv2.COLOR_BGR2RGB) / 255.0, atol=1e-6)
+    np.testing.assert_allclose(
+        load_scene(col).cameras[0].load_image(), cv2.cvtColor(raw, cv2.COLOR_BGR2RGB) / 255.0, atol=1e-6
+    )
 
 
 def test_nan_pose_bad_aabb_and_bad_numbers_are_clean_errors(tmp_path):
@@ -488,21 +616,30 @@ def test_nan_pose_bad_aabb_and_bad_numbers_are_clean_errors(tmp_path):
     frames = [{"file_path": "a.png", "transform_matrix": good}, {"file_path": "a.png", "transform_matrix": None}]
     frames[1]["transform_matrix"] = [[float(v) for v in row] for row in bad]
     (tmp_path / "transforms.json").write_text(json.dumps({"fl_x": 8.0, "frames": frames}))  # writes NaN
-    with pytest.raises(GenlsError, match=r"transforms.json: frame 1 \(a.png\): transform_matrix holds values "
-                                         r"that are not finite"):
+    with pytest.raises(
+        GenlsError,
+        match=r"transforms.json: frame 1 \(a.png\): transform_matrix holds values "
+        r"that are not finite",
+    ):
         load_scene(tmp_path)
-    for matrix, needle in (([[1, 0, 0], [0, 1, 0]], "must be a 4x4"), (np.diag([2.0, 1, 1, 1]).tolist(), "not a rigid"),
-                           ([["a"] * 4] * 4, "not a matrix of numbers")):
+    for matrix, needle in (
+        ([[1, 0, 0], [0, 1, 0]], "must be a 4x4"),
+        (np.diag([2.0, 1, 1, 1]).tolist(), "not a rigid"),
+        ([["a"] * 4] * 4, "not a matrix of numbers"),
+    ):
         write_transforms(tmp_path, {"fl_x": 8.0, "frames": [{"file_path": "a.png", "transform_matrix": matrix}]})
         with pytest.raises(GenlsError, match=needle):
             load_scene(tmp_path)
     for aabb in ([[0, 0, 0]], [[0, 0, 0], [1, 1, "x"]], [[0, 0, 0], [1, 1, float("inf")]], 5):
-        write_transforms(tmp_path, {"fl_x": 8.0, "aabb": aabb, "frames": [{"file_path": "a.png",
-                                                                           "transform_matrix": good}]})
+        write_transforms(
+            tmp_path, {"fl_x": 8.0, "aabb": aabb, "frames": [{"file_path": "a.png", "transform_matrix": good}]}
+        )
         with pytest.raises(GenlsError, match="aabb must be"):
             load_scene(tmp_path)
-    write_transforms(tmp_path, {"fl_x": 8.0, "aabb": [[-1, -2, -3], [1, 2, 3]],
-                                "frames": [{"file_path": "a.png", "transform_matrix": good}]})
+    write_transforms(
+        tmp_path,
+        {"fl_x": 8.0, "aabb": [[-1, -2, -3], [1, 2, 3]], "frames": [{"file_path": "a.png", "transform_matrix": good}]},
+    )
     lo, hi = load_scene(tmp_path).bounds
     np.testing.assert_array_equal(lo, [-1, -2, -3]) and np.testing.assert_array_equal(hi, [1, 2, 3])
     write_transforms(tmp_path, {"fl_x": "wide", "frames": [{"file_path": "a.png", "transform_matrix": good}]})
@@ -514,7 +651,8 @@ def test_nan_pose_reaches_the_cli_as_one_line(tmp_path):
     noise_image(tmp_path / "a.png", 8, 8)
     (tmp_path / "transforms.json").write_text(
         '{"fl_x": 8, "frames": [{"file_path": "a.png", "transform_matrix": '
-        '[[1,0,0,NaN],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}]}')
+        "[[1,0,0,NaN],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}]}"
+    )
     proc = run_genls("fit-rgb", tmp_path, "-o", tmp_path / "o.ply", "--iterations", "1")
     assert_one_line_error(proc, "transforms.json: frame 0 (a.png): transform_matrix", "not finite")
     assert not (tmp_path / "o.ply").exists()
@@ -547,8 +685,10 @@ def test_colmap_missing_and_unlisted_images_and_plain_sparse_folder(tmp_path):
     warn = Warnings()
     scene = load_scene(tmp_path, warn=warn)
     assert [c.name for c in scene.cameras] == names[:3]
-    assert warn == [f"{tmp_path / 'sparse'}: 1 of the 4 images of the model are not in {tmp_path / 'images'} "
-                    "and are skipped (b/4.png); 2 image files in images/ are not in the model and are ignored"]
+    assert warn == [
+        f"{tmp_path / 'sparse'}: 1 of the 4 images of the model are not in {tmp_path / 'images'} "
+        "and are skipped (b/4.png); 2 image files in images/ are not in the model and are ignored"
+    ]
     assert scene.info["images_not_in_model"] == 2 and scene.info["images_missing"] == 1
     (tmp_path / "images" / "b" / "4.png").write_bytes((tmp_path / "images" / "b" / "3.png").read_bytes())
     warn.clear()
@@ -587,15 +727,35 @@ def test_fox_like_scene_fits_with_one_warning(tmp_path, capsys, one_torch_thread
         frames.append({"file_path": f"images/{i:04d}.jpg", "sharpness": 100.0, "transform_matrix": c2w.tolist()})
         if i <= 50:
             noise_image(tmp_path / "images" / f"{i:04d}.jpg", w, h, i)
-    write_transforms(tmp_path, {"camera_angle_x": 0.7, "camera_angle_y": 1.1, "fl_x": 16.0, "fl_y": 16.0,
-                                "k1": 0.05, "k2": -0.01, "k3": 0, "k4": 0, "p1": 0.001, "p2": -0.001,
-                                "is_fisheye": False, "cx": 6.1, "cy": 9.9, "w": float(w), "h": float(h),
-                                "aabb_scale": 4, "frames": frames})
+    write_transforms(
+        tmp_path,
+        {
+            "camera_angle_x": 0.7,
+            "camera_angle_y": 1.1,
+            "fl_x": 16.0,
+            "fl_y": 16.0,
+            "k1": 0.05,
+            "k2": -0.01,
+            "k3": 0,
+            "k4": 0,
+            "p1": 0.001,
+            "p2": -0.001,
+            "is_fisheye": False,
+            "cx": 6.1,
+            "cy": 9.9,
+            "w": float(w),
+            "h": float(h),
+            "aabb_scale": 4,
+            "frames": frames,
+        },
+    )
     scene = load_scene(tmp_path)
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and lines[0].startswith("genls: warning: ")
-    assert "17 of 67 frames have no image file and are skipped (images/0051.jpg, images/0052.jpg, " \
-           "images/0053.jpg, ...)" in lines[0]
+    assert (
+        "17 of 67 frames have no image file and are skipped (images/0051.jpg, images/0052.jpg, "
+        "images/0053.jpg, ...)" in lines[0]
+    )
     assert len(scene.cameras) == 50 and scene.cameras[0].distortion is not None
     assert (scene.cameras[0].width, scene.cameras[0].height) == (w, h)
     trainer = RGBTrainer(scene, RGBConfig(iterations=2, sh_degree=0, max_points=500), eval=True)

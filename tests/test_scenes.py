@@ -28,8 +28,9 @@ def rot_y(deg: float) -> np.ndarray:
     return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
 
 
-def write_colmap(root, n_images=3, model="PINHOLE", params=(50, 60, 32, 24), size=(64, 48), points=True,
-                 image_sizes=None):
+def write_colmap(
+    root, n_images=3, model="PINHOLE", params=(50, 60, 32, 24), size=(64, 48), points=True, image_sizes=None
+):
     (root / "images").mkdir(parents=True)
     sparse = root / "sparse" / "0"
     sparse.mkdir(parents=True)
@@ -92,8 +93,15 @@ def test_transforms_json_opengl_to_opencv(tmp_path):
     c2w[2, 3] = 5.0
     (tmp_path / "images").mkdir()
     cv2.imwrite(str(tmp_path / "images" / "a.png"), np.zeros((h, w, 3), np.uint8))
-    doc = {"fl_x": fx, "fl_y": fx, "cx": 20.0, "cy": 15.0, "w": w, "h": h,
-           "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}]}
+    doc = {
+        "fl_x": fx,
+        "fl_y": fx,
+        "cx": 20.0,
+        "cy": 15.0,
+        "w": w,
+        "h": h,
+        "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}],
+    }
     (tmp_path / "transforms.json").write_text(json.dumps(doc))
     cam = load_scene(tmp_path).cameras[0]
 
@@ -196,16 +204,30 @@ def test_bad_scenes(tmp_path):
         load_scene(tmp_path / "mixed").cameras[0].load_image()
 
 
-@pytest.mark.parametrize("fl_x,c2w_value,needle", [(0.0, 5.0, "positive focal"), (-3.0, 5.0, "positive focal"),
-                                                     (float("nan"), 5.0, "finite"), (35.0, float("inf"), "NaN or inf")])
+@pytest.mark.parametrize(
+    "fl_x,c2w_value,needle",
+    [
+        (0.0, 5.0, "positive focal"),
+        (-3.0, 5.0, "positive focal"),
+        (float("nan"), 5.0, "finite"),
+        (35.0, float("inf"), "NaN or inf"),
+    ],
+)
 def test_bad_camera_values_are_named(tmp_path, fl_x, c2w_value, needle):
     """The rasterizer checks only shapes per render: a camera's values are checked where it is read."""
     c2w = np.eye(4)
     c2w[2, 3] = c2w_value
     (tmp_path / "images").mkdir()
     cv2.imwrite(str(tmp_path / "images" / "a.png"), np.zeros((30, 40, 3), np.uint8))
-    doc = {"fl_x": fl_x, "fl_y": 35.0, "cx": 20.0, "cy": 15.0, "w": 40, "h": 30,
-           "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}]}
+    doc = {
+        "fl_x": fl_x,
+        "fl_y": 35.0,
+        "cx": 20.0,
+        "cy": 15.0,
+        "w": 40,
+        "h": 30,
+        "frames": [{"file_path": "images/a.png", "transform_matrix": c2w.tolist()}],
+    }
     (tmp_path / "transforms.json").write_text(json.dumps(doc))
     with pytest.raises(GenlsError, match=needle):
         load_scene(tmp_path)

@@ -14,8 +14,8 @@ import sys
 
 import pytest
 import torch
-
 from conftest import ROOT
+
 from genls_cli.ops import torch_backend
 from genls_cli.ops.build import load_cpu_kernels
 from genls_cli.selfcheck import checks, cli, gsplat_compare
@@ -27,8 +27,22 @@ CPU = load_cpu_kernels()
 needs_cpu = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built (no compiler)")
 HAS_GSPLAT = gsplat_compare.gsplat_version() is not None
 needs_gsplat = pytest.mark.skipif(not HAS_GSPLAT, reason="gsplat not installed (pip install genls[gpu-compare])")
-SMALL = ["--garden-points", "3000", "--garden-scale", "0.125", "--garden-channels", "3",
-         "--random-gaussians", "1500", "--random-size", "48x32", "--random-channels", "3", "--reps", "1"]
+SMALL = [
+    "--garden-points",
+    "3000",
+    "--garden-scale",
+    "0.125",
+    "--garden-channels",
+    "3",
+    "--random-gaussians",
+    "1500",
+    "--random-size",
+    "48x32",
+    "--random-channels",
+    "3",
+    "--reps",
+    "1",
+]
 
 
 @needs_cpu
@@ -36,8 +50,13 @@ SMALL = ["--garden-points", "3000", "--garden-scale", "0.125", "--garden-channel
 def test_command_runs_its_cpu_part_and_marks_the_gpu_part_skipped(tmp_path):
     out = tmp_path / "r" / "selfcheck.json"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.run([sys.executable, "-m", "genls_cli.selfcheck", "--json", str(out), *SMALL],
-                          capture_output=True, text=True, env=env, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "genls_cli.selfcheck", "--json", str(out), *SMALL],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(out.read_text())
     by_name = {c["name"]: c for c in doc["checks"]}
@@ -80,6 +99,7 @@ def test_unwritable_json_path_is_one_clean_error(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------- the checks themselves
 
+
 def emulated_cuda():
     from test_ops import load_emulated_cuda
 
@@ -108,9 +128,16 @@ class Perturbed:
 def test_agreement_checks_pass_on_the_host_build_of_the_cuda_sources_and_catch_a_wrong_kernel():
     mod = emulated_cuda()
     report = Report()
-    cli.run_cuda_checks(report, checks.Kernels(mod, "cpu", via_rasterize=False), CPU, channels=(3,),
-                        sizes=((17, 9),), backgrounds=(True,), garden_channels=(3,),
-                        garden=lambda c: garden_like(c, 0.0625, n=400))
+    cli.run_cuda_checks(
+        report,
+        checks.Kernels(mod, "cpu", via_rasterize=False),
+        CPU,
+        channels=(3,),
+        sizes=((17, 9),),
+        backgrounds=(True,),
+        garden_channels=(3,),
+        garden=lambda c: garden_like(c, 0.0625, n=400),
+    )
     status = {c["name"]: c["status"] for c in report.checks}
     assert status.pop("bad inputs") == "SKIP"  # it checks rasterize(backend='cuda') refusals
     assert set(status.values()) == {"PASS"}, [c for c in report.checks if c["status"] != "PASS"]
@@ -159,6 +186,7 @@ def test_gsplat_inputs_are_batched_views_of_genls_inputs():
 
 # ---------------------------------------------------------------------------- scenes
 
+
 def test_scenes_are_seeded_and_in_genls_conventions():
     a, b = garden_like(3, n=5000), garden_like(3, n=5000)
     assert all(torch.equal(x, y) for x, y in zip(a[0], b[0])) and torch.equal(a[1], b[1])
@@ -177,6 +205,7 @@ def test_scenes_are_seeded_and_in_genls_conventions():
 def test_generated_garden_is_like_gsplats(garden_path):
     """The generated garden loads the rasterizer as gsplat's real one does: the same share of points
     in view and tile lists of similar length (within 30%)."""
+
     def load(scene, viewmat, K, w, h):
         p = torch_backend.project(*scene[:4], viewmat, K, w, h)
         offsets = CPU.bin_tiles(p.means2d.detach().contiguous(), p.radii, p.depths.detach().contiguous(), w, h)[0]
@@ -200,9 +229,14 @@ def escapes(source: str, depth: int) -> list[str]:
     benchmarks/, shared/ or cuda_emu (docstrings aside), and ``Path(__file__)`` chains of ``.parent``
     / ``.parents[k]`` that go higher than the repository root."""
     tree = ast.parse(source)
-    docstrings = {id(n.body[0].value) for n in ast.walk(tree)
-                  if isinstance(n, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
-                  and n.body and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    docstrings = {
+        id(n.body[0].value)
+        for n in ast.walk(tree)
+        if isinstance(n, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+        and n.body
+        and isinstance(n.body[0], ast.Expr)
+        and isinstance(n.body[0].value, ast.Constant)
+    }
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
@@ -220,8 +254,12 @@ def _levels_up(node) -> int | None:
     while True:
         if isinstance(node, ast.Attribute) and node.attr == "parent":
             levels, node = levels + 1, node.value
-        elif (isinstance(node, ast.Subscript) and isinstance(node.value, ast.Attribute)
-              and node.value.attr == "parents" and isinstance(node.slice, ast.Constant)):
+        elif (
+            isinstance(node, ast.Subscript)
+            and isinstance(node.value, ast.Attribute)
+            and node.value.attr == "parents"
+            and isinstance(node.slice, ast.Constant)
+        ):
             levels, node = levels + node.slice.value + 1, node.value.value
         elif isinstance(node, ast.Attribute) and node.attr in ("resolve", "absolute"):
             node = node.value
@@ -233,9 +271,11 @@ def _levels_up(node) -> int | None:
 
 
 def test_the_checker_finds_what_the_old_selftest_did():
-    old = ('from pathlib import Path\nPACKAGE_PARENT = Path(__file__).resolve().parents[2]\n'
-           'G = [PACKAGE_PARENT / "tests" / "data" / "test_garden.npz", Path(__file__).resolve().parents[3] / "x"]\n'
-           'spec = PACKAGE_PARENT / "tests" / "cuda_emu" / "build_emu.py"\n')
+    old = (
+        "from pathlib import Path\nPACKAGE_PARENT = Path(__file__).resolve().parents[2]\n"
+        'G = [PACKAGE_PARENT / "tests" / "data" / "test_garden.npz", Path(__file__).resolve().parents[3] / "x"]\n'
+        'spec = PACKAGE_PARENT / "tests" / "cuda_emu" / "build_emu.py"\n'
+    )
     found = escapes(old, depth=2)
     assert len(found) == 5, found  # "tests" twice, test_garden.npz, cuda_emu, parents[3] (4 levels)
     assert escapes('"""Reads tests/data."""\nfrom pathlib import Path\nR = Path(__file__).parents[1]\n', 2) == []

@@ -20,18 +20,23 @@ import time
 
 import pytest
 import torch
-
 from conftest import ROOT, assert_one_line_error, run_genls
+
 from genls_cli import signals
 
 ENV = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
 
 
 def start_genls(*args, cwd=None) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), COLUMNS="200",
-               **ENV)
-    return subprocess.Popen([sys.executable, "-m", "genls_cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), COLUMNS="200", **ENV)
+    return subprocess.Popen(
+        [sys.executable, "-m", "genls_cli", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=cwd,
+    )
 
 
 def wait_for_line(proc: subprocess.Popen, marker: str, timeout: float = 120) -> list[str]:
@@ -60,26 +65,39 @@ def terminate(proc: subprocess.Popen, seen: list[str] = ()) -> subprocess.Comple
 
 # ---------------------------------------------------------------------------- in process: the deferral
 
+
 def test_pycolmap_import_leaves_the_signal_handlers(tiny_scene):
-    code = ("import signal, ctypes\n"
-            "from genls_cli.signals import preserved_handlers, import_pycolmap\n"
-            "libc = ctypes.CDLL(None)\n"
-            "def h(s):\n"
-            "    b = ctypes.create_string_buffer(512); libc.sigaction(int(s), None, b)\n"
-            "    return b.raw[:8]\n"
-            "before = {s: h(s) for s in signal.Signals}\n"
-            "import_pycolmap()\n"
-            "from genls_cli.scenes import load_scene\n"
-            f"load_scene({str(tiny_scene)!r})\n"
-            "print(sorted(s.name for s in signal.Signals if h(s) != before[s]))\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    code = (
+        "import signal, ctypes\n"
+        "from genls_cli.signals import preserved_handlers, import_pycolmap\n"
+        "libc = ctypes.CDLL(None)\n"
+        "def h(s):\n"
+        "    b = ctypes.create_string_buffer(512); libc.sigaction(int(s), None, b)\n"
+        "    return b.raw[:8]\n"
+        "before = {s: h(s) for s in signal.Signals}\n"
+        "import_pycolmap()\n"
+        "from genls_cli.scenes import load_scene\n"
+        f"load_scene({str(tiny_scene)!r})\n"
+        "print(sorted(s.name for s in signal.Signals if h(s) != before[s]))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
     # and a plain `import pycolmap` does take SIGTERM over (what the restore is for)
     plain = code.replace("import_pycolmap()\n", "import pycolmap\n")
-    proc = subprocess.run([sys.executable, "-c", plain], capture_output=True, text=True, cwd=ROOT,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    proc = subprocess.run(
+        [sys.executable, "-c", plain],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     assert "SIGTERM" in proc.stdout
 
 
@@ -94,6 +112,7 @@ def test_sigterm_in_fit_rgb_stops_at_an_iteration_boundary(tiny_scene, one_torch
     tr = RGBTrainer(load_scene(tiny_scene), cfg)
     previous = signals.install()
     try:
+
         def on_step(it, info):
             if it == 7:
                 os.kill(os.getpid(), signal.SIGTERM)  # arrives inside the loop, acted on after iteration 7
@@ -116,13 +135,15 @@ def test_sigterm_mid_epoch_in_ae_training_resumes_to_the_same_weights(tmp_path, 
     from genls_cli.errors import Interrupted
 
     train = scan_scenes(write_synthetic_scenes(tmp_path / "s", 2, intrinsic_dim=4, images=2, masks_per_image=64))
-    cfg = TrainConfig(latent_dim=4, encoder_dims=(32,), decoder_dims=(32,), epochs=3, batch_size=32, patience=0,
-                      buffer_rows=96)
+    cfg = TrainConfig(
+        latent_dim=4, encoder_dims=(32,), decoder_dims=(32,), epochs=3, batch_size=32, patience=0, buffer_rows=96
+    )
     ref = train_autoencoder(train, [], cfg, tmp_path / "ref.safetensors")
 
     out = tmp_path / "ae.safetensors"
     previous = signals.install()
     try:
+
         def on_event(event, **kw):
             if event == "step" and kw["epoch"] == 1 and kw["step"] == 2:
                 os.kill(os.getpid(), signal.SIGTERM)
@@ -139,6 +160,7 @@ def test_sigterm_mid_epoch_in_ae_training_resumes_to_the_same_weights(tmp_path, 
 
 # ---------------------------------------------------------------------------- real runs
 
+
 @pytest.mark.slow
 def test_sigterm_during_fit_rgb(tiny_scene, tmp_path):
     from genls_cli.formats.ply import read_ply
@@ -150,8 +172,9 @@ def test_sigterm_during_fit_rgb(tiny_scene, tmp_path):
     done = terminate(proc, seen)
     it = int(re.search(r"at iteration (\d+)", done.stderr).group(1))
     assert "--resume" in done.stderr and read_ply(out).num > 0
-    again = run_genls("fit-rgb", tiny_scene, "-o", out, "--iterations", it + 3, "--sh-degree", "1", "--resume",
-                      "--json", env=ENV)
+    again = run_genls(
+        "fit-rgb", tiny_scene, "-o", out, "--iterations", it + 3, "--sh-degree", "1", "--resume", "--json", env=ENV
+    )
     assert again.returncode == 0, again.stderr
     doc = json.loads(again.stdout)
     assert doc["resumed_from"] == it and doc["iterations"] == it + 3
@@ -164,8 +187,24 @@ def test_sigterm_during_ae_pretrain(tmp_path):
 
     scenes = write_synthetic_scenes(tmp_path / "s", 2, intrinsic_dim=4, images=2, masks_per_image=200)
     out = tmp_path / "ae.safetensors"
-    args = ["ae-pretrain", *scenes, "-o", out, "--latent-dim", "4", "--encoder-dims", "32", "--decoder-dims", "32",
-            "--batch-size", "16", "--buffer-rows", "64", "--device", "cpu"]
+    args = [
+        "ae-pretrain",
+        *scenes,
+        "-o",
+        out,
+        "--latent-dim",
+        "4",
+        "--encoder-dims",
+        "32",
+        "--decoder-dims",
+        "32",
+        "--batch-size",
+        "16",
+        "--buffer-rows",
+        "64",
+        "--device",
+        "cpu",
+    ]
     proc = start_genls(*args, "--epochs", "100000")
     seen = wait_for_line(proc, "steps per epoch")
     time.sleep(1)

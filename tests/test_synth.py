@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import ROOT, assert_one_line_error, run_genls
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.features import FEATURE_LEVELS, feature_path, read_features
@@ -29,10 +30,9 @@ from genls_cli.synth.planted import plant_features
 from genls_cli.synth.primitives import Box, Frustum, Ground, Sphere
 from genls_cli.synth.raycast import Part, SceneObject, SynthScene, View
 from genls_cli.synth.textures import Texture
-from conftest import ROOT, assert_one_line_error, run_genls
-
 
 # ---------------------------------------------------------------------------- fixtures
+
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> tuple[Path, dict, float]:
@@ -58,9 +58,13 @@ def single(name: str, shape) -> SceneObject:
 def pitched_viewmat(eye, pitch: float) -> np.ndarray:
     """Camera at ``eye`` looking along +y, tilted down by ``pitch`` (written out by hand)."""
     c, s = math.cos(pitch), math.sin(pitch)
-    R = np.array([[1.0, 0.0, 0.0],    # x right
-                  [0.0, -s, -c],      # y down
-                  [0.0, c, -s]])      # z forward
+    R = np.array(
+        [
+            [1.0, 0.0, 0.0],  # x right
+            [0.0, -s, -c],  # y down
+            [0.0, c, -s],
+        ]
+    )  # z forward
     vm = np.eye(4)
     vm[:3, :3] = R
     vm[:3, 3] = -R @ np.asarray(eye, float)
@@ -83,6 +87,7 @@ def project(K: np.ndarray, viewmat: np.ndarray, X: np.ndarray) -> tuple[np.ndarr
 
 # ---------------------------------------------------------------------------- ray caster geometry
 
+
 def test_sphere_silhouette_is_the_projected_conic_and_depth_is_exact():
     w, h = 41, 31
     K = np.array([[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]])
@@ -100,7 +105,7 @@ def test_sphere_silhouette_is_the_projected_conic_and_depth_is_exact():
     for m_id, sph in enumerate((on_axis, off_axis)):
         c = vm[:3, :3] @ sph.center + vm[:3, 3]
         # x^T (c c^T - (|c|^2 - r^2) I) x >= 0: the cone of rays tangent to the sphere
-        q = (x @ c) ** 2 - (x * x).sum(-1) * (c @ c - sph.radius ** 2)
+        q = (x @ c) ** 2 - (x * x).sum(-1) * (c @ c - sph.radius**2)
         inside = (q > 0) & (x @ c > 0)
         decided = np.abs(q) > 1e-9
         hit = r.ids[1] == m_id
@@ -150,8 +155,10 @@ def test_box_and_frustum_silhouettes_are_convex_hulls_of_their_projections():
     _hull_check(hit[0], project(K, vm, corners)[0])
     a = np.linspace(0, 2 * np.pi, 1440, endpoint=False)
     for k, f in ((1, cone), (2, cylinder)):
-        rims = [np.stack([f.base[0] + rad * np.cos(a), f.base[1] + rad * np.sin(a), np.full_like(a, f.base[2] + zz)], 1)
-                for rad, zz in ((f.r0, 0.0), (f.r1, f.height))]
+        rims = [
+            np.stack([f.base[0] + rad * np.cos(a), f.base[1] + rad * np.sin(a), np.full_like(a, f.base[2] + zz)], 1)
+            for rad, zz in ((f.r0, 0.0), (f.r1, f.height))
+        ]
         _hull_check(hit[k], project(K, vm, np.vstack(rims))[0])
 
     # hit points of the box lie on its surface: in box coordinates max |x_i| / half_i == 1
@@ -205,13 +212,18 @@ def test_look_at_and_quaternion_conventions():
     for R in mats:
         w, x, y, z = rotation_to_quaternion(R)
         assert w >= 0
-        back = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        back = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         assert np.allclose(back, R, rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------- the written scene
+
 
 def test_tiny_generates_under_5_seconds_with_every_file(tiny):
     out, manifest, seconds = tiny
@@ -458,6 +470,7 @@ def test_library_errors(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------------------- planted features
 
+
 def name_vector(name: str, dim: int = 24) -> np.ndarray:
     v = np.random.default_rng(zlib.crc32(name.encode())).normal(size=dim)
     return v / np.linalg.norm(v)
@@ -500,8 +513,9 @@ def test_plant_features_follow_the_ground_truth(tiny):
 
 def test_plant_features_for_chosen_views(tiny):
     out, manifest, _ = tiny
-    paths = plant_features(out, lambda names: np.stack([name_vector(n, 8) for n in names]),
-                           views=["frame_00002", "frame_00003.png"])
+    paths = plant_features(
+        out, lambda names: np.stack([name_vector(n, 8) for n in names]), views=["frame_00002", "frame_00003.png"]
+    )
     assert [p.name for p in paths] == ["frame_00002.npz", "frame_00003.npz"]
     assert read_features(paths[0]).features.shape[1] == 8
     with pytest.raises(GenlsError, match="frame_00099"):
@@ -511,6 +525,7 @@ def test_plant_features_for_chosen_views(tiny):
 
 
 # ---------------------------------------------------------------------------- CLI
+
 
 def test_cli_json_summary_and_overwrite(tmp_path):
     out = tmp_path / "scene"

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from conftest import ROOT, assert_one_line_error, run_genls
 
 pytest.importorskip("viser")
@@ -32,25 +31,36 @@ def _random_cloud(n: int, degree: int = 3, seed: int = 0):
     from genls_cli.formats.ply import GaussianCloud
 
     rng = np.random.default_rng(seed)
-    return GaussianCloud(means=rng.normal(size=(n, 3)).astype(np.float32),
-                         sh=rng.normal(size=(n, (degree + 1) ** 2, 3)).astype(np.float32),
-                         opacity_logits=rng.normal(size=n).astype(np.float32),
-                         log_scales=rng.uniform(-4, -1, (n, 3)).astype(np.float32),
-                         quats=rng.normal(size=(n, 4)).astype(np.float32))
+    return GaussianCloud(
+        means=rng.normal(size=(n, 3)).astype(np.float32),
+        sh=rng.normal(size=(n, (degree + 1) ** 2, 3)).astype(np.float32),
+        opacity_logits=rng.normal(size=n).astype(np.float32),
+        log_scales=rng.uniform(-4, -1, (n, 3)).astype(np.float32),
+        quats=rng.normal(size=(n, 4)).astype(np.float32),
+    )
 
 
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """v rotated by the unit quaternion q (w, x, y, z): q v q*, by Hamilton products."""
+
     def mul(a, b):
         w1, x1, y1, z1 = a
         w2, x2, y2, z2 = b
-        return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+        return np.array(
+            [
+                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            ]
+        )
+
     q = q / np.linalg.norm(q)
     return mul(mul(q, np.r_[0.0, v]), q * np.array([1, -1, -1, -1]))[1:]
 
 
 # ------------------------------------------------------------------------------------ display
+
 
 def test_display_index_subsamples_with_a_fixed_seed():
     from genls_cli.viewer.display import display_index
@@ -85,6 +95,7 @@ def test_splats_are_the_ply_geometry_and_dc_colour(tmp_path, degree):
 
 # ------------------------------------------------------------------------------------ colours
 
+
 def test_relevancy_colours_are_the_heatmap_pngs_turbo():
     from genls_cli.query.outputs import heatmap_rgb
     from genls_cli.viewer.colors import relevancy_colors
@@ -107,6 +118,7 @@ def test_selection_colours_keep_the_selected_and_fade_the_rest():
 
 
 # ------------------------------------------------------------------------------------ cameras
+
 
 def test_frustum_pose_is_the_camera_to_world_transform(lang_world):
     import viser.transforms as vtf
@@ -136,6 +148,7 @@ def test_frustum_pose_is_the_camera_to_world_transform(lang_world):
 
 
 # ------------------------------------------------------------------------------------ session
+
 
 @pytest.fixture(scope="module")
 def session(lang_world):
@@ -175,8 +188,9 @@ def test_colours_of_each_mode_for_the_displayed_subsample(session):
     r = session.query("white teapot, toy blocks", "auto", 0.5)
     sp = session.splats
     assert sp.num == 4000 < session.cloud.num
-    assert np.array_equal(session.colors("rgb"), np.clip(SH_C0 * session.cloud.sh[sp.index, 0] + 0.5, 0, 1)
-                          .astype(np.float32))
+    assert np.array_equal(
+        session.colors("rgb"), np.clip(SH_C0 * session.cloud.sh[sp.index, 0] + 0.5, 0, 1).astype(np.float32)
+    )
     for qi, sel in enumerate(r.selections):
         heat = session.colors("relevancy", qi)
         ref = heatmap_rgb(r.rel[sel.level][:, qi][None, sp.index])[0]
@@ -208,12 +222,27 @@ def test_export_writes_what_genls_query_writes(session, lang_world, tmp_path):
 
     session.query("white teapot, toy blocks", "auto", 0.4)
     out = session.export(tmp_path / "view")
-    assert [Path(p).name for p in out["plys"]] == ["white_teapot_toy_blocks_white_teapot.ply",
-                                                   "white_teapot_toy_blocks_toy_blocks.ply"]
+    assert [Path(p).name for p in out["plys"]] == [
+        "white_teapot_toy_blocks_white_teapot.ply",
+        "white_teapot_toy_blocks_toy_blocks.ply",
+    ]
     ref_ply = tmp_path / "ref" / "white_teapot_toy_blocks.ply"
     ref_ply.parent.mkdir()
-    proc = run_genls("query", lang_world.lang_ply, "white teapot", "toy blocks", "--ae", lang_world.ae_path,
-                     *TINY_CLIP, "--compete", "--threshold", "0.4", "-o", ref_ply, "--json")
+    proc = run_genls(
+        "query",
+        lang_world.lang_ply,
+        "white teapot",
+        "toy blocks",
+        "--ae",
+        lang_world.ae_path,
+        *TINY_CLIP,
+        "--compete",
+        "--threshold",
+        "0.4",
+        "-o",
+        ref_ply,
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     ref = json.loads(proc.stdout)
     mine = json.loads(Path(out["json"]).read_text())
@@ -233,6 +262,7 @@ def test_gui_worker_queries_recolours_and_exports(session, tmp_path):
 
     v = Viewer(session, port=0, out_dir=tmp_path / "exp")
     try:
+
         def settle():
             for _ in range(200):
                 if v.idle():
@@ -241,6 +271,7 @@ def test_gui_worker_queries_recolours_and_exports(session, tmp_path):
                         return
                 time.sleep(0.05)
             raise AssertionError("worker did not finish")
+
         settle()
         assert session.cache_ready()
         v.gui.texts.value = "toy blocks, white teapot"
@@ -265,6 +296,7 @@ def test_gui_worker_queries_recolours_and_exports(session, tmp_path):
 
 # ------------------------------------------------------------------------------------ the command
 
+
 def test_bad_inputs_are_one_line(lang_world, tmp_path):
     from genls_cli.models.autoencoder import LanguageAutoencoder, save_autoencoder
 
@@ -274,8 +306,9 @@ def test_bad_inputs_are_one_line(lang_world, tmp_path):
     torch.manual_seed(1)
     save_autoencoder(other, LanguageAutoencoder(latent_dim=16, encoder_dims=(128, 64), decoder_dims=(64, 128)))
     assert_one_line_error(run_genls("view", W.lang_ply, "--ae", other, *TINY_CLIP, "--port", "0"), "sha256")
-    assert_one_line_error(run_genls("view", W.rgb_ply, "--ae", W.ae_path, *TINY_CLIP, "--port", "0"),
-                          "no language latents")
+    assert_one_line_error(
+        run_genls("view", W.rgb_ply, "--ae", W.ae_path, *TINY_CLIP, "--port", "0"), "no language latents"
+    )
     assert_one_line_error(run_genls("view", W.rgb_ply, "--view", "frame_00001"), "--view", "--scene")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -287,9 +320,23 @@ def test_bad_inputs_are_one_line(lang_world, tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_serves_and_stops_cleanly_on_signals(lang_world, sig):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "genls_cli", "view", str(lang_world.rgb_ply), "--port", "0",
-                          "--scene", str(lang_world.scene_dir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, env=env)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "genls_cli",
+            "view",
+            str(lang_world.rgb_ply),
+            "--port",
+            "0",
+            "--scene",
+            str(lang_world.scene_dir),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         url = p.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:"), p.stderr.read() if p.poll() is not None else url

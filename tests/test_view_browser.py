@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
@@ -39,10 +38,20 @@ def _browser(tmp_path: Path):
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--window-size=960,720",
-                 f"--user-data-dir={tmp_path / 'chromium-profile'}"):
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--enable-unsafe-swiftshader",
+        "--use-angle=swiftshader",
+        "--window-size=960,720",
+        f"--user-data-dir={tmp_path / 'chromium-profile'}",
+    ):
         opts.add_argument(flag)
     return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
 
@@ -89,9 +98,33 @@ def test_view_in_chromium_query_recolours_the_object_and_exports(lang_world, tmp
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     export = tmp_path / "export"
     server = subprocess.Popen(
-        [sys.executable, "-m", "genls_cli", "view", str(W.lang_ply), "--ae", str(W.ae_path), "--clip-model",
-         "genls-tiny", "--clip-pretrained", "none", "--compete", "--scene", str(W.scene_dir), "--view", START,
-         "--port", "0", "-o", str(export)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        [
+            sys.executable,
+            "-m",
+            "genls_cli",
+            "view",
+            str(W.lang_ply),
+            "--ae",
+            str(W.ae_path),
+            "--clip-model",
+            "genls-tiny",
+            "--clip-pretrained",
+            "none",
+            "--compete",
+            "--scene",
+            str(W.scene_dir),
+            "--view",
+            START,
+            "--port",
+            "0",
+            "-o",
+            str(export),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         url = server.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:"), server.stderr.read() if server.poll() is not None else url
@@ -104,14 +137,24 @@ def test_view_in_chromium_query_recolours_the_object_and_exports(lang_world, tmp
             b.click()  # close notifications (software WebGL, cache ready) so they hide nothing
         time.sleep(1.5)  # their closing animation
         # it draws: the splats, not a blank canvas
-        before = _wait(lambda: (lambda im: im if im[150:, :600].std() > 20 else None)(
-            _shot(driver, tmp_path / "view_before.png")), 60, "a drawn canvas")
-        box = driver.find_element(By.XPATH, "//label[normalize-space()='Queries']"
-                                            "/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input")
+        before = _wait(
+            lambda: (lambda im: im if im[150:, :600].std() > 20 else None)(_shot(driver, tmp_path / "view_before.png")),
+            60,
+            "a drawn canvas",
+        )
+        box = driver.find_element(
+            By.XPATH,
+            "//label[normalize-space()='Queries']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input",
+        )
         box.send_keys(QUERY, Keys.ENTER)
         _wait(lambda: "Gaussians at level" in driver.find_element(By.TAG_NAME, "body").text, 60, "the query result")
-        after = _wait(lambda: (lambda im: im if np.abs(im - before)[150:, :600].mean() > 10 else None)(
-            _shot(driver, tmp_path / "view_after.png")), 60, "the recoloured splats")
+        after = _wait(
+            lambda: (lambda im: im if np.abs(im - before)[150:, :600].mean() > 10 else None)(
+                _shot(driver, tmp_path / "view_after.png")
+            ),
+            60,
+            "the recoloured splats",
+        )
         time.sleep(2)  # the last frame of the update
         after = _shot(driver, tmp_path / "view_after.png")
 

@@ -16,20 +16,34 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
-from genls_cli.ae.data import Scene
 from genls_cli.ae.config import TrainConfig
+from genls_cli.ae.data import Scene
 from genls_cli.errors import GenlsError
 from genls_cli.formats.atomic import atomic_path, write_text_atomic
 
 if TYPE_CHECKING:
     from genls_cli.ae.distributed import Dist
 
-CSV_FIELDS = ("latent_dim", "heldout_mse", "heldout_cosine", "heldout_loss", "train_mse", "train_cosine",
-              "best_epoch", "epochs_run", "parameters", "encoder_dims", "decoder_dims", "knee", "checkpoint",
-              "weights_sha256")
+CSV_FIELDS = (
+    "latent_dim",
+    "heldout_mse",
+    "heldout_cosine",
+    "heldout_loss",
+    "train_mse",
+    "train_cosine",
+    "best_epoch",
+    "epochs_run",
+    "parameters",
+    "encoder_dims",
+    "decoder_dims",
+    "knee",
+    "checkpoint",
+    "weights_sha256",
+)
 
 
 def knee(dims: Sequence[int], cosines: Sequence[float], eps: float = 0.01) -> int:
@@ -44,46 +58,79 @@ def widen(widths: Sequence[int], k: int) -> tuple[int, ...]:
     return tuple(max(int(w), k) for w in widths)
 
 
-def run_ablation(train: Sequence[Scene], val: Sequence[Scene], cfg: TrainConfig, dims: Sequence[int],
-                 out_dir: str | Path, dist: "Dist | None" = None, eps: float = 0.01,
-                 on_event: Callable[..., None] | None = None) -> dict[str, Any]:
+def run_ablation(
+    train: Sequence[Scene],
+    val: Sequence[Scene],
+    cfg: TrainConfig,
+    dims: Sequence[int],
+    out_dir: str | Path,
+    dist: Dist | None = None,
+    eps: float = 0.01,
+    on_event: Callable[..., None] | None = None,
+) -> dict[str, Any]:
     if not val:
         raise GenlsError("ae-ablate measures on held-out scenes: give at least one --val-scenes")
     if len(set(dims)) != len(dims):
         raise GenlsError(f"--dims {','.join(map(str, dims))}: a latent dim is listed twice")
-    from genls_cli.ae.train import train_autoencoder
-
     from genls_cli.ae.distributed import Dist
+    from genls_cli.ae.train import train_autoencoder
 
     dist = dist or Dist()
     out = Path(out_dir)
     rows = []
     for k in sorted(dims):
-        run_cfg = TrainConfig(**{**cfg.__dict__, "latent_dim": k, "encoder_dims": widen(cfg.encoder_dims, k),
-                                 "decoder_dims": widen(cfg.decoder_dims, k)})
+        run_cfg = TrainConfig(
+            **{
+                **cfg.__dict__,
+                "latent_dim": k,
+                "encoder_dims": widen(cfg.encoder_dims, k),
+                "decoder_dims": widen(cfg.decoder_dims, k),
+            }
+        )
         if on_event:
             on_event("ablation_dim", latent_dim=k)
         ckpt = out / f"ae_k{k}.safetensors"
         res = train_autoencoder(train, val, run_cfg, ckpt, dist=dist, on_event=on_event)
         from genls_cli.models.autoencoder import LanguageAutoencoder
 
-        params = LanguageAutoencoder(run_cfg.feature_dim, k, run_cfg.encoder_dims, run_cfg.decoder_dims,
-                                     run_cfg.norm).num_parameters()
-        rows.append({"latent_dim": k, "heldout_mse": res.heldout["mse"], "heldout_cosine": res.heldout["cosine"],
-                     "heldout_loss": res.heldout["loss"], "train_mse": res.train["mse"],
-                     "train_cosine": res.train["cosine"], "best_epoch": res.best_epoch,
-                     "epochs_run": res.epochs_run, "parameters": params,
-                     "encoder_dims": list(run_cfg.encoder_dims), "decoder_dims": list(run_cfg.decoder_dims),
-                     "checkpoint": str(ckpt), "weights_sha256": res.weights_sha256})
+        params = LanguageAutoencoder(
+            run_cfg.feature_dim, k, run_cfg.encoder_dims, run_cfg.decoder_dims, run_cfg.norm
+        ).num_parameters()
+        rows.append(
+            {
+                "latent_dim": k,
+                "heldout_mse": res.heldout["mse"],
+                "heldout_cosine": res.heldout["cosine"],
+                "heldout_loss": res.heldout["loss"],
+                "train_mse": res.train["mse"],
+                "train_cosine": res.train["cosine"],
+                "best_epoch": res.best_epoch,
+                "epochs_run": res.epochs_run,
+                "parameters": params,
+                "encoder_dims": list(run_cfg.encoder_dims),
+                "decoder_dims": list(run_cfg.decoder_dims),
+                "checkpoint": str(ckpt),
+                "weights_sha256": res.weights_sha256,
+            }
+        )
     k_knee = knee([r["latent_dim"] for r in rows], [r["heldout_cosine"] for r in rows], eps)
     for r in rows:
         r["knee"] = r["latent_dim"] == k_knee
-    doc = {"knee": k_knee, "knee_rule": f"smallest k with held-out cosine >= best - {eps}", "knee_eps": eps,
-           "heldout_scenes": [s.name for s in val], "training_scenes": [s.name for s in train],
-           "heldout_paths": [str(s.root) for s in val], "training_paths": [str(s.root) for s in train],
-           "training_features": sum(s.rows for s in train), "heldout_features": sum(s.rows for s in val),
-           "rows": rows, "csv": str(out / "ablation.csv"), "plot": str(out / "ablation.png"),
-           "json": str(out / "ablation.json")}
+    doc = {
+        "knee": k_knee,
+        "knee_rule": f"smallest k with held-out cosine >= best - {eps}",
+        "knee_eps": eps,
+        "heldout_scenes": [s.name for s in val],
+        "training_scenes": [s.name for s in train],
+        "heldout_paths": [str(s.root) for s in val],
+        "training_paths": [str(s.root) for s in train],
+        "training_features": sum(s.rows for s in train),
+        "heldout_features": sum(s.rows for s in val),
+        "rows": rows,
+        "csv": str(out / "ablation.csv"),
+        "plot": str(out / "ablation.png"),
+        "json": str(out / "ablation.json"),
+    }
     if dist.is_main:
         write_csv(rows, out / "ablation.csv")
         plot_ablation(rows, k_knee, out / "ablation.png", eps)
@@ -122,8 +169,9 @@ def plot_ablation(rows: Sequence[dict[str, Any]], k_knee: int, path: str | Path,
         ax.axvline(k_knee, color="gray", ls="--", lw=1)
         ax.grid(alpha=0.3)
     kr = next(r for r in rows if r["latent_dim"] == k_knee)
-    a_cos.plot([k_knee], [kr["heldout_cosine"]], "*", ms=14, color="black",
-               label=f"knee k={k_knee} (within {eps} of best)")
+    a_cos.plot(
+        [k_knee], [kr["heldout_cosine"]], "*", ms=14, color="black", label=f"knee k={k_knee} (within {eps} of best)"
+    )
     a_mse.plot([k_knee], [kr["heldout_mse"]], "*", ms=14, color="black")
     a_cos.legend(loc="lower right")
     fig.suptitle("Autoencoder latent-dimension ablation (held-out scenes)")

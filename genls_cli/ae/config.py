@@ -42,11 +42,15 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise GenlsError(f"--{name.replace('_', '-')} {getattr(self, name)}: expected >= 1")
         if self.batch_size % world:
-            raise GenlsError(f"--batch-size {self.batch_size} is the global batch and must be divisible "
-                             f"by the number of processes ({world})")
+            raise GenlsError(
+                f"--batch-size {self.batch_size} is the global batch and must be divisible "
+                f"by the number of processes ({world})"
+            )
         if self.buffer_rows < self.batch_size // world:
-            raise GenlsError(f"--buffer-rows {self.buffer_rows} must hold at least one per-process batch "
-                             f"({self.batch_size // world} rows)")
+            raise GenlsError(
+                f"--buffer-rows {self.buffer_rows} must hold at least one per-process batch "
+                f"({self.batch_size // world} rows)"
+            )
 
     def fingerprint(self) -> dict[str, Any]:
         """What a resumed run must share with the run that wrote the resume state."""

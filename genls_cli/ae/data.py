@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import glob
 import os
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -64,8 +64,13 @@ class Scene:
 
     def summary(self) -> dict:
         kinds = sorted({f.kind for f in self.files})
-        return {"name": self.name, "path": str(self.path), "files": len(self.files),
-                "features": self.rows, "format": kinds[0] if len(kinds) == 1 else kinds}
+        return {
+            "name": self.name,
+            "path": str(self.path),
+            "files": len(self.files),
+            "features": self.rows,
+            "format": kinds[0] if len(kinds) == 1 else kinds,
+        }
 
 
 def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
@@ -76,8 +81,10 @@ def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
     npz = sorted(d.glob("*.npz"))
     npy = sorted(d.glob("*_f.npy"))
     if npz and npy:
-        raise GenlsError(f"{d}: holds both genls .npz and LangSplat _f.npy feature files; "
-                         "keep one kind per scene (nothing is de-duplicated)")
+        raise GenlsError(
+            f"{d}: holds both genls .npz and LangSplat _f.npy feature files; "
+            "keep one kind per scene (nothing is de-duplicated)"
+        )
     if not npz and not npy:
         nested = sum(1 for c in d.iterdir() if c.is_dir() and (c / FEATURE_DIR).is_dir())
         hint = f"; it holds {nested} scene folders: pass each scene, e.g. {d}/*/" if nested else ""
@@ -85,12 +92,15 @@ def scan_scene(path: str | Path, feature_dim: int = 512) -> Scene:
     files = [_scan_npz(p) for p in npz] if npz else [_scan_npy(p) for p in npy]
     for f in files:
         if f.width != feature_dim:
-            raise GenlsError(f"{f.path}: features have width {f.width}, expected {feature_dim} "
-                             "(CLIP ViT-B/16; see --feature-dim)")
+            raise GenlsError(
+                f"{f.path}: features have width {f.width}, expected {feature_dim} (CLIP ViT-B/16; see --feature-dim)"
+            )
     scene = Scene(name=name or str(d), path=d, files=[f for f in files if f.rows > 0])
     if scene.rows == 0:
-        raise GenlsError(f"{d}: feature files hold no feature rows (preprocess kept no SAM masks in any "
-                         "image: see its per-level mask counts)")
+        raise GenlsError(
+            f"{d}: feature files hold no feature rows (preprocess kept no SAM masks in any "
+            "image: see its per-level mask counts)"
+        )
     return scene
 
 
@@ -110,8 +120,9 @@ def scan_scenes(paths: Sequence[str | Path], feature_dim: int = 512, what: str =
         scene = scan_scene(p, feature_dim)
         key = scene.path.resolve()
         if key in seen:
-            raise GenlsError(f"{p}: {what} scene given twice (also as {seen[key]}); "
-                             "genls does not de-duplicate silently")
+            raise GenlsError(
+                f"{p}: {what} scene given twice (also as {seen[key]}); genls does not de-duplicate silently"
+            )
         seen[key] = p
         scenes.append(scene)
     label_scenes(scenes)
@@ -161,8 +172,9 @@ def check_disjoint(train: Sequence[Scene], val: Sequence[Scene], allow_shared_pa
     train_paths = {s.root: s for s in train}
     for s in val:
         if s.root in train_paths:
-            raise GenlsError(f"{s.path}: is both a training and a validation scene; "
-                             "held-out scenes must be left out of FEATURE_DIRS")
+            raise GenlsError(
+                f"{s.path}: is both a training and a validation scene; held-out scenes must be left out of FEATURE_DIRS"
+            )
     if allow_shared_parent:
         return
     val_parents = {s.root.parent: s for s in val}
@@ -174,11 +186,16 @@ def check_disjoint(train: Sequence[Scene], val: Sequence[Scene], allow_shared_pa
                 f"{given}: training scene in {t.root.parent}, the folder of held-out scene {v.root.name} "
                 f"(an unquoted --val-scenes glob trains on all held-out scenes but the first: quote it, "
                 f"--val-scenes '{t.root.parent}/*', or give a comma list); if the scenes are separate, "
-                "pass --allow-shared-parent")
+                "pass --allow-shared-parent"
+            )
 
 
-def split_scenes(train_paths: Sequence[str | Path], val_values: Sequence[str | Path], feature_dim: int = 512,
-                 allow_shared_parent: bool = False) -> tuple[list[Scene], list[Scene]]:
+def split_scenes(
+    train_paths: Sequence[str | Path],
+    val_values: Sequence[str | Path],
+    feature_dim: int = 512,
+    allow_shared_parent: bool = False,
+) -> tuple[list[Scene], list[Scene]]:
     """(training scenes, held-out scenes), scanned, checked and labelled across both lists."""
     val_paths = expand_scene_args(val_values)
     train = scan_scenes(train_paths, feature_dim, "training")
@@ -190,6 +207,7 @@ def split_scenes(train_paths: Sequence[str | Path], val_values: Sequence[str | P
 
 def describe_split(train: Sequence[Scene], val: Sequence[Scene], limit: int = 20) -> list[str]:
     """Two stderr lines: the training and the held-out scene folders."""
+
     def listing(scenes: Sequence[Scene]) -> str:
         shown = ", ".join(str(s.root) for s in scenes[:limit])
         return shown + (f" … and {len(scenes) - limit} more" if len(scenes) > limit else "")
@@ -206,8 +224,10 @@ def read_rows(f: FeatureFile, feature_dim: int = 512) -> np.ndarray:
     else:
         arr = load_npy(f.path, FILE_ARRAYS["features"], "features")
     if arr.ndim != 2 or arr.shape != (f.rows, feature_dim):
-        raise GenlsError(f"{f.path}: features have shape {arr.shape}, expected ({f.rows}, {feature_dim}) "
-                         "(file changed since it was scanned?)")
+        raise GenlsError(
+            f"{f.path}: features have shape {arr.shape}, expected ({f.rows}, {feature_dim}) "
+            "(file changed since it was scanned?)"
+        )
     x = arr.astype(np.float32)
     finite = np.isfinite(x).all(axis=1)
     if not finite.all():
@@ -259,8 +279,14 @@ class RowSource:
         return rows
 
 
-def shuffled_batches(load: Callable[[int], np.ndarray], order: Sequence[int], batch: int, steps: int,
-                     buffer_rows: int, rng: np.random.Generator) -> Iterator[np.ndarray]:
+def shuffled_batches(
+    load: Callable[[int], np.ndarray],
+    order: Sequence[int],
+    batch: int,
+    steps: int,
+    buffer_rows: int,
+    rng: np.random.Generator,
+) -> Iterator[np.ndarray]:
     """Yield ``steps`` batches of ``batch`` rows drawn from the files in ``order``.
 
     Files are read in order into a pool of about ``buffer_rows`` rows; the pool is shuffled and
@@ -291,8 +317,8 @@ def shuffled_batches(load: Callable[[int], np.ndarray], order: Sequence[int], ba
         for b in range(full):
             if emitted == steps:
                 return
-            yield pool[b * batch:(b + 1) * batch]
+            yield pool[b * batch : (b + 1) * batch]
             emitted += 1
-        carry = pool[full * batch:]
+        carry = pool[full * batch :]
         if exhausted and len(carry) < batch:
             return

@@ -77,8 +77,10 @@ def init_distributed(device: str = "auto") -> Dist:
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     if dev.startswith("cuda"):
         if torch.cuda.device_count() <= local_rank:
-            raise GenlsError(f"local rank {local_rank} has no GPU ({torch.cuda.device_count()} visible); "
-                             "use --nproc_per_node <= the number of GPUs or --device cpu")
+            raise GenlsError(
+                f"local rank {local_rank} has no GPU ({torch.cuda.device_count()} visible); "
+                "use --nproc_per_node <= the number of GPUs or --device cpu"
+            )
         torch.cuda.set_device(local_rank)
         torch_dev, backend = torch.device("cuda", local_rank), "nccl"
     else:

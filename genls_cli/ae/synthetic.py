@@ -51,8 +51,9 @@ class Manifold:
         return (f / np.linalg.norm(f, axis=1, keepdims=True)).astype(np.float32)
 
 
-def make_manifold(intrinsic_dim: int, feature_dim: int = 512, hidden: int = 64, gain: float = 1.5,
-                  offset: float = 1.0, seed: int = 0) -> Manifold:
+def make_manifold(
+    intrinsic_dim: int, feature_dim: int = 512, hidden: int = 64, gain: float = 1.5, offset: float = 1.0, seed: int = 0
+) -> Manifold:
     rng = np.random.default_rng([seed, 7001])
     A = rng.standard_normal((feature_dim, hidden)) / np.sqrt(hidden)
     W = rng.standard_normal((hidden, intrinsic_dim)) * gain / np.sqrt(intrinsic_dim)
@@ -61,17 +62,26 @@ def make_manifold(intrinsic_dim: int, feature_dim: int = 512, hidden: int = 64, 
     return Manifold(A, W, b, c / np.linalg.norm(c), offset)
 
 
-def scene_codes(num: int, intrinsic_dim: int, rng: np.random.Generator, objects: int = 24,
-                spread: float = 0.35) -> np.ndarray:
+def scene_codes(
+    num: int, intrinsic_dim: int, rng: np.random.Generator, objects: int = 24, spread: float = 0.35
+) -> np.ndarray:
     """Codes of one scene: a mixture of ``objects`` broad clusters with random centres."""
     centres = rng.uniform(-1.0, 1.0, (objects, intrinsic_dim))
     which = rng.integers(0, objects, num)
     return np.clip(centres[which] + spread * rng.standard_normal((num, intrinsic_dim)), -1.5, 1.5)
 
 
-def write_synthetic_scenes(root: str | Path, num_scenes: int, intrinsic_dim: int = 8, images: int = 4,
-                           masks_per_image: int = 250, seed: int = 0, manifold_seed: int = 0,
-                           prefix: str = "scene", manifold: Manifold | None = None) -> list[Path]:
+def write_synthetic_scenes(
+    root: str | Path,
+    num_scenes: int,
+    intrinsic_dim: int = 8,
+    images: int = 4,
+    masks_per_image: int = 250,
+    seed: int = 0,
+    manifold_seed: int = 0,
+    prefix: str = "scene",
+    manifold: Manifold | None = None,
+) -> list[Path]:
     """Write ``num_scenes`` scenes of ``images`` feature files each; returns the scene roots.
 
     Scenes are named ``{prefix}{i:03d}``; scene ``i`` draws its codes with seed ``[seed, i]``, so
@@ -86,7 +96,7 @@ def write_synthetic_scenes(root: str | Path, num_scenes: int, intrinsic_dim: int
         feats = manifold.features(codes)
         scene = root / f"{prefix}{s:03d}"
         for i in range(images):
-            rows = feats[i * masks_per_image:(i + 1) * masks_per_image]
+            rows = feats[i * masks_per_image : (i + 1) * masks_per_image]
             seg = np.broadcast_to(np.arange(len(rows), dtype=np.int32), (4, 1, len(rows)))
             write_features(scene / FEATURE_DIR / f"frame_{i:05d}.npz", make_features(rows, seg))
         scenes.append(scene)

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -63,8 +64,17 @@ def metrics_from_sums(s: torch.Tensor | Sequence[float]) -> dict[str, float] | N
 
 
 @torch.no_grad()
-def eval_sums(model: LanguageAutoencoder, source: RowSource, indices: Sequence[int], groups: Sequence[int],
-              n_groups: int, loss: str, cos_weight: float, batch: int, device: torch.device) -> torch.Tensor:
+def eval_sums(
+    model: LanguageAutoencoder,
+    source: RowSource,
+    indices: Sequence[int],
+    groups: Sequence[int],
+    n_groups: int,
+    loss: str,
+    cos_weight: float,
+    batch: int,
+    device: torch.device,
+) -> torch.Tensor:
     """(n_groups, 4) float64 sums of loss, mse, cosine and count over the files ``indices``
     (file ``indices[j]`` counted in group ``groups[j]``); eval mode, float32."""
     was = model.training
@@ -74,18 +84,24 @@ def eval_sums(model: LanguageAutoencoder, source: RowSource, indices: Sequence[i
         for i, g in zip(indices, groups):
             rows = source.load(i)
             for start in range(0, len(rows), batch):
-                x = torch.from_numpy(rows[start:start + batch]).to(device).float()
+                x = torch.from_numpy(rows[start : start + batch]).to(device).float()
                 recon, _ = model(x)
                 l, m, c = loss_terms(recon, x, loss, cos_weight)
-                sums[g] += torch.stack([l.sum(), m.sum(), c.sum(), torch.tensor(float(len(x)), device=device)
-                                        ]).double()
+                sums[g] += torch.stack([l.sum(), m.sum(), c.sum(), torch.tensor(float(len(x)), device=device)]).double()
     finally:
         model.train(was)
     return sums
 
 
-def evaluate_scenes(model: LanguageAutoencoder, scenes: Sequence[Scene], loss: str = "l1", cos_weight: float = 0.1,
-                    batch: int = 65536, dist: Dist | None = None, feature_dim: int = 512) -> dict[str, Any]:
+def evaluate_scenes(
+    model: LanguageAutoencoder,
+    scenes: Sequence[Scene],
+    loss: str = "l1",
+    cos_weight: float = 0.1,
+    batch: int = 65536,
+    dist: Dist | None = None,
+    feature_dim: int = 512,
+) -> dict[str, Any]:
     """Metrics of ``model`` on ``scenes``: overall and per scene (files sharded over ranks)."""
     dist = dist or Dist(device=next(model.parameters()).device)
     files, groups = [], []
@@ -94,8 +110,9 @@ def evaluate_scenes(model: LanguageAutoencoder, scenes: Sequence[Scene], loss: s
         groups += [g] * len(s.files)
     source = RowSource(files, feature_dim, cache_rows=0)
     mine = partition(files, dist.world, 0)[dist.rank]
-    sums = dist.all_reduce_sum(eval_sums(model, source, mine, [groups[i] for i in mine], len(scenes), loss,
-                                         cos_weight, batch, dist.device)).cpu()
+    sums = dist.all_reduce_sum(
+        eval_sums(model, source, mine, [groups[i] for i in mine], len(scenes), loss, cos_weight, batch, dist.device)
+    ).cpu()
     per = [{"name": s.name, "path": str(s.path), **metrics_from_sums(sums[g])} for g, s in enumerate(scenes)]
     return {"overall": metrics_from_sums(sums.sum(dim=0)), "scenes": per}
 
@@ -126,17 +143,32 @@ def resume_path(output: str | Path) -> Path:
     return Path(str(output) + ".resume")
 
 
-def train_autoencoder(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: TrainConfig,
-                      output: str | Path, dist: Dist | None = None, resume: bool = False,
-                      on_event: Event | None = None) -> TrainResult:
+def train_autoencoder(
+    train_scenes: Sequence[Scene],
+    val_scenes: Sequence[Scene],
+    cfg: TrainConfig,
+    output: str | Path,
+    dist: Dist | None = None,
+    resume: bool = False,
+    on_event: Event | None = None,
+) -> TrainResult:
     """Train one autoencoder; see the module docstring. Only rank 0 writes files."""
     dist = dist or Dist()
     cfg.check(dist.world)
     data = _load_data(train_scenes, val_scenes, cfg, dist)
     run = _build_run(data, cfg, dist, Path(output), resume, on_event or (lambda *a, **k: None))
-    run.emit("start", epochs=cfg.epochs, steps=data.steps, start_epoch=run.state["epoch"], start_step=run.start_step,
-             params=run.model.num_parameters(), train_rows=data.train_rows,
-             val_rows=sum(f.rows for f in data.val_files), cached=data.train_src.cached, world=dist.world)
+    run.emit(
+        "start",
+        epochs=cfg.epochs,
+        steps=data.steps,
+        start_epoch=run.state["epoch"],
+        start_step=run.start_step,
+        params=run.model.num_parameters(),
+        train_rows=data.train_rows,
+        val_rows=sum(f.rows for f in data.val_files),
+        cached=data.train_src.cached,
+        world=dist.world,
+    )
     stopped_early = False
     with signals.deferred() as stop:
         for epoch in range(run.state["epoch"], cfg.epochs):
@@ -178,9 +210,11 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
     shard_rows = [sum(train_files[i].rows for i in sh) for sh in train_shards]
     steps = min(shard_rows) // local_batch
     if steps < 1:
-        raise GenlsError(f"too few training features for one step: {sum(shard_rows)} rows in "
-                         f"{len(train_files)} file(s) over {dist.world} process(es), per-process batch "
-                         f"{local_batch}; lower --batch-size")
+        raise GenlsError(
+            f"too few training features for one step: {sum(shard_rows)} rows in "
+            f"{len(train_files)} file(s) over {dist.world} process(es), per-process batch "
+            f"{local_batch}; lower --batch-size"
+        )
     mine = train_shards[dist.rank]
     train_src = RowSource([train_files[i] for i in mine], cfg.feature_dim, cfg.buffer_rows)
     val_src = RowSource(val_files, cfg.feature_dim, cfg.buffer_rows)
@@ -195,8 +229,9 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
     problems = [p for ps in dist.gather_objects(problems) for p in ps]
     if problems:
         raise GenlsError(problems[0])
-    return _Data(train_scenes, val_scenes, val_files, mine, val_mine, train_src, val_src, steps, local_batch,
-                 sum(shard_rows))
+    return _Data(
+        train_scenes, val_scenes, val_files, mine, val_mine, train_src, val_src, steps, local_batch, sum(shard_rows)
+    )
 
 
 @dataclass
@@ -231,11 +266,19 @@ def _build_run(data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: 
     model = LanguageAutoencoder(cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm)
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    fingerprint = {"config": cfg.fingerprint(),
-                   "train": [[str(s.path), s.rows] for s in data.train_scenes],
-                   "val": [[str(s.path), s.rows] for s in data.val_scenes]}
-    state = {"epoch": 0, "best_loss": None, "best_epoch": 0, "bad_epochs": 0, "history": [],
-             "best_metrics": {"train": None, "heldout": None}}
+    fingerprint = {
+        "config": cfg.fingerprint(),
+        "train": [[str(s.path), s.rows] for s in data.train_scenes],
+        "val": [[str(s.path), s.rows] for s in data.val_scenes],
+    }
+    state = {
+        "epoch": 0,
+        "best_loss": None,
+        "best_epoch": 0,
+        "bad_epochs": 0,
+        "history": [],
+        "best_metrics": {"train": None, "heldout": None},
+    }
     rpath = resume_path(output)
     if resume and rpath.exists():
         state = _load_resume(rpath, model, opt, fingerprint, device)
@@ -244,8 +287,21 @@ def _build_run(data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: 
         from torch.nn.parallel import DistributedDataParallel
 
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    return _Run(data, cfg, dist, output, emit, model, ddp, opt, state, fingerprint, _base_meta(data, cfg, dist),
-                resumed_from=state["epoch"], start_step=int(state.get("step", 0)))
+    return _Run(
+        data,
+        cfg,
+        dist,
+        output,
+        emit,
+        model,
+        ddp,
+        opt,
+        state,
+        fingerprint,
+        _base_meta(data, cfg, dist),
+        resumed_from=state["epoch"],
+        start_step=int(state.get("step", 0)),
+    )
 
 
 def _base_meta(data: _Data, cfg: TrainConfig, dist: Dist) -> dict[str, Any]:
@@ -253,18 +309,32 @@ def _base_meta(data: _Data, cfg: TrainConfig, dist: Dist) -> dict[str, Any]:
     tr, va = data.train_scenes, data.val_scenes
     return {
         "kind": "genls generalized language autoencoder (Gen-LangSplat)",
-        "loss": {"reconstruction": cfg.loss, "cos_weight": cfg.cos_weight,
-                 "formula": f"{cfg.loss.upper()}(f, f_hat) + {cfg.cos_weight} * (1 - cos(f, f_hat))"},
-        "training": {"scenes": [s.summary() for s in tr], "features": sum(s.rows for s in tr),
-                     "heldout_scenes": [s.summary() for s in va], "heldout_features": sum(s.rows for s in va),
-                     "optimizer": "adam", "lr": cfg.lr, "batch_size": cfg.batch_size, "epochs": cfg.epochs,
-                     "patience": cfg.patience, "seed": cfg.seed, "buffer_rows": cfg.buffer_rows,
-                     "steps_per_epoch": data.steps, "world_size": dist.world, "device": dist.device.type,
-                     "feature_dim": cfg.feature_dim},
+        "loss": {
+            "reconstruction": cfg.loss,
+            "cos_weight": cfg.cos_weight,
+            "formula": f"{cfg.loss.upper()}(f, f_hat) + {cfg.cos_weight} * (1 - cos(f, f_hat))",
+        },
+        "training": {
+            "scenes": [s.summary() for s in tr],
+            "features": sum(s.rows for s in tr),
+            "heldout_scenes": [s.summary() for s in va],
+            "heldout_features": sum(s.rows for s in va),
+            "optimizer": "adam",
+            "lr": cfg.lr,
+            "batch_size": cfg.batch_size,
+            "epochs": cfg.epochs,
+            "patience": cfg.patience,
+            "seed": cfg.seed,
+            "buffer_rows": cfg.buffer_rows,
+            "steps_per_epoch": data.steps,
+            "world_size": dist.world,
+            "device": dist.device.type,
+            "feature_dim": cfg.feature_dim,
+        },
     }
 
 
-def _train_epoch(run: _Run, epoch: int, stop: "signals.Stop") -> tuple[torch.Tensor, int, float]:
+def _train_epoch(run: _Run, epoch: int, stop: signals.Stop) -> tuple[torch.Tensor, int, float]:
     """One pass over this process's training files: (loss sums, first step, start time). A stop
     request of any process between steps raises Interrupted after saving the position."""
     cfg, data, device = run.cfg, run.data, run.dist.device
@@ -278,8 +348,9 @@ def _train_epoch(run: _Run, epoch: int, stop: "signals.Stop") -> tuple[torch.Ten
         sums += torch.tensor(run.state.pop("sums"), dtype=torch.float64, device=device)
     t0 = time.perf_counter()
     run.emit("epoch_start", epoch=epoch, steps=data.steps)
-    for step, batch in enumerate(shuffled_batches(data.train_src.load, order, data.local_batch, data.steps,
-                                                  cfg.buffer_rows, rng)):
+    for step, batch in enumerate(
+        shuffled_batches(data.train_src.load, order, data.local_batch, data.steps, cfg.buffer_rows, rng)
+    ):
         if step < first:  # replay the epoch's batch order up to where it was interrupted
             continue
         x = torch.from_numpy(batch).to(device, non_blocking=True).float()
@@ -307,19 +378,34 @@ def _end_epoch(run: _Run, epoch: int, sums: torch.Tensor, first: int, t0: float)
     train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
     held_m = None
     if data.val_files:
-        held = eval_sums(run.model, data.val_src, data.val_mine, [0] * len(data.val_mine), 1, cfg.loss,
-                         cfg.cos_weight, cfg.eval_batch, dist.device)[0]
+        held = eval_sums(
+            run.model,
+            data.val_src,
+            data.val_mine,
+            [0] * len(data.val_mine),
+            1,
+            cfg.loss,
+            cfg.cos_weight,
+            cfg.eval_batch,
+            dist.device,
+        )[0]
         held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
         held_m["scenes"] = [s.name for s in data.val_scenes]
     score = held_m["loss"] if held_m else train_m["loss"]
     improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
     if improved:
-        state.update(best_loss=score, best_epoch=epoch + 1, bad_epochs=0,
-                     best_metrics={"train": train_m, "heldout": held_m})
+        state.update(
+            best_loss=score, best_epoch=epoch + 1, bad_epochs=0, best_metrics={"train": train_m, "heldout": held_m}
+        )
     else:
         state["bad_epochs"] += 1
-    record = {"epoch": epoch + 1, "train": train_m, "heldout": held_m, "improved": improved,
-              "seconds": round(time.perf_counter() - t0, 3)}
+    record = {
+        "epoch": epoch + 1,
+        "train": train_m,
+        "heldout": held_m,
+        "improved": improved,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
     state["history"].append(record)
     state["epoch"] = epoch + 1
     state["step"] = 0
@@ -338,15 +424,18 @@ def _interrupted(run: _Run, epoch: int, step: int, sums: torch.Tensor | None) ->
     wrote = [str(run.rpath)]
     if run.dist.is_main:
         if step:  # inside an epoch: the resume state carries the position and the running sums
-            _save_resume(run.rpath, run.model, run.opt, {**run.state, "step": step, "sums": sums.cpu().tolist()},
-                         run.fingerprint)
+            _save_resume(
+                run.rpath, run.model, run.opt, {**run.state, "step": step, "sums": sums.cpu().tolist()}, run.fingerprint
+            )
         if not run.output.exists():  # no epoch finished yet: the current weights, marked unfinished
-            save_autoencoder(run.output, run.model, {**_meta(run.base_meta, run.state, finished=False),
-                                                     "interrupted": {"epoch": epoch, "step": step}})
+            save_autoencoder(
+                run.output,
+                run.model,
+                {**_meta(run.base_meta, run.state, finished=False), "interrupted": {"epoch": epoch, "step": step}},
+            )
             wrote.append(str(run.output))
     run.dist.barrier()
-    return Interrupted(f"{signals.stopped_by()} at {where}: wrote {' and '.join(wrote)}; "
-                       "continue with --resume")
+    return Interrupted(f"{signals.stopped_by()} at {where}: wrote {' and '.join(wrote)}; continue with --resume")
 
 
 def _finish(run: _Run, stopped_early: bool) -> TrainResult:
@@ -358,22 +447,34 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
     if dist.is_main:
         best_model, _ = load_autoencoder(run.output)
         meta = _meta(run.base_meta, state, finished=True)
-        meta["training"].update(epochs_run=epochs_run, stopped_early=stopped_early,
-                                resumed_from_epoch=run.resumed_from,
-                                samples_per_s=round(run.samples / run.train_time, 1) if run.train_time else None)
+        meta["training"].update(
+            epochs_run=epochs_run,
+            stopped_early=stopped_early,
+            resumed_from_epoch=run.resumed_from,
+            samples_per_s=round(run.samples / run.train_time, 1) if run.train_time else None,
+        )
         meta["history"] = state["history"]
         sha = save_autoencoder(run.output, best_model, meta)
         run.rpath.unlink(missing_ok=True)
     dist.barrier()
     sha = dist.gather_objects(sha)[0]
-    return TrainResult(output=run.output, weights_sha256=sha, best_epoch=state["best_epoch"], epochs_run=epochs_run,
-                       stopped_early=stopped_early, train=state["best_metrics"]["train"],
-                       heldout=state["best_metrics"]["heldout"], history=state["history"],
-                       samples_per_s=run.samples / run.train_time if run.train_time else 0.0,
-                       world_size=dist.world, resumed_from_epoch=run.resumed_from, meta=meta)
+    return TrainResult(
+        output=run.output,
+        weights_sha256=sha,
+        best_epoch=state["best_epoch"],
+        epochs_run=epochs_run,
+        stopped_early=stopped_early,
+        train=state["best_metrics"]["train"],
+        heldout=state["best_metrics"]["heldout"],
+        history=state["history"],
+        samples_per_s=run.samples / run.train_time if run.train_time else 0.0,
+        world_size=dist.world,
+        resumed_from_epoch=run.resumed_from,
+        meta=meta,
+    )
 
 
-def _stop_requested(stop: "signals.Stop", dist: Dist) -> bool:
+def _stop_requested(stop: signals.Stop, dist: Dist) -> bool:
     """Whether any rank received a stop signal (all ranks must stop at the same step)."""
     flag = stop.pending is not None
     if dist.active:
@@ -390,8 +491,14 @@ def _meta(base: dict[str, Any], state: dict[str, Any], finished: bool) -> dict[s
 
 # --------------------------------------------------------------------------- resume state
 
-def _save_resume(path: Path, model: LanguageAutoencoder, opt: torch.optim.Optimizer, state: dict[str, Any],
-                 fingerprint: dict[str, Any]) -> None:
+
+def _save_resume(
+    path: Path,
+    model: LanguageAutoencoder,
+    opt: torch.optim.Optimizer,
+    state: dict[str, Any],
+    fingerprint: dict[str, Any],
+) -> None:
     from safetensors.torch import save_file
 
     from genls_cli.formats.atomic import atomic_path
@@ -401,14 +508,23 @@ def _save_resume(path: Path, model: LanguageAutoencoder, opt: torch.optim.Optimi
     for pid, st in osd["state"].items():
         for name, t in st.items():
             tensors[f"optim.{pid}.{name}"] = torch.as_tensor(t).detach().cpu().contiguous().clone()
-    doc = {"state": state, "fingerprint": fingerprint, "param_groups": osd["param_groups"],
-           "genls_version": __version__}
+    doc = {
+        "state": state,
+        "fingerprint": fingerprint,
+        "param_groups": osd["param_groups"],
+        "genls_version": __version__,
+    }
     with atomic_path(path, suffix=".resume") as tmp:
         save_file(tensors, str(tmp), metadata={"format": RESUME_FORMAT, "genls": json.dumps(doc)})
 
 
-def _load_resume(path: Path, model: LanguageAutoencoder, opt: torch.optim.Optimizer, fingerprint: dict[str, Any],
-                 device: torch.device) -> dict[str, Any]:
+def _load_resume(
+    path: Path,
+    model: LanguageAutoencoder,
+    opt: torch.optim.Optimizer,
+    fingerprint: dict[str, Any],
+    device: torch.device,
+) -> dict[str, Any]:
     from safetensors import safe_open
 
     try:
@@ -419,18 +535,21 @@ def _load_resume(path: Path, model: LanguageAutoencoder, opt: torch.optim.Optimi
             raise ValueError("not a genls resume state")
         doc = json.loads(header["genls"])
     except Exception as e:
-        raise GenlsError(f"{path}: unreadable resume state ({str(e).splitlines()[0] if str(e) else e!r}); "
-                         "delete it to start afresh") from None
+        raise GenlsError(
+            f"{path}: unreadable resume state ({str(e).splitlines()[0] if str(e) else e!r}); delete it to start afresh"
+        ) from None
     old = doc.get("fingerprint", {})
     differs = [k for k in ("config", "train", "val") if old.get(k) != fingerprint[k]]
     if differs:
         detail = []
         if "config" in differs:
             detail = [k for k in fingerprint["config"] if old.get("config", {}).get(k) != fingerprint["config"][k]]
-        raise GenlsError(f"{path}: the resume state belongs to a different run (differs in "
-                         f"{', '.join(detail + [d for d in differs if d != 'config'])}); "
-                         "delete it or run without --resume")
-    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+        raise GenlsError(
+            f"{path}: the resume state belongs to a different run (differs in "
+            f"{', '.join(detail + [d for d in differs if d != 'config'])}); "
+            "delete it or run without --resume"
+        )
+    model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
     model.to(device)
     ostate: dict[int, dict[str, torch.Tensor]] = {}
     for k, v in tensors.items():

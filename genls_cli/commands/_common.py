@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
@@ -12,34 +12,67 @@ from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Metho
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
 
 # Options with the same name and meaning on every command.
-DeviceOpt = Annotated[Device, typer.Option("--device", case_sensitive=False,
-                                           help="Where to compute: auto is cuda when a GPU is usable, else cpu.")]
-BackendOpt = Annotated[Backend, typer.Option("--backend", case_sensitive=False,
-                                             help="Rasterizer: auto (cuda for CUDA tensors, else the C++ kernel), "
-                                                  "torch (the reference), cpu or cuda.")]
+DeviceOpt = Annotated[
+    Device,
+    typer.Option(
+        "--device", case_sensitive=False, help="Where to compute: auto is cuda when a GPU is usable, else cpu."
+    ),
+]
+BackendOpt = Annotated[
+    Backend,
+    typer.Option(
+        "--backend",
+        case_sensitive=False,
+        help="Rasterizer: auto (cuda for CUDA tensors, else the C++ kernel), torch (the reference), cpu or cuda.",
+    ),
+]
 ClipModelOpt = Annotated[str, typer.Option("--clip-model", rich_help_panel="Models", help="OpenCLIP model name.")]
-ClipPretrainedOpt = Annotated[str, typer.Option(
-    "--clip-pretrained", rich_help_panel="Models",
-    help="OpenCLIP tag (from the Hugging Face hub or its cache) or a local weights file; "
-         "none: random weights (tests only).")]
-ClipPrecisionOpt = Annotated[ClipPrecision, typer.Option("--clip-precision", case_sensitive=False, rich_help_panel="Models",
-                                                         help="auto: fp16 on CUDA, fp32 on CPU.")]
-ResolutionOpt = Annotated[Optional[int], typer.Option(
-    "--resolution", "-r", show_default=False,
-    help="Image size as in 3DGS: 1, 2, 4, 8 divide it, other values are a target width "
-         "(default: LangSplat's rule, height at most 1080).")]
-LevelsOpt = Annotated[Optional[str], typer.Option("--levels", show_default=False,
-                                                  help="Comma list of levels among s, m, l (default: all in the PLY).")]
-ViewsOpt = Annotated[Optional[str], typer.Option("--views", show_default=False,
-                                                 help="Comma list of image names or stems, or all (needs --scene).")]
+ClipPretrainedOpt = Annotated[
+    str,
+    typer.Option(
+        "--clip-pretrained",
+        rich_help_panel="Models",
+        help="OpenCLIP tag (from the Hugging Face hub or its cache) or a local weights file; "
+        "none: random weights (tests only).",
+    ),
+]
+ClipPrecisionOpt = Annotated[
+    ClipPrecision,
+    typer.Option(
+        "--clip-precision", case_sensitive=False, rich_help_panel="Models", help="auto: fp16 on CUDA, fp32 on CPU."
+    ),
+]
+ResolutionOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--resolution",
+        "-r",
+        show_default=False,
+        help="Image size as in 3DGS: 1, 2, 4, 8 divide it, other values are a target width "
+        "(default: LangSplat's rule, height at most 1080).",
+    ),
+]
+LevelsOpt = Annotated[
+    str | None,
+    typer.Option("--levels", show_default=False, help="Comma list of levels among s, m, l (default: all in the PLY)."),
+]
+ViewsOpt = Annotated[
+    str | None,
+    typer.Option("--views", show_default=False, help="Comma list of image names or stems, or all (needs --scene)."),
+]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, same output on the same backend.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document with the results on stdout.")]
-MapsOpt = Annotated[Maps, typer.Option(
-    "--maps", case_sensitive=False,
-    help="Rules from rendered latents to relevancy maps. genls: pixels with language support < 0.5 score 0, "
-         "each rendered latent is normalised before decoding, text embeddings are normalised in float32. "
-         "langsplat: LangSplat's evaluation as published (every pixel scored, latents decoded as rendered, "
-         "in float32; CLIP text tower in fp16, embeddings normalised in fp16).")]
+MapsOpt = Annotated[
+    Maps,
+    typer.Option(
+        "--maps",
+        case_sensitive=False,
+        help="Rules from rendered latents to relevancy maps. genls: pixels with language support < 0.5 score 0, "
+        "each rendered latent is normalised before decoding, text embeddings are normalised in float32. "
+        "langsplat: LangSplat's evaluation as published (every pixel scored, latents decoded as rendered, "
+        "in float32; CLIP text tower in fp16, embeddings normalised in fp16).",
+    ),
+]
 
 
 def parse_background(text: str) -> tuple[float, float, float]:
@@ -81,8 +114,14 @@ def emit_json(doc: Any) -> None:
 
 def progress(transient: bool = False):
     """A rich progress bar on stderr with a description, bar, counts, rate and time left."""
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(
         TextColumn("[bold]{task.description}"),

@@ -7,22 +7,48 @@ from typing import Annotated
 
 import typer
 
-from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
-                                    LossOpt, LrOpt, NormOpt, PatienceOpt, SharedParentOpt, TrainProgress, ValOpt,
-                                    check_ae_outputs, quiet_on_other_ranks, rank, world_size)
+from genls_cli.commands._ae import (
+    BatchOpt,
+    BufferOpt,
+    CosOpt,
+    DecOpt,
+    DirsArg,
+    EncOpt,
+    EpochsOpt,
+    FeatDimOpt,
+    LossOpt,
+    LrOpt,
+    NormOpt,
+    PatienceOpt,
+    SharedParentOpt,
+    TrainProgress,
+    ValOpt,
+    check_ae_outputs,
+    quiet_on_other_ranks,
+    rank,
+    world_size,
+)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
 
 def ae_ablate(
     feature_dirs: DirsArg,
-    output: Annotated[Path, typer.Option("--output", "-o", help="Output directory: ae_k<k>.safetensors per k, "
-                                         "ablation.csv, ablation.json, ablation.png.")],
-    dims: Annotated[str, typer.Option("--dims", help="Latent dims to train, comma-separated.")]
-    = "1,2,3,4,8,16,32,64,128",
+    output: Annotated[
+        Path,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Output directory: ae_k<k>.safetensors per k, ablation.csv, ablation.json, ablation.png.",
+        ),
+    ],
+    dims: Annotated[
+        str, typer.Option("--dims", help="Latent dims to train, comma-separated.")
+    ] = "1,2,3,4,8,16,32,64,128",
     val_scenes: ValOpt = None,
     allow_shared_parent: SharedParentOpt = False,
-    knee_eps: Annotated[float, typer.Option("--knee-eps", help="Knee: the smallest k whose held-out cosine is "
-                                            "within this of the best.")] = 0.01,
+    knee_eps: Annotated[
+        float, typer.Option("--knee-eps", help="Knee: the smallest k whose held-out cosine is within this of the best.")
+    ] = 0.01,
     encoder_dims: EncOpt = "256,128,64,32",
     decoder_dims: DecOpt = "32,64,128,256,256",
     norm: NormOpt = "layer",
@@ -51,10 +77,20 @@ def ae_ablate(
 
     with quiet_on_other_ranks():
         ks = parse_dims(dims)
-        cfg = TrainConfig(encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
-                          decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")), norm=norm, loss=loss,
-                          cos_weight=cos_weight, epochs=epochs, batch_size=batch_size, lr=lr, patience=patience,
-                          seed=seed, buffer_rows=buffer_rows, feature_dim=feature_dim)
+        cfg = TrainConfig(
+            encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
+            decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")),
+            norm=norm,
+            loss=loss,
+            cos_weight=cos_weight,
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=lr,
+            patience=patience,
+            seed=seed,
+            buffer_rows=buffer_rows,
+            feature_dim=feature_dim,
+        )
         for k in ks:
             TrainConfig(**{**cfg.__dict__, "latent_dim": k}).check(world_size())
         if not val_scenes:
@@ -65,9 +101,13 @@ def ae_ablate(
         if rank() == 0:
             for line in describe_split(train, val):
                 console().print(line, markup=False, highlight=False)
-        check_ae_outputs([output / f"ae_k{k}.safetensors" for k in ks]
-                         + [output / f"ae_k{k}.safetensors.resume" for k in ks]
-                         + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")], [output], [*train, *val])
+        check_ae_outputs(
+            [output / f"ae_k{k}.safetensors" for k in ks]
+            + [output / f"ae_k{k}.safetensors.resume" for k in ks]
+            + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")],
+            [output],
+            [*train, *val],
+        )
         from genls_cli.ae.ablate import run_ablation
         from genls_cli.ae.distributed import init_distributed
 
@@ -86,13 +126,21 @@ def ae_ablate(
 def _table(doc) -> None:
     from rich.table import Table
 
-    t = Table(title=f"latent-dim ablation on {len(doc['heldout_scenes'])} held-out scene(s)  "
-                    f"(knee k={doc['knee']}: {doc['knee_rule']})")
+    t = Table(
+        title=f"latent-dim ablation on {len(doc['heldout_scenes'])} held-out scene(s)  "
+        f"(knee k={doc['knee']}: {doc['knee_rule']})"
+    )
     for col in ("k", "held-out MSE", "held-out cosine", "train cosine", "best epoch", "parameters", ""):
         t.add_column(col, justify="right")
     for r in doc["rows"]:
-        t.add_row(str(r["latent_dim"]), f"{r['heldout_mse']:.3e}", f"{r['heldout_cosine']:.4f}",
-                  f"{r['train_cosine']:.4f}", f"{r['best_epoch']}/{r['epochs_run']}", f"{r['parameters']:,}",
-                  "knee" if r["knee"] else "")
+        t.add_row(
+            str(r["latent_dim"]),
+            f"{r['heldout_mse']:.3e}",
+            f"{r['heldout_cosine']:.4f}",
+            f"{r['train_cosine']:.4f}",
+            f"{r['best_epoch']}/{r['epochs_run']}",
+            f"{r['parameters']:,}",
+            "knee" if r["knee"] else "",
+        )
     console().print(t)
     console().print(f"wrote {doc['csv']}, {doc['plot']}, {doc['json']}", markup=False)

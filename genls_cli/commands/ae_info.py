@@ -56,8 +56,15 @@ def ae_eval(
             model, meta = load_autoencoder(checkpoint, dist.device)
             scenes = scan_scenes(feature_dirs, model.in_dim, "evaluation")
             loss = meta.get("loss", {})
-            res = evaluate_scenes(model, scenes, loss.get("reconstruction", "l1"), float(loss.get("cos_weight", 0.0)),
-                                  batch_size, dist, model.in_dim)
+            res = evaluate_scenes(
+                model,
+                scenes,
+                loss.get("reconstruction", "l1"),
+                float(loss.get("cos_weight", 0.0)),
+                batch_size,
+                dist,
+                model.in_dim,
+            )
             if dist.is_main:
                 from rich.table import Table
 
@@ -68,8 +75,14 @@ def ae_eval(
                     t.add_row(r["name"], str(r["features"]), f"{r['mse']:.3e}", f"{r['cosine']:.4f}")
                 console().print(t)
                 if json_out:
-                    emit_json({"checkpoint": str(checkpoint), "weights_sha256": meta["weights_sha256"],
-                               "latent_dim": model.latent_dim, **res})
+                    emit_json(
+                        {
+                            "checkpoint": str(checkpoint),
+                            "weights_sha256": meta["weights_sha256"],
+                            "latent_dim": model.latent_dim,
+                            **res,
+                        }
+                    )
         finally:
             dist.close()
 
@@ -90,10 +103,13 @@ def _print_info(path: Path, meta: dict) -> None:
         t.add_row("loss", str(meta["loss"].get("formula", meta["loss"])))
     if tr:
         scenes = tr.get("scenes", [])
-        t.add_row("training", f"{len(scenes)} scene(s), {tr.get('features', '?')} features; best epoch "
-                  f"{tr.get('best_epoch', '?')} of {tr.get('epochs_run', tr.get('epochs', '?'))}"
-                  + (", stopped early" if tr.get("stopped_early") else "")
-                  + ("" if tr.get("finished", True) else " (training not finished)"))
+        t.add_row(
+            "training",
+            f"{len(scenes)} scene(s), {tr.get('features', '?')} features; best epoch "
+            f"{tr.get('best_epoch', '?')} of {tr.get('epochs_run', tr.get('epochs', '?'))}"
+            + (", stopped early" if tr.get("stopped_early") else "")
+            + ("" if tr.get("finished", True) else " (training not finished)"),
+        )
         held = tr.get("heldout_scenes", [])
         t.add_row("held-out scenes", ", ".join(s["name"] for s in held) or "none")
     for name in ("train", "heldout"):

@@ -7,16 +7,41 @@ from typing import Annotated
 
 import typer
 
-from genls_cli.commands._ae import (BatchOpt, BufferOpt, CosOpt, DecOpt, DirsArg, EncOpt, EpochsOpt, FeatDimOpt,
-                                    LossOpt, LrOpt, NormOpt, PatienceOpt, SharedParentOpt, TrainProgress, ValOpt, fmt,
-                                    check_ae_outputs, quiet_on_other_ranks, rank, world_size)
+from genls_cli.commands._ae import (
+    BatchOpt,
+    BufferOpt,
+    CosOpt,
+    DecOpt,
+    DirsArg,
+    EncOpt,
+    EpochsOpt,
+    FeatDimOpt,
+    LossOpt,
+    LrOpt,
+    NormOpt,
+    PatienceOpt,
+    SharedParentOpt,
+    TrainProgress,
+    ValOpt,
+    check_ae_outputs,
+    fmt,
+    quiet_on_other_ranks,
+    rank,
+    world_size,
+)
 from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
 
 
 def ae_pretrain(
     feature_dirs: DirsArg,
-    output: Annotated[Path, typer.Option("--output", "-o", help="Checkpoint to write (.safetensors); "
-                                         "rewritten atomically at every held-out improvement.")],
+    output: Annotated[
+        Path,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Checkpoint to write (.safetensors); rewritten atomically at every held-out improvement.",
+        ),
+    ],
     latent_dim: Annotated[int, typer.Option("--latent-dim", "-k", help="Latent width k.")] = 16,
     encoder_dims: EncOpt = "256,128,64,32",
     decoder_dims: DecOpt = "32,64,128,256,256",
@@ -31,8 +56,9 @@ def ae_pretrain(
     patience: PatienceOpt = 10,
     buffer_rows: BufferOpt = 262144,
     feature_dim: FeatDimOpt = 512,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue from OUTPUT.resume (written after every "
-                                         "epoch) if it exists.")] = False,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue from OUTPUT.resume (written after every epoch) if it exists.")
+    ] = False,
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
@@ -49,10 +75,21 @@ def ae_pretrain(
     from genls_cli.ae.data import describe_split, split_scenes
 
     with quiet_on_other_ranks():
-        cfg = TrainConfig(latent_dim=latent_dim, encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
-                          decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")), norm=norm, loss=loss,
-                          cos_weight=cos_weight, epochs=epochs, batch_size=batch_size, lr=lr, patience=patience,
-                          seed=seed, buffer_rows=buffer_rows, feature_dim=feature_dim)
+        cfg = TrainConfig(
+            latent_dim=latent_dim,
+            encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
+            decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")),
+            norm=norm,
+            loss=loss,
+            cos_weight=cos_weight,
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=lr,
+            patience=patience,
+            seed=seed,
+            buffer_rows=buffer_rows,
+            feature_dim=feature_dim,
+        )
         cfg.check(world_size())
         train, val = split_scenes(feature_dirs, val_scenes or [], feature_dim, allow_shared_parent)
         if rank() == 0:
@@ -68,16 +105,24 @@ def ae_pretrain(
             if resume and dist.is_main and not resume_path(output).exists():
                 console().print(f"no {resume_path(output)}: nothing to resume, starting from scratch", markup=False)
             if not val and dist.is_main:
-                console().print("warning: no --val-scenes: no held-out metrics and no early stopping; "
-                                "the checkpoint is rewritten after every epoch", markup=False)
+                console().print(
+                    "warning: no --val-scenes: no held-out metrics and no early stopping; "
+                    "the checkpoint is rewritten after every epoch",
+                    markup=False,
+                )
             with TrainProgress(dist.is_main) as bar:
                 res = train_autoencoder(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
             if dist.is_main:
                 _report(res)
                 if json_out:
-                    emit_json({"latent_dim": latent_dim, **res.to_json(),
-                               "training_scenes": [s.summary() for s in train],
-                               "heldout_scenes": [s.summary() for s in val]})
+                    emit_json(
+                        {
+                            "latent_dim": latent_dim,
+                            **res.to_json(),
+                            "training_scenes": [s.summary() for s in train],
+                            "heldout_scenes": [s.summary() for s in val],
+                        }
+                    )
         finally:
             dist.close()
 
@@ -85,13 +130,16 @@ def ae_pretrain(
 def _report(res) -> None:
     from rich.table import Table
 
-    t = Table(title=f"{res.output}  (best epoch {res.best_epoch} of {res.epochs_run}"
-                    f"{', stopped early' if res.stopped_early else ''})")
+    t = Table(
+        title=f"{res.output}  (best epoch {res.best_epoch} of {res.epochs_run}"
+        f"{', stopped early' if res.stopped_early else ''})"
+    )
     for col in ("", "MSE", "cosine", "loss", "features"):
         t.add_column(col, justify="right")
     for name, m in (("train (running)", res.train), ("held-out scenes", res.heldout)):
-        t.add_row(name, fmt(m, "mse", ".3e"), fmt(m, "cosine", ".4f"), fmt(m, "loss", ".5f"),
-                  fmt(m, "features", "d"))
+        t.add_row(name, fmt(m, "mse", ".3e"), fmt(m, "cosine", ".4f"), fmt(m, "loss", ".5f"), fmt(m, "features", "d"))
     console().print(t)
-    console().print(f"weights sha256 {res.weights_sha256}  ({res.samples_per_s:,.0f} samples/s, "
-                    f"{res.world_size} process(es))", markup=False)
+    console().print(
+        f"weights sha256 {res.weights_sha256}  ({res.samples_per_s:,.0f} samples/s, {res.world_size} process(es))",
+        markup=False,
+    )

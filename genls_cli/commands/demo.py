@@ -3,23 +3,44 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from genls_cli.commands._common import (ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL, DeviceOpt,
-                                        JsonOpt, SeedOpt, console, emit_json, log)
+from genls_cli.commands._common import (
+    DEFAULT_CLIP_MODEL,
+    ClipModelOpt,
+    ClipPretrainedOpt,
+    DeviceOpt,
+    JsonOpt,
+    SeedOpt,
+    console,
+    emit_json,
+    log,
+)
 
 
 def demo(
     out_dir: Annotated[Path, typer.Argument(help="Folder for everything the demo writes.")] = Path("genls-demo"),
-    quick: Annotated[bool, typer.Option("--quick", help="A smaller scene and shorter fits: under 2 minutes on 2 CPU "
-                                                        "cores (the full demo: under 10).")] = False,
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick",
+            help="A smaller scene and shorter fits: under 2 minutes on 2 CPU cores (the full demo: under 10).",
+        ),
+    ] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier demo in OUT_DIR.")] = False,
-    sam_checkpoint: Annotated[Optional[Path], typer.Option(
-        "--sam-checkpoint", show_default=False,
-        help="Real SAM weights (with --clip-pretrained): run genls preprocess instead of planting features.")] = None,
-    sam_model: Annotated[str, typer.Option("--sam-model", help="vit_h, vit_l or vit_b, matching --sam-checkpoint.")] = "vit_h",
+    sam_checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            "--sam-checkpoint",
+            show_default=False,
+            help="Real SAM weights (with --clip-pretrained): run genls preprocess instead of planting features.",
+        ),
+    ] = None,
+    sam_model: Annotated[
+        str, typer.Option("--sam-model", help="vit_h, vit_l or vit_b, matching --sam-checkpoint.")
+    ] = "vit_h",
     clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
     clip_pretrained: ClipPretrainedOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Show every stage's own progress and logs.")] = False,
@@ -40,8 +61,17 @@ def demo(
 
     from genls_cli.pipeline_demo import DemoConfig, report, run_demo
 
-    cfg = DemoConfig(out_dir=out_dir, quick=quick, seed=seed, device=device, sam_checkpoint=sam_checkpoint,
-                     sam_model=sam_model, clip_model=clip_model, clip_pretrained=clip_pretrained, verbose=verbose)
+    cfg = DemoConfig(
+        out_dir=out_dir,
+        quick=quick,
+        seed=seed,
+        device=device,
+        sam_checkpoint=sam_checkpoint,
+        sam_model=sam_model,
+        clip_model=clip_model,
+        clip_pretrained=clip_pretrained,
+        verbose=verbose,
+    )
     con = console()
     status = None if verbose else con.status("genls demo", spinner="dots")
 

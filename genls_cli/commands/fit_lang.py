@@ -3,48 +3,97 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, LevelsOpt, Method, ResolutionOpt,
-                                        SeedOpt, emit_json, log, progress)
+from genls_cli.commands._common import (
+    BackendOpt,
+    DeviceOpt,
+    JsonOpt,
+    LevelsOpt,
+    Method,
+    ResolutionOpt,
+    SeedOpt,
+    emit_json,
+    log,
+    progress,
+)
 
 _FIT = "Fitting"
 _IO = "Views and output"
 
 
 def fit_lang(
-    scene_dir: Annotated[Path, typer.Argument(help="Scene folder with language_features/<stem>.npz (genls preprocess).",
-                                              show_default=False)],
-    scene_ply: Annotated[Path, typer.Argument(help="The fitted scene (genls fit-rgb); geometry and colour stay frozen.",
-                                              show_default=False)],
-    ae: Annotated[Path, typer.Option("--ae", show_default=False,
-                                     help="The pretrained autoencoder (genls ae-pretrain) whose latents are fitted.")],
-    output: Annotated[Path, typer.Option("--output", "-o", show_default=False,
-                                         help="Output PLY: the scene plus lang_<level>_<i> latents.")],
-    method: Annotated[Method, typer.Option(
-        "--method", rich_help_panel=_FIT, case_sensitive=False,
-        help="lift: training-free weighted averaging (one pass per view); gradient: LangSplat's Adam fit; "
-             "lift+gradient: lift, then refine.")] = "lift",
-    iterations: Annotated[Optional[int], typer.Option(
-        "--iterations", min=0, show_default=False, rich_help_panel=_FIT,
-        help="Gradient iterations (default: 30000 for gradient, 200 for lift+gradient; unused by lift).")] = None,
+    scene_dir: Annotated[
+        Path,
+        typer.Argument(help="Scene folder with language_features/<stem>.npz (genls preprocess).", show_default=False),
+    ],
+    scene_ply: Annotated[
+        Path,
+        typer.Argument(help="The fitted scene (genls fit-rgb); geometry and colour stay frozen.", show_default=False),
+    ],
+    ae: Annotated[
+        Path,
+        typer.Option(
+            "--ae", show_default=False, help="The pretrained autoencoder (genls ae-pretrain) whose latents are fitted."
+        ),
+    ],
+    output: Annotated[
+        Path,
+        typer.Option("--output", "-o", show_default=False, help="Output PLY: the scene plus lang_<level>_<i> latents."),
+    ],
+    method: Annotated[
+        Method,
+        typer.Option(
+            "--method",
+            rich_help_panel=_FIT,
+            case_sensitive=False,
+            help="lift: training-free weighted averaging (one pass per view); gradient: LangSplat's Adam fit; "
+            "lift+gradient: lift, then refine.",
+        ),
+    ] = "lift",
+    iterations: Annotated[
+        int | None,
+        typer.Option(
+            "--iterations",
+            min=0,
+            show_default=False,
+            rich_help_panel=_FIT,
+            help="Gradient iterations (default: 30000 for gradient, 200 for lift+gradient; unused by lift).",
+        ),
+    ] = None,
     levels: LevelsOpt = None,
-    min_coverage: Annotated[float, typer.Option(
-        "--min-coverage", rich_help_panel=_FIT,
-        help="Share of a Gaussian's rendering weight that must fall on mask-covered pixels for it to carry "
-             "language at a level (0: keep every latent).")] = 0.5,
+    min_coverage: Annotated[
+        float,
+        typer.Option(
+            "--min-coverage",
+            rich_help_panel=_FIT,
+            help="Share of a Gaussian's rendering weight that must fall on mask-covered pixels for it to carry "
+            "language at a level (0: keep every latent).",
+        ),
+    ] = 0.5,
     lr: Annotated[float, typer.Option("--lr", rich_help_panel=_FIT, help="Adam learning rate (gradient).")] = 0.0025,
-    cos_weight: Annotated[float, typer.Option("--cos-weight", rich_help_panel=_FIT,
-                                              help="γ in the loss L1 + γ (1 - cos) (gradient).")] = 0.1,
+    cos_weight: Annotated[
+        float, typer.Option("--cos-weight", rich_help_panel=_FIT, help="γ in the loss L1 + γ (1 - cos) (gradient).")
+    ] = 0.1,
     resolution: ResolutionOpt = None,
-    eval: Annotated[bool, typer.Option(
-        "--eval/--no-eval", rich_help_panel=_IO,
-        help="Hold out every 8th view (3DGS's rule) and report the fit error there; --no-eval fits every view.")] = True,
-    prune_unseen: Annotated[bool, typer.Option(
-        "--prune-unseen", rich_help_panel=_IO,
-        help="Drop Gaussians that no training view renders (they keep zero latents otherwise).")] = False,
+    eval: Annotated[
+        bool,
+        typer.Option(
+            "--eval/--no-eval",
+            rich_help_panel=_IO,
+            help="Hold out every 8th view (3DGS's rule) and report the fit error there; --no-eval fits every view.",
+        ),
+    ] = True,
+    prune_unseen: Annotated[
+        bool,
+        typer.Option(
+            "--prune-unseen",
+            rich_help_panel=_IO,
+            help="Drop Gaussians that no training view renders (they keep zero latents otherwise).",
+        ),
+    ] = False,
     backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
@@ -64,8 +113,17 @@ def fit_lang(
     lv = parse_levels(levels or "s,m,l")
     from genls_cli.fitting.lang import LangConfig
 
-    cfg = LangConfig(method=method.value, iterations=iterations, levels=lv, lr=lr, cos_weight=cos_weight,
-                     min_coverage=min_coverage, prune_unseen=prune_unseen, seed=seed, backend=backend)
+    cfg = LangConfig(
+        method=method.value,
+        iterations=iterations,
+        levels=lv,
+        lr=lr,
+        cos_weight=cos_weight,
+        min_coverage=min_coverage,
+        prune_unseen=prune_unseen,
+        seed=seed,
+        backend=backend,
+    )
     cfg.check()
     from genls_cli.output_guard import check_outputs
 
@@ -86,7 +144,17 @@ def fit_lang(
                 tasks[stage] = bar.add_task(stage, total=total, status="")
             bar.update(tasks[stage], completed=done)
 
-        doc = fit_lang_files(scene_dir, scene_ply, ae, output, cfg, eval=eval, resolution=resolution, device=dev,
-                             progress=on_progress, log=log)
+        doc = fit_lang_files(
+            scene_dir,
+            scene_ply,
+            ae,
+            output,
+            cfg,
+            eval=eval,
+            resolution=resolution,
+            device=dev,
+            progress=on_progress,
+            log=log,
+        )
     if json_out:
         emit_json(doc)

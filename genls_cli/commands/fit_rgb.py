@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, ResolutionOpt, SeedOpt, Start,
-                                        emit_json, log, parse_background, progress)
+from genls_cli.commands._common import (
+    BackendOpt,
+    DeviceOpt,
+    JsonOpt,
+    ResolutionOpt,
+    SeedOpt,
+    Start,
+    emit_json,
+    log,
+    parse_background,
+    progress,
+)
 
 _TRAIN = "Training (3DGS defaults)"
 _DENSE = "Densification"
@@ -16,50 +26,119 @@ _IO = "Evaluation and output"
 
 
 def fit_rgb(
-    scene_dir: Annotated[Path, typer.Argument(help="Scene folder (COLMAP sparse/0 + images/, or transforms.json).",
-                                              show_default=False)],
-    output: Annotated[Optional[Path], typer.Option("--output", "-o", show_default=False,
-                                                   help="Output PLY (default: SCENE_DIR/scene.ply).")] = None,
+    scene_dir: Annotated[
+        Path, typer.Argument(help="Scene folder (COLMAP sparse/0 + images/, or transforms.json).", show_default=False)
+    ],
+    output: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", show_default=False, help="Output PLY (default: SCENE_DIR/scene.ply)."),
+    ] = None,
     iterations: Annotated[int, typer.Option("--iterations", min=1, rich_help_panel=_TRAIN)] = 30_000,
-    sh_degree: Annotated[int, typer.Option("--sh-degree", min=0, max=3, rich_help_panel=_TRAIN,
-                                           help="Largest SH degree, reached one step per 1000 iterations.")] = 3,
+    sh_degree: Annotated[
+        int,
+        typer.Option(
+            "--sh-degree",
+            min=0,
+            max=3,
+            rich_help_panel=_TRAIN,
+            help="Largest SH degree, reached one step per 1000 iterations.",
+        ),
+    ] = 3,
     resolution: ResolutionOpt = None,
-    lambda_dssim: Annotated[float, typer.Option("--lambda-dssim", rich_help_panel=_TRAIN,
-                                                help="Weight of (1 - SSIM) in the loss.")] = 0.2,
-    random_background: Annotated[bool, typer.Option("--random-background", rich_help_panel=_TRAIN,
-                                                    help="Render on a random colour each iteration.")] = False,
-    background: Annotated[str, typer.Option("--background", rich_help_panel=_TRAIN,
-                                            help="Background colour R,G,B in [0, 1]; RGBA images are composited on it "
-                                                 "(1,1,1 for Blender scenes, as 3DGS's --white_background).")] = "0,0,0",
+    lambda_dssim: Annotated[
+        float, typer.Option("--lambda-dssim", rich_help_panel=_TRAIN, help="Weight of (1 - SSIM) in the loss.")
+    ] = 0.2,
+    random_background: Annotated[
+        bool,
+        typer.Option("--random-background", rich_help_panel=_TRAIN, help="Render on a random colour each iteration."),
+    ] = False,
+    background: Annotated[
+        str,
+        typer.Option(
+            "--background",
+            rich_help_panel=_TRAIN,
+            help="Background colour R,G,B in [0, 1]; RGBA images are composited on it "
+            "(1,1,1 for Blender scenes, as 3DGS's --white_background).",
+        ),
+    ] = "0,0,0",
     densify_from: Annotated[int, typer.Option("--densify-from", rich_help_panel=_DENSE)] = 500,
-    densify_until: Annotated[Optional[int], typer.Option(
-        "--densify-until", rich_help_panel=_DENSE, show_default=False,
-        help="Last densification (and opacity reset) iteration (default: half the run, at most 15000).")] = None,
+    densify_until: Annotated[
+        int | None,
+        typer.Option(
+            "--densify-until",
+            rich_help_panel=_DENSE,
+            show_default=False,
+            help="Last densification (and opacity reset) iteration (default: half the run, at most 15000).",
+        ),
+    ] = None,
     densify_interval: Annotated[int, typer.Option("--densify-interval", min=1, rich_help_panel=_DENSE)] = 100,
-    densify_grad_threshold: Annotated[float, typer.Option("--densify-grad-threshold", rich_help_panel=_DENSE,
-                                                          help="Mean view-space gradient (NDC units) that triggers "
-                                                               "clone/split.")] = 0.0002,
-    opacity_reset_interval: Annotated[int, typer.Option("--opacity-reset-interval", min=1,
-                                                        rich_help_panel=_DENSE)] = 3000,
-    eval: Annotated[bool, typer.Option("--eval", rich_help_panel=_IO,
-                                       help="Hold out every 8th image as a test view and report PSNR/SSIM.")] = False,
-    test_every: Annotated[int, typer.Option("--test-every", min=0, rich_help_panel=_IO,
-                                            help="Evaluate the test views every N iterations (0: at the end only).")] = 0,
-    save_every: Annotated[int, typer.Option("--save-every", min=0, rich_help_panel=_IO,
-                                            help="Write a checkpoint every N iterations (0: only on Ctrl-C).")] = 0,
-    checkpoint: Annotated[Optional[Path], typer.Option(
-        "--checkpoint", show_default=False, rich_help_panel=_IO,
-        help="Checkpoint file (default: OUTPUT with .ckpt.safetensors appended).")] = None,
-    resume: Annotated[bool, typer.Option("--resume", rich_help_panel=_IO,
-                                         help="Continue from the checkpoint.")] = False,
-    save_renders: Annotated[Optional[Path], typer.Option(
-        "--save-renders", show_default=False, rich_help_panel=_IO,
-        help="Write PNG renders of the test views (all views without --eval) to this folder.")] = None,
-    start: Annotated[Start, typer.Option(
-        "--start", rich_help_panel=_TRAIN, case_sensitive=False,
-        help="Initial points: auto (the scene's points, else triangulated from the poses, else random), "
-             "points, triangulate (SIFT + COLMAP with the poses fixed, cached in ~/.cache/genls/points) "
-             "or random (in the region the cameras share).")] = "auto",
+    densify_grad_threshold: Annotated[
+        float,
+        typer.Option(
+            "--densify-grad-threshold",
+            rich_help_panel=_DENSE,
+            help="Mean view-space gradient (NDC units) that triggers clone/split.",
+        ),
+    ] = 0.0002,
+    opacity_reset_interval: Annotated[
+        int, typer.Option("--opacity-reset-interval", min=1, rich_help_panel=_DENSE)
+    ] = 3000,
+    eval: Annotated[
+        bool,
+        typer.Option(
+            "--eval", rich_help_panel=_IO, help="Hold out every 8th image as a test view and report PSNR/SSIM."
+        ),
+    ] = False,
+    test_every: Annotated[
+        int,
+        typer.Option(
+            "--test-every",
+            min=0,
+            rich_help_panel=_IO,
+            help="Evaluate the test views every N iterations (0: at the end only).",
+        ),
+    ] = 0,
+    save_every: Annotated[
+        int,
+        typer.Option(
+            "--save-every",
+            min=0,
+            rich_help_panel=_IO,
+            help="Write a checkpoint every N iterations (0: only on Ctrl-C).",
+        ),
+    ] = 0,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            "--checkpoint",
+            show_default=False,
+            rich_help_panel=_IO,
+            help="Checkpoint file (default: OUTPUT with .ckpt.safetensors appended).",
+        ),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", rich_help_panel=_IO, help="Continue from the checkpoint.")
+    ] = False,
+    save_renders: Annotated[
+        Path | None,
+        typer.Option(
+            "--save-renders",
+            show_default=False,
+            rich_help_panel=_IO,
+            help="Write PNG renders of the test views (all views without --eval) to this folder.",
+        ),
+    ] = None,
+    start: Annotated[
+        Start,
+        typer.Option(
+            "--start",
+            rich_help_panel=_TRAIN,
+            case_sensitive=False,
+            help="Initial points: auto (the scene's points, else triangulated from the poses, else random), "
+            "points, triangulate (SIFT + COLMAP with the poses fixed, cached in ~/.cache/genls/points) "
+            "or random (in the region the cameras share).",
+        ),
+    ] = "auto",
     backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
@@ -87,13 +166,34 @@ def fit_rgb(
     from genls_cli.fitting.rgb import RGBConfig
     from genls_cli.fitting.rgb_run import RGBRun, run_fit_rgb
 
-    cfg = RGBConfig(iterations=iterations, sh_degree=sh_degree, lambda_dssim=lambda_dssim,
-                    densify_from=densify_from, densify_until=densify_until, densify_interval=densify_interval,
-                    opacity_reset_interval=opacity_reset_interval,
-                    densify=DensifyConfig(grad_threshold=densify_grad_threshold),
-                    random_background=random_background, background=bg, seed=seed, backend=backend, start=start.value)
-    run = RGBRun(root, out, ckpt, cfg, resolution=resolution, eval=eval, test_every=test_every,
-                 save_every=save_every, resume=resume, save_renders=save_renders, device=resolve_device(device))
+    cfg = RGBConfig(
+        iterations=iterations,
+        sh_degree=sh_degree,
+        lambda_dssim=lambda_dssim,
+        densify_from=densify_from,
+        densify_until=densify_until,
+        densify_interval=densify_interval,
+        opacity_reset_interval=opacity_reset_interval,
+        densify=DensifyConfig(grad_threshold=densify_grad_threshold),
+        random_background=random_background,
+        background=bg,
+        seed=seed,
+        backend=backend,
+        start=start.value,
+    )
+    run = RGBRun(
+        root,
+        out,
+        ckpt,
+        cfg,
+        resolution=resolution,
+        eval=eval,
+        test_every=test_every,
+        save_every=save_every,
+        resume=resume,
+        save_renders=save_renders,
+        device=resolve_device(device),
+    )
     with _IterationBar() as bar:
         result = run_fit_rgb(run, bar, log)
     if json_out:
@@ -107,7 +207,7 @@ class _IterationBar:
     def __init__(self) -> None:
         self.bar = self.task = None
 
-    def __enter__(self) -> "_IterationBar":
+    def __enter__(self) -> _IterationBar:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -3,33 +3,61 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
+from genls_cli.commands._common import (
+    BackendOpt,
+    DeviceOpt,
+    JsonOpt,
+    Level,
+    ResolutionOpt,
+    SeedOpt,
+    Space,
+    ViewsOpt,
+    emit_json,
+    log,
+    parse_background,
+    progress,
+)
 from genls_cli.lang_options import parse_views
-from genls_cli.commands._common import (BackendOpt, DeviceOpt, JsonOpt, Level, ResolutionOpt, SeedOpt, Space,
-                                        ViewsOpt, emit_json, log, parse_background, progress)
 
 
 def pca_viz(
-    scene_ply: Annotated[Path, typer.Argument(help="Scene PLY with language latents (written by genls fit-lang).",
-                                              show_default=False)],
+    scene_ply: Annotated[
+        Path, typer.Argument(help="Scene PLY with language latents (written by genls fit-lang).", show_default=False)
+    ],
     output: Annotated[Path, typer.Option("--output", "-o", help="Output folder (created).", show_default=False)],
-    ae: Annotated[Optional[Path], typer.Option("--ae", show_default=False,
-                                               help="The autoencoder of the latents (needed for --space decoded).")] = None,
-    space: Annotated[Space, typer.Option("--space", case_sensitive=False, help="decoded (the 512-d CLIP features the latents stand for) "
-                                       "or latent (the stored k-d latents).")] = "decoded",
-    level: Annotated[Optional[Level], typer.Option("--level", show_default=False, case_sensitive=False,
-                                                 help="s, m or l (default: every level in the PLY).")] = None,
-    scene: Annotated[Optional[Path], typer.Option("--scene", show_default=False,
-                                                  help="Scene folder: also render a PNG per view.")] = None,
+    ae: Annotated[
+        Path | None,
+        typer.Option("--ae", show_default=False, help="The autoencoder of the latents (needed for --space decoded)."),
+    ] = None,
+    space: Annotated[
+        Space,
+        typer.Option(
+            "--space",
+            case_sensitive=False,
+            help="decoded (the 512-d CLIP features the latents stand for) or latent (the stored k-d latents).",
+        ),
+    ] = "decoded",
+    level: Annotated[
+        Level | None,
+        typer.Option(
+            "--level", show_default=False, case_sensitive=False, help="s, m or l (default: every level in the PLY)."
+        ),
+    ] = None,
+    scene: Annotated[
+        Path | None, typer.Option("--scene", show_default=False, help="Scene folder: also render a PNG per view.")
+    ] = None,
     views: ViewsOpt = None,
     resolution: ResolutionOpt = None,
-    sample: Annotated[int, typer.Option("--sample", min=2,
-                                        help="Gaussians (drawn at random) the PCA is fitted on.")] = 200_000,
-    percentiles: Annotated[str, typer.Option("--percentiles", help="Percentiles mapped to 0 and 1 per "
-                                             "component.")] = "1,99",
+    sample: Annotated[
+        int, typer.Option("--sample", min=2, help="Gaussians (drawn at random) the PCA is fitted on.")
+    ] = 200_000,
+    percentiles: Annotated[
+        str, typer.Option("--percentiles", help="Percentiles mapped to 0 and 1 per component.")
+    ] = "1,99",
     background: Annotated[str, typer.Option("--background", help="Background colour R,G,B in [0, 1].")] = "0,0,0",
     batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Gaussians decoded per step.")] = 65_536,
     force: Annotated[bool, typer.Option("--force", help="Use --ae even when the PLY records a different one.")] = False,
@@ -57,13 +85,28 @@ def pca_viz(
         lo, hi = (float(v) for v in percentiles.split(","))
     except ValueError:
         raise GenlsError(f"--percentiles {percentiles}: expected two numbers, e.g. 1,99") from None
-    settings = PcaVizSettings(ply=scene_ply, output=output, ae=ae, space=space, level=level, scene=scene,
-                              views=parse_views(views), resolution=resolution, sample=sample, percentiles=(lo, hi),
-                              background=parse_background(background), batch_size=batch_size, force=force,
-                              backend=backend, device=device, seed=seed)
+    settings = PcaVizSettings(
+        ply=scene_ply,
+        output=output,
+        ae=ae,
+        space=space,
+        level=level,
+        scene=scene,
+        views=parse_views(views),
+        resolution=resolution,
+        sample=sample,
+        percentiles=(lo, hi),
+        background=parse_background(background),
+        batch_size=batch_size,
+        force=force,
+        backend=backend,
+        device=device,
+        seed=seed,
+    )
     with progress(transient=True) as bar:
         task = bar.add_task("pca-viz", total=None, status="")
-        result = run_pca_viz(settings, log, lambda what, done, total: bar.update(
-            task, description=what, completed=done, total=total))
+        result = run_pca_viz(
+            settings, log, lambda what, done, total: bar.update(task, description=what, completed=done, total=total)
+        )
     if json_out:
         emit_json(result)

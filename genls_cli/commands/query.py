@@ -3,13 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, List, Optional
+from typing import Annotated
 
 import typer
 
-from genls_cli.commands._common import (BackendOpt, ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
-                                        DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, LevelsOpt, Maps, MapsOpt,
-                                        ResolutionOpt, ViewsOpt, emit_json, log)
+from genls_cli.commands._common import (
+    DEFAULT_CLIP_MODEL,
+    DEFAULT_CLIP_PRETRAINED,
+    BackendOpt,
+    ClipModelOpt,
+    ClipPretrainedOpt,
+    DeviceOpt,
+    JsonOpt,
+    LevelsOpt,
+    Maps,
+    MapsOpt,
+    ResolutionOpt,
+    ViewsOpt,
+    emit_json,
+    log,
+)
 
 _REL = "Relevancy"
 _2D = "2D mode (rendered views)"
@@ -18,40 +31,83 @@ _MODEL = "Models"
 
 def query(
     scene_lang: Annotated[Path, typer.Argument(help="A language field PLY (genls fit-lang).", show_default=False)],
-    texts: Annotated[Optional[List[str]], typer.Argument(help="Query texts, e.g. \"red teapot\".",
-                                                         show_default=False)] = None,
-    ae: Annotated[Path, typer.Option("--ae", show_default=False, rich_help_panel=_MODEL,
-                                     help="The autoencoder the field was fitted with.")] = ...,
+    texts: Annotated[
+        list[str] | None, typer.Argument(help='Query texts, e.g. "red teapot".', show_default=False)
+    ] = None,
+    ae: Annotated[
+        Path,
+        typer.Option(
+            "--ae", show_default=False, rich_help_panel=_MODEL, help="The autoencoder the field was fitted with."
+        ),
+    ] = ...,
     clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
     clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
-    threshold: Annotated[float, typer.Option("--threshold", rich_help_panel=_REL,
-                                             help="Relevancy above which a Gaussian or pixel is selected.")] = 0.5,
+    threshold: Annotated[
+        float,
+        typer.Option(
+            "--threshold", rich_help_panel=_REL, help="Relevancy above which a Gaussian or pixel is selected."
+        ),
+    ] = 0.5,
     levels: LevelsOpt = None,
-    negative: Annotated[Optional[List[str]], typer.Option(
-        "--negative", show_default=False, rich_help_panel=_REL,
-        help="An extra negative phrase besides object/things/stuff/texture (repeatable).")] = None,
-    compete: Annotated[bool, typer.Option(
-        "--compete", rich_help_panel=_REL,
-        help="Each query is also a negative of the others: a Gaussian or pixel goes to the query "
-             "describing it best.")] = False,
-    exact: Annotated[bool, typer.Option(
-        "--exact", rich_help_panel=_REL,
-        help="3D: decode every latent with the decoder instead of the cached low-rank features "
-             "(the selection is the same; scores exact too).")] = False,
+    negative: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--negative",
+            show_default=False,
+            rich_help_panel=_REL,
+            help="An extra negative phrase besides object/things/stuff/texture (repeatable).",
+        ),
+    ] = None,
+    compete: Annotated[
+        bool,
+        typer.Option(
+            "--compete",
+            rich_help_panel=_REL,
+            help="Each query is also a negative of the others: a Gaussian or pixel goes to the query "
+            "describing it best.",
+        ),
+    ] = False,
+    exact: Annotated[
+        bool,
+        typer.Option(
+            "--exact",
+            rich_help_panel=_REL,
+            help="3D: decode every latent with the decoder instead of the cached low-rank features "
+            "(the selection is the same; scores exact too).",
+        ),
+    ] = False,
     maps: MapsOpt = Maps.genls,
-    output: Annotated[Optional[Path], typer.Option(
-        "--output", "-o", show_default=False,
-        help="Write the selected Gaussians as a PLY (one query) or OUTPUT_<query>.ply per query.")] = None,
-    scene: Annotated[Optional[Path], typer.Option("--scene", show_default=False, rich_help_panel=_2D,
-                                                  help="Scene folder whose cameras to render (2D mode).")] = None,
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output",
+            "-o",
+            show_default=False,
+            help="Write the selected Gaussians as a PLY (one query) or OUTPUT_<query>.ply per query.",
+        ),
+    ] = None,
+    scene: Annotated[
+        Path | None,
+        typer.Option(
+            "--scene", show_default=False, rich_help_panel=_2D, help="Scene folder whose cameras to render (2D mode)."
+        ),
+    ] = None,
     views: ViewsOpt = None,
-    out_dir: Annotated[Optional[Path], typer.Option(
-        "--out-dir", show_default=False, rich_help_panel=_2D,
-        help="Folder for heatmaps, masks and query.json (default: query_<PLY stem>).")] = None,
+    out_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--out-dir",
+            show_default=False,
+            rich_help_panel=_2D,
+            help="Folder for heatmaps, masks and query.json (default: query_<PLY stem>).",
+        ),
+    ] = None,
     resolution: ResolutionOpt = None,
     stdin: Annotated[bool, typer.Option("--stdin", help="Read more queries from stdin, one per line.")] = False,
-    force: Annotated[bool, typer.Option("--force", help="Continue when the autoencoder's sha256 differs "
-                                                        "from the one the PLY records.")] = False,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Continue when the autoencoder's sha256 differs from the one the PLY records."),
+    ] = False,
     backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     json_out: JsonOpt = False,
@@ -68,9 +124,27 @@ def query(
     from genls_cli.query.request import QueryRequest, run_query
 
     all_texts, lv = _check_flags(texts, stdin, threshold, levels, scene, views, out_dir, resolution, backend)
-    req = QueryRequest(scene_lang, ae, all_texts, threshold, lv,
-                       tuple(negative or ()), compete, exact, maps, output, scene, views, out_dir, resolution,
-                       backend, device, force, clip_model, clip_pretrained)
+    req = QueryRequest(
+        scene_lang,
+        ae,
+        all_texts,
+        threshold,
+        lv,
+        tuple(negative or ()),
+        compete,
+        exact,
+        maps,
+        output,
+        scene,
+        views,
+        out_dir,
+        resolution,
+        backend,
+        device,
+        force,
+        clip_model,
+        clip_pretrained,
+    )
     doc = run_query(req, log=log)
     if scene is None or json_out:
         emit_json(doc)

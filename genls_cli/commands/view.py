@@ -3,43 +3,82 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, List, Optional
+from typing import Annotated
 
 import typer
 
-from genls_cli.commands._common import (ClipModelOpt, ClipPretrainedOpt, DEFAULT_CLIP_MODEL,
-                                        DEFAULT_CLIP_PRETRAINED, DeviceOpt, JsonOpt, SeedOpt, emit_json, log)
+from genls_cli.commands._common import (
+    DEFAULT_CLIP_MODEL,
+    DEFAULT_CLIP_PRETRAINED,
+    ClipModelOpt,
+    ClipPretrainedOpt,
+    DeviceOpt,
+    JsonOpt,
+    SeedOpt,
+    emit_json,
+    log,
+)
 
 _MODEL = "Models"
 _QUERY = "Queries"
 
 
 def view(
-    scene_ply: Annotated[Path, typer.Argument(help="A 3DGS PLY (fit-rgb, 3DGS) or a language field (fit-lang).",
-                                              show_default=False)],
-    ae: Annotated[Optional[Path], typer.Option("--ae", show_default=False, rich_help_panel=_MODEL,
-                                               help="The field's autoencoder: enables text queries.")] = None,
+    scene_ply: Annotated[
+        Path, typer.Argument(help="A 3DGS PLY (fit-rgb, 3DGS) or a language field (fit-lang).", show_default=False)
+    ],
+    ae: Annotated[
+        Path | None,
+        typer.Option(
+            "--ae", show_default=False, rich_help_panel=_MODEL, help="The field's autoencoder: enables text queries."
+        ),
+    ] = None,
     port: Annotated[int, typer.Option("--port", min=0, max=65535, help="Port to listen on (0: any free one).")] = 8080,
     host: Annotated[str, typer.Option("--host", help="Address to listen on (0.0.0.0: every interface).")] = "127.0.0.1",
-    scene: Annotated[Optional[Path], typer.Option("--scene", show_default=False,
-                                                  help="Scene folder: show its cameras and start at one.")] = None,
-    view_name: Annotated[Optional[str], typer.Option("--view", show_default=False,
-                                                     help="Start at this camera of --scene (default: its first).")] = None,
-    max_splats: Annotated[int, typer.Option("--max-splats", min=1,
-                                            help="Gaussians sent to the browser (a fixed-seed subsample); "
-                                                 "queries always use all.")] = 200_000,
-    threshold: Annotated[float, typer.Option("--threshold", min=0.0, max=1.0, rich_help_panel=_QUERY,
-                                             help="Initial selection threshold.")] = 0.5,
-    compete: Annotated[bool, typer.Option("--compete", rich_help_panel=_QUERY,
-                                          help="The queries are negatives of each other (as genls query --compete).")] = False,
-    negative: Annotated[Optional[List[str]], typer.Option("--negative", show_default=False, rich_help_panel=_QUERY,
-                                                          help="An extra negative phrase (repeatable).")] = None,
-    output: Annotated[Path, typer.Option("--output", "-o", help="Folder the Export button writes into.")] = Path("view_export"),
+    scene: Annotated[
+        Path | None,
+        typer.Option("--scene", show_default=False, help="Scene folder: show its cameras and start at one."),
+    ] = None,
+    view_name: Annotated[
+        str | None,
+        typer.Option("--view", show_default=False, help="Start at this camera of --scene (default: its first)."),
+    ] = None,
+    max_splats: Annotated[
+        int,
+        typer.Option(
+            "--max-splats",
+            min=1,
+            help="Gaussians sent to the browser (a fixed-seed subsample); queries always use all.",
+        ),
+    ] = 200_000,
+    threshold: Annotated[
+        float,
+        typer.Option("--threshold", min=0.0, max=1.0, rich_help_panel=_QUERY, help="Initial selection threshold."),
+    ] = 0.5,
+    compete: Annotated[
+        bool,
+        typer.Option(
+            "--compete",
+            rich_help_panel=_QUERY,
+            help="The queries are negatives of each other (as genls query --compete).",
+        ),
+    ] = False,
+    negative: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--negative", show_default=False, rich_help_panel=_QUERY, help="An extra negative phrase (repeatable)."
+        ),
+    ] = None,
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder the Export button writes into.")] = Path(
+        "view_export"
+    ),
     open_browser: Annotated[bool, typer.Option("--open", help="Open the URL in a web browser.")] = False,
     clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
     clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
-    force: Annotated[bool, typer.Option("--force", help="Continue when the autoencoder's sha256 differs "
-                                                        "from the one the PLY records.")] = False,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Continue when the autoencoder's sha256 differs from the one the PLY records."),
+    ] = False,
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
@@ -69,8 +108,19 @@ def view(
     require_viser()
     if port != 0:
         check_port(host, port)  # before minutes of loading
-    session = open_session(scene_ply, ae, clip_model, clip_pretrained, resolve_device(device), max_splats, seed,
-                           compete, negative or (), force, warn=lambda m: log(f"warning: {m}"))
+    session = open_session(
+        scene_ply,
+        ae,
+        clip_model,
+        clip_pretrained,
+        resolve_device(device),
+        max_splats,
+        seed,
+        compete,
+        negative or (),
+        force,
+        warn=lambda m: log(f"warning: {m}"),
+    )
     sc = None
     if scene is not None:
         from genls_cli.scenes import load_scene
@@ -78,13 +128,22 @@ def view(
         sc = load_scene(scene)
         if view_name is not None:
             sc.camera(view_name)  # an unknown name is an error now, not in the server
-    log(f"{scene_ply}: {session.cloud.num:,} Gaussians, {session.splats.num:,} sent to the browser"
-        + ("" if session.can_query else " (RGB only: no --ae)" if session.cloud.lang else " (RGB only)"))
+    log(
+        f"{scene_ply}: {session.cloud.num:,} Gaussians, {session.splats.num:,} sent to the browser"
+        + ("" if session.can_query else " (RGB only: no --ae)" if session.cloud.lang else " (RGB only)")
+    )
 
     def announce(url: str) -> None:
         if json_out:
-            emit_json({"url": url, "ply": str(scene_ply), "gaussians": session.cloud.num,
-                       "shown": session.splats.num, "queries": session.can_query})
+            emit_json(
+                {
+                    "url": url,
+                    "ply": str(scene_ply),
+                    "gaussians": session.cloud.num,
+                    "shown": session.splats.num,
+                    "queries": session.can_query,
+                }
+            )
         else:
             print(url, flush=True)  # the result, on stdout; what to do with it, on stderr
         log(f"genls view: serving on {url} (Ctrl-C to stop)")

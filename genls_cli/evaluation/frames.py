@@ -16,8 +16,8 @@ that matches no camera unless the caller asks to skip those (then they are repor
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import PurePosixPath
-from typing import Sequence
 
 from genls_cli.errors import GenlsError
 from genls_cli.scenes import Camera
@@ -44,13 +44,16 @@ def find_camera(name: str, cameras: Sequence[Camera]) -> Camera | None:
         if len(hits) == 1:
             return hits[0]
         if len(hits) > 1:
-            raise GenlsError(f"label image {name!r} matches several cameras "
-                             f"({', '.join(c.name for c in hits[:4])}); rename them so names are unique")
+            raise GenlsError(
+                f"label image {name!r} matches several cameras "
+                f"({', '.join(c.name for c in hits[:4])}); rename them so names are unique"
+            )
     return None
 
 
-def match_frames(names: Sequence[str], cameras: Sequence[Camera], skip_missing: bool = False,
-                 what: str = "label") -> tuple[list[tuple[str, Camera]], list[str]]:
+def match_frames(
+    names: Sequence[str], cameras: Sequence[Camera], skip_missing: bool = False, what: str = "label"
+) -> tuple[list[tuple[str, Camera]], list[str]]:
     """([(name, camera)], [names without a camera]). Without ``skip_missing`` a name without a
     camera is an error that lists them and the scene's first camera names."""
     found, missing = [], []
@@ -63,9 +66,11 @@ def match_frames(names: Sequence[str], cameras: Sequence[Camera], skip_missing: 
     if missing and not skip_missing:
         shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
         have = ", ".join(c.name for c in list(cameras)[:3])
-        raise GenlsError(f"{len(missing)} {what} frame(s) name images that are not in the scene: {shown} "
-                         f"(the scene has {len(cameras)} cameras, e.g. {have}); check --scene and --labels, "
-                         "or pass --skip-missing to leave them out (reported)")
+        raise GenlsError(
+            f"{len(missing)} {what} frame(s) name images that are not in the scene: {shown} "
+            f"(the scene has {len(cameras)} cameras, e.g. {have}); check --scene and --labels, "
+            "or pass --skip-missing to leave them out (reported)"
+        )
     seen: dict[str, str] = {}
     for name, cam in found:
         if cam.name in seen:

@@ -19,8 +19,8 @@ IoU (:func:`lerf_iou`)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
@@ -98,8 +98,13 @@ def lerf_mask(heat: torch.Tensor, threshold: float = MASK_THRESHOLD, smooth_size
     return majority_filter(p > threshold, smooth_size)
 
 
-def lerf_iou(relevancy: torch.Tensor, gt_mask: torch.Tensor, mean_size: int = MEAN_SIZE,
-             threshold: float = MASK_THRESHOLD, smooth_size: int = SMOOTH_SIZE) -> IoUResult:
+def lerf_iou(
+    relevancy: torch.Tensor,
+    gt_mask: torch.Tensor,
+    mean_size: int = MEAN_SIZE,
+    threshold: float = MASK_THRESHOLD,
+    smooth_size: int = SMOOTH_SIZE,
+) -> IoUResult:
     """LERF-OVS IoU of one label (see the module docstring)."""
     rel = _check(relevancy)
     heat = 0.5 * (mean_filter(rel, mean_size) + rel)

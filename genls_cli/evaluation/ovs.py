@@ -98,7 +98,7 @@ def gradient(f: np.ndarray, t: np.ndarray) -> np.ndarray:
     out = np.empty_like(f)
     h1 = t[1:-1] - t[:-2]
     h2 = t[2:] - t[1:-1]
-    out[1:-1] = (h1 ** 2 * f[2:] - h2 ** 2 * f[:-2] + (h2 ** 2 - h1 ** 2) * f[1:-1]) / (h1 * h2 * (h1 + h2))
+    out[1:-1] = (h1**2 * f[2:] - h2**2 * f[:-2] + (h2**2 - h1**2) * f[1:-1]) / (h1 * h2 * (h1 + h2))
     out[0] = (f[1] - f[0]) / (t[1] - t[0])
     out[-1] = (f[-1] - f[-2]) / (t[-1] - t[-2])
     return out
@@ -130,8 +130,9 @@ def last_stable_run(stable: np.ndarray, min_run: int = MIN_RUN) -> tuple[int, in
     return runs[-1] if runs else None
 
 
-def level_curve(x: torch.Tensor, stability: float = STABILITY, min_area: float = MIN_AREA,
-                max_area: float = MAX_AREA) -> LevelCurve:
+def level_curve(
+    x: torch.Tensor, stability: float = STABILITY, min_area: float = MIN_AREA, max_area: float = MAX_AREA
+) -> LevelCurve:
     """Steps 2-6 of the dynamic threshold for one level's normalised relevancy ``x``."""
     ts = thresholds()
     scores, areas = curves_above(x, ts)
@@ -147,8 +148,9 @@ def level_curve(x: torch.Tensor, stability: float = STABILITY, min_area: float =
     return LevelCurve(scores, areas, stable, run, slope, float((ts[s] + ts[e]) / 2))
 
 
-def dynamic_threshold(relevancy: torch.Tensor, stability: float = STABILITY, min_area: float = MIN_AREA,
-                      max_area: float = MAX_AREA) -> tuple[int, float, list[LevelCurve]]:
+def dynamic_threshold(
+    relevancy: torch.Tensor, stability: float = STABILITY, min_area: float = MIN_AREA, max_area: float = MAX_AREA
+) -> tuple[int, float, list[LevelCurve]]:
     """(chosen level, its threshold, every level's curve) for (L, H, W) raw relevancy."""
     norm = minmax_normalize(relevancy)
     curves = [level_curve(norm[i], stability, min_area, max_area) for i in range(norm.shape[0])]
@@ -156,9 +158,15 @@ def dynamic_threshold(relevancy: torch.Tensor, stability: float = STABILITY, min
     return level, curves[level].threshold, curves
 
 
-def ovs_iou(relevancy: torch.Tensor, gt_mask: torch.Tensor, threshold: float | None = None,
-            smooth_size: int = SMOOTH_SIZE, stability: float = STABILITY, min_area: float = MIN_AREA,
-            max_area: float = MAX_AREA) -> OvsResult:
+def ovs_iou(
+    relevancy: torch.Tensor,
+    gt_mask: torch.Tensor,
+    threshold: float | None = None,
+    smooth_size: int = SMOOTH_SIZE,
+    stability: float = STABILITY,
+    min_area: float = MIN_AREA,
+    max_area: float = MAX_AREA,
+) -> OvsResult:
     """3D-OVS IoU of one class in one view (see the module docstring); ``threshold`` None = dynamic."""
     rel = torch.as_tensor(relevancy).to(torch.float32)
     if rel.ndim != 3 or rel.shape[0] < 1:

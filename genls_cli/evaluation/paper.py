@@ -19,8 +19,8 @@ give per-scene query counts.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 from genls_cli.errors import GenlsError
 
@@ -50,8 +50,7 @@ METRICS = {"lerf": ("localization", "iou"), "3dovs": ("miou",)}
 # the summary field that counts the queries (pairs) each metric is a mean over
 COUNTS = {"localization": "pairs", "iou": "iou_pairs", "miou": "pairs"}
 SCENES = {"lerf": LERF_SCENES, "3dovs": OVS_SCENES}
-TITLES = {"localization": "LERF-OVS localization accuracy (%)", "iou": "LERF-OVS mIoU (%)",
-          "miou": "3D-OVS mIoU (%)"}
+TITLES = {"localization": "LERF-OVS localization accuracy (%)", "iou": "LERF-OVS mIoU (%)", "miou": "3D-OVS mIoU (%)"}
 
 
 def load_results(paths: Iterable[str | Path]) -> list[dict]:
@@ -102,18 +101,33 @@ def aggregate(docs: Iterable[dict]) -> dict:
             paper = PAPER[proto][metric]
             rows = []
             for s in order:
-                rows.append({"scene": s, "queries": _count(scenes[s], metric), "genls": _pct(scenes[s].get(metric)),
-                             **{m: paper[m].get(s) for m in paper}})
+                rows.append(
+                    {
+                        "scene": s,
+                        "queries": _count(scenes[s], metric),
+                        "genls": _pct(scenes[s].get(metric)),
+                        **{m: paper[m].get(s) for m in paper},
+                    }
+                )
             scored = [r for r in rows if r["genls"] is not None]
             vals = [r["genls"] for r in scored]
             total = sum(r["queries"] for r in scored) if all(r["queries"] is not None for r in scored) else None
             pooled = (sum(r["genls"] * r["queries"] for r in scored) / total) if total else None
-            rows.append({"scene": "mean", "queries": total, "genls": sum(vals) / len(vals) if vals else None,
-                         **{m: paper[m].get("mean") for m in paper}})
+            rows.append(
+                {
+                    "scene": "mean",
+                    "queries": total,
+                    "genls": sum(vals) / len(vals) if vals else None,
+                    **{m: paper[m].get("mean") for m in paper},
+                }
+            )
             rows.append({"scene": "pooled", "queries": total, "genls": pooled, **{m: None for m in paper}})
             tables[metric] = rows
-        out[proto] = {"tables": tables, "complete": all(s in scenes for s in SCENES[proto]),
-                      "missing": [s for s in SCENES[proto] if s not in scenes]}
+        out[proto] = {
+            "tables": tables,
+            "complete": all(s in scenes for s in SCENES[proto]),
+            "missing": [s for s in SCENES[proto] if s not in scenes],
+        }
     return out
 
 
@@ -133,13 +147,14 @@ def render_markdown(agg: dict) -> str:
             lines.append("| scene | genls | " + " | ".join(f"paper {m}" for m in methods) + " |")
             lines.append("| --- | ---: | " + " | ".join("---:" for _ in methods) + " |")
             for r in rows:
-                name = r["scene"] if r["scene"] != "pooled" or r["queries"] is None else \
-                    f"pooled ({r['queries']} queries)"
-                lines.append(f"| {name} | {_cell(r['genls'])} | "
-                             + " | ".join(_cell(r[m]) for m in methods) + " |")
+                name = (
+                    r["scene"] if r["scene"] != "pooled" or r["queries"] is None else f"pooled ({r['queries']} queries)"
+                )
+                lines.append(f"| {name} | {_cell(r['genls'])} | " + " | ".join(_cell(r[m]) for m in methods) + " |")
             lines.append("")
-            lines.append("mean: of the per-scene scores (as the papers' tables); pooled: over all queries of all "
-                         "scenes")
+            lines.append(
+                "mean: of the per-scene scores (as the papers' tables); pooled: over all queries of all scenes"
+            )
             if agg[proto]["missing"]:
                 lines.append(f"genls mean over the scenes present; missing: {', '.join(agg[proto]['missing'])}")
             lines.append("")
@@ -160,6 +175,10 @@ def write_csv(agg: dict, path: str | Path) -> None:
     for proto, part in agg.items():
         for metric, rows in part["tables"].items():
             for r in rows:
-                w.writerow({k: "" if v is None else (round(v, 4) if isinstance(v, float) else v)
-                            for k, v in {"protocol": proto, "metric": metric, **r}.items()})
+                w.writerow(
+                    {
+                        k: "" if v is None else (round(v, 4) if isinstance(v, float) else v)
+                        for k, v in {"protocol": proto, "metric": metric, **r}.items()
+                    }
+                )
     write_text_atomic(path, buf.getvalue())

@@ -10,8 +10,20 @@ from genls_cli.evaluation.paper import PAPER
 from genls_cli.formats.atomic import write_text_atomic
 
 CSV_FIELDS = {
-    "lerf": ["scene", "frame", "camera", "label", "hit", "loc_level", "loc_score", "argmax_pixels", "point",
-             "boxes", "iou", "iou_level"],
+    "lerf": [
+        "scene",
+        "frame",
+        "camera",
+        "label",
+        "hit",
+        "loc_level",
+        "loc_score",
+        "argmax_pixels",
+        "point",
+        "boxes",
+        "iou",
+        "iou_level",
+    ],
     "3dovs": ["scene", "frame", "camera", "label", "iou", "level", "threshold", "stable_run"],
 }
 
@@ -29,8 +41,14 @@ def summary_table(doc: dict):
         table = Table(title="LERF-OVS", title_justify="left")
         for col in ("scene", "frames", "pairs", "localization (%)", "IoU (%)", "skipped"):
             table.add_column(col, justify="left" if col == "scene" else "right")
-        table.add_row(scene, str(s["frames"]), str(s["pairs"]), f"{_pct(s['localization'])} ({s['hits']}/{s['pairs']})",
-                      _pct(s["iou"]), str(s["skipped"]))
+        table.add_row(
+            scene,
+            str(s["frames"]),
+            str(s["pairs"]),
+            f"{_pct(s['localization'])} ({s['hits']}/{s['pairs']})",
+            _pct(s["iou"]),
+            str(s["skipped"]),
+        )
         loc, iou = PAPER["lerf"]["localization"], PAPER["lerf"]["iou"]
         for method in ("Gen-LangSplat", "LangSplat"):
             key = scene if scene in loc[method] else None

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -27,8 +27,8 @@ import torch
 from genls_cli.errors import GenlsError
 from genls_cli.evaluation import lerf as lerf_metrics
 from genls_cli.evaluation import ovs as ovs_metrics
-from genls_cli.evaluation.scorer import FieldScorer
 from genls_cli.evaluation.frames import match_frames
+from genls_cli.evaluation.scorer import FieldScorer
 from genls_cli.formats.labels import LabelFrame, OvsLabels
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 from genls_cli.scenes import Camera
@@ -55,8 +55,7 @@ class Protocol:
         if self.ovs_threshold is not None and not 0.0 <= self.ovs_threshold < 1.0:
             raise GenlsError(f"--threshold {self.ovs_threshold}: expected a value in [0, 1)")
         if not 0.0 <= self.min_area < self.max_area <= 1.0:
-            raise GenlsError(f"--min-area {self.min_area} / --max-area {self.max_area}: expected "
-                             "0 <= min < max <= 1")
+            raise GenlsError(f"--min-area {self.min_area} / --max-area {self.max_area}: expected 0 <= min < max <= 1")
 
     def describe(self, protocol: str) -> dict:
         d = asdict(self)
@@ -64,8 +63,12 @@ class Protocol:
             return {k: d[k] for k in ("mean_filter", "smooth_filter", "mask_threshold")}
         out = {"smooth_filter": self.smooth_filter}
         if self.ovs_threshold is None:
-            out.update(threshold="dynamic (Occam's LGS)", stability=self.stability, min_area=self.min_area,
-                       max_area=self.max_area)
+            out.update(
+                threshold="dynamic (Occam's LGS)",
+                stability=self.stability,
+                min_area=self.min_area,
+                max_area=self.max_area,
+            )
         else:
             out["threshold"] = self.ovs_threshold
         return out
@@ -81,30 +84,41 @@ def _load_image(cam: Camera) -> np.ndarray | None:
 def _scale_to(frame: LabelFrame, cam: Camera) -> tuple[float, float]:
     sx, sy = cam.width / frame.width, cam.height / frame.height
     if abs(sx - sy) > 0.02 * max(sx, sy):
-        raise GenlsError(f"{frame.source or frame.name}: label image is {frame.width}x{frame.height} but camera "
-                         f"{cam.name} is {cam.width}x{cam.height} (a different aspect ratio: wrong image?)")
+        raise GenlsError(
+            f"{frame.source or frame.name}: label image is {frame.width}x{frame.height} but camera "
+            f"{cam.name} is {cam.width}x{cam.height} (a different aspect ratio: wrong image?)"
+        )
     return sx, sy
 
 
 Matches = tuple[list[tuple[str, Camera]], list[str]]  # match_frames's (found, missing)
 
 
-def evaluate_lerf(scorer: FieldScorer, frames: Sequence[LabelFrame], cameras: Sequence[Camera],
-                  protocol: Protocol = Protocol(), skip_missing: bool = False, vis_dir: Path | None = None,
-                  progress: Progress | None = None, matches: Matches | None = None) -> dict:
+def evaluate_lerf(
+    scorer: FieldScorer,
+    frames: Sequence[LabelFrame],
+    cameras: Sequence[Camera],
+    protocol: Protocol = Protocol(),
+    skip_missing: bool = False,
+    vis_dir: Path | None = None,
+    progress: Progress | None = None,
+    matches: Matches | None = None,
+) -> dict:
     """LERF-OVS localization accuracy and IoU over every (frame, label) pair. ``matches``: the
     frames already matched to ``cameras`` (:func:`match_frames`), else they are matched here."""
     from genls_cli.evaluation import vis
 
     if not frames:
         raise GenlsError("no LERF-OVS label frames to evaluate")
-    matched, missing = (matches if matches is not None
-                        else match_frames([f.name for f in frames], cameras, skip_missing, "label"))
+    matched, missing = (
+        matches if matches is not None else match_frames([f.name for f in frames], cameras, skip_missing, "label")
+    )
     by_name = {f.name: f for f in frames}
 
     def skip(frame: LabelFrame, label: str | None, reason: str) -> None:
-        skipped.append({"frame": frame.name, "file": str(frame.source) if frame.source else None, "label": label,
-                        "reason": reason})
+        skipped.append(
+            {"frame": frame.name, "file": str(frame.source) if frame.source else None, "label": label, "reason": reason}
+        )
 
     skipped: list[dict] = []
     for m in missing:
@@ -134,13 +148,23 @@ def evaluate_lerf(scorer: FieldScorer, frames: Sequence[LabelFrame], cameras: Se
             boxes = [(x1 * sx, y1 * sy, x2 * sx, y2 * sy) for x1, y1, x2, y2 in frame.boxes(cat)]
             loc = lerf_metrics.localize(rel[:, q], boxes, protocol.mean_filter)
             gt = torch.from_numpy(frame.mask(cat, cam.height, cam.width))
-            row = {"frame": name, "camera": cam.name, "label": cat, "hit": loc.hit, "loc_level": levels[loc.level],
-                   "loc_score": round(loc.score, 6), "argmax_pixels": int(len(loc.points)),
-                   "point": [int(v) for v in loc.points[0].tolist()] if len(loc.points) else None,
-                   "boxes": len(boxes), "iou": None, "iou_level": None}
+            row = {
+                "frame": name,
+                "camera": cam.name,
+                "label": cat,
+                "hit": loc.hit,
+                "loc_level": levels[loc.level],
+                "loc_score": round(loc.score, 6),
+                "argmax_pixels": int(len(loc.points)),
+                "point": [int(v) for v in loc.points[0].tolist()] if len(loc.points) else None,
+                "boxes": len(boxes),
+                "iou": None,
+                "iou_level": None,
+            }
             if gt.any():
-                res = lerf_metrics.lerf_iou(rel[:, q], gt, protocol.mean_filter, protocol.mask_threshold,
-                                            protocol.smooth_filter)
+                res = lerf_metrics.lerf_iou(
+                    rel[:, q], gt, protocol.mean_filter, protocol.mask_threshold, protocol.smooth_filter
+                )
                 row.update(iou=round(res.iou, 6), iou_level=levels[res.level])
                 if vis_dir is not None:
                     vis.save_heat_and_mask(vis_dir, Path(name).stem, cat, res.heat, res.mask, gt, image)
@@ -155,26 +179,46 @@ def evaluate_lerf(scorer: FieldScorer, frames: Sequence[LabelFrame], cameras: Se
         raise GenlsError("no (frame, label) pair could be scored: " + _why(skipped))
     ious = [p["iou"] for p in pairs if p["iou"] is not None]
     hits = sum(p["hit"] for p in pairs)
-    summary = {"frames": len({p["frame"] for p in pairs}), "pairs": len(pairs), "hits": hits,
-               "localization": hits / len(pairs), "iou_pairs": len(ious),
-               "iou": float(np.mean(ious)) if ious else None, "skipped": len(skipped),
-               "levels_loc": dict(Counter(p["loc_level"] for p in pairs)),
-               "levels_iou": dict(Counter(p["iou_level"] for p in pairs if p["iou_level"]))}
-    return {"protocol": "lerf", "params": protocol.describe("lerf"), "levels": list(levels), "summary": summary,
-            "pairs": pairs, "skipped": skipped}
+    summary = {
+        "frames": len({p["frame"] for p in pairs}),
+        "pairs": len(pairs),
+        "hits": hits,
+        "localization": hits / len(pairs),
+        "iou_pairs": len(ious),
+        "iou": float(np.mean(ious)) if ious else None,
+        "skipped": len(skipped),
+        "levels_loc": dict(Counter(p["loc_level"] for p in pairs)),
+        "levels_iou": dict(Counter(p["iou_level"] for p in pairs if p["iou_level"])),
+    }
+    return {
+        "protocol": "lerf",
+        "params": protocol.describe("lerf"),
+        "levels": list(levels),
+        "summary": summary,
+        "pairs": pairs,
+        "skipped": skipped,
+    }
 
 
-def evaluate_ovs(scorer: FieldScorer, labels: OvsLabels, cameras: Sequence[Camera],
-                 protocol: Protocol = Protocol(), skip_missing: bool = False, vis_dir: Path | None = None,
-                 progress: Progress | None = None, matches: Matches | None = None) -> dict:
+def evaluate_ovs(
+    scorer: FieldScorer,
+    labels: OvsLabels,
+    cameras: Sequence[Camera],
+    protocol: Protocol = Protocol(),
+    skip_missing: bool = False,
+    vis_dir: Path | None = None,
+    progress: Progress | None = None,
+    matches: Matches | None = None,
+) -> dict:
     """3D-OVS mIoU over every (view, class) pair that has a non-empty mask (``matches``: as
     :func:`evaluate_lerf`'s)."""
     import cv2
 
     from genls_cli.evaluation import vis
 
-    matched, missing = (matches if matches is not None
-                        else match_frames(list(labels.views), cameras, skip_missing, "3D-OVS view"))
+    matched, missing = (
+        matches if matches is not None else match_frames(list(labels.views), cameras, skip_missing, "3D-OVS view")
+    )
     skipped = [{"frame": m, "label": None, "reason": "image not in the scene"} for m in missing]
     pairs: list[dict] = []
     levels = scorer.levels
@@ -199,12 +243,27 @@ def evaluate_ovs(scorer: FieldScorer, labels: OvsLabels, cameras: Sequence[Camer
         rel = scorer.relevancy(cam, [c for c, _ in scored])
         image = _load_image(cam) if vis_dir is not None else None
         for q, (cls, gt) in enumerate(scored):
-            res = ovs_metrics.ovs_iou(rel[:, q], gt, protocol.ovs_threshold, protocol.smooth_filter,
-                                      protocol.stability, protocol.min_area, protocol.max_area)
+            res = ovs_metrics.ovs_iou(
+                rel[:, q],
+                gt,
+                protocol.ovs_threshold,
+                protocol.smooth_filter,
+                protocol.stability,
+                protocol.min_area,
+                protocol.max_area,
+            )
             stable = res.curves[res.level].run is not None if res.curves else None
-            pairs.append({"frame": view, "camera": cam.name, "label": cls, "iou": round(res.iou, 6),
-                          "level": levels[res.level], "threshold": round(res.threshold, 6),
-                          "stable_run": stable})
+            pairs.append(
+                {
+                    "frame": view,
+                    "camera": cam.name,
+                    "label": cls,
+                    "iou": round(res.iou, 6),
+                    "level": levels[res.level],
+                    "threshold": round(res.threshold, 6),
+                    "stable_run": stable,
+                }
+            )
             if vis_dir is not None:
                 vis.save_heat_and_mask(vis_dir, view, cls, res.normalized, res.mask, gt, image)
     if progress:
@@ -212,14 +271,28 @@ def evaluate_ovs(scorer: FieldScorer, labels: OvsLabels, cameras: Sequence[Camer
     if not pairs:
         raise GenlsError("no (view, class) pair could be scored: " + _why(skipped))
     ious = [p["iou"] for p in pairs]
-    per_class = {c: float(np.mean([p["iou"] for p in pairs if p["label"] == c]))
-                 for c in labels.classes if any(p["label"] == c for p in pairs)}
-    summary = {"frames": len({p["frame"] for p in pairs}), "pairs": len(pairs), "miou": float(np.mean(ious)),
-               "per_class": per_class, "skipped": len(skipped),
-               "no_stable_run": sum(1 for p in pairs if p["stable_run"] is False),
-               "levels": dict(Counter(p["level"] for p in pairs))}
-    return {"protocol": "3dovs", "params": protocol.describe("3dovs"), "levels": list(levels), "summary": summary,
-            "pairs": pairs, "skipped": skipped}
+    per_class = {
+        c: float(np.mean([p["iou"] for p in pairs if p["label"] == c]))
+        for c in labels.classes
+        if any(p["label"] == c for p in pairs)
+    }
+    summary = {
+        "frames": len({p["frame"] for p in pairs}),
+        "pairs": len(pairs),
+        "miou": float(np.mean(ious)),
+        "per_class": per_class,
+        "skipped": len(skipped),
+        "no_stable_run": sum(1 for p in pairs if p["stable_run"] is False),
+        "levels": dict(Counter(p["level"] for p in pairs)),
+    }
+    return {
+        "protocol": "3dovs",
+        "params": protocol.describe("3dovs"),
+        "levels": list(levels),
+        "summary": summary,
+        "pairs": pairs,
+        "skipped": skipped,
+    }
 
 
 def _why(skipped: list[dict]) -> str:
@@ -230,6 +303,7 @@ def _why(skipped: list[dict]) -> str:
 
 
 # --------------------------------------------------------------------------- genls eval
+
 
 @dataclass
 class EvalSettings:
@@ -287,8 +361,9 @@ def read_labels(protocol: str, label_dir: Path) -> list[LabelFrame] | OvsLabels:
     return read_lerf_labels(d)
 
 
-def run_eval(settings: EvalSettings, log: Callable[[str], None] = lambda m: None,
-             progress: Progress | None = None) -> dict:
+def run_eval(
+    settings: EvalSettings, log: Callable[[str], None] = lambda m: None, progress: Progress | None = None
+) -> dict:
     """``genls eval``: score the language field of ``settings.ply`` on the labelled views of
     ``settings.scene``; returns the result document (:func:`evaluate_lerf`'s or
     :func:`evaluate_ovs`'s, with the run's inputs, models and timing). ``log`` gets one-line
@@ -315,18 +390,30 @@ def run_eval(settings: EvalSettings, log: Callable[[str], None] = lambda m: None
     rules = MapRules.of(s.maps)
     clip = load_clip(s.clip_model, s.clip_pretrained, dev, precision=rules.clip_precision)
     if clip.dim != lang.ae.in_dim:
-        raise GenlsError(f"--clip-model {s.clip_model} embeds to {clip.dim} dims but {s.ae} decodes to "
-                         f"{lang.ae.in_dim}")
-    scorer = FieldScorer(lang, clip, chosen, backend=s.backend, compete=s.compete, batch_size=s.batch_size,
-                         rules=rules)
-    log(f"eval {s.protocol}: {len(names)} labelled views, {lang.num} Gaussians, levels {','.join(chosen)}, "
-        f"{rules.name} maps, device {dev}")
+        raise GenlsError(
+            f"--clip-model {s.clip_model} embeds to {clip.dim} dims but {s.ae} decodes to {lang.ae.in_dim}"
+        )
+    scorer = FieldScorer(lang, clip, chosen, backend=s.backend, compete=s.compete, batch_size=s.batch_size, rules=rules)
+    log(
+        f"eval {s.protocol}: {len(names)} labelled views, {lang.num} Gaussians, levels {','.join(chosen)}, "
+        f"{rules.name} maps, device {dev}"
+    )
     score = evaluate_lerf if lerf else evaluate_ovs
     with torch.no_grad():
         doc = score(scorer, labels, cameras, s.constants, s.skip_missing, s.save_vis, progress, matches)
-    return {"scene": s.name or Path(s.scene).resolve().name, **doc, "ply": str(s.ply), "scene_dir": str(s.scene),
-            "labels": str(s.label_dir), "ae": str(s.ae), "ae_sha256": lang.ae_sha256,
-            "ply_ae_sha256": lang.cloud.meta.get("ae_sha256"),
-            "clip": {"model": s.clip_model, "pretrained": s.clip_pretrained, "precision": clip.describe()["precision"]},
-            "maps": rules.describe(), "compete": s.compete, "device": dev, "backend": s.backend,
-            "seconds": round(time.perf_counter() - start, 2)}
+    return {
+        "scene": s.name or Path(s.scene).resolve().name,
+        **doc,
+        "ply": str(s.ply),
+        "scene_dir": str(s.scene),
+        "labels": str(s.label_dir),
+        "ae": str(s.ae),
+        "ae_sha256": lang.ae_sha256,
+        "ply_ae_sha256": lang.cloud.meta.get("ae_sha256"),
+        "clip": {"model": s.clip_model, "pretrained": s.clip_pretrained, "precision": clip.describe()["precision"]},
+        "maps": rules.describe(),
+        "compete": s.compete,
+        "device": dev,
+        "backend": s.backend,
+        "seconds": round(time.perf_counter() - start, 2),
+    }

@@ -6,14 +6,14 @@ LangSplat's evaluation to the letter)."""
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
 from genls_cli.query.field import LangField
 from genls_cli.query.maps import DECODE_BATCH, relevancy_maps
-from genls_cli.query.relevancy import CANONICAL_PHRASES, MAP_RULES, Maps, MapRules, Queries, embed_texts
+from genls_cli.query.relevancy import CANONICAL_PHRASES, MAP_RULES, MapRules, Maps, Queries, embed_texts
 from genls_cli.scenes import Camera
 
 
@@ -40,9 +40,16 @@ class TextBank:
 class FieldScorer:
     """Relevancy maps of one scene's language field for any camera and list of texts."""
 
-    def __init__(self, field: LangField, clip, levels: Sequence[str], backend: str = "auto",
-                 compete: bool = False, batch_size: int = DECODE_BATCH,
-                 rules: MapRules = MAP_RULES[Maps.genls]) -> None:
+    def __init__(
+        self,
+        field: LangField,
+        clip,
+        levels: Sequence[str],
+        backend: str = "auto",
+        compete: bool = False,
+        batch_size: int = DECODE_BATCH,
+        rules: MapRules = MAP_RULES[Maps.genls],
+    ) -> None:
         self.field = field
         self.texts = TextBank(clip, rules.text_dtype)
         self.levels = tuple(levels)
@@ -54,9 +61,19 @@ class FieldScorer:
     @torch.no_grad()
     def relevancy(self, cam: Camera, queries: Sequence[str]) -> torch.Tensor:
         """(L, Q, H, W) relevancy of ``queries`` in the view of ``cam``, levels in ``self.levels``."""
-        q = Queries(list(queries), self.texts.embed(list(queries)), self.texts.canonical, list(CANONICAL_PHRASES),
-                    self.compete)
+        q = Queries(
+            list(queries), self.texts.embed(list(queries)), self.texts.canonical, list(CANONICAL_PHRASES), self.compete
+        )
         r = self.rules
-        maps = relevancy_maps(self.field, cam, q, self.levels, self.backend, min_support=r.min_support,
-                              batch_size=self.batch_size, normalize=r.normalize_latents, half=r.decode_half)
+        maps = relevancy_maps(
+            self.field,
+            cam,
+            q,
+            self.levels,
+            self.backend,
+            min_support=r.min_support,
+            batch_size=self.batch_size,
+            normalize=r.normalize_latents,
+            half=r.decode_half,
+        )
         return torch.stack([maps[lv].permute(2, 0, 1) for lv in self.levels])

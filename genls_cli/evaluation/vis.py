@@ -14,8 +14,8 @@ For each scored (frame, label) pair, in ``DIR/<frame stem>/``:
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -57,16 +57,31 @@ def mask_picture(pred: torch.Tensor, gt: torch.Tensor) -> np.ndarray:
     return out
 
 
-def save_heat_and_mask(out_dir: Path, stem: str, label: str, heat: torch.Tensor, pred: torch.Tensor,
-                       gt: torch.Tensor, image: np.ndarray | None) -> None:
+def save_heat_and_mask(
+    out_dir: Path,
+    stem: str,
+    label: str,
+    heat: torch.Tensor,
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    image: np.ndarray | None,
+) -> None:
     d = Path(out_dir) / safe_name(stem)
     name = safe_name(label)
     _png(d / f"{name}.heatmap.png", _over(_turbo(heat), image))
     _png(d / f"{name}.mask.png", mask_picture(pred, gt))
 
 
-def save_points(out_dir: Path, stem: str, label: str, filtered: torch.Tensor, points: torch.Tensor,
-                boxes: Sequence[tuple[float, float, float, float]], hit: bool, image: np.ndarray | None) -> None:
+def save_points(
+    out_dir: Path,
+    stem: str,
+    label: str,
+    filtered: torch.Tensor,
+    points: torch.Tensor,
+    boxes: Sequence[tuple[float, float, float, float]],
+    hit: bool,
+    image: np.ndarray | None,
+) -> None:
     import cv2
 
     pic = np.ascontiguousarray(_over(_turbo(filtered), image))

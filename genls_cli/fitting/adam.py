@@ -31,7 +31,7 @@ class Adam:
             m, v = self.m[k], self.v[k]
             m.mul_(b1).add_(g, alpha=1 - b1)
             v.mul_(b2).addcmul_(g, g, value=1 - b2)
-            bc1, bc2 = 1 - b1 ** t, 1 - b2 ** t
+            bc1, bc2 = 1 - b1**t, 1 - b2**t
             denom = (v / bc2).sqrt_().add_(self.eps)
             p.addcdiv_(m, denom, value=-self.lrs[k] / bc1)
 

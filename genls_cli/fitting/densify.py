@@ -23,7 +23,7 @@ class DensifyStats:
     max_radii: torch.Tensor  # (N,)
 
     @classmethod
-    def zeros(cls, n: int, device) -> "DensifyStats":
+    def zeros(cls, n: int, device) -> DensifyStats:
         z = lambda: torch.zeros(n, device=device)  # noqa: E731
         return cls(z(), z(), z())
 
@@ -67,8 +67,7 @@ def _append(g: Gaussians, new: dict[str, torch.Tensor]) -> None:
 
 
 @torch.no_grad()
-def clone(g: Gaussians, opt: Adam, stats: DensifyStats, grads: torch.Tensor, cfg: DensifyConfig,
-          extent: float) -> int:
+def clone(g: Gaussians, opt: Adam, stats: DensifyStats, grads: torch.Tensor, cfg: DensifyConfig, extent: float) -> int:
     """Copy small Gaussians with large view-space gradients (under-reconstruction)."""
     mask = (grads >= cfg.grad_threshold) & (g.scales().max(dim=1).values <= cfg.percent_dense * extent)
     n = int(mask.sum())
@@ -80,8 +79,15 @@ def clone(g: Gaussians, opt: Adam, stats: DensifyStats, grads: torch.Tensor, cfg
 
 
 @torch.no_grad()
-def split(g: Gaussians, opt: Adam, stats: DensifyStats, grads: torch.Tensor, cfg: DensifyConfig, extent: float,
-          generator: torch.Generator) -> int:
+def split(
+    g: Gaussians,
+    opt: Adam,
+    stats: DensifyStats,
+    grads: torch.Tensor,
+    cfg: DensifyConfig,
+    extent: float,
+    generator: torch.Generator,
+) -> int:
     """Replace large Gaussians with large gradients by ``split_copies`` smaller ones sampled from them."""
     n_before = g.num
     padded = torch.zeros(n_before, device=g.device)
@@ -122,8 +128,9 @@ def prune_mask(g: Gaussians, opt: Adam, stats: DensifyStats, keep: torch.Tensor)
 
 
 @torch.no_grad()
-def prune(g: Gaussians, opt: Adam, stats: DensifyStats, cfg: DensifyConfig, extent: float,
-          screen_size: float | None) -> int:
+def prune(
+    g: Gaussians, opt: Adam, stats: DensifyStats, cfg: DensifyConfig, extent: float, screen_size: float | None
+) -> int:
     """Remove nearly transparent Gaussians and, after the first opacity reset, oversized ones."""
     drop = g.opacities() < cfg.min_opacity
     if screen_size is not None:
@@ -133,8 +140,15 @@ def prune(g: Gaussians, opt: Adam, stats: DensifyStats, cfg: DensifyConfig, exte
 
 
 @torch.no_grad()
-def densify_and_prune(g: Gaussians, opt: Adam, stats: DensifyStats, cfg: DensifyConfig, extent: float,
-                      screen_size: float | None, generator: torch.Generator) -> dict[str, int]:
+def densify_and_prune(
+    g: Gaussians,
+    opt: Adam,
+    stats: DensifyStats,
+    cfg: DensifyConfig,
+    extent: float,
+    screen_size: float | None,
+    generator: torch.Generator,
+) -> dict[str, int]:
     grads = stats.mean_grads()
     cloned = clone(g, opt, stats, grads, cfg, extent)
     splitted = split(g, opt, stats, grads, cfg, extent, generator)
@@ -148,5 +162,7 @@ def densify_and_prune(g: Gaussians, opt: Adam, stats: DensifyStats, cfg: Densify
 @torch.no_grad()
 def reset_opacity(g: Gaussians, opt: Adam, value: float = 0.01) -> None:
     """Clamp every opacity to at most ``value`` (3DGS's periodic reset) and restart its moments."""
-    g.opacity_logits = torch.minimum(g.opacity_logits, inverse_sigmoid(torch.tensor(value, device=g.device))).contiguous()
+    g.opacity_logits = torch.minimum(
+        g.opacity_logits, inverse_sigmoid(torch.tensor(value, device=g.device))
+    ).contiguous()
     opt.reset_rows("opacity_logits")

@@ -32,8 +32,9 @@ def knn_mean_sq_dist(points: torch.Tensor, k: int = 3) -> torch.Tensor:
     return torch.as_tensor(mean_sq, dtype=torch.float32, device=points.device)
 
 
-def init_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int, device="cpu",
-                     opacity: float = 0.1) -> Gaussians:
+def init_from_points(
+    points: np.ndarray, colors: np.ndarray, sh_degree: int, device="cpu", opacity: float = 0.1
+) -> Gaussians:
     """3DGS initialisation: colour to SH DC, isotropic scale from the 3 nearest neighbours
     (sqrt of the mean squared distance), identity rotation, opacity 0.1."""
     from genls_cli.formats.ply import rgb_to_sh_dc

@@ -40,17 +40,24 @@ every latent the method produced (LangSplat's behaviour for gradient fitting).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 
 from genls_cli.choices import LEVELS, Method
 from genls_cli.errors import GenlsError
 from genls_cli.fitting.lang_gradient import fit_gradient
-from genls_cli.fitting.lang_targets import (FrozenGeometry, Progress, ViewTargets, fit_error, load_targets,
-                                            missing_feature_files, missing_features_message)
+from genls_cli.fitting.lang_targets import (
+    FrozenGeometry,
+    Progress,
+    ViewTargets,
+    fit_error,
+    load_targets,
+    missing_feature_files,
+    missing_features_message,
+)
 from genls_cli.fitting.lift import lift_sums
 from genls_cli.splats import Gaussians
 
@@ -109,8 +116,9 @@ class LangResult:
     final_loss: float | None = None
 
 
-def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConfig,
-                 progress: Progress | None = None) -> LangResult:
+def fit_language(
+    g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConfig, progress: Progress | None = None
+) -> LangResult:
     """Compute the latents of ``g`` (geometry frozen) with ``cfg.method``; returns a LangResult
     whose Gaussians carry ``lang`` = {level: (N, k)}."""
     cfg.check()
@@ -149,14 +157,25 @@ def fit_language(g: Gaussians, train_views: Sequence[ViewTargets], cfg: LangConf
     if cfg.prune_unseen and unseen:
         out.keep(seen)
         pruned = unseen
-    return LangResult(gaussians=out, method=cfg.method, levels=tuple(cfg.levels), latent_dim=k,
-                      seconds=time.perf_counter() - start, lift_seconds=lift_seconds,
-                      gradient_seconds=grad_seconds, iterations=iterations, unseen=unseen, pruned=pruned,
-                      without_language=without, final_loss=final_loss)
+    return LangResult(
+        gaussians=out,
+        method=cfg.method,
+        levels=tuple(cfg.levels),
+        latent_dim=k,
+        seconds=time.perf_counter() - start,
+        lift_seconds=lift_seconds,
+        gradient_seconds=grad_seconds,
+        iterations=iterations,
+        unseen=unseen,
+        pruned=pruned,
+        without_language=without,
+        final_loss=final_loss,
+    )
 
 
-def _read_inputs(root: Path, scene_ply: str | Path, ae_path: str | Path, eval: bool, resolution: int | None,
-                 device: str):
+def _read_inputs(
+    root: Path, scene_ply: str | Path, ae_path: str | Path, eval: bool, resolution: int | None, device: str
+):
     """The scene PLY, the autoencoder (and its sha256) and the training and held-out cameras, every
     training view with its feature file."""
     from genls_cli.formats.ply import read_ply
@@ -183,21 +202,38 @@ def _fit_error(result: LangResult, cfg: LangConfig, views: Sequence[ViewTargets]
     return fit_error(FrozenGeometry(result.gaussians, cfg.backend), latents, views, cfg.levels)
 
 
-def lang_meta(result: LangResult, cfg: LangConfig, ae_sha256: str,
-              base: dict[str, str] | None = None) -> dict[str, str]:
+def lang_meta(
+    result: LangResult, cfg: LangConfig, ae_sha256: str, base: dict[str, str] | None = None
+) -> dict[str, str]:
     """The ``comment genls`` header entries of a language PLY (write_ply adds lang_dim and levels)."""
     from genls_cli import __version__
 
     meta = dict(base or {})
-    meta.update({"genls_version": __version__, "ae_sha256": ae_sha256, "lang_method": cfg.method,
-                 "lang_iterations": str(result.iterations), "lang_min_coverage": f"{cfg.min_coverage:g}",
-                 "lang_unseen": str(result.unseen - result.pruned)})
+    meta.update(
+        {
+            "genls_version": __version__,
+            "ae_sha256": ae_sha256,
+            "lang_method": cfg.method,
+            "lang_iterations": str(result.iterations),
+            "lang_min_coverage": f"{cfg.min_coverage:g}",
+            "lang_unseen": str(result.unseen - result.pruned),
+        }
+    )
     return meta
 
 
-def fit_lang_files(scene_dir: str | Path, scene_ply: str | Path, ae_path: str | Path, output: str | Path,
-                   cfg: LangConfig, eval: bool = True, resolution: int | None = None, device: str = "cpu",
-                   progress: Progress | None = None, log: Callable[[str], None] | None = None) -> dict:
+def fit_lang_files(
+    scene_dir: str | Path,
+    scene_ply: str | Path,
+    ae_path: str | Path,
+    output: str | Path,
+    cfg: LangConfig,
+    eval: bool = True,
+    resolution: int | None = None,
+    device: str = "cpu",
+    progress: Progress | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict:
     """``genls fit-lang`` as a function: read the scene, PLY, features and autoencoder, fit, write
     ``output`` atomically and return the JSON report (time, counts, fit error per level on the
     held-out views, or on the training views when ``eval`` is False)."""
@@ -216,23 +252,42 @@ def fit_lang_files(scene_dir: str | Path, scene_ply: str | Path, ae_path: str | 
     base_meta = {k: v for k, v in cloud.meta.items() if not k.startswith(("lang_", "ae_", "query"))}
     cloud.lang = {}
     g = Gaussians.from_cloud(cloud, device=device)
-    say(f"fit-lang: {cfg.method}, {g.num} Gaussians, {len(train_views)} training views, levels "
-        f"{','.join(cfg.levels)}, {model.latent_dim}-d latents, device {device}")
+    say(
+        f"fit-lang: {cfg.method}, {g.num} Gaussians, {len(train_views)} training views, levels "
+        f"{','.join(cfg.levels)}, {model.latent_dim}-d latents, device {device}"
+    )
     result = fit_language(g, train_views, cfg, progress)
     write_ply(output, result.gaussians.to_cloud(lang_meta(result, cfg, sha, base_meta)))
 
     no_features = {c.name for c in missing_feature_files(root, test)}
-    err_views = load_targets(root, [c for c in test if c.name not in no_features], model, cfg.levels, device) \
-        if eval else train_views
+    err_views = (
+        load_targets(root, [c for c in test if c.name not in no_features], model, cfg.levels, device)
+        if eval
+        else train_views
+    )
     error = _fit_error(result, cfg, err_views)
-    doc = {"output": str(output), "method": cfg.method, "levels": list(cfg.levels), "latent_dim": result.latent_dim,
-           "gaussians": result.gaussians.num, "unseen": result.unseen, "pruned": result.pruned,
-           "without_language": result.without_language, "iterations": result.iterations,
-           "seconds": round(result.seconds, 3), "lift_seconds": round(result.lift_seconds, 3),
-           "gradient_seconds": round(result.gradient_seconds, 3), "target_seconds": round(load_seconds, 3),
-           "final_loss": result.final_loss, "train_views": len(train_views), "ae_sha256": sha, "device": str(device),
-           "fit_error": {"views": "heldout" if eval else "train", "count": len(err_views), "levels": error}
-           if error else None}
+    doc = {
+        "output": str(output),
+        "method": cfg.method,
+        "levels": list(cfg.levels),
+        "latent_dim": result.latent_dim,
+        "gaussians": result.gaussians.num,
+        "unseen": result.unseen,
+        "pruned": result.pruned,
+        "without_language": result.without_language,
+        "iterations": result.iterations,
+        "seconds": round(result.seconds, 3),
+        "lift_seconds": round(result.lift_seconds, 3),
+        "gradient_seconds": round(result.gradient_seconds, 3),
+        "target_seconds": round(load_seconds, 3),
+        "final_loss": result.final_loss,
+        "train_views": len(train_views),
+        "ae_sha256": sha,
+        "device": str(device),
+        "fit_error": {"views": "heldout" if eval else "train", "count": len(err_views), "levels": error}
+        if error
+        else None,
+    }
     if eval and no_features:
         doc["fit_error_note"] = f"{len(no_features)} held-out views have no feature files"
     if error:

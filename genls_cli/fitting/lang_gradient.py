@@ -3,7 +3,8 @@ before blending, the masked L1 + cosine loss, Adam over one random training view
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -48,8 +49,9 @@ class GradientFitter:
     latents are the start; zero (unsupported) rows there get the same random start.
     """
 
-    def __init__(self, geom: FrozenGeometry, views: Sequence[ViewTargets], cfg: LangConfig,
-                 init: torch.Tensor | None = None):
+    def __init__(
+        self, geom: FrozenGeometry, views: Sequence[ViewTargets], cfg: LangConfig, init: torch.Tensor | None = None
+    ):
         self.geom, self.views, self.cfg = geom, list(views), cfg
         self.L, self.k = views[0].seg.shape[0], views[0].k
         self.generator = torch.Generator().manual_seed(cfg.seed)
@@ -89,8 +91,14 @@ class GradientFitter:
             return normalize_levels(self.z.detach(), self.L).reshape(self.geom.num, self.L, self.k)
 
 
-def fit_gradient(geom: FrozenGeometry, views: Sequence[ViewTargets], cfg: "LangConfig", iterations: int,
-                 init: torch.Tensor | None = None, progress=None) -> tuple[torch.Tensor, float | None]:
+def fit_gradient(
+    geom: FrozenGeometry,
+    views: Sequence[ViewTargets],
+    cfg: LangConfig,
+    iterations: int,
+    init: torch.Tensor | None = None,
+    progress=None,
+) -> tuple[torch.Tensor, float | None]:
     """``iterations`` GradientFitter steps from ``init`` (or the random start): the (N, L, k)
     normalised latents and the mean loss of the last 100 steps (None without steps)."""
     fitter = GradientFitter(geom, views, cfg, init=init)

@@ -4,9 +4,9 @@ with, and the fit error of rendered latents against the targets."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -48,12 +48,15 @@ def missing_feature_files(scene_dir: str | Path, cameras: Sequence[Camera]) -> l
 
 def missing_features_message(scene_dir: str | Path, missing: Sequence[Camera], total: int) -> str:
     names = ", ".join(c.stem for c in missing[:5]) + (", …" if len(missing) > 5 else "")
-    return (f"{scene_dir}: {len(missing)} of {total} training views have no language features "
-            f"(language_features/<stem>.npz missing for {names}); make them with `genls preprocess {scene_dir}`")
+    return (
+        f"{scene_dir}: {len(missing)} of {total} training views have no language features "
+        f"(language_features/<stem>.npz missing for {names}); make them with `genls preprocess {scene_dir}`"
+    )
 
 
-def load_targets(scene_dir: str | Path, cameras: Sequence[Camera], model, levels: Sequence[str],
-                 device: str | torch.device = "cpu") -> list[ViewTargets]:
+def load_targets(
+    scene_dir: str | Path, cameras: Sequence[Camera], model, levels: Sequence[str], device: str | torch.device = "cpu"
+) -> list[ViewTargets]:
     """Read each camera's feature file and encode its masks with the frozen autoencoder.
 
     Segmentation maps of another size than the camera (features made at another resolution)
@@ -70,8 +73,10 @@ def load_targets(scene_dir: str | Path, cameras: Sequence[Camera], model, levels
         h, w = seg.shape[1:]
         if (h, w) != (cam.height, cam.width):
             if abs(w / h - cam.width / cam.height) > 0.02:
-                raise GenlsError(f"{path}: segmentation maps are {w}x{h} but the image is {cam.width}x{cam.height} "
-                                 "(a different aspect ratio: were they made for this scene?)")
+                raise GenlsError(
+                    f"{path}: segmentation maps are {w}x{h} but the image is {cam.width}x{cam.height} "
+                    "(a different aspect ratio: were they made for this scene?)"
+                )
             seg = _resize_nearest(seg, cam.width, cam.height)
         x = feats.features.astype(np.float32)
         if x.shape[1] != model.in_dim:
@@ -103,8 +108,9 @@ class FrozenGeometry:
 
 
 @torch.no_grad()
-def fit_error(geom: FrozenGeometry, latents: torch.Tensor, views: Sequence[ViewTargets],
-              levels: Sequence[str]) -> dict[str, dict[str, float]]:
+def fit_error(
+    geom: FrozenGeometry, latents: torch.Tensor, views: Sequence[ViewTargets], levels: Sequence[str]
+) -> dict[str, dict[str, float]]:
     """Per level over the covered pixels of ``views``: mean L1 (per channel) and mean cosine
     between the rendered latent, normalised per pixel, and the target; plus the pixel count."""
     L, k = len(levels), latents.shape[-1]
@@ -124,6 +130,9 @@ def fit_error(geom: FrozenGeometry, latents: torch.Tensor, views: Sequence[ViewT
     out = {}
     for i, lv in enumerate(levels):
         n = float(sums[i, 2])
-        out[lv] = {"l1": float(sums[i, 0]) / n if n else None, "cosine": float(sums[i, 1]) / n if n else None,
-                   "pixels": int(n)}
+        out[lv] = {
+            "l1": float(sums[i, 0]) / n if n else None,
+            "cosine": float(sums[i, 1]) / n if n else None,
+            "pixels": int(n),
+        }
     return out

@@ -4,8 +4,8 @@ forward + backward per view (see genls_cli/fitting/lang.py)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
@@ -52,4 +52,4 @@ def lift_sums(geom: FrozenGeometry, views: Sequence[ViewTargets], progress: Prog
         if progress:
             progress("lift", i + 1, len(views))
     acc = acc.float()
-    return LiftSums(acc[:, :L * k].reshape(-1, L, k), acc[:, L * k:L * k + L], acc[:, -1])
+    return LiftSums(acc[:, : L * k].reshape(-1, L, k), acc[:, L * k : L * k + L], acc[:, -1])

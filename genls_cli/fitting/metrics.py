@@ -9,8 +9,8 @@ import torch.nn.functional as F
 
 SSIM_WINDOW = 11
 SSIM_SIGMA = 1.5
-SSIM_C1 = 0.01 ** 2
-SSIM_C2 = 0.03 ** 2
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -21,7 +21,7 @@ def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def _window(channels: int, device, dtype) -> torch.Tensor:
     x = torch.arange(SSIM_WINDOW, device=device, dtype=dtype) - SSIM_WINDOW // 2
-    g = torch.exp(-(x ** 2) / (2 * SSIM_SIGMA ** 2))
+    g = torch.exp(-(x**2) / (2 * SSIM_SIGMA**2))
     g = g / g.sum()
     w = g[:, None] * g[None, :]
     return w.expand(channels, 1, SSIM_WINDOW, SSIM_WINDOW).contiguous()
@@ -36,11 +36,11 @@ def ssim_map(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     pad = SSIM_WINDOW // 2
     mu_x = F.conv2d(x, w, padding=pad, groups=c)
     mu_y = F.conv2d(y, w, padding=pad, groups=c)
-    sxx = F.conv2d(x * x, w, padding=pad, groups=c) - mu_x ** 2
-    syy = F.conv2d(y * y, w, padding=pad, groups=c) - mu_y ** 2
+    sxx = F.conv2d(x * x, w, padding=pad, groups=c) - mu_x**2
+    syy = F.conv2d(y * y, w, padding=pad, groups=c) - mu_y**2
     sxy = F.conv2d(x * y, w, padding=pad, groups=c) - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sxy + SSIM_C2)
-    den = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sxx + syy + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sxx + syy + SSIM_C2)
     return (num / den)[0].permute(1, 2, 0)
 
 

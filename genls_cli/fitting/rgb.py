@@ -13,9 +13,9 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -79,8 +79,15 @@ class ImageCache:
 
 
 class RGBTrainer:
-    def __init__(self, scene: Scene, cfg: RGBConfig, device: str = "cpu", eval: bool = False,
-                 log: Callable[[str], None] | None = None, start: Start | None = None):
+    def __init__(
+        self,
+        scene: Scene,
+        cfg: RGBConfig,
+        device: str = "cpu",
+        eval: bool = False,
+        log: Callable[[str], None] | None = None,
+        start: Start | None = None,
+    ):
         """``start``: initial points to use instead of ``cfg.start``'s (benchmarks compare starts)."""
         self.scene, self.cfg, self.device = scene, cfg, torch.device(device)
         self.train_cams, self.test_cams = scene.split(eval=eval)
@@ -88,8 +95,9 @@ class RGBTrainer:
             raise GenlsError(f"{scene.root}: no training images")
         self.extent = scene.extent
         # the start sees the training views only: held-out views must not shape the fit
-        self.start = start or initial_points(scene, self.train_cams, cfg.start, cfg.max_points, seed=cfg.seed,
-                                             threads=torch.get_num_threads(), log=log)
+        self.start = start or initial_points(
+            scene, self.train_cams, cfg.start, cfg.max_points, seed=cfg.seed, threads=torch.get_num_threads(), log=log
+        )
         if len(self.start.points) == 0:
             raise GenlsError(f"{scene.root}: no points to initialise the Gaussians from")
         self.gaussians = init_from_points(self.start.points, self.start.colors, cfg.sh_degree, device=self.device)
@@ -107,10 +115,17 @@ class RGBTrainer:
     def _lrs(self, step: int) -> dict[str, float]:
         c = self.cfg
         return {
-            "means": expon_lr(step, c.position_lr_init * self.extent, c.position_lr_final * self.extent,
-                              c.position_lr_max_steps or c.iterations),
-            "sh_dc": c.feature_lr, "sh_rest": c.feature_lr / 20.0, "opacity_logits": c.opacity_lr,
-            "log_scales": c.scaling_lr, "quats": c.rotation_lr,
+            "means": expon_lr(
+                step,
+                c.position_lr_init * self.extent,
+                c.position_lr_final * self.extent,
+                c.position_lr_max_steps or c.iterations,
+            ),
+            "sh_dc": c.feature_lr,
+            "sh_rest": c.feature_lr / 20.0,
+            "opacity_logits": c.opacity_lr,
+            "log_scales": c.scaling_lr,
+            "quats": c.rotation_lr,
         }
 
     def _enable_grads(self) -> None:
@@ -171,8 +186,11 @@ class RGBTrainer:
             if it < until:
                 if it > c.densify_from and it % c.densify_interval == 0:
                     screen = c.densify.max_screen_size if it > c.opacity_reset_interval else None
-                    info.update(D.densify_and_prune(self.gaussians, self.opt, self.stats, c.densify, self.extent,
-                                                    screen, self.generator))
+                    info.update(
+                        D.densify_and_prune(
+                            self.gaussians, self.opt, self.stats, c.densify, self.extent, screen, self.generator
+                        )
+                    )
                     self._enable_grads()
                 if it % c.opacity_reset_interval == 0:
                     D.reset_opacity(self.gaussians, self.opt)
@@ -208,9 +226,15 @@ class RGBTrainer:
 
         from genls_cli.formats.atomic import atomic_path
 
-        meta = {"genls": __version__, "kind": "genls fit-rgb checkpoint", "iteration": str(self.iteration),
-                "active_sh": str(self.active_sh), "config": json.dumps(_config_dict(self.cfg)),
-                "scene": str(self.scene.root), "cameras": str(len(self.train_cams))}
+        meta = {
+            "genls": __version__,
+            "kind": "genls fit-rgb checkpoint",
+            "iteration": str(self.iteration),
+            "active_sh": str(self.active_sh),
+            "config": json.dumps(_config_dict(self.cfg)),
+            "scene": str(self.scene.root),
+            "cameras": str(len(self.train_cams)),
+        }
         with atomic_path(path, suffix=".safetensors") as tmp:
             save_file(self.state_tensors(), str(tmp), metadata=meta)
 
@@ -228,8 +252,10 @@ class RGBTrainer:
         if meta.get("kind") != "genls fit-rgb checkpoint":
             raise GenlsError(f"{path}: not a genls fit-rgb checkpoint")
         if _meta_int(path, meta, "cameras") != len(self.train_cams):
-            raise GenlsError(f"{path}: checkpoint was made with {meta.get('cameras')} training images, "
-                             f"the scene has {len(self.train_cams)}")
+            raise GenlsError(
+                f"{path}: checkpoint was made with {meta.get('cameras')} training images, "
+                f"the scene has {len(self.train_cams)}"
+            )
         iteration, active_sh = _meta_int(path, meta, "iteration"), _meta_int(path, meta, "active_sh")
         if not 0 <= active_sh <= self.cfg.sh_degree:
             raise GenlsError(f"{path}: active SH degree {active_sh} is outside 0..{self.cfg.sh_degree} (--sh-degree)")
@@ -276,7 +302,9 @@ class RGBTrainer:
         for k in PARAMS:
             setattr(self.gaussians, k, tensors[f"param.{k}"].to(self.device))
         self.opt.load_state_tensors(tensors, self.device)
-        self.stats = D.DensifyStats(*(tensors[f"stats.{n}"].to(self.device) for n in ("grad_accum", "denom", "max_radii")))
+        self.stats = D.DensifyStats(
+            *(tensors[f"stats.{n}"].to(self.device) for n in ("grad_accum", "denom", "max_radii"))
+        )
         self.order = order.tolist()
         self.iteration = iteration
         self.active_sh = active_sh
@@ -300,15 +328,22 @@ def _config_dict(cfg: RGBConfig) -> dict:
     return d
 
 
-def train(trainer: RGBTrainer, until: int, on_step: Callable[[int, dict], None] | None = None,
-          test_every: int = 0, on_eval: Callable[[int, dict], None] | None = None,
-          save_every: int = 0, checkpoint: Path | None = None) -> float:
+def train(
+    trainer: RGBTrainer,
+    until: int,
+    on_step: Callable[[int, dict], None] | None = None,
+    test_every: int = 0,
+    on_eval: Callable[[int, dict], None] | None = None,
+    save_every: int = 0,
+    checkpoint: Path | None = None,
+) -> float:
     """Run iterations up to ``until``; returns the seconds spent. A stop signal (Ctrl-C, SIGTERM)
     takes effect between iterations (genls_cli.signals.deferred): KeyboardInterrupt propagates with
     the trainer in the state an uninterrupted run passes through, ready to checkpoint."""
     from genls_cli import signals
 
     start = time.perf_counter()
+
     def report(it: int) -> None:
         if test_every and it % test_every == 0 and trainer.test_cams and on_eval:
             on_eval(it, trainer.evaluate())

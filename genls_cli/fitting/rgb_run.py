@@ -4,9 +4,9 @@ and the test renders together, and on Ctrl-C or SIGTERM save a checkpoint and a 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import torch
 
@@ -37,11 +37,11 @@ class RGBRun:
 def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | None = None) -> dict:
     """Fit ``run.root`` and write ``run.output``; returns the JSON report. Raises Interrupted
     (after writing the checkpoint and the PLY) when the run is stopped."""
+    from genls_cli import signals
     from genls_cli.errors import Interrupted
     from genls_cli.formats.ply import write_ply
     from genls_cli.output_guard import check_outputs
     from genls_cli.scenes import load_scene
-    from genls_cli import signals
 
     say = log or (lambda m: None)
     torch.manual_seed(run.cfg.seed)
@@ -50,8 +50,9 @@ def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | No
     say(f"start: {trainer.start.describe()} in {trainer.start.seconds:.1f} s")
     render_cams = trainer.test_cams or trainer.train_cams
     if run.save_renders is not None:  # every render's file, before any work
-        check_outputs(files=[run.save_renders / f"{c.stem}.png" for c in render_cams],
-                      reads=[c.image_path for c in scene.cameras])
+        check_outputs(
+            files=[run.save_renders / f"{c.stem}.png" for c in render_cams], reads=[c.image_path for c in scene.cameras]
+        )
     resumed_from = None
     if run.resume:
         trainer.load_checkpoint(run.checkpoint)
@@ -63,19 +64,24 @@ def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | No
     except KeyboardInterrupt:
         trainer.save_checkpoint(run.checkpoint)
         write_ply(run.output, trainer.cloud())
-        raise Interrupted(f"{signals.stopped_by()} at iteration {trainer.iteration}: wrote {run.output} and "
-                          f"{run.checkpoint}; continue with --resume") from None
+        raise Interrupted(
+            f"{signals.stopped_by()} at iteration {trainer.iteration}: wrote {run.output} and "
+            f"{run.checkpoint}; continue with --resume"
+        ) from None
     say(f"wrote {run.output} ({trainer.gaussians.num} Gaussians, {seconds:.1f} s)")
     return result
 
 
-def _fit(trainer: RGBTrainer, run: RGBRun, resumed_from: int | None, progress: StepProgress | None,
-         say: Log) -> tuple[dict, float]:
+def _fit(
+    trainer: RGBTrainer, run: RGBRun, resumed_from: int | None, progress: StepProgress | None, say: Log
+) -> tuple[dict, float]:
     """Train to ``cfg.iterations``, then evaluate the test views: the report without the outputs,
     and the training seconds."""
     iterations = run.cfg.iterations
-    say(f"fit-rgb: {len(trainer.train_cams)} training and {len(trainer.test_cams)} test views, "
-        f"{trainer.gaussians.num} initial Gaussians, device {run.device}")
+    say(
+        f"fit-rgb: {len(trainer.train_cams)} training and {len(trainer.test_cams)} test views, "
+        f"{trainer.gaussians.num} initial Gaussians, device {run.device}"
+    )
     evals: list[dict] = []
     recent: list[float] = []
 
@@ -87,16 +93,26 @@ def _fit(trainer: RGBTrainer, run: RGBRun, resumed_from: int | None, progress: S
         recent.append(info["psnr"])
         del recent[:-100]
         if progress and (it % 10 == 0 or it == iterations):
-            progress(it, iterations, f"loss {info['loss']:.4f}  PSNR {sum(recent) / len(recent):.2f}  "
-                                     f"{trainer.gaussians.num} Gaussians")
+            progress(
+                it,
+                iterations,
+                f"loss {info['loss']:.4f}  PSNR {sum(recent) / len(recent):.2f}  {trainer.gaussians.num} Gaussians",
+            )
 
     if progress:
         progress(trainer.iteration, iterations, "")
     seconds = train(trainer, iterations, on_step, run.test_every, on_eval, run.save_every, run.checkpoint)
-    result = {"output": str(run.output), "iterations": trainer.iteration, "gaussians": trainer.gaussians.num,
-              "seconds": round(seconds, 2), "device": run.device, "backend": run.cfg.backend,
-              "train_psnr": round(sum(recent) / len(recent), 3) if recent else None,
-              "start": trainer.start.describe(), "resumed_from": resumed_from}
+    result = {
+        "output": str(run.output),
+        "iterations": trainer.iteration,
+        "gaussians": trainer.gaussians.num,
+        "seconds": round(seconds, 2),
+        "device": run.device,
+        "backend": run.cfg.backend,
+        "train_psnr": round(sum(recent) / len(recent), 3) if recent else None,
+        "start": trainer.start.describe(),
+        "resumed_from": resumed_from,
+    }
     if trainer.test_cams:
         final = trainer.evaluate()
         result["test"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in final.items()}
@@ -115,8 +131,9 @@ def _test_lpips(trainer: RGBTrainer, device: str) -> float | None:
     lp = lpips_fn(device)
     if lp is None:
         return None
-    return sum(lp(trainer.render(c).image.clamp(0, 1), trainer.test_images.get(c))
-               for c in trainer.test_cams) / len(trainer.test_cams)
+    return sum(lp(trainer.render(c).image.clamp(0, 1), trainer.test_images.get(c)) for c in trainer.test_cams) / len(
+        trainer.test_cams
+    )
 
 
 def _write(trainer: RGBTrainer, run: RGBRun, render_cams: list[Camera], result: dict) -> None:

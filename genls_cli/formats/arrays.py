@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import zipfile
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Mapping
+from typing import BinaryIO
 
 import numpy as np
 
@@ -83,8 +84,10 @@ def _check(h: NpyHeader, spec: ArraySpec, available: int, where: str) -> None:
         if bound is not None and size > bound:
             raise GenlsError(f"{where}: shape {h.shape}: size {size} along axis {axis} is over genls' bound {bound}")
     if h.data_bytes != available:
-        raise GenlsError(f"{where}: the header declares shape {h.shape} {h.dtype} ({h.data_bytes} bytes) but "
-                         f"the file holds {available} bytes of data (truncated or a forged header)")
+        raise GenlsError(
+            f"{where}: the header declares shape {h.shape} {h.dtype} ({h.data_bytes} bytes) but "
+            f"the file holds {available} bytes of data (truncated or a forged header)"
+        )
 
 
 def npy_file_header(path: str | Path, spec: ArraySpec, what: str = "array") -> NpyHeader:
@@ -132,13 +135,20 @@ def _member_header(p: Path, zf: zipfile.ZipFile, name: str, spec: ArraySpec) -> 
     except KeyError:
         raise GenlsError(f"{p}: has no array '{name}' (holds {', '.join(_members(zf)) or 'nothing'})") from None
     if info.compress_type not in _ZIP_METHODS:
-        raise GenlsError(f"{where}: zip compression method {info.compress_type}; genls reads stored or deflated "
-                         "members (as numpy writes them)")
-    limit = info.compress_size if info.compress_type == zipfile.ZIP_STORED else \
-        info.compress_size * _DEFLATE_MAX_RATIO + 1024
+        raise GenlsError(
+            f"{where}: zip compression method {info.compress_type}; genls reads stored or deflated "
+            "members (as numpy writes them)"
+        )
+    limit = (
+        info.compress_size
+        if info.compress_type == zipfile.ZIP_STORED
+        else info.compress_size * _DEFLATE_MAX_RATIO + 1024
+    )
     if info.file_size > limit:
-        raise GenlsError(f"{where}: the zip directory declares {info.file_size} bytes, more than its "
-                         f"{info.compress_size} {_ZIP_METHODS[info.compress_type]} bytes can hold")
+        raise GenlsError(
+            f"{where}: the zip directory declares {info.file_size} bytes, more than its "
+            f"{info.compress_size} {_ZIP_METHODS[info.compress_type]} bytes can hold"
+        )
     try:
         with zf.open(info) as fh:
             h = read_npy_header(fh, where)

@@ -13,8 +13,8 @@ import contextlib
 import os
 import re
 import socket
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from genls_cli.errors import GenlsError
 
@@ -48,8 +48,11 @@ def _of_dead_processes(parent: Path, pattern: re.Pattern) -> list[os.DirEntry]:
         entries = list(os.scandir(parent))
     except OSError:
         return []
-    return [e for e in entries if (m := pattern.match(e.name)) and int(m.group(1)) != os.getpid()
-            and not _alive(int(m.group(1)))]
+    return [
+        e
+        for e in entries
+        if (m := pattern.match(e.name)) and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1)))
+    ]
 
 
 def remove_stale_partials(path: str | Path) -> list[Path]:
@@ -176,7 +179,7 @@ class StagedFiles:
         self._pending: list[tuple[Path, Path]] = []
         self._created: list[Path] = []
 
-    def __enter__(self) -> "StagedFiles":
+    def __enter__(self) -> StagedFiles:
         return self
 
     def path(self, target: str | Path, suffix: str | None = None) -> Path:
@@ -210,7 +213,7 @@ class ArrayFolder:
         self.tmp: Path | None = None
         self.made: set[str] = set()  # the arrays written (save, empty)
 
-    def open(self) -> "ArrayFolder":
+    def open(self) -> ArrayFolder:
         """Make the temporary folder, ``.tmp-<host>-<pid>-*`` (OSError where the cache folder
         cannot be written), after removing those of dead processes on this host (killed mid-write:
         a text tower's is 243 MB)."""
@@ -233,7 +236,7 @@ class ArrayFolder:
             shutil.rmtree(self.tmp, ignore_errors=True)
             self.tmp = None
 
-    def __enter__(self) -> "ArrayFolder":
+    def __enter__(self) -> ArrayFolder:
         return self.open()
 
     def __exit__(self, *exc) -> None:

@@ -104,8 +104,7 @@ def feature_path(scene_dir: str | Path, stem: str) -> Path:
 def write_features(path: str | Path, feats: ImageFeatures) -> None:
     """Write atomically; an interrupted run never leaves a truncated NPZ."""
     with atomic_file(path) as f:  # a file object: the temp name must not end in .npz (globbed)
-        np.savez_compressed(f, features=feats.features.astype(np.float16),
-                            seg_maps=feats.seg_maps.astype(np.int32))
+        np.savez_compressed(f, features=feats.features.astype(np.float16), seg_maps=feats.seg_maps.astype(np.int32))
 
 
 def read_features(path: str | Path) -> ImageFeatures:
@@ -127,8 +126,10 @@ def unit_rows_problem(features: np.ndarray) -> str | None:
     norm = np.linalg.norm(features.astype(np.float32), axis=1)
     bad = np.flatnonzero(np.abs(norm - 1.0) > UNIT_TOLERANCE)
     if len(bad):
-        return (f"features row {bad[0]} has L2 norm {norm[bad[0]]:.4g} ({len(bad)} such rows); feature "
-                f"files hold unit vectors (|norm - 1| <= {UNIT_TOLERANCE})")
+        return (
+            f"features row {bad[0]} has L2 norm {norm[bad[0]]:.4g} ({len(bad)} such rows); feature "
+            f"files hold unit vectors (|norm - 1| <= {UNIT_TOLERANCE})"
+        )
     return None
 
 
@@ -149,6 +150,7 @@ def list_feature_files(directory: str | Path) -> list[Path]:
 
 
 # ---------------------------------------------------------------------------- LangSplat files
+
 
 def import_langsplat(f_path: str | Path, s_path: str | Path) -> ImageFeatures:
     """Read LangSplat's ``<stem>_f.npy`` and ``<stem>_s.npy`` pair."""

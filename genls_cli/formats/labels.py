@@ -117,8 +117,11 @@ def write_lerf_frame(path: str | Path, frame: LabelFrame) -> None:
     doc = {
         "info": {"name": frame.name, "width": frame.width, "height": frame.height},
         "objects": [
-            {"category": o.category, "bbox": [float(v) for v in o.bbox],
-             "segmentation": np.asarray(o.polygon, float).round(2).tolist()}
+            {
+                "category": o.category,
+                "bbox": [float(v) for v in o.bbox],
+                "segmentation": np.asarray(o.polygon, float).round(2).tolist(),
+            }
             for o in frame.objects
         ],
     }
@@ -141,6 +144,7 @@ def mask_to_objects(category: str, mask: np.ndarray, min_area: float = 4.0) -> l
 
 
 # ---------------------------------------------------------------------------- 3D-OVS
+
 
 @dataclass
 class OvsLabels:

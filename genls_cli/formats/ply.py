@@ -41,9 +41,24 @@ MAX_READ_HEADER_BYTES = 1 << 20  # what genls reads: a header longer than 1 MiB 
 # whose square is a normal float32, as the rasterizer normalises it in float32.
 MAX_LOG_SCALE = float(np.log(np.finfo(np.float32).max))
 QUAT_NORM_RANGE = (1e-18, 1e18)
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
-              "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
-              "double": 8, "float64": 8}
+_PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 _LANG_RE = re.compile(r"^lang_([a-z]+)_(\d+)$")
 _META_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -112,7 +127,7 @@ class GaussianCloud:
 
         return np.clip(self.sh[:, 0, :] * SH_C0 + 0.5, 0.0, 1.0)
 
-    def subset(self, index: np.ndarray) -> "GaussianCloud":
+    def subset(self, index: np.ndarray) -> GaussianCloud:
         return GaussianCloud(
             means=self.means[index],
             sh=self.sh[index],
@@ -172,8 +187,10 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
     lines.append("end_header")
     header = ("\n".join(lines) + "\n").encode("ascii")
     if len(header) > MAX_HEADER_BYTES:
-        raise GenlsError(f"{path}: its PLY header would be {len(header)} bytes, over the {MAX_HEADER_BYTES} "
-                         "that viewers read (metadata too long)")
+        raise GenlsError(
+            f"{path}: its PLY header would be {len(header)} bytes, over the {MAX_HEADER_BYTES} "
+            "that viewers read (metadata too long)"
+        )
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(header)
@@ -231,8 +248,10 @@ def check_declared_sizes(p: Path) -> None:
     have = p.stat().st_size - (nl + 1)
     if need > have:
         what = ", ".join(f"{count} {name} elements of {row} bytes" for name, count, row in elements if count)
-        raise GenlsError(f"{p}: the header declares {what} ({need} bytes at least) but {have} bytes follow "
-                         "it (a truncated file or a forged element count)")
+        raise GenlsError(
+            f"{p}: the header declares {what} ({need} bytes at least) but {have} bytes follow "
+            "it (a truncated file or a forged element count)"
+        )
 
 
 def check_columns(p: Path, data, names: list[str], row: str = "vertex") -> None:
@@ -266,8 +285,10 @@ def check_values(p: Path, data, names: list[str], row: str = "vertex") -> None:
     wrong = (norm < lo) | (norm > hi)
     if wrong.any():
         r = int(np.argmax(wrong))
-        raise GenlsError(f"{p}: {row} {r}: the quaternion rot_0..rot_3 has norm {norm[r]:g}; a rotation "
-                         f"needs a norm in [{lo:g}, {hi:g}]")
+        raise GenlsError(
+            f"{p}: {row} {r}: the quaternion rot_0..rot_3 has norm {norm[r]:g}; a rotation "
+            f"needs a norm in [{lo:g}, {hi:g}]"
+        )
 
 
 def check_cloud_values(p: Path, cloud: GaussianCloud, row: str = "Gaussian") -> None:
@@ -276,12 +297,27 @@ def check_cloud_values(p: Path, cloud: GaussianCloud, row: str = "Gaussian") -> 
     check_values(p, {name: data[:, i] for i, name in enumerate(names)}, names, row)
 
 
-GAUSSIAN_PROPERTIES = ("x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
-                       "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")
+GAUSSIAN_PROPERTIES = (
+    "x",
+    "y",
+    "z",
+    "f_dc_0",
+    "f_dc_1",
+    "f_dc_2",
+    "opacity",
+    "scale_0",
+    "scale_1",
+    "scale_2",
+    "rot_0",
+    "rot_1",
+    "rot_2",
+    "rot_3",
+)
 
 
-def gaussian_layout(p: Path, names: list[str], n: int,
-                    allow_empty: bool = False) -> tuple[list[str], dict[str, list[str]]]:
+def gaussian_layout(
+    p: Path, names: list[str], n: int, allow_empty: bool = False
+) -> tuple[list[str], dict[str, list[str]]]:
     """The checks of a vertex element's property names (and count ``n``) that make it a Gaussian
     PLY: the required properties, f_rest properties of an SH degree 0-3 numbered from 0, at least
     one vertex unless ``allow_empty``, ``lang_<level>_<i>`` of known levels numbered from 0 with
@@ -435,10 +471,10 @@ def _plain_header(p: Path) -> _PlainHeader | None:
     for raw in lines:
         line = raw.strip()
         keyword = line.split(None, 1)[0] if line else ""
-        fields = line[len(keyword) + 1:].strip().split()
+        fields = line[len(keyword) + 1 :].strip().split()
         if keyword == "comment":
             if count is None:
-                comments.append(line[len(keyword) + 1:])
+                comments.append(line[len(keyword) + 1 :])
         elif keyword == "format" and fmt is None and count is None:
             fmt = fields
         elif keyword == "element" and count is None and fmt is not None:
@@ -480,14 +516,14 @@ def _read_columns(p: Path, head: _PlainHeader, groups: list[list[str]]) -> list[
         f.seek(head.offset)
         for s in range(0, n, rows):
             c = min(rows, n - s)
-            view, got = memoryview(buf)[:c * row], 0
+            view, got = memoryview(buf)[: c * row], 0
             while got < len(view):  # the file shrank since check_declared_sizes if a read comes back empty
                 more = f.readinto(view[got:])
                 if not more:
                     raise GenlsError(f"{p}: truncated PLY ({s + got // row} of {n} vertices)")
                 got += more
             for out, j, m, off, t in runs:
-                out[s:s + c, j:j + m] = np.ndarray((c, m), t, buf, off, (row, t.itemsize))
+                out[s : s + c, j : j + m] = np.ndarray((c, m), t, buf, off, (row, t.itemsize))
     return outs
 
 
@@ -519,6 +555,9 @@ def read_query_arrays(path: str | Path) -> QueryArrays:
     means, *latents = _read_columns(p, head, groups)
     arrays = [means, *latents]
     if not all(np.isfinite(a).all() for a in arrays):
-        check_columns(p, {name: a[:, j] for g, a in zip(groups, arrays) for j, name in enumerate(g)},
-                      [name for g in groups for name in g])
+        check_columns(
+            p,
+            {name: a[:, j] for g, a in zip(groups, arrays) for j, name in enumerate(g)},
+            [name for g in groups for name in g],
+        )
     return QueryArrays(head.count, means, dict(zip(lang_names, latents)), meta)

@@ -54,8 +54,7 @@ class Sidecar:
 
 def stat_key(path: Path) -> str:
     st = os.stat(path)
-    ident = (f"v{VERSION}|{Path(path).resolve()}|{st.st_dev}|{st.st_ino}|{st.st_size}|{st.st_mtime_ns}|"
-             f"{st.st_ctime_ns}")
+    ident = f"v{VERSION}|{Path(path).resolve()}|{st.st_dev}|{st.st_ino}|{st.st_size}|{st.st_mtime_ns}|{st.st_ctime_ns}"
     return hashlib.sha256(ident.encode()).hexdigest()[:32]
 
 
@@ -117,8 +116,20 @@ def _save(car: Sidecar, where: Path) -> Path:
     from genls_cli.formats.atomic import write_array_folder
 
     # contiguous float32 already (read_query_arrays'): np.save writes each in one call, no copy
-    arrays = {"means": np.asarray(car.means, np.float32), **{f"lang_{lv}": np.asarray(v, np.float32)
-                                                              for lv, v in car.lang.items()}}
-    return write_array_folder(where, arrays, {"version": VERSION, "ply": str(car.path.resolve()),
-                                              "digest": partial_digest(car.path), "num": car.num,
-                                              "lang_dim": car.lang_dim, "levels": list(car.lang), "meta": car.meta})
+    arrays = {
+        "means": np.asarray(car.means, np.float32),
+        **{f"lang_{lv}": np.asarray(v, np.float32) for lv, v in car.lang.items()},
+    }
+    return write_array_folder(
+        where,
+        arrays,
+        {
+            "version": VERSION,
+            "ply": str(car.path.resolve()),
+            "digest": partial_digest(car.path),
+            "num": car.num,
+            "lang_dim": car.lang_dim,
+            "levels": list(car.lang),
+            "meta": car.meta,
+        },
+    )

@@ -19,10 +19,35 @@ from dataclasses import dataclass
 from pathlib import Path
 
 MAX_HEADER_BYTES = 100_000_000  # the safetensors library's own limit
-DTYPE_SIZES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
-               "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
-_DTYPE_NAMES = {"bool": "BOOL", "uint8": "U8", "int8": "I8", "int16": "I16", "float16": "F16", "bfloat16": "BF16",
-                "int32": "I32", "float32": "F32", "int64": "I64", "float64": "F64"}
+DTYPE_SIZES = {
+    "BOOL": 1,
+    "U8": 1,
+    "I8": 1,
+    "F8_E5M2": 1,
+    "F8_E4M3": 1,
+    "I16": 2,
+    "U16": 2,
+    "F16": 2,
+    "BF16": 2,
+    "I32": 4,
+    "U32": 4,
+    "F32": 4,
+    "I64": 8,
+    "U64": 8,
+    "F64": 8,
+}
+_DTYPE_NAMES = {
+    "bool": "BOOL",
+    "uint8": "U8",
+    "int8": "I8",
+    "int16": "I16",
+    "float16": "F16",
+    "bfloat16": "BF16",
+    "int32": "I32",
+    "float32": "F32",
+    "int64": "I64",
+    "float64": "F64",
+}
 
 
 @dataclass(frozen=True)
@@ -70,8 +95,10 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
     covered = 0
     for begin, end in sorted(ranges):
         if begin != covered:
-            raise ValueError(f"the tensors' byte ranges {'overlap' if begin < covered else 'leave a gap'} "
-                             f"at byte {min(begin, covered)} of the data")
+            raise ValueError(
+                f"the tensors' byte ranges {'overlap' if begin < covered else 'leave a gap'} "
+                f"at byte {min(begin, covered)} of the data"
+            )
         covered = end
     if covered != data_bytes:
         raise ValueError(f"the tensors cover {covered} bytes but the file holds {data_bytes} bytes of data")
@@ -84,17 +111,21 @@ def _tensor(name: str, entry, data_bytes: int) -> TensorInfo:
     dtype, shape, offsets = entry.get("dtype"), entry.get("shape"), entry.get("data_offsets")
     if dtype not in DTYPE_SIZES:
         raise ValueError(f"tensor {name!r}: unknown dtype {dtype!r}")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
-                                              for s in shape):
+    if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
         raise ValueError(f"tensor {name!r}: shape {shape!r} is not a list of sizes")
-    if (not isinstance(offsets, list) or len(offsets) != 2
-            or not all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)
-            or not 0 <= offsets[0] <= offsets[1] <= data_bytes):
+    if (
+        not isinstance(offsets, list)
+        or len(offsets) != 2
+        or not all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)
+        or not 0 <= offsets[0] <= offsets[1] <= data_bytes
+    ):
         raise ValueError(f"tensor {name!r}: byte range {offsets!r} is outside the file's {data_bytes} bytes of data")
     need = math.prod(shape) * DTYPE_SIZES[dtype]
     if need != offsets[1] - offsets[0]:
-        raise ValueError(f"tensor {name!r}: shape {tuple(shape)} {dtype} is {need} bytes but its byte range holds "
-                         f"{offsets[1] - offsets[0]}")
+        raise ValueError(
+            f"tensor {name!r}: shape {tuple(shape)} {dtype} is {need} bytes but its byte range holds "
+            f"{offsets[1] - offsets[0]}"
+        )
     return TensorInfo(dtype, tuple(shape))
 
 

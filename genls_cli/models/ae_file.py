@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -40,8 +41,10 @@ def checkpoint_header(path: str | Path) -> tuple[Path, dict[str, TensorInfo], di
     except ValueError:
         version = -1
     if not 1 <= version <= FORMAT_VERSION:
-        raise GenlsError(f"{p}: genls autoencoder format version {header.get('format_version')!r} "
-                         f"is not supported by genls {__version__} (reads 1..{FORMAT_VERSION})")
+        raise GenlsError(
+            f"{p}: genls autoencoder format version {header.get('format_version')!r} "
+            f"is not supported by genls {__version__} (reads 1..{FORMAT_VERSION})"
+        )
     try:
         meta = json.loads(header["genls"])
     except json.JSONDecodeError as e:
@@ -100,8 +103,10 @@ def check_weights(p: Path, tensors: Mapping[str, Any], meta: Mapping[str, Any]) 
             raise GenlsError(f"{p}: tensor {name} holds NaN or inf weights")
     sha = weights_sha256(tensors)
     if meta.get("weights_sha256") != sha:
-        raise GenlsError(f"{p}: weights sha256 {sha[:12]}… does not match the recorded "
-                         f"{str(meta.get('weights_sha256'))[:12]}… (file modified or corrupt)")
+        raise GenlsError(
+            f"{p}: weights sha256 {sha[:12]}… does not match the recorded "
+            f"{str(meta.get('weights_sha256'))[:12]}… (file modified or corrupt)"
+        )
     return sha
 
 
@@ -110,9 +115,13 @@ def architecture_args(config: Mapping[str, Any]) -> dict[str, Any]:
     ``config`` (the checkpoint's "architecture") names, as ints and a norm name, checked by
     :func:`check_widths`."""
     try:
-        args = dict(in_dim=int(config["in_dim"]), latent_dim=int(config["latent_dim"]),
-                    encoder_dims=[int(d) for d in config["encoder_dims"]],
-                    decoder_dims=[int(d) for d in config["decoder_dims"]], norm=str(config.get("norm", "layer")))
+        args = dict(
+            in_dim=int(config["in_dim"]),
+            latent_dim=int(config["latent_dim"]),
+            encoder_dims=[int(d) for d in config["encoder_dims"]],
+            decoder_dims=[int(d) for d in config["decoder_dims"]],
+            norm=str(config.get("norm", "layer")),
+        )
     except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None
     check_widths(**args)
@@ -123,8 +132,10 @@ def check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm) -> None:
     """Every width a positive integer up to MAX_WIDTH and a known norm, else a GenlsError."""
     dims = [in_dim, latent_dim, *encoder_dims, *decoder_dims]
     if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or not 1 <= d <= MAX_WIDTH for d in dims):
-        raise GenlsError(f"autoencoder widths must be positive integers up to {MAX_WIDTH}, got in {in_dim}, "
-                         f"latent {latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}")
+        raise GenlsError(
+            f"autoencoder widths must be positive integers up to {MAX_WIDTH}, got in {in_dim}, "
+            f"latent {latent_dim}, encoder {list(encoder_dims)}, decoder {list(decoder_dims)}"
+        )
     if norm not in NORMS:
         raise GenlsError(f"autoencoder norm {norm!r}: expected one of {', '.join(NORMS)}")
 
@@ -139,7 +150,10 @@ def expected_tensors(arch: Mapping[str, Any]) -> dict[str, TensorInfo]:
         i = 0
         for j in range(len(widths) - 1):
             w_in, w_out = widths[j], widths[j + 1]
-            out[f"{prefix}.{i}.weight"], out[f"{prefix}.{i}.bias"] = TensorInfo("F32", (w_out, w_in)), TensorInfo("F32", (w_out,))
+            out[f"{prefix}.{i}.weight"], out[f"{prefix}.{i}.bias"] = (
+                TensorInfo("F32", (w_out, w_in)),
+                TensorInfo("F32", (w_out,)),
+            )
             i += 1
             if j == len(widths) - 2:
                 break
@@ -167,10 +181,12 @@ def check_architecture(p: Path, infos: Mapping[str, TensorInfo], meta: Mapping[s
     expected = expected_tensors(arch)
     if set(infos) != set(expected):
         missing, extra = sorted(set(expected) - set(infos)), sorted(set(infos) - set(expected))
-        raise GenlsError(f"{p}: weights do not fit the recorded architecture "
-                         f"(missing {missing[:3]}, unexpected {extra[:3]})")
+        raise GenlsError(
+            f"{p}: weights do not fit the recorded architecture (missing {missing[:3]}, unexpected {extra[:3]})"
+        )
     for name, need in expected.items():
         if infos[name] != need:
-            raise GenlsError(f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture "
-                             f"needs {need.describe()}")
+            raise GenlsError(
+                f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture needs {need.describe()}"
+            )
     return arch

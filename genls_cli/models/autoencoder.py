@@ -32,8 +32,9 @@ into a scene PLY and query refuses a different autoencoder.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,9 +43,18 @@ from torch import nn
 
 from genls_cli import __version__
 from genls_cli.errors import GenlsError
-from genls_cli.models.ae_file import (FORMAT, FORMAT_VERSION, architecture_args, check_architecture,  # noqa: F401
-                                     check_weights, check_widths, checkpoint_header, read_weights, weights_sha256)
 from genls_cli.jsonable import json_default
+from genls_cli.models.ae_file import (
+    FORMAT,
+    FORMAT_VERSION,
+    architecture_args,
+    check_architecture,  # noqa: F401
+    check_weights,
+    check_widths,
+    checkpoint_header,
+    read_weights,
+    weights_sha256,
+)
 from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM
 
 _EPS = 1e-6
@@ -57,9 +67,14 @@ class LanguageAutoencoder(nn.Module):
     (``in_dim``) and the latent width (``latent_dim``) are added at the ends.
     """
 
-    def __init__(self, in_dim: int = IN_DIM, latent_dim: int = DEFAULT_LATENT_DIM,
-                 encoder_dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
-                 decoder_dims: Sequence[int] = DEFAULT_DECODER_DIMS, norm: str = "layer") -> None:
+    def __init__(
+        self,
+        in_dim: int = IN_DIM,
+        latent_dim: int = DEFAULT_LATENT_DIM,
+        encoder_dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
+        decoder_dims: Sequence[int] = DEFAULT_DECODER_DIMS,
+        norm: str = "layer",
+    ) -> None:
         super().__init__()
         check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm)
         self.in_dim = int(in_dim)
@@ -72,9 +87,14 @@ class LanguageAutoencoder(nn.Module):
 
     def config(self) -> dict[str, Any]:
         """The architecture, enough to rebuild the module (stored in the checkpoint)."""
-        return {"in_dim": self.in_dim, "latent_dim": self.latent_dim,
-                "encoder_dims": list(self.encoder_dims), "decoder_dims": list(self.decoder_dims),
-                "norm": self.norm, "activation": "relu"}
+        return {
+            "in_dim": self.in_dim,
+            "latent_dim": self.latent_dim,
+            "encoder_dims": list(self.encoder_dims),
+            "decoder_dims": list(self.decoder_dims),
+            "norm": self.norm,
+            "activation": "relu",
+        }
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.encoder(x), dim=-1, eps=_EPS)
@@ -116,11 +136,13 @@ def build_autoencoder(config: Mapping[str, Any], device: str | torch.device | No
 
 # --------------------------------------------------------------------------- weights digest
 
+
 def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
 
 
 # --------------------------------------------------------------------------- save / load
+
 
 def save_autoencoder(path: str | Path, model: LanguageAutoencoder, meta: Mapping[str, Any] | None = None) -> str:
     """Write ``model`` and ``meta`` atomically as a genls autoencoder; returns the weights sha256.
@@ -137,10 +159,14 @@ def save_autoencoder(path: str | Path, model: LanguageAutoencoder, meta: Mapping
     tensors = _state_tensors(model)
     sha = weights_sha256(tensors)
     doc = dict(meta or {})
-    doc.update({"architecture": model.config(),
-                "normalisation": {"latent": "l2", "output": "l2"},
-                "genls_version": __version__,
-                "weights_sha256": sha})
+    doc.update(
+        {
+            "architecture": model.config(),
+            "normalisation": {"latent": "l2", "output": "l2"},
+            "genls_version": __version__,
+            "weights_sha256": sha,
+        }
+    )
     try:
         text = json.dumps(doc, sort_keys=True, allow_nan=False, default=json_default)
     except ValueError as e:
@@ -167,7 +193,9 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     return read_weights(p), meta
 
 
-def load_autoencoder(path: str | Path, device: str | torch.device = "cpu") -> tuple[LanguageAutoencoder, dict[str, Any]]:
+def load_autoencoder(
+    path: str | Path, device: str | torch.device = "cpu"
+) -> tuple[LanguageAutoencoder, dict[str, Any]]:
     """Load a genls autoencoder: returns (model in eval mode on ``device``, metadata).
 
     Rejects, with a one-line GenlsError, anything that is not a genls autoencoder, weights that
@@ -201,8 +229,14 @@ def autoencoder_sha256(path: str | Path, verify: bool = True) -> str:
 
 # --------------------------------------------------------------------------- encode / decode API
 
-def encode(model: LanguageAutoencoder, features: np.ndarray | torch.Tensor, batch_size: int = 65536,
-           device: str | torch.device | None = None, half: bool | None = None) -> np.ndarray | torch.Tensor:
+
+def encode(
+    model: LanguageAutoencoder,
+    features: np.ndarray | torch.Tensor,
+    batch_size: int = 65536,
+    device: str | torch.device | None = None,
+    half: bool | None = None,
+) -> np.ndarray | torch.Tensor:
     """Features (..., in_dim) -> L2-normalised latents (..., k), float32, without gradients.
 
     Runs in batches of ``batch_size`` rows on ``device`` (default: where the model is; the model
@@ -210,13 +244,17 @@ def encode(model: LanguageAutoencoder, features: np.ndarray | torch.Tensor, batc
     A numpy input gives a numpy array; a tensor input gives a tensor on the compute device.
     """
     model = _unwrap(model)
-    return _apply(model, model.encode, features, model.in_dim, model.latent_dim, batch_size, device, half,
-                  "features")
+    return _apply(model, model.encode, features, model.in_dim, model.latent_dim, batch_size, device, half, "features")
 
 
-def decode(model: LanguageAutoencoder, latents: np.ndarray | torch.Tensor, batch_size: int = 65536,
-           device: str | torch.device | None = None, half: bool | None = None,
-           normalize: bool = False) -> np.ndarray | torch.Tensor:
+def decode(
+    model: LanguageAutoencoder,
+    latents: np.ndarray | torch.Tensor,
+    batch_size: int = 65536,
+    device: str | torch.device | None = None,
+    half: bool | None = None,
+    normalize: bool = False,
+) -> np.ndarray | torch.Tensor:
     """Latents (..., k) -> L2-normalised features (..., in_dim), float32, without gradients.
 
     Latents are used as given (rendered latents are blends, not unit vectors, as in LangSplat),
@@ -231,13 +269,11 @@ def decode(model: LanguageAutoencoder, latents: np.ndarray | torch.Tensor, batch
             from genls_cli.models.numpy_decoder import unit
 
             latents = unit(latents)
-    return _apply(model, model.decode, latents, model.latent_dim, model.in_dim, batch_size, device, half,
-                  "latents")
+    return _apply(model, model.decode, latents, model.latent_dim, model.in_dim, batch_size, device, half, "latents")
 
 
 @torch.no_grad()
-def _apply(model: LanguageAutoencoder, fn, x, in_dim: int, out_dim: int, batch_size: int, device, half,
-           what: str):
+def _apply(model: LanguageAutoencoder, fn, x, in_dim: int, out_dim: int, batch_size: int, device, half, what: str):
     if batch_size < 1:
         raise GenlsError(f"batch size must be >= 1, got {batch_size}")
     as_numpy = not isinstance(x, torch.Tensor)
@@ -261,13 +297,13 @@ def _apply(model: LanguageAutoencoder, fn, x, in_dim: int, out_dim: int, batch_s
     model.eval()
     try:
         for start in range(0, flat.shape[0], batch_size):
-            chunk = flat[start:start + batch_size].to(dev, dtype=torch.float32, non_blocking=True)
+            chunk = flat[start : start + batch_size].to(dev, dtype=torch.float32, non_blocking=True)
             if not torch.isfinite(chunk).all():
                 bad = start + int((~torch.isfinite(chunk)).any(dim=1).nonzero()[0, 0])
                 raise GenlsError(f"{what} row {bad} contains NaN or inf")
             with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=bool(half)):
                 y = fn(chunk)
-            out[start:start + batch_size] = y.float().to(out_dev)
+            out[start : start + batch_size] = y.float().to(out_dev)
     finally:
         model.train(was_training)
     out = out.reshape(*lead, out_dim)

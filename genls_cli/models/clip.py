@@ -19,9 +19,10 @@ import contextlib
 import logging
 import os
 import socket
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from genls_cli.errors import GenlsError
 
@@ -96,8 +97,13 @@ class ClipEncoder:
         return (images - mean) / std
 
     def describe(self) -> dict:
-        return {"model": self.name, "pretrained": self.pretrained, "dim": self.dim,
-                "precision": str(self.dtype).replace("torch.", ""), "device": self.device}
+        return {
+            "model": self.name,
+            "pretrained": self.pretrained,
+            "dim": self.dim,
+            "precision": str(self.dtype).replace("torch.", ""),
+            "device": self.device,
+        }
 
 
 def register_tiny_config() -> None:
@@ -108,8 +114,13 @@ def register_tiny_config() -> None:
         open_clip.add_model_config(CONFIG_DIR)
 
 
-def load_clip(model: str = DEFAULT_CLIP_MODEL, pretrained: str | None = DEFAULT_CLIP_PRETRAINED,
-              device: str = "cpu", precision: str | None = None, seed: int = 0) -> ClipEncoder:
+def load_clip(
+    model: str = DEFAULT_CLIP_MODEL,
+    pretrained: str | None = DEFAULT_CLIP_PRETRAINED,
+    device: str = "cpu",
+    precision: str | None = None,
+    seed: int = 0,
+) -> ClipEncoder:
     """Build an OpenCLIP model and its tokenizer.
 
     ``precision``: ``fp16``/``fp32``/``bf16``, or None for fp16 on CUDA and fp32 elsewhere.
@@ -131,8 +142,9 @@ def load_clip(model: str = DEFAULT_CLIP_MODEL, pretrained: str | None = DEFAULT_
     try:
         with torch.random.fork_rng(devices=[]), _quiet_random_init(pretrained_arg is None):
             torch.manual_seed(seed)
-            clip = open_clip.create_model(model, pretrained=pretrained_arg, precision=precision,
-                                          device=device, weights_only=True)
+            clip = open_clip.create_model(
+                model, pretrained=pretrained_arg, precision=precision, device=device, weights_only=True
+            )
     except (RuntimeError, OSError, ValueError, KeyError) as e:
         msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         raise GenlsError(f"--clip-pretrained {label}: cannot load CLIP weights for {model} ({msg})") from None
@@ -144,11 +156,24 @@ def load_clip(model: str = DEFAULT_CLIP_MODEL, pretrained: str | None = DEFAULT_
     std = tuple(tag_cfg.get("std") or pcfg.get("std") or CLIP_STD)
     size = pcfg.get("size", 224)
     size = int(size[0] if isinstance(size, (tuple, list)) else size)
-    dim = int(clip.text_projection.shape[1]) if getattr(clip, "text_projection", None) is not None \
+    dim = (
+        int(clip.text_projection.shape[1])
+        if getattr(clip, "text_projection", None) is not None
         else int(open_clip.get_model_config(model)["embed_dim"])
+    )
     dtype = next(clip.visual.parameters()).dtype
-    return ClipEncoder(model=clip, tokenizer=tokenizer, name=model, pretrained=label, device=str(device),
-                       dtype=dtype, dim=dim, image_size=size, mean=mean, std=std)
+    return ClipEncoder(
+        model=clip,
+        tokenizer=tokenizer,
+        name=model,
+        pretrained=label,
+        device=str(device),
+        dtype=dtype,
+        dim=dim,
+        image_size=size,
+        mean=mean,
+        std=std,
+    )
 
 
 @contextlib.contextmanager
@@ -179,14 +204,17 @@ def _resolve_weights(model: str, pretrained: str | None) -> tuple[str | None, st
     cfg = get_pretrained_cfg(model, pretrained)
     if not cfg:
         tags = ", ".join(list_pretrained_tags_by_model(model)) or "none"
-        raise GenlsError(f"--clip-pretrained {pretrained}: neither a file nor a known OpenCLIP tag for {model} "
-                         f"(tags: {tags})")
+        raise GenlsError(
+            f"--clip-pretrained {pretrained}: neither a file nor a known OpenCLIP tag for {model} (tags: {tags})"
+        )
     hub = cfg.get("hf_hub", "")
     if not hub:
         # URL-hosted (OpenAI) weights: open_clip downloads and caches them itself.
         if not _hub_reachable(cfg.get("url", "")):
-            raise GenlsError(f"--clip-pretrained {pretrained}: weights for {model} are not available offline; "
-                             f"download {cfg.get('url')} and pass --clip-pretrained /path/to/that/file")
+            raise GenlsError(
+                f"--clip-pretrained {pretrained}: weights for {model} are not available offline; "
+                f"download {cfg.get('url')} and pass --clip-pretrained /path/to/that/file"
+            )
         return pretrained, pretrained, cfg
     repo_id, filename = hub.rstrip("/"), None
     if not hub.endswith("/"):

@@ -34,15 +34,19 @@ class NumpyDecoder:
         self._wt = [np.ascontiguousarray(W.T) for W, _ in self.layers]  # h @ Wᵀ as a plain GEMM
 
     @classmethod
-    def from_module(cls, ae) -> "NumpyDecoder":
+    def from_module(cls, ae) -> NumpyDecoder:
         """The decoder of a torch :class:`~genls_cli.models.autoencoder.LanguageAutoencoder`
         (tests and in-process callers that hold the module)."""
         import torch
 
         mods = list(getattr(getattr(ae, "module", ae), "decoder", ()))
         lin, acts = mods[0::2], mods[1::2]
-        if (not mods or len(lin) != len(acts) + 1 or not all(isinstance(m, torch.nn.Linear) for m in lin)
-                or not all(isinstance(m, torch.nn.ReLU) for m in acts)):
+        if (
+            not mods
+            or len(lin) != len(acts) + 1
+            or not all(isinstance(m, torch.nn.Linear) for m in lin)
+            or not all(isinstance(m, torch.nn.ReLU) for m in acts)
+        ):
             raise GenlsError("the autoencoder's decoder is not a chain of Linear and ReLU layers")
         return cls([(m.weight.detach().float().cpu().numpy(), m.bias.detach().float().cpu().numpy()) for m in lin])
 
@@ -52,7 +56,7 @@ class NumpyDecoder:
         z = np.asarray(z, np.float32)
         out = np.empty((len(z), self.feature_dim), np.float32)
         for s in range(0, len(z), BATCH):
-            out[s:s + BATCH] = self.raw(unit(z[s:s + BATCH]) if normalize else z[s:s + BATCH])
+            out[s : s + BATCH] = self.raw(unit(z[s : s + BATCH]) if normalize else z[s : s + BATCH])
         return np.divide(out, np.maximum(row_norms(out), _EPS)[:, None], out=out)
 
     def dots(self, z: np.ndarray, texts: np.ndarray) -> np.ndarray:
@@ -64,7 +68,7 @@ class NumpyDecoder:
         tt = np.ascontiguousarray((np.asarray(texts, np.float32) @ self.span[0]).T)  # (k, T)
         out = np.empty((len(z), tt.shape[1]), np.float32)
         for s in range(0, len(z), BATCH):
-            out[s:s + BATCH] = self.span_features(z[s:s + BATCH]) @ tt
+            out[s : s + BATCH] = self.span_features(z[s : s + BATCH]) @ tt
         return out
 
     @cached_property
@@ -126,5 +130,6 @@ def load_numpy_decoder(path: str | Path) -> tuple[NumpyDecoder, dict[str, Any]]:
     widths = [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]]
     arrays = read_weights(p, framework="np")
     check_weights(p, arrays, meta)
-    return NumpyDecoder([(arrays[f"decoder.{2 * i}.weight"], arrays[f"decoder.{2 * i}.bias"])
-                         for i in range(len(widths) - 1)]), meta
+    return NumpyDecoder(
+        [(arrays[f"decoder.{2 * i}.weight"], arrays[f"decoder.{2 * i}.bias"]) for i in range(len(widths) - 1)]
+    ), meta

@@ -25,9 +25,9 @@ from __future__ import annotations
 import gzip
 import html
 import json
+from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -38,7 +38,8 @@ TOLERANCE = 1e-5  # on the unit embeddings of PROBES, against open_clip's
 
 # ---------------------------------------------------------------------------- tokenizer
 
-@lru_cache()
+
+@lru_cache
 def _byte_symbols() -> dict[int, str]:
     """CLIP's reversible map from the 256 byte values to printable unicode characters."""
     keep = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
@@ -67,7 +68,7 @@ class ClipTokenizer:
         import ftfy  # noqa: F401  (open_clip's own dependencies: missing ones fail here, at load)
         import regex
 
-        lines = gzip.open(merges_path).read().decode("utf-8").split("\n")[1:self.N_MERGES + 1]
+        lines = gzip.open(merges_path).read().decode("utf-8").split("\n")[1 : self.N_MERGES + 1]
         merges = [tuple(line.split()) for line in lines]
         symbols = list(_byte_symbols().values())
         vocab = symbols + [s + "</w>" for s in symbols] + ["".join(m) for m in merges]
@@ -78,8 +79,11 @@ class ClipTokenizer:
         self.context_length = context_length
         self.vocab_size = len(vocab)
         self._words: dict[str, list[int]] = {}
-        self._pattern = regex.compile(r"<start_of_text>|<end_of_text>|'s|'t|'re|'ve|'m|'ll|'d|[\p{L}]+|[\p{N}]"
-                                      r"|[^\s\p{L}\p{N}]+", regex.IGNORECASE)
+        self._pattern = regex.compile(
+            r"<start_of_text>|<end_of_text>|'s|'t|'re|'ve|'m|'ll|'d|[\p{L}]+|[\p{N}]"
+            r"|[^\s\p{L}\p{N}]+",
+            regex.IGNORECASE,
+        )
 
     @staticmethod
     def clean(text: str) -> str:
@@ -119,12 +123,13 @@ class ClipTokenizer:
             out += self._bpe("".join(sym[b] for b in token.encode("utf-8")))
         out.append(self.end)
         if len(out) > self.context_length:
-            out = out[:self.context_length]
+            out = out[: self.context_length]
             out[-1] = self.end
         return out
 
 
 # ---------------------------------------------------------------------------- text tower
+
 
 def _erf(x: np.ndarray) -> np.ndarray:
     """erf to 1.5e-7 (Abramowitz and Stegun 7.1.26), in float64: GELU's erf without importing
@@ -149,7 +154,7 @@ class NumpyTextTower:
         self.heads, self.layers, self.eps = int(meta["heads"]), int(meta["layers"]), float(meta["eps"])
 
     @classmethod
-    def load(cls, folder: str | Path) -> "NumpyTextTower":
+    def load(cls, folder: str | Path) -> NumpyTextTower:
         """Raises OSError / ValueError / KeyError for a folder that is not a whole tower."""
         folder = Path(folder)
         meta = json.loads((folder / "manifest.json").read_text())
@@ -203,8 +208,11 @@ class NumpyTextTower:
         if normalize_in != "float32":
             raise ValueError("the numpy text tower normalises in float32 only")
         dim = self.a["text_projection"].shape[1]
-        emb = np.stack([self.embed(self.tokenizer.ids(str(t))) for t in texts]) if len(texts) else \
-            np.zeros((0, dim), np.float32)
+        emb = (
+            np.stack([self.embed(self.tokenizer.ids(str(t))) for t in texts])
+            if len(texts)
+            else np.zeros((0, dim), np.float32)
+        )
         return (emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
@@ -212,14 +220,30 @@ def _check_shapes(a: dict[str, np.ndarray], layers: int, context_length: int) ->
     """ValueError unless the arrays fit one text transformer of ``layers`` blocks (float32)."""
     V, W = a["token_embedding"].shape
     M = a["block0.c_fc_b"].shape[0] if layers else 0
-    want = {"token_embedding": (V, W), "positional_embedding": (context_length, W), "ln_final_w": (W,),
-            "ln_final_b": (W,)}
+    want = {
+        "token_embedding": (V, W),
+        "positional_embedding": (context_length, W),
+        "ln_final_w": (W,),
+        "ln_final_b": (W,),
+    }
     for i in range(layers):
         p = f"block{i}."
-        want.update({p + "ln_1_w": (W,), p + "ln_1_b": (W,), p + "ln_2_w": (W,), p + "ln_2_b": (W,),
-                     p + "in_proj_wt": (W, 3 * W), p + "in_proj_b": (3 * W,), p + "out_proj_wt": (W, W),
-                     p + "out_proj_b": (W,), p + "c_fc_wt": (W, M), p + "c_fc_b": (M,), p + "c_proj_wt": (M, W),
-                     p + "c_proj_b": (W,)})
+        want.update(
+            {
+                p + "ln_1_w": (W,),
+                p + "ln_1_b": (W,),
+                p + "ln_2_w": (W,),
+                p + "ln_2_b": (W,),
+                p + "in_proj_wt": (W, 3 * W),
+                p + "in_proj_b": (3 * W,),
+                p + "out_proj_wt": (W, W),
+                p + "out_proj_b": (W,),
+                p + "c_fc_wt": (W, M),
+                p + "c_fc_b": (M,),
+                p + "c_proj_wt": (M, W),
+                p + "c_proj_b": (W,),
+            }
+        )
     proj = a["text_projection"]
     bad = [k for k, shape in want.items() if a[k].shape != shape or a[k].dtype != np.float32]
     if bad or proj.ndim != 2 or proj.shape[0] != W or proj.dtype != np.float32:
@@ -233,20 +257,31 @@ def tower_arrays(clip) -> tuple[dict[str, np.ndarray], dict] | None:
 
     m, tok = clip.model, clip.tokenizer
     blocks = getattr(getattr(m, "transformer", None), "resblocks", None)
-    if (clip.device != "cpu" or clip.dtype != torch.float32 or blocks is None
-            or getattr(m, "text_pool_type", "argmax") != "argmax" or getattr(m, "attn_mask", None) is None
-            or type(tok).__name__ != "SimpleTokenizer" or getattr(tok, "reduction_fn", None) is not None
-            or getattr(getattr(tok, "clean_fn", None), "__name__", "") != "_clean_lower"):
+    if (
+        clip.device != "cpu"
+        or clip.dtype != torch.float32
+        or blocks is None
+        or getattr(m, "text_pool_type", "argmax") != "argmax"
+        or getattr(m, "attn_mask", None) is None
+        or type(tok).__name__ != "SimpleTokenizer"
+        or getattr(tok, "reduction_fn", None) is not None
+        or getattr(getattr(tok, "clean_fn", None), "__name__", "") != "_clean_lower"
+    ):
         return None
     sd = {k: v.detach().float().cpu().numpy() for k, v in m.state_dict().items() if not k.startswith("visual.")}
-    acts = {(type(b.mlp[1]).__name__, getattr(b.mlp[1], "approximate", "none")) if len(b.mlp) == 3 else None
-            for b in blocks}
+    acts = {
+        (type(b.mlp[1]).__name__, getattr(b.mlp[1], "approximate", "none")) if len(b.mlp) == 3 else None for b in blocks
+    }
     eps = {float(getattr(b.ln_1, "eps", -1)) for b in blocks}
     if acts not in ({("GELU", "none")}, {("QuickGELU", "none")}) or len(eps) != 1:  # erf GELU or QuickGELU
         return None
     act = "quick_gelu" if acts == {("QuickGELU", "none")} else "gelu"
-    arrays = {"token_embedding": sd["token_embedding.weight"], "positional_embedding": sd["positional_embedding"],
-              "ln_final_w": sd["ln_final.weight"], "ln_final_b": sd["ln_final.bias"]}
+    arrays = {
+        "token_embedding": sd["token_embedding.weight"],
+        "positional_embedding": sd["positional_embedding"],
+        "ln_final_w": sd["ln_final.weight"],
+        "ln_final_b": sd["ln_final.bias"],
+    }
     proj = m.text_projection
     if isinstance(proj, torch.nn.Linear):
         arrays["text_projection"] = sd["text_projection.weight"].T
@@ -258,9 +293,16 @@ def tower_arrays(clip) -> tuple[dict[str, np.ndarray], dict] | None:
         src, dst = f"transformer.resblocks.{i}.", f"block{i}."
         try:
             for name, key in (("ln_1", "ln_1"), ("ln_2", "ln_2")):
-                arrays[dst + name + "_w"], arrays[dst + name + "_b"] = sd[src + key + ".weight"], sd[src + key + ".bias"]
-            for name, key in (("in_proj", "attn.in_proj"), ("out_proj", "attn.out_proj"), ("c_fc", "mlp.c_fc"),
-                              ("c_proj", "mlp.c_proj")):
+                arrays[dst + name + "_w"], arrays[dst + name + "_b"] = (
+                    sd[src + key + ".weight"],
+                    sd[src + key + ".bias"],
+                )
+            for name, key in (
+                ("in_proj", "attn.in_proj"),
+                ("out_proj", "attn.out_proj"),
+                ("c_fc", "mlp.c_fc"),
+                ("c_proj", "mlp.c_proj"),
+            ):
                 w = sd[src + key + "_weight"] if name == "in_proj" else sd[src + key + ".weight"]
                 b = sd[src + key + "_bias"] if name == "in_proj" else sd[src + key + ".bias"]
                 arrays[dst + name + "_wt"], arrays[dst + name + "_b"] = np.ascontiguousarray(w.T), b
@@ -269,8 +311,15 @@ def tower_arrays(clip) -> tuple[dict[str, np.ndarray], dict] | None:
     heads = getattr(blocks[0].attn, "num_heads", None)
     if heads is None:
         return None
-    meta = {"format": FORMAT, "heads": int(heads), "layers": len(blocks), "eps": eps.pop(), "act": act,
-            "context_length": int(getattr(tok, "context_length", 77) or 77), "arrays": sorted(arrays)}
+    meta = {
+        "format": FORMAT,
+        "heads": int(heads),
+        "layers": len(blocks),
+        "eps": eps.pop(),
+        "act": act,
+        "context_length": int(getattr(tok, "context_length", 77) or 77),
+        "arrays": sorted(arrays),
+    }
     return arrays, meta
 
 
@@ -289,7 +338,7 @@ def export_text_tower(clip, where: str | Path) -> bool:
     theirs = clip.tokenizer(list(PROBES)).numpy()
     for row, text in zip(theirs, PROBES):
         mine = tower.tokenizer.ids(text)
-        if list(row[:len(mine)]) != mine or row[len(mine):].any():
+        if list(row[: len(mine)]) != mine or row[len(mine) :].any():
             return False
     if float(np.abs(tower.encode_text(PROBES) - clip.encode_text(PROBES)).max()) > TOLERANCE:
         return False

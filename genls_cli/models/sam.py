@@ -44,9 +44,21 @@ SAM_CONFIGS: dict[str, SamConfig] = {
     "vit_l": SamConfig("vit_l", 1024, 24, 16, (5, 11, 17, 23), checkpoint_file="sam_vit_l_0b3195.pth"),
     "vit_b": SamConfig("vit_b", 768, 12, 12, (2, 5, 8, 11), checkpoint_file="sam_vit_b_01ec64.pth"),
     # For tests: random weights, no checkpoint needed.
-    "tiny": SamConfig("tiny", 32, 2, 2, (1,), image_size=64, patch_size=8, window_size=4,
-                      prompt_embed_dim=32, mask_in_chans=4, decoder_mlp_dim=64, decoder_num_heads=2,
-                      iou_head_hidden_dim=32),
+    "tiny": SamConfig(
+        "tiny",
+        32,
+        2,
+        2,
+        (1,),
+        image_size=64,
+        patch_size=8,
+        window_size=4,
+        prompt_embed_dim=32,
+        mask_in_chans=4,
+        decoder_mlp_dim=64,
+        decoder_num_heads=2,
+        iou_head_hidden_dim=32,
+    ),
 }
 REAL_SAM_MODELS = ("vit_h", "vit_l", "vit_b")
 
@@ -103,8 +115,7 @@ def build_sam(config: SamConfig, checkpoint: str | Path | None = None, seed: int
     return sam
 
 
-def load_sam(model_type: str = "vit_h", checkpoint: str | Path | None = None, device: str = "cpu",
-             seed: int = 0):
+def load_sam(model_type: str = "vit_h", checkpoint: str | Path | None = None, device: str = "cpu", seed: int = 0):
     """SAM of ``model_type`` (vit_h, vit_l, vit_b; ``tiny`` for tests) on ``device``.
 
     The real models need their official checkpoint; without one the error names the flag and the
@@ -137,8 +148,10 @@ def download_hint(config: SamConfig) -> str:
     if not config.checkpoint_file:
         return f"pass the path of a state dict saved from a --sam-model {config.name} SAM"
     f = config.checkpoint_file
-    return (f"download {f} ({SAM_DOWNLOAD}/{f}, linked from {SAM_REPO}#model-checkpoints) "
-            f"and pass --sam-checkpoint /path/to/{f}")
+    return (
+        f"download {f} ({SAM_DOWNLOAD}/{f}, linked from {SAM_REPO}#model-checkpoints) "
+        f"and pass --sam-checkpoint /path/to/{f}"
+    )
 
 
 def _load_checkpoint(sam, path: Path, config: SamConfig) -> None:

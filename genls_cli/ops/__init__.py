@@ -30,7 +30,6 @@ from genls_cli.ops.sh import eval_sh
 __all__ = ["RasterOutput", "rasterize", "check_inputs", "eval_sh", "BACKENDS"]
 
 
-
 @dataclass
 class RasterOutput:
     image: torch.Tensor  # (H, W, C)
@@ -55,8 +54,15 @@ def _warn_once(key: str, message: str) -> None:
 def _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background) -> None:
     """Types, shapes, devices and dtypes: metadata only, so every ``rasterize`` call can afford it
     (no host synchronisation, no pass over the data)."""
-    tensors = {"means": means, "quats": quats, "scales": scales, "opacities": opacities,
-               "features": features, "viewmat": viewmat, "K": K}
+    tensors = {
+        "means": means,
+        "quats": quats,
+        "scales": scales,
+        "opacities": opacities,
+        "features": features,
+        "viewmat": viewmat,
+        "K": K,
+    }
     for name, t in tensors.items():
         if not isinstance(t, torch.Tensor):
             raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
@@ -101,8 +107,15 @@ def check_inputs(means, quats, scales, opacities, features, viewmat, K, width, h
     run them (gsplat checks only shapes in its hot path too): call this once where the inputs
     enter, e.g. after loading a scene, not once per render."""
     _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background)
-    named = {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "features": features,
-             "viewmat": viewmat, "K": K}
+    named = {
+        "means": means,
+        "quats": quats,
+        "scales": scales,
+        "opacities": opacities,
+        "features": features,
+        "viewmat": viewmat,
+        "K": K,
+    }
     if background is not None:
         named["background"] = background
     for name, t in named.items():
@@ -144,8 +157,20 @@ def _choose_backend(backend: str, device: torch.device, dtype: torch.dtype):
     return "cpu", mod
 
 
-def rasterize(means, quats, scales, opacities, features, viewmat, K, width, height, background=None,
-              backend: str = "auto", antialias: bool = False) -> RasterOutput:
+def rasterize(
+    means,
+    quats,
+    scales,
+    opacities,
+    features,
+    viewmat,
+    K,
+    width,
+    height,
+    background=None,
+    backend: str = "auto",
+    antialias: bool = False,
+) -> RasterOutput:
     """Render (N, C) ``features`` of N Gaussians into an (H, W, C) image.
 
     means (N, 3); quats (N, 4) wxyz, normalised inside; scales (N, 3) linear; opacities (N,) in
@@ -157,18 +182,20 @@ def rasterize(means, quats, scales, opacities, features, viewmat, K, width, heig
     _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background)
     name, mod = _choose_backend(backend, means.device, means.dtype)
     if name == "torch":
-        proj = torch_backend.project(means, quats, scales, opacities, viewmat.to(means.dtype), K.to(means.dtype),
-                                     width, height, antialias)
-        image, alpha = torch_backend.rasterize_pixels(proj.means2d, proj.conics, proj.opacities, features,
-                                                      background, proj.radii, proj.depths, width, height)
+        proj = torch_backend.project(
+            means, quats, scales, opacities, viewmat.to(means.dtype), K.to(means.dtype), width, height, antialias
+        )
+        image, alpha = torch_backend.rasterize_pixels(
+            proj.means2d, proj.conics, proj.opacities, features, background, proj.radii, proj.depths, width, height
+        )
         return RasterOutput(image, alpha, proj.radii, proj.means2d, proj.depths, proj.conics, proj.opacities, name)
     c = lambda t: t.contiguous()  # noqa: E731
     vm, k = viewmat.detach().to(torch.float32), K.detach().to(torch.float32)
-    means2d, conics, depths, radii, opac = kernels.project(mod, c(means), c(quats), c(scales), c(opacities),
-                                                          vm, k, width, height, antialias)
+    means2d, conics, depths, radii, opac = kernels.project(
+        mod, c(means), c(quats), c(scales), c(opacities), vm, k, width, height, antialias
+    )
     bg = c(background) if background is not None else None
-    image, alpha = kernels.rasterize_pixels(mod, means2d, conics, opac, c(features), bg, radii, depths,
-                                            width, height)
+    image, alpha = kernels.rasterize_pixels(mod, means2d, conics, opac, c(features), bg, radii, depths, width, height)
     return RasterOutput(image, alpha, radii, means2d, depths, conics, opac, name)
 
 

@@ -13,7 +13,7 @@ import hashlib
 import os
 import shutil
 import warnings
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 CSRC = Path(__file__).with_name("csrc")
@@ -98,7 +98,7 @@ def compiler_available() -> bool:
     return shutil.which(os.environ.get("CXX", "c++")) is not None or shutil.which("g++") is not None
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_cpu_kernels(required: bool = False):
     """The compiled CPU module, or None (with one warning) when it cannot be built."""
     try:
@@ -108,8 +108,11 @@ def load_cpu_kernels(required: bool = False):
     except Exception as e:  # compiler errors surface as RuntimeError/subprocess errors
         if required:
             raise KernelBuildError(f"building the CPU kernel failed: {e}") from e
-        warnings.warn(f"genls: the C++ CPU kernel is unavailable ({str(e).splitlines()[0]}); "
-                      "using the slower torch backend", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"genls: the C++ CPU kernel is unavailable ({str(e).splitlines()[0]}); using the slower torch backend",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
 
 
@@ -121,8 +124,13 @@ def cuda_toolkit_root() -> str | None:
     candidates are checked for the headers too, the usual install places last.
     """
     cpp_extension = _cpp_extension()
-    candidates = [os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH"), cpp_extension.CUDA_HOME,
-                  "/usr/local/cuda", *sorted(glob.glob("/usr/local/cuda-*"), reverse=True)]
+    candidates = [
+        os.environ.get("CUDA_HOME"),
+        os.environ.get("CUDA_PATH"),
+        cpp_extension.CUDA_HOME,
+        "/usr/local/cuda",
+        *sorted(glob.glob("/usr/local/cuda-*"), reverse=True),
+    ]
     for root in candidates:
         if root and (Path(root) / "bin" / "nvcc").exists() and (Path(root) / "include" / "cuda_runtime_api.h").exists():
             return root
@@ -133,7 +141,7 @@ def nvcc_available() -> bool:
     return cuda_toolkit_root() is not None
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_cuda_kernels(required: bool = False):
     """The compiled CUDA module, or None when nvcc or a CUDA build of torch is missing."""
     import torch

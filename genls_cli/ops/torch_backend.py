@@ -34,15 +34,25 @@ def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
     """(N, 4) wxyz quaternions (normalised here) to (N, 3, 3) rotation matrices."""
     q = quats / quats.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(-1, 3, 3)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(-1, 3, 3)
 
 
-def project(means, quats, scales, opacities, viewmat, K, width: int, height: int,
-            antialias: bool = False) -> Projection:
+def project(
+    means, quats, scales, opacities, viewmat, K, width: int, height: int, antialias: bool = False
+) -> Projection:
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     pc = means @ R.T + t
     x, y, z = pc.unbind(-1)
@@ -170,8 +180,18 @@ def _exp(x: torch.Tensor) -> torch.Tensor:
     return _Exp.apply(x) if x.dtype == torch.float32 else torch.exp(x)
 
 
-def rasterize_pixels(means2d, conics, opacities, features, background, radii, depths,
-                     width: int, height: int, max_elements: int = 1 << 22):
+def rasterize_pixels(
+    means2d,
+    conics,
+    opacities,
+    features,
+    background,
+    radii,
+    depths,
+    width: int,
+    height: int,
+    max_elements: int = 1 << 22,
+):
     """Composite (N, C) features front to back. Returns image (H, W, C) and alpha (H, W, 1)."""
     n, ch = features.shape
     dev, dt = features.device, features.dtype
@@ -211,8 +231,8 @@ def rasterize_pixels(means2d, conics, opacities, features, background, radii, de
         g = torch.where(in_list, gauss_ids[key], torch.zeros_like(key))  # (T, K)
         row = (tl // tiles_x) * ts
         col = (tl % tiles_x) * ts
-        py = (row[:, None] + pi[None, :])  # (T, P)
-        px = (col[:, None] + pj[None, :])
+        py = row[:, None] + pi[None, :]  # (T, P)
+        px = col[:, None] + pj[None, :]
         inside = (py < height) & (px < width)
 
         m = means2d[g]  # (T, K, 2)
@@ -244,4 +264,3 @@ def rasterize_pixels(means2d, conics, opacities, features, background, radii, de
     if background is not None:
         image = image + t_final[:, None] * background[None, :]
     return image.reshape(height, width, ch), (1 - t_final).reshape(height, width, 1)
-

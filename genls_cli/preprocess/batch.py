@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import fnmatch
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.features import feature_path, is_valid_feature_file, write_features
@@ -42,8 +42,13 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 def select_cameras(cameras: list, images: str | None = None, shard: tuple[int, int] | None = None) -> list:
     cams = sorted(cameras, key=lambda c: c.name)
     if images:
-        cams = [c for c in cams if fnmatch.fnmatchcase(c.name, images) or fnmatch.fnmatchcase(c.stem, images)
-                or fnmatch.fnmatchcase(Path(c.name).name, images)]
+        cams = [
+            c
+            for c in cams
+            if fnmatch.fnmatchcase(c.name, images)
+            or fnmatch.fnmatchcase(c.stem, images)
+            or fnmatch.fnmatchcase(Path(c.name).name, images)
+        ]
         if not cams:
             raise GenlsError(f"--images {images}: matches no image of the scene")
     stems = {}
@@ -110,8 +115,15 @@ class Summary:
             return
         r = event.result
         seconds = dict(r.seconds, write=event.write_seconds)
-        self.done.append({"image": name, "masks": dict(r.masks_per_level), "sam_masks": dict(r.sam_masks_per_level),
-                          "size": list(r.features.size), "seconds": seconds})
+        self.done.append(
+            {
+                "image": name,
+                "masks": dict(r.masks_per_level),
+                "sam_masks": dict(r.sam_masks_per_level),
+                "size": list(r.features.size),
+                "seconds": seconds,
+            }
+        )
 
     @property
     def masks_done(self) -> int:
@@ -122,8 +134,7 @@ class Summary:
         per_image = {s: (sum(d["seconds"][s] for d in self.done) / n if n else 0.0) for s in STAGES}
         return {
             **extra,
-            "images": {"selected": self.selected, "done": n, "skipped": len(self.skipped),
-                       "failed": len(self.failed)},
+            "images": {"selected": self.selected, "done": n, "skipped": len(self.skipped), "failed": len(self.failed)},
             "masks": {lv: sum(d["masks"][lv] for d in self.done) for lv in LEVELS},
             "seconds_per_image": per_image,
             "seconds_total": time.perf_counter() - self.started,
@@ -134,6 +145,7 @@ class Summary:
 
 
 # --------------------------------------------------------------------------- genls preprocess
+
 
 @dataclass
 class PreprocessSettings:
@@ -157,8 +169,11 @@ class PreprocessSettings:
     device: str = "auto"
 
 
-def run_preprocess(settings: PreprocessSettings, log: Callable[[str], None] = lambda m: None,
-                   progress: Callable[[int, int, str], None] | None = None) -> dict:
+def run_preprocess(
+    settings: PreprocessSettings,
+    log: Callable[[str], None] = lambda m: None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> dict:
     """``genls preprocess``: the result document (:meth:`Summary.to_json`, or the import's or the
     export's). ``progress`` (done, total, rate) is called once per image computed. Failed images
     are in the document (see :func:`raise_if_failed`); an interrupt is an Interrupted error that
@@ -195,9 +210,10 @@ def run_preprocess(settings: PreprocessSettings, log: Callable[[str], None] = la
             from genls_cli import signals
             from genls_cli.errors import Interrupted
 
-            raise Interrupted(f"{signals.stopped_by()} after {len(summary.done)} of {len(todo)} images: their "
-                              f"features are in {root / FEATURE_DIR}; run the same command again to do the rest"
-                              ) from None
+            raise Interrupted(
+                f"{signals.stopped_by()} after {len(summary.done)} of {len(todo)} images: their "
+                f"features are in {root / FEATURE_DIR}; run the same command again to do the rest"
+            ) from None
     return summary.to_json(**info)
 
 
@@ -211,12 +227,17 @@ def _plan(s: PreprocessSettings, root: Path, shard: tuple[int, int] | None, log)
     check_checkpoint(s.sam_model, s.sam_checkpoint)
     scene = load_scene(root, s.resolution)
     cameras = select_cameras(scene.cameras, s.images, shard)
-    check_outputs(files=[feature_path(root, c.stem) for c in cameras], reads=[c.image_path for c in scene.cameras],
-                  own=[root / FEATURE_DIR])
+    check_outputs(
+        files=[feature_path(root, c.stem) for c in cameras],
+        reads=[c.image_path for c in scene.cameras],
+        own=[root / FEATURE_DIR],
+    )
     todo, skipped = split_done(root, cameras, s.overwrite)
     if skipped:
-        log(f"{len(skipped)} of {len(cameras)} images already have valid features; skipping them"
-            " (--overwrite redoes them)")
+        log(
+            f"{len(skipped)} of {len(cameras)} images already have valid features; skipping them"
+            " (--overwrite redoes them)"
+        )
     return todo, Summary(selected=len(cameras), skipped=[c.name for c in skipped])
 
 
@@ -227,13 +248,18 @@ def _preprocessor(s: PreprocessSettings) -> tuple[Preprocessor, dict]:
     from genls_cli.models.sam import load_sam
 
     dev = resolve_device(s.device)
-    clip = load_clip(s.clip_model, s.clip_pretrained, device=dev,
-                     precision=None if s.clip_precision == "auto" else s.clip_precision)
+    clip = load_clip(
+        s.clip_model, s.clip_pretrained, device=dev, precision=None if s.clip_precision == "auto" else s.clip_precision
+    )
     sam = load_sam(s.sam_model, s.sam_checkpoint, device=dev)
     pre = Preprocessor(sam, clip, s.generator, s.filter, device=dev, clip_batch_size=s.clip_batch_size)
-    return pre, {"device": dev, "sam": {"model": s.sam_model,
-                                        "checkpoint": str(s.sam_checkpoint) if s.sam_checkpoint else None},
-                 "clip": clip.describe(), "generator": s.generator.as_dict(), "filter": s.filter.as_dict()}
+    return pre, {
+        "device": dev,
+        "sam": {"model": s.sam_model, "checkpoint": str(s.sam_checkpoint) if s.sam_checkpoint else None},
+        "clip": clip.describe(),
+        "generator": s.generator.as_dict(),
+        "filter": s.filter.as_dict(),
+    }
 
 
 def summary_line(doc: dict) -> str:
@@ -243,8 +269,9 @@ def summary_line(doc: dict) -> str:
     if "imported" in doc:
         return f"imported {len(doc['imported'])} images, {len(doc['skipped'])} already present"
     n = doc["images"]
-    return (f"{n['done']} images done, {n['skipped']} skipped, {n['failed']} failed; masks per level "
-            + ", ".join(f"{k} {v}" for k, v in doc["masks"].items()))
+    return f"{n['done']} images done, {n['skipped']} skipped, {n['failed']} failed; masks per level " + ", ".join(
+        f"{k} {v}" for k, v in doc["masks"].items()
+    )
 
 
 def raise_if_failed(doc: dict) -> None:

@@ -31,15 +31,15 @@ def mask_crop(image: np.ndarray, mask: np.ndarray, size: int = CROP_SIZE) -> np.
     x, y, w, h = mask_box_xywh(mask)
     if w == 0 and h == 0:
         w = h = 1
-    region = image[y:y + h, x:x + w] * mask[y:y + h, x:x + w, None].astype(image.dtype)
+    region = image[y : y + h, x : x + w] * mask[y : y + h, x : x + w, None].astype(image.dtype)
     side = max(w, h)
     square = np.zeros((side, side, 3), np.uint8)
     if h > w:
         off = (h - w) // 2
-        square[:, off:off + w] = region
+        square[:, off : off + w] = region
     else:
         off = (w - h) // 2
-        square[off:off + h, :] = region
+        square[off : off + h, :] = region
     return cv2.resize(square, (size, size))
 
 
@@ -69,6 +69,6 @@ def level_map(masks, offset: int = 0):
     ids = torch.arange(1, n + 1, dtype=torch.int32, device=masks.device).view(n, 1)
     chunk = max(1, (1 << 24) // n)  # bounds the int32 temporary to 64 MB
     for start in range(0, flat.shape[1], chunk):
-        top = (flat[:, start:start + chunk].to(torch.int32) * ids).amax(dim=0)  # last covering mask + 1
-        out[start:start + chunk] = torch.where(top > 0, top - 1 + offset, out[start:start + chunk])
+        top = (flat[:, start : start + chunk].to(torch.int32) * ids).amax(dim=0)  # last covering mask + 1
+        out[start : start + chunk] = torch.where(top > 0, top - 1 + offset, out[start : start + chunk])
     return out.view(shape)

@@ -6,8 +6,16 @@ from pathlib import Path
 
 from genls_cli.errors import GenlsError, require_dir
 from genls_cli.formats.atomic import StagedFiles
-from genls_cli.formats.features import (export_langsplat, feature_path, import_langsplat, is_valid_feature_file,
-                                        langsplat_stems, list_feature_files, read_features, write_features)
+from genls_cli.formats.features import (
+    export_langsplat,
+    feature_path,
+    import_langsplat,
+    is_valid_feature_file,
+    langsplat_stems,
+    list_feature_files,
+    read_features,
+    write_features,
+)
 
 
 def export_scene(scene_dir: str | Path, out_dir: str | Path, stems: list[str] | None = None) -> list[str]:
@@ -32,8 +40,13 @@ def export_scene(scene_dir: str | Path, out_dir: str | Path, stems: list[str] | 
     return done
 
 
-def import_scene(scene_dir: str | Path, src_dir: str | Path, sizes: dict[str, tuple[int, int]] | None = None,
-                 overwrite: bool = False, stems: list[str] | None = None) -> tuple[list[str], list[str]]:
+def import_scene(
+    scene_dir: str | Path,
+    src_dir: str | Path,
+    sizes: dict[str, tuple[int, int]] | None = None,
+    overwrite: bool = False,
+    stems: list[str] | None = None,
+) -> tuple[list[str], list[str]]:
     """Read LangSplat pairs from ``src_dir`` into ``scene_dir/language_features``.
 
     ``sizes`` maps a stem to its camera's (width, height): maps of another size are an error,
@@ -80,8 +93,14 @@ def export_features(scene_dir: str | Path, out_dir: str | Path, images: str | No
     return {"exported": export_scene(scene_dir, out_dir, stems), "output": str(out_dir)}
 
 
-def import_features(scene_dir: str | Path, src_dir: str | Path, resolution: int | None = None,
-                    images: str | None = None, overwrite: bool = False, log=lambda m: None) -> dict:
+def import_features(
+    scene_dir: str | Path,
+    src_dir: str | Path,
+    resolution: int | None = None,
+    images: str | None = None,
+    overwrite: bool = False,
+    log=lambda m: None,
+) -> dict:
     """``preprocess --from-langsplat``: :func:`import_scene` of the pairs whose stem matches the
     ``images`` glob, their map sizes checked against the scene's cameras when it has any;
     returns {"imported": stems, "skipped": stems, "output"}."""
@@ -94,15 +113,19 @@ def import_features(scene_dir: str | Path, src_dir: str | Path, resolution: int 
 
     root, src = Path(scene_dir), Path(src_dir)
     sizes = None
-    if find_colmap_model(root) is not None or any((root / f).is_file() for f in ("transforms.json",
-                                                                                 "transforms_train.json")):
+    if find_colmap_model(root) is not None or any(
+        (root / f).is_file() for f in ("transforms.json", "transforms_train.json")
+    ):
         sizes = {c.stem: (c.width, c.height) for c in load_scene(root, resolution).cameras}
     else:
         log(f"{root} has no cameras: importing without checking map sizes")
     stems = None
     if images:
         stems = [s for s in langsplat_stems(src) if fnmatch.fnmatchcase(s, images)]
-    check_outputs(files=[feature_path(root, s) for s in (stems if stems is not None else langsplat_stems(src))],
-                  reads=[src / f"{s}_{k}.npy" for s in langsplat_stems(src) for k in "fs"], own=[root / FEATURE_DIR])
+    check_outputs(
+        files=[feature_path(root, s) for s in (stems if stems is not None else langsplat_stems(src))],
+        reads=[src / f"{s}_{k}.npy" for s in langsplat_stems(src) for k in "fs"],
+        own=[root / FEATURE_DIR],
+    )
     imported, skipped = import_scene(root, src, sizes, overwrite, stems)
     return {"imported": imported, "skipped": skipped, "output": str(root / "language_features")}

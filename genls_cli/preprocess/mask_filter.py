@@ -22,8 +22,9 @@ OUTSIDE_RATIO = 0.5  # r_b < this: b is much larger than the overlap
 _EXACT_F32 = 1 << 24  # integers below this add exactly in float32
 
 
-def mask_filter(masks, scores, iou_thr: float = 0.8, score_thr: float = 0.7, inner_thr: float = 0.5,
-                method: str = "auto"):
+def mask_filter(
+    masks, scores, iou_thr: float = 0.8, score_thr: float = 0.7, inner_thr: float = 0.5, method: str = "auto"
+):
     """Indices (int64, ascending: SAM's original order) of the masks LangSplat's rule keeps.
 
     ``masks``: (N, H, W) bool tensor (any device; the work happens there); ``scores``: (N,).
@@ -94,7 +95,7 @@ def _int8_intersections(flat):
     import torch
 
     n, p = flat.shape
-    if p >= 2 ** 31:
+    if p >= 2**31:
         return None
     if p < 64:
         flat = torch.cat([flat, flat.new_zeros(n, 64 - p)], dim=1)
@@ -118,6 +119,6 @@ def _float_intersections(flat):
     out = torch.zeros(n, n, dtype=torch.int64, device=flat.device)
     chunk = min(_EXACT_F32 - 1, max(1, (1 << 26) // n))  # also bounds the float copy to 256 MB
     for start in range(0, p, chunk):
-        x = flat[:, start:start + chunk].to(torch.float32)
+        x = flat[:, start : start + chunk].to(torch.float32)
         out += (x @ x.T).round_().to(torch.int64)
     return out

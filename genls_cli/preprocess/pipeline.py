@@ -52,8 +52,15 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
 
 
 class Preprocessor:
-    def __init__(self, sam, clip, generator: GeneratorSettings | None = None,
-                 filter: FilterSettings | None = None, device: str = "cpu", clip_batch_size: int = 64):
+    def __init__(
+        self,
+        sam,
+        clip,
+        generator: GeneratorSettings | None = None,
+        filter: FilterSettings | None = None,
+        device: str = "cpu",
+        clip_batch_size: int = 64,
+    ):
         if clip_batch_size < 1:
             raise ValueError("clip_batch_size must be positive")
         self.generator = HierarchicalMaskGenerator(sam, generator or GeneratorSettings())
@@ -107,7 +114,7 @@ class Preprocessor:
         """(n, D) float32 unit CLIP features of the masks' LangSplat crops, encoded in batches."""
         out = []
         for start in range(0, len(masks), self.clip_batch_size):
-            crops = [mask_crop(image, m) for m in masks[start:start + self.clip_batch_size]]
+            crops = [mask_crop(image, m) for m in masks[start : start + self.clip_batch_size]]
             batch = self.clip.normalize(crops_to_tensor(crops).to(self.device))
             out.append(self.clip.encode_images(batch).cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, self.clip.dim), np.float32)

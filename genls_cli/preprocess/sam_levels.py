@@ -108,8 +108,9 @@ class HierarchicalMaskGenerator:
         if s.points_per_side < 1 or s.points_per_batch < 1:
             raise ValueError("points_per_side and points_per_batch must be positive")
         self.predictor = SamPredictor(sam)
-        self.point_grids = build_all_layer_point_grids(s.points_per_side, s.crop_n_layers,
-                                                       s.crop_n_points_downscale_factor)
+        self.point_grids = build_all_layer_point_grids(
+            s.points_per_side, s.crop_n_layers, s.crop_n_points_downscale_factor
+        )
 
     # ------------------------------------------------------------------ public
     def generate(self, image: np.ndarray) -> dict[str, LevelMasks]:
@@ -134,10 +135,14 @@ class HierarchicalMaskGenerator:
             if s.min_mask_region_area > 0:
                 data = self._postprocess_small_regions(data, cache)
             rles, boxes, iou, stab, uids = data
-            out[level] = LevelMasks(rles=rles, boxes=boxes.numpy().astype(np.int64),
-                                    predicted_iou=iou.numpy().astype(np.float32),
-                                    stability_score=stab.numpy().astype(np.float32),
-                                    size=(h, w), uids=uids.tolist())
+            out[level] = LevelMasks(
+                rles=rles,
+                boxes=boxes.numpy().astype(np.int64),
+                predicted_iou=iou.numpy().astype(np.float32),
+                stability_score=stab.numpy().astype(np.float32),
+                size=(h, w),
+                uids=uids.tolist(),
+            )
         return out
 
     # ------------------------------------------------------------------ per crop
@@ -152,8 +157,10 @@ class HierarchicalMaskGenerator:
         self.predictor.set_image(cropped)
         points = self.point_grids[layer_idx] * np.array(crop_size)[None, ::-1]
 
-        batches = [self._process_batch(pts, crop_size, crop_box, orig_size)
-                   for (pts,) in batch_iterator(self.settings.points_per_batch, points)]
+        batches = [
+            self._process_batch(pts, crop_size, crop_box, orig_size)
+            for (pts,) in batch_iterator(self.settings.points_per_batch, points)
+        ]
         self.predictor.reset_image()
         rles = [r for b in batches for r in b["rles"]]
         boxes = torch.cat([b["boxes"] for b in batches])
@@ -169,23 +176,38 @@ class HierarchicalMaskGenerator:
             if len(idx) == 0:
                 continue
             # duplicates within this crop (SAM: box NMS scored by predicted IoU)
-            keep = idx[batched_nms(boxes[idx].float(), iou[idx], torch.zeros(len(idx)),
-                                   iou_threshold=self.settings.box_nms_thresh)]
-            pools[name].add([rles[i] for i in keep.tolist()], uncrop_boxes_xyxy(boxes[keep], crop_box),
-                            iou[keep], stab[keep], uids[keep], crop_box)
+            keep = idx[
+                batched_nms(
+                    boxes[idx].float(), iou[idx], torch.zeros(len(idx)), iou_threshold=self.settings.box_nms_thresh
+                )
+            ]
+            pools[name].add(
+                [rles[i] for i in keep.tolist()],
+                uncrop_boxes_xyxy(boxes[keep], crop_box),
+                iou[keep],
+                stab[keep],
+                uids[keep],
+                crop_box,
+            )
 
     def _process_batch(self, points, crop_size, crop_box, orig_size):
         import torch
-        from segment_anything.utils.amg import (batched_mask_to_box, calculate_stability_score,
-                                                is_box_near_crop_edge, mask_to_rle_pytorch, uncrop_masks)
+        from segment_anything.utils.amg import (
+            batched_mask_to_box,
+            calculate_stability_score,
+            is_box_near_crop_edge,
+            mask_to_rle_pytorch,
+            uncrop_masks,
+        )
 
         s = self.settings
         orig_h, orig_w = orig_size
         pred = self.predictor
         coords = torch.as_tensor(pred.transform.apply_coords(points, crop_size), device=pred.device)
         labels = torch.ones(coords.shape[0], dtype=torch.int, device=pred.device)
-        logits, iou, _ = pred.predict_torch(coords[:, None, :], labels[:, None], multimask_output=True,
-                                            return_logits=True)
+        logits, iou, _ = pred.predict_torch(
+            coords[:, None, :], labels[:, None], multimask_output=True, return_logits=True
+        )
         n_out = logits.shape[1]  # 3 multimask outputs per point: levels s, m, l
         logits = logits.flatten(0, 1)
         iou = iou.flatten(0, 1)
@@ -203,8 +225,13 @@ class HierarchicalMaskGenerator:
         inner = ~is_box_near_crop_edge(boxes, crop_box, [0, 0, orig_w, orig_h])
         masks, iou, stab, level, boxes = masks[inner], iou[inner], stab[inner], level[inner], boxes[inner]
         rles = mask_to_rle_pytorch(uncrop_masks(masks, crop_box, orig_h, orig_w)) if len(masks) else []
-        return {"rles": rles, "boxes": boxes.cpu().to(torch.int64), "iou": iou.float().cpu(),
-                "stab": stab.float().cpu(), "level": level.cpu()}
+        return {
+            "rles": rles,
+            "boxes": boxes.cpu().to(torch.int64),
+            "iou": iou.float().cpu(),
+            "stab": stab.float().cpu(),
+            "level": level.cpu(),
+        }
 
     # ------------------------------------------------------------------ per level
     def _merge_crops(self, pool: _Pool, multiple_crops: bool):
@@ -216,8 +243,12 @@ class HierarchicalMaskGenerator:
         if multiple_crops and rles:
             # duplicates between crops: prefer masks from smaller crops (SAM's rule)
             crop_boxes = torch.tensor(pool.crop_boxes, dtype=torch.float32)
-            keep = batched_nms(boxes.float(), 1 / box_area(crop_boxes), torch.zeros(len(boxes)),
-                               iou_threshold=self.settings.crop_nms_thresh)
+            keep = batched_nms(
+                boxes.float(),
+                1 / box_area(crop_boxes),
+                torch.zeros(len(boxes)),
+                iou_threshold=self.settings.crop_nms_thresh,
+            )
             rles = [rles[i] for i in keep.tolist()]
             boxes, iou, stab, uids = boxes[keep], iou[keep], stab[keep], uids[keep]
         return rles, boxes, iou, stab, uids
@@ -225,8 +256,12 @@ class HierarchicalMaskGenerator:
     def _postprocess_small_regions(self, data, cache):
         """SAM's hole/island removal and re-NMS; the per-mask part is shared between levels."""
         import torch
-        from segment_anything.utils.amg import (batched_mask_to_box, mask_to_rle_pytorch,
-                                                remove_small_regions, rle_to_mask)
+        from segment_anything.utils.amg import (
+            batched_mask_to_box,
+            mask_to_rle_pytorch,
+            remove_small_regions,
+            rle_to_mask,
+        )
         from torchvision.ops.boxes import batched_nms
 
         rles, boxes, iou, stab, uids = data
@@ -241,14 +276,18 @@ class HierarchicalMaskGenerator:
                 mask, islands = remove_small_regions(mask, area, mode="islands")
                 changed = holes or islands
                 t = torch.as_tensor(mask)[None]
-                cache[uid] = (mask_to_rle_pytorch(t)[0] if changed else rle,
-                              batched_mask_to_box(t)[0].to(torch.int64), not changed)
+                cache[uid] = (
+                    mask_to_rle_pytorch(t)[0] if changed else rle,
+                    batched_mask_to_box(t)[0].to(torch.int64),
+                    not changed,
+                )
             r, b, u = cache[uid]
             new_rles.append(r)
             new_boxes.append(b)
             unchanged.append(float(u))
         new_boxes = torch.stack(new_boxes)
         nms = max(self.settings.box_nms_thresh, self.settings.crop_nms_thresh)
-        keep = batched_nms(new_boxes.float(), torch.as_tensor(unchanged), torch.zeros(len(new_boxes)),
-                           iou_threshold=nms)
+        keep = batched_nms(
+            new_boxes.float(), torch.as_tensor(unchanged), torch.zeros(len(new_boxes)), iou_threshold=nms
+        )
         return ([new_rles[i] for i in keep.tolist()], new_boxes[keep], iou[keep], stab[keep], uids[keep])

@@ -30,6 +30,18 @@ def __getattr__(name: str):
         return getattr(maps, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-__all__ = ["LangField", "load_field", "open_language_field", "MIN_SUPPORT", "RenderedField", "decode_map",
-           "relevancy_maps", "render_field", "Queries", "clean_queries", "encode_queries",
-           "queries_from_embeddings"]
+
+__all__ = [
+    "LangField",
+    "load_field",
+    "open_language_field",
+    "MIN_SUPPORT",
+    "RenderedField",
+    "decode_map",
+    "relevancy_maps",
+    "render_field",
+    "Queries",
+    "clean_queries",
+    "encode_queries",
+    "queries_from_embeddings",
+]

@@ -82,14 +82,20 @@ class FeatureCache:
         pt = np.ascontiguousarray(proj.T)
         for s in range(0, n, BATCH):
             e = min(s + BATCH, n)
-            dots = self.coeffs[o + s:o + e] @ pt + off
-            m[s:e] = queries.margins_from_dots(dots[:, :queries.num], dots[:, queries.num:])
-            bound[s:e] = 2.0 * float(t_out.max()) * np.asarray(self.resid[o + s:o + e]) + _SLACK
+            dots = self.coeffs[o + s : o + e] @ pt + off
+            m[s:e] = queries.margins_from_dots(dots[:, : queries.num], dots[:, queries.num :])
+            bound[s:e] = 2.0 * float(t_out.max()) * np.asarray(self.resid[o + s : o + e]) + _SLACK
         return idx, m, bound
 
 
-def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
-           threshold: float | None = None, exact_max: bool = False) -> tuple[np.ndarray, dict]:
+def scores(
+    cache: FeatureCache,
+    field: LangField,
+    queries: Queries,
+    level: str,
+    threshold: float | None = None,
+    exact_max: bool = False,
+) -> tuple[np.ndarray, dict]:
     """(N, Q) relevancy at ``level`` (0 where no latent) and how it was computed. With a
     ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly;
     with ``exact_max`` also those that may hold a query's maximum. The stats' "max_span" is
@@ -103,9 +109,9 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
 
     def redo(rows: np.ndarray) -> None:
         for s in range(0, len(rows), BATCH):
-            part = rows[s:s + BATCH]
+            part = rows[s : s + BATCH]
             d = field.decoder.dots(field.latents(level)[idx[part]], T)
-            m[part] = q.margins_from_dots(d[:, :q.num], d[:, q.num:])
+            m[part] = q.margins_from_dots(d[:, : q.num], d[:, q.num :])
         exact[rows] = True
 
     if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
@@ -118,12 +124,16 @@ def scores(cache: FeatureCache, field: LangField, queries: Queries, level: str,
         b = np.where(exact, 0.0, bound)[:, None]
     out = np.zeros((field.num, queries.num), np.float32)
     out[idx] = q.relevancy(m)
-    span = ((q.relevancy(m - b).max(0), q.relevancy(m + b).max(0)) if len(idx)
-            else (np.zeros(queries.num, np.float32), np.zeros(queries.num, np.float32)))
+    span = (
+        (q.relevancy(m - b).max(0), q.relevancy(m + b).max(0))
+        if len(idx)
+        else (np.zeros(queries.num, np.float32), np.zeros(queries.num, np.float32))
+    )
     return out, {"latents": int(len(idx)), "decoded_exactly": int(exact.sum()), "max_span": span}
 
 
 # ---------------------------------------------------------------------------- build, save, load
+
 
 def cache_dir() -> Path:
     """``$GENLS_QUERY_CACHE``, else ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``)."""
@@ -172,8 +182,14 @@ def get_plan(field: LangField, level: str, use_cache: bool = True):
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_path(path, suffix=".npz") as tmp:
-                np.savez(tmp, ident=ident, index=idx.astype(np.int32), assign=grouping[1].astype(np.int32),
-                         centres=grouping[2], radii=grouping[3])
+                np.savez(
+                    tmp,
+                    ident=ident,
+                    index=idx.astype(np.int32),
+                    assign=grouping[1].astype(np.int32),
+                    centres=grouping[2],
+                    radii=grouping[3],
+                )
         except OSError:
             pass
     return idx, zl, grouping, False
@@ -190,8 +206,14 @@ def _stored_plan(path: Path, ident: np.ndarray, field: LangField, level: str):
             idx, assign = f["index"].astype(np.int64), f["assign"].astype(np.int64)
             centres, radii = f["centres"], f["radii"]
         rows_ok = not len(idx) or (idx[0] >= 0 and idx[-1] < field.num and (np.diff(idx) > 0).all())
-        if (len(assign) != len(idx) or not rows_ok or centres.ndim != 2 or centres.shape[1] != z.shape[1]
-                or len(radii) != len(centres) or (len(assign) and int(assign.max()) >= len(centres))):
+        if (
+            len(assign) != len(idx)
+            or not rows_ok
+            or centres.ndim != 2
+            or centres.shape[1] != z.shape[1]
+            or len(radii) != len(centres)
+            or (len(assign) and int(assign.max()) >= len(centres))
+        ):
             return None
     except (OSError, ValueError, KeyError, IndexError, TypeError):  # a damaged file
         return None
@@ -206,8 +228,9 @@ def _stored_plan(path: Path, ident: np.ndarray, field: LangField, level: str):
     return idx, zl, (u, assign, centres, np.maximum(radii, measured))
 
 
-def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True,
-              seed: int = 0) -> FeatureCache:
+def get_cache(
+    field: LangField, levels: tuple[str, ...] | None = None, rank: int = RANK, use_cache: bool = True, seed: int = 0
+) -> FeatureCache:
     """The field's feature cache: loaded when present, else built (straight into its folder when
     the cache folder can take it) and saved."""
     from genls_cli.formats.atomic import ArrayFolder
@@ -237,8 +260,9 @@ def get_cache(field: LangField, levels: tuple[str, ...] | None = None, rank: int
     return cache
 
 
-def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0,
-                folder=None) -> FeatureCache:
+def build_cache(
+    field: LangField, levels: tuple[str, ...], rank: int = RANK, seed: int = 0, folder=None
+) -> FeatureCache:
     """Decode every latent of ``levels`` once. With ``folder`` (a :class:`genls_cli.formats.atomic.
     ArrayFolder` with room), the coefficients and residuals are written into its memory-mapped
     files as they are made."""
@@ -276,24 +300,29 @@ def build_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK, see
     for lv, nz in blocks:
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
-            part = nz[b:b + BATCH]
+            part = nz[b : b + BATCH]
             n = len(part)
             x = dec.span_features(z[part])
             x -= mean
-            c = np.matmul(x, bt, out=coeffs[s:s + n])
+            c = np.matmul(x, bt, out=coeffs[s : s + n])
             x -= np.matmul(c, basis, out=rec[:n])  # r = x − Bᵀ(Bx)
-            resid[s:s + n] = row_norms(x)
+            resid[s : s + n] = row_norms(x)
             s += n
-    stats = {"latents": int(total), "rank": rank, "max_residual": float(resid.max()) if total else 0.0,
-             "mean_residual": float(resid.mean()) if total else 0.0,
-             "basis_seconds": round(t1 - t0, 3), "decode_seconds": round(time.perf_counter() - t1, 3)}
+    stats = {
+        "latents": int(total),
+        "rank": rank,
+        "max_residual": float(resid.max()) if total else 0.0,
+        "mean_residual": float(resid.mean()) if total else 0.0,
+        "basis_seconds": round(t1 - t0, 3),
+        "decode_seconds": round(time.perf_counter() - t1, 3),
+    }
     return FeatureCache(levels, index, offset, span, mean.astype(np.float32), basis, coeffs, resid, stats)
 
 
 def _decode(dec, z: np.ndarray, k: int) -> np.ndarray:
     out = np.empty((len(z), k), np.float32)
     for s in range(0, len(z), BATCH):
-        out[s:s + BATCH] = dec.span_features(z[s:s + BATCH])
+        out[s : s + BATCH] = dec.span_features(z[s : s + BATCH])
     return out
 
 
@@ -315,26 +344,48 @@ def _save(folder, c: FeatureCache) -> None:
         folder.save(f"index_{lv}", c.index[lv].astype(np.int32))
     for name in ("span", "mean", "basis"):
         folder.save(name, getattr(c, name))
-    folder.commit({"version": CACHE_VERSION, "levels": list(c.levels),
-                   "offsets": [c.offset[lv] for lv in c.levels], "stats": c.stats})
+    folder.commit(
+        {
+            "version": CACHE_VERSION,
+            "levels": list(c.levels),
+            "offsets": [c.offset[lv] for lv in c.levels],
+            "stats": c.stats,
+        }
+    )
 
 
 def _load(path: Path, levels: tuple[str, ...]) -> FeatureCache:
     doc = json.loads((path / "manifest.json").read_text())
     if doc.get("version") != CACHE_VERSION or doc.get("levels") != list(levels):
         raise ValueError("another version or other levels")
-    arr = {name: np.load(path / f"{name}.npy", mmap_mode="r", allow_pickle=False)
-           for name in ("span", "mean", "basis", "coeffs", "resid")}
+    arr = {
+        name: np.load(path / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+        for name in ("span", "mean", "basis", "coeffs", "resid")
+    }
     index = {lv: np.load(path / f"index_{lv}.npy", allow_pickle=False).astype(np.int64) for lv in levels}
     offset = {lv: int(o) for lv, o in zip(levels, doc["offsets"])}
     R, r = arr["coeffs"].shape
     k = arr["mean"].shape[0]
-    if (arr["basis"].shape != (r, k) or arr["span"].ndim != 2 or arr["span"].shape[1] != k
-            or arr["resid"].shape != (R,) or arr["coeffs"].dtype != np.float32
-            or sum(len(v) for v in index.values()) != R
-            or any(offset[lv] + len(index[lv]) > R for lv in levels)):
+    if (
+        arr["basis"].shape != (r, k)
+        or arr["span"].ndim != 2
+        or arr["span"].shape[1] != k
+        or arr["resid"].shape != (R,)
+        or arr["coeffs"].dtype != np.float32
+        or sum(len(v) for v in index.values()) != R
+        or any(offset[lv] + len(index[lv]) > R for lv in levels)
+    ):
         raise ValueError("shapes")
-    cache = FeatureCache(levels, index, offset, np.asarray(arr["span"]), np.asarray(arr["mean"]),
-                         np.asarray(arr["basis"]), arr["coeffs"], arr["resid"], dict(doc.get("stats", {})))
+    cache = FeatureCache(
+        levels,
+        index,
+        offset,
+        np.asarray(arr["span"]),
+        np.asarray(arr["mean"]),
+        np.asarray(arr["basis"]),
+        arr["coeffs"],
+        arr["resid"],
+        dict(doc.get("stats", {})),
+    )
     cache.stats["cached"] = True
     return cache

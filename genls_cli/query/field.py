@@ -4,8 +4,9 @@ that decodes them, loaded together with the checks query, eval and pca-viz share
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,9 +29,18 @@ class LangField:
     full PLY parse when the field came from a sidecar). A 3D query uses the first three only,
     so it never imports torch."""
 
-    def __init__(self, path: Path, cloud: GaussianCloud | None, ae_path: Path | None, ae_sha256: str | None,
-                 sha_matches: bool | None, device: str, sidecar=None, decoder: "NumpyDecoder | None" = None,
-                 ae=None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        cloud: GaussianCloud | None,
+        ae_path: Path | None,
+        ae_sha256: str | None,
+        sha_matches: bool | None,
+        device: str,
+        sidecar=None,
+        decoder: NumpyDecoder | None = None,
+        ae=None,
+    ) -> None:
         self.path, self.ae_path, self.ae_sha256 = path, ae_path, ae_sha256
         self.sha_matches, self.sidecar = sha_matches, sidecar
         self._device, self._decoder, self._ae = device, decoder, ae
@@ -53,7 +63,7 @@ class LangField:
         return self._cloud
 
     @property
-    def gaussians(self) -> "Gaussians":  # float32 tensors on ``device``; ``lang`` = {level: (N, k)}
+    def gaussians(self) -> Gaussians:  # float32 tensors on ``device``; ``lang`` = {level: (N, k)}
         if self._gaussians is None:
             from genls_cli.splats import Gaussians
 
@@ -70,15 +80,16 @@ class LangField:
         return self._ae
 
     @property
-    def decoder(self) -> "NumpyDecoder":
+    def decoder(self) -> NumpyDecoder:
         """The autoencoder's decoder as numpy arrays (what a 3D query decodes with)."""
         if self._decoder is None:
             if self._ae is None and self.ae_path is None:
                 raise GenlsError(f"{self.path}: no autoencoder was given to decode the latents with")
             from genls_cli.models.numpy_decoder import NumpyDecoder, load_numpy_decoder
 
-            self._decoder = (NumpyDecoder.from_module(self._ae) if self._ae is not None
-                             else load_numpy_decoder(self.ae_path)[0])
+            self._decoder = (
+                NumpyDecoder.from_module(self._ae) if self._ae is not None else load_numpy_decoder(self.ae_path)[0]
+            )
         return self._decoder
 
     @property
@@ -113,7 +124,7 @@ class LangField:
             z = self.latents(level)
             has = np.empty(len(z), bool)
             for s in range(0, len(z), 65536):
-                np.any(z[s:s + 65536] != 0, axis=1, out=has[s:s + 65536])
+                np.any(z[s : s + 65536] != 0, axis=1, out=has[s : s + 65536])
             has.flags.writeable = False
             self._has[level] = has
         return self._has[level]
@@ -123,22 +134,30 @@ class LangField:
             return self.levels
         missing = [lv for lv in levels if lv not in self.levels]
         if missing:
-            raise GenlsError(f"{self.path}: no latents for level {missing[0]} (the file has "
-                             f"{', '.join(self.levels)})")
+            raise GenlsError(f"{self.path}: no latents for level {missing[0]} (the file has {', '.join(self.levels)})")
         return levels
 
 
 def check_field(path: Path, cloud, ae_latent_dim: int) -> None:
     if not cloud.lang:
-        raise GenlsError(f"{path}: the PLY has no language latents (no lang_<level>_<i> properties); "
-                         "make them with `genls fit-lang`")
+        raise GenlsError(
+            f"{path}: the PLY has no language latents (no lang_<level>_<i> properties); make them with `genls fit-lang`"
+        )
     if cloud.lang_dim != ae_latent_dim:
-        raise GenlsError(f"{path}: latents are {cloud.lang_dim}-d but the autoencoder's latent is "
-                         f"{ae_latent_dim}-d (a different autoencoder?)")
+        raise GenlsError(
+            f"{path}: latents are {cloud.lang_dim}-d but the autoencoder's latent is "
+            f"{ae_latent_dim}-d (a different autoencoder?)"
+        )
 
 
-def open_language_field(ply: str | Path, ae: str | Path | None = None, device: str = "cpu", force: bool = False,
-                        warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
+def open_language_field(
+    ply: str | Path,
+    ae: str | Path | None = None,
+    device: str = "cpu",
+    force: bool = False,
+    warn: Callable[[str], None] | None = None,
+    sidecar: str | Path | None = None,
+) -> LangField:
     """Open a language PLY and, with ``ae``, its autoencoder: the one place query, eval, pca-viz
     and the viewer check that they belong together.
 
@@ -177,8 +196,15 @@ def open_language_field(ply: str | Path, ae: str | Path | None = None, device: s
     return LangField(ply, cloud, ae, sha, matches, device, None if cloud is not None else src, decoder)
 
 
-def check_autoencoder(ply: Path, cloud, ae: Path | None = None, model=None, force: bool = False,
-                      warn: Callable[[str], None] | None = None, sha: str | None = None) -> tuple[str | None, bool | None]:
+def check_autoencoder(
+    ply: Path,
+    cloud,
+    ae: Path | None = None,
+    model=None,
+    force: bool = False,
+    warn: Callable[[str], None] | None = None,
+    sha: str | None = None,
+) -> tuple[str | None, bool | None]:
     """The checks of a language PLY (a GaussianCloud or its sidecar) against the autoencoder it is
     decoded with: latents present (:func:`check_field`), the same latent size, and the autoencoder
     the PLY records. Returns (the autoencoder's sha256, whether it is the recorded one: None when
@@ -202,15 +228,23 @@ def check_autoencoder(ply: Path, cloud, ae: Path | None = None, model=None, forc
         return sha, None
     if recorded == sha:
         return sha, True
-    msg = (f"{ae}: autoencoder sha256 {sha[:12]}… differs from the {recorded[:12]}… recorded in {ply} "
-           "(its latents were fitted with another autoencoder)")
+    msg = (
+        f"{ae}: autoencoder sha256 {sha[:12]}… differs from the {recorded[:12]}… recorded in {ply} "
+        "(its latents were fitted with another autoencoder)"
+    )
     if not force:
         raise GenlsError(msg + "; pass --force to decode them anyway")
     say(msg + "; continuing because of --force")
     return sha, False
 
 
-def load_field(ply: str | Path, ae: str | Path, device: str = "cpu", force: bool = False,
-               warn: Callable[[str], None] | None = None, sidecar: str | Path | None = None) -> LangField:
+def load_field(
+    ply: str | Path,
+    ae: str | Path,
+    device: str = "cpu",
+    force: bool = False,
+    warn: Callable[[str], None] | None = None,
+    sidecar: str | Path | None = None,
+) -> LangField:
     """:func:`open_language_field` with the autoencoder required (everything that decodes)."""
     return open_language_field(ply, ae, device, force, warn, sidecar)

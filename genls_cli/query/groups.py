@@ -55,8 +55,13 @@ SLACK = 1e-5  # on every dot product and norm: float32 rounding
 TOLERANCE = 0.01  # default bound on |reported relevancy − exact relevancy|
 
 
-def group_latents(u: np.ndarray, grid: float = GRID, max_radius: float = MAX_RADIUS,
-                  min_size: int = MIN_GROUP, min_coverage: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def group_latents(
+    u: np.ndarray,
+    grid: float = GRID,
+    max_radius: float = MAX_RADIUS,
+    min_size: int = MIN_GROUP,
+    min_coverage: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(assign (n,) with −1 for latents left alone, centres (K, k), radii (K,)) for unit latents
     (n, k): latents in one cell of a grid of step ``grid`` form a group (a hash of the cell; a
     collision only merges cells, and the radius is measured), kept when it has ``min_size``
@@ -68,7 +73,7 @@ def group_latents(u: np.ndarray, grid: float = GRID, max_radius: float = MAX_RAD
     key = np.empty(n, np.int64)
     with np.errstate(over="ignore"):
         for s in range(0, n, ROWS):  # in blocks: fresh (n, k) int64 temporaries fault in slowly
-            key[s:s + ROWS] = np.round(u[s:s + ROWS] / grid).astype(np.int64) @ mult  # wraps mod 2^64: a hash
+            key[s : s + ROWS] = np.round(u[s : s + ROWS] / grid).astype(np.int64) @ mult  # wraps mod 2^64: a hash
     _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     if counts[counts >= min_size].sum() < min_coverage * n:
@@ -95,11 +100,17 @@ def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray)
     T = len(texts)
     WL, bL = layers[-1]
     spec = [float(np.linalg.norm(W.astype(np.float64), 2)) for W, _ in layers]
-    out = {"base": np.empty((K, T), np.float32), "grad": np.empty((K, k, T), np.float32),
-           "err": np.empty((K, T), np.float32), "norm_err": np.empty(K, np.float32), "sq": np.empty(K, np.float32),
-           "lin": np.empty((K, k), np.float32), "quad": np.empty(K, np.float32)}
+    out = {
+        "base": np.empty((K, T), np.float32),
+        "grad": np.empty((K, k, T), np.float32),
+        "err": np.empty((K, T), np.float32),
+        "norm_err": np.empty(K, np.float32),
+        "sq": np.empty(K, np.float32),
+        "lin": np.empty((K, k), np.float32),
+        "quad": np.empty(K, np.float32),
+    }
     for s in range(0, K, CHUNK):
-        v, rho = centres[s:s + CHUNK], radii[s:s + CHUNK].astype(np.float64) * (1 + 1e-6) + 1e-9  # float32 radii
+        v, rho = centres[s : s + CHUNK], radii[s : s + CHUNK].astype(np.float64) * (1 + 1e-6) + 1e-9  # float32 radii
         c = len(v)
         h, J = v, np.broadcast_to(np.eye(k, dtype=np.float32), (c, k, k))
         ebox = np.zeros((c, k))
@@ -153,8 +164,9 @@ def negative_mask(queries: Queries) -> np.ndarray:
     return mask
 
 
-def margin_interval(lo: np.ndarray, hi: np.ndarray, n_lo: np.ndarray, n_hi: np.ndarray,
-                    mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def margin_interval(
+    lo: np.ndarray, hi: np.ndarray, n_lo: np.ndarray, n_hi: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """[m_lo, m_hi] of m = (a·q − max_n a·n)/|a| from a·t ∈ [lo, hi] ((n, Q+M), queries first)
     and |a| ∈ [n_lo, n_hi] ((n,), n_lo > 0)."""
     Q = mask.shape[0]
@@ -176,9 +188,16 @@ def plan(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return (u, *group_latents(u, min_coverage=MIN_COVERAGE))
 
 
-def grouped_scores(decoder: NumpyDecoder, z: np.ndarray, queries: Queries, threshold: float | None,
-                   tolerance: float = TOLERANCE, grouping=None, careless: bool = False,
-                   exact_max: bool = False) -> tuple[np.ndarray, dict, tuple]:
+def grouped_scores(
+    decoder: NumpyDecoder,
+    z: np.ndarray,
+    queries: Queries,
+    threshold: float | None,
+    tolerance: float = TOLERANCE,
+    grouping=None,
+    careless: bool = False,
+    exact_max: bool = False,
+) -> tuple[np.ndarray, dict, tuple]:
     """(n, Q) relevancy of the nonzero latents z (n, k) with the guarantees of the module
     docstring: exact (decoded) wherever the threshold, the maximum or ``tolerance`` needs it,
     else the middle of the proven interval. Also returns each query's maximum relevancy as an
@@ -199,7 +218,7 @@ def grouped_scores(decoder: NumpyDecoder, z: np.ndarray, queries: Queries, thres
         mask = negative_mask(q)
         inside = np.flatnonzero(assign >= 0)
         for s in range(0, len(inside), ROWS):
-            rows = inside[s:s + ROWS]
+            rows = inside[s : s + ROWS]
             c = assign[rows]
             d = np.zeros_like(u[rows]) if careless else u[rows] - centres[c]
             dots = g["base"][c] + np.matmul(d[:, None, :], g["grad"][c])[:, 0, :]
@@ -221,7 +240,7 @@ def grouped_scores(decoder: NumpyDecoder, z: np.ndarray, queries: Queries, thres
     todo = np.flatnonzero(need)
     for _ in range(2):  # then (exact_max) the possible maxima, once the first round's exact values are in
         for s in range(0, len(todo), ROWS):
-            part = todo[s:s + ROWS]
+            part = todo[s : s + ROWS]
             d = decoder.dots(z[part], q.texts_matrix())
             lo_m[part] = hi_m[part] = q.margins_from_dots(d[:, :Q], d[:, Q:])
         exact[todo] = True
@@ -233,8 +252,12 @@ def grouped_scores(decoder: NumpyDecoder, z: np.ndarray, queries: Queries, thres
             break
     r_lo, r_hi = q.relevancy(lo_m), q.relevancy(hi_m)
     rel = (r_lo + r_hi) / 2  # exact where lo = hi
-    info = {"latents": int(n), "groups": int(len(centres)), "grouped": int((assign >= 0).sum()),
-            "decoded_exactly": int(exact.sum())}
+    info = {
+        "latents": int(n),
+        "groups": int(len(centres)),
+        "grouped": int((assign >= 0).sum()),
+        "decoded_exactly": int(exact.sum()),
+    }
     if n == 0:
         return rel, info, (np.zeros(Q, np.float32), np.zeros(Q, np.float32))
     return rel, info, (r_lo.max(0), r_hi.max(0))

@@ -33,8 +33,9 @@ class RenderedField:
 
 
 @torch.no_grad()
-def render_field(field: LangField, cam: Camera, levels: tuple[str, ...] | None = None,
-                 backend: str = "auto") -> RenderedField:
+def render_field(
+    field: LangField, cam: Camera, levels: tuple[str, ...] | None = None, backend: str = "auto"
+) -> RenderedField:
     """All ``levels``' latent maps and support maps in ONE pass (L·(k+1) channels)."""
     levels = field.check_levels(levels)
     g = field.gaussians
@@ -49,14 +50,15 @@ def render_field(field: LangField, cam: Camera, levels: tuple[str, ...] | None =
     out = g.render(cam, feats, backend=backend)
     img = out.image
     L = len(levels)
-    lat = {lv: img[..., i * k:(i + 1) * k] for i, lv in enumerate(levels)}
+    lat = {lv: img[..., i * k : (i + 1) * k] for i, lv in enumerate(levels)}
     sup = {lv: img[..., L * k + i] for i, lv in enumerate(levels)}
     return RenderedField(lat, sup, out.alpha[..., 0])
 
 
 @torch.no_grad()
-def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, normalize: bool = True,
-               half: bool | None = None) -> torch.Tensor:
+def decode_map(
+    ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, normalize: bool = True, half: bool | None = None
+) -> torch.Tensor:
     """(..., k) rendered latents -> (..., D) unit CLIP-space features, decoded in batches.
 
     ``normalize`` rescales each latent to unit length first (see the module docstring); zero
@@ -68,10 +70,18 @@ def decode_map(ae, latent_map: torch.Tensor, batch_size: int = DECODE_BATCH, nor
 
 
 @torch.no_grad()
-def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tuple[str, ...] | None = None,
-                   backend: str = "auto", rendered: RenderedField | None = None,
-                   min_support: float = MIN_SUPPORT, batch_size: int = DECODE_BATCH, normalize: bool = True,
-                   half: bool | None = None) -> dict[str, torch.Tensor]:
+def relevancy_maps(
+    field: LangField,
+    cam: Camera,
+    queries: Queries,
+    levels: tuple[str, ...] | None = None,
+    backend: str = "auto",
+    rendered: RenderedField | None = None,
+    min_support: float = MIN_SUPPORT,
+    batch_size: int = DECODE_BATCH,
+    normalize: bool = True,
+    half: bool | None = None,
+) -> dict[str, torch.Tensor]:
     """{level: (H, W, Q) relevancy}, 0 where the level has no language (support < min_support;
     ``min_support`` 0 scores every pixel). ``normalize``, ``half``: as in :func:`decode_map`
     (:class:`genls_cli.query.relevancy.MapRules` holds the genls and LangSplat settings).
@@ -85,17 +95,22 @@ def relevancy_maps(field: LangField, cam: Camera, queries: Queries, levels: tupl
     for lv in levels:
         lat = r.latents[lv]
         H, W, _ = lat.shape
-        keep = r.language_mask(lv, min_support) if min_support > 0 else torch.ones(H, W, dtype=torch.bool,
-                                                                                   device=lat.device)
+        keep = (
+            r.language_mask(lv, min_support)
+            if min_support > 0
+            else torch.ones(H, W, dtype=torch.bool, device=lat.device)
+        )
         rel = torch.zeros(H, W, queries.num, dtype=torch.float32, device=lat.device)
         if bool(keep.any()):
             kept = lat[keep]
             scores = np.empty((kept.shape[0], queries.num), np.float32)
             pos, neg = queries.tensors(lat.device)
             for s in range(0, kept.shape[0], batch_size):
-                f = decode_map(field.ae, kept[s:s + batch_size], batch_size, normalize, half)
+                f = decode_map(field.ae, kept[s : s + batch_size], batch_size, normalize, half)
                 # the dot products on the device, the relevancy rule (numpy) on the few columns
-                scores[s:s + batch_size] = queries.scores_from_dots((f @ pos.T).cpu().numpy(), (f @ neg.T).cpu().numpy())
+                scores[s : s + batch_size] = queries.scores_from_dots(
+                    (f @ pos.T).cpu().numpy(), (f @ neg.T).cpu().numpy()
+                )
             rel[keep] = torch.from_numpy(scores).to(lat.device)
         out[lv] = rel
     return out

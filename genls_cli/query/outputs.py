@@ -33,9 +33,14 @@ def localization_point(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZA
     y, x = np.unravel_index(int(np.argmax(raw)), raw.shape)
     ys, xs = np.nonzero(tied)
     maxima = filtered.amax(dim=(-2, -1)).tolist()
-    return {"level": best, "point": [float(x) + 0.5, float(y) + 0.5], "ties": int(tied.sum()),
-            "ties_bbox": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())],
-            "smoothed_max": round(best_val, 6), "per_level": {lv: round(m, 6) for lv, m in zip(names, maxima)}}
+    return {
+        "level": best,
+        "point": [float(x) + 0.5, float(y) + 0.5],
+        "ties": int(tied.sum()),
+        "ties_bbox": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())],
+        "smoothed_max": round(best_val, 6),
+        "per_level": {lv: round(m, 6) for lv, m in zip(names, maxima)},
+    }
 
 
 def heatmap_rgb(rel: np.ndarray) -> np.ndarray:

@@ -17,14 +17,13 @@ phrase can tell such siblings apart.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Sequence
 
 import numpy as np
 
 from genls_cli.choices import Maps
 from genls_cli.lang_options import clean_queries
-
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
 RELEVANCY_TEMPERATURE = 10.0
@@ -57,7 +56,7 @@ class MapRules:
     decode_half: bool | None
 
     @classmethod
-    def of(cls, maps: "Maps | str") -> "MapRules":
+    def of(cls, maps: Maps | str) -> MapRules:
         return MAP_RULES[Maps(maps)]
 
     def describe(self) -> dict:
@@ -83,13 +82,19 @@ class Queries:
     temperature: float = RELEVANCY_TEMPERATURE
 
     @classmethod
-    def encode(cls, clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False,
-               text_dtype: str = "float32") -> "Queries":
+    def encode(
+        cls,
+        clip,
+        texts: Sequence[str],
+        negatives: Sequence[str] = (),
+        compete: bool = False,
+        text_dtype: str = "float32",
+    ) -> Queries:
         """Encode the queries and negatives with ``clip`` (a :class:`genls_cli.models.clip.ClipEncoder`,
         or the store of :func:`text_encoder`) in one text-tower call."""
         texts, neg_texts = query_texts(texts, negatives)
         emb = embed_texts(clip, texts + neg_texts, text_dtype)
-        return cls(texts, emb[:len(texts)], emb[len(texts):], neg_texts, compete)
+        return cls(texts, emb[: len(texts)], emb[len(texts) :], neg_texts, compete)
 
     @property
     def num(self) -> int:
@@ -153,8 +158,9 @@ def query_texts(texts: Sequence[str], negatives: Sequence[str] = ()) -> tuple[li
     return clean_queries(texts), list(CANONICAL_PHRASES) + [n for n in extra if n and n not in CANONICAL_PHRASES]
 
 
-def encode_queries(clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False,
-                   text_dtype: str = "float32") -> Queries:
+def encode_queries(
+    clip, texts: Sequence[str], negatives: Sequence[str] = (), compete: bool = False, text_dtype: str = "float32"
+) -> Queries:
     """:meth:`Queries.encode`, as a function."""
     return Queries.encode(clip, texts, negatives, compete, text_dtype)
 
@@ -168,9 +174,14 @@ def text_encoder(clip_model: str, clip_pretrained: str | None, device: str, rule
 
     device = resolve_device(device)
 
-    return CachedTextEncoder(lambda: load_clip(clip_model, clip_pretrained, device=device,
-                                               precision=rules.clip_precision),
-                             clip_model, clip_pretrained, device, folder, precision=rules.clip_precision)
+    return CachedTextEncoder(
+        lambda: load_clip(clip_model, clip_pretrained, device=device, precision=rules.clip_precision),
+        clip_model,
+        clip_pretrained,
+        device,
+        folder,
+        precision=rules.clip_precision,
+    )
 
 
 def queries_from_embeddings(texts: Sequence[str], positives, negatives, compete: bool = False) -> Queries:

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 from genls_cli.choices import Maps
 
@@ -62,8 +62,11 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     from genls_cli.output_guard import check_outputs
     from genls_cli.query.outputs import selection_paths
 
-    check_outputs(files=selection_paths(req.output, req.texts) if req.output is not None else [],
-                  dirs=[req.folder], reads=[req.ply, req.ae])
+    check_outputs(
+        files=selection_paths(req.output, req.texts) if req.output is not None else [],
+        dirs=[req.folder],
+        reads=[req.ply, req.ae],
+    )
     if req.compete and len(req.texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     store = cache_dir("query", "GENLS_QUERY_CACHE")
@@ -77,8 +80,14 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     with encoder.prefetch([t for part in query_texts(req.texts, req.negatives) for t in part], rules.text_dtype):
         # while CLIP encodes new texts elsewhere: the field (3D: from its memory-mapped sidecar)
         # and everything of the 3D query that does not depend on the texts
-        field = open_language_field(req.ply, req.ae, req.device, req.force, warn=lambda m: log(f"warning: {m}"),
-                                    sidecar=store / "ply" if req.scene is None else None)
+        field = open_language_field(
+            req.ply,
+            req.ae,
+            req.device,
+            req.force,
+            warn=lambda m: log(f"warning: {m}"),
+            sidecar=store / "ply" if req.scene is None else None,
+        )
         levels = field.check_levels(req.levels)
         plan = plan_levels(field, levels) if in_3d and not req.exact else None
     queries = Queries.encode(encoder, req.texts, req.negatives or (), req.compete, rules.text_dtype)
@@ -111,8 +120,10 @@ def _query_3d(field, queries, levels, plan, req: QueryRequest, log) -> list[dict
         cached = all(v["cached"] for v in info.values())
         kinds = sorted({"grouped latents" if v["method"] == "groups" else "rank-128 features" for v in info.values()})
         made = "cached feature cache" if cached else f"new feature cache, made in {plan.seconds:.2f} s"
-        how = (f"{made} ({' + '.join(kinds)}), {redone} of "
-               f"{sum(v['latents'] for v in info.values())} latents decoded exactly")
+        how = (
+            f"{made} ({' + '.join(kinds)}), {redone} of "
+            f"{sum(v['latents'] for v in info.values())} latents decoded exactly"
+        )
     log(f"3D query of {field.num} Gaussians: {t2 - t1:.3f} s ({how})")
     return out
 
@@ -135,12 +146,29 @@ def _query_2d(field, queries, levels, req: QueryRequest, rules, log) -> list[dic
     results = []
     for cam in cams:
         rendered = render_field(field, cam, levels, req.backend)
-        maps = relevancy_maps(field, cam, queries, levels, req.backend, rendered=rendered,
-                              min_support=rules.min_support, normalize=rules.normalize_latents, half=rules.decode_half)
+        maps = relevancy_maps(
+            field,
+            cam,
+            queries,
+            levels,
+            req.backend,
+            rendered=rendered,
+            min_support=rules.min_support,
+            normalize=rules.normalize_latents,
+            half=rules.decode_half,
+        )
         maps = {lv: m.cpu().numpy() for lv, m in maps.items()}
-        entry = {"view": cam.name, "width": cam.width, "height": cam.height,
-                 "queries": [_view_query(folder / cam.stem, slugs[qi], text, {lv: m[..., qi] for lv, m in maps.items()},
-                                         req.threshold) for qi, text in enumerate(queries.texts)]}
+        entry = {
+            "view": cam.name,
+            "width": cam.width,
+            "height": cam.height,
+            "queries": [
+                _view_query(
+                    folder / cam.stem, slugs[qi], text, {lv: m[..., qi] for lv, m in maps.items()}, req.threshold
+                )
+                for qi, text in enumerate(queries.texts)
+            ],
+        }
         results.append(entry)
         log(f"{cam.name}: " + ", ".join(f"{q['query']!r} at {q['point']} ({q['level']})" for q in entry["queries"]))
     with atomic_path(folder / "query.json", suffix=".json") as tmp:
@@ -162,6 +190,14 @@ def _view_query(folder: Path, name: str, text: str, per: dict, threshold: float)
     heat_path.parent.mkdir(parents=True, exist_ok=True)
     write_png(heat_path, heatmap_rgb(rel))
     write_png(mask_path, (mask * 255).astype(np.uint8))
-    return {"query": text, "level": loc["level"], "point": loc["point"], "smoothed_max": loc["smoothed_max"],
-            "max": round(float(rel.max()), 6), "mask_pixels": int(mask.sum()), "per_level_smoothed_max": loc["per_level"],
-            "heatmap": str(heat_path), "mask": str(mask_path)}
+    return {
+        "query": text,
+        "level": loc["level"],
+        "point": loc["point"],
+        "smoothed_max": loc["smoothed_max"],
+        "max": round(float(rel.max()), 6),
+        "mask_pixels": int(mask.sum()),
+        "per_level_smoothed_max": loc["per_level"],
+        "heatmap": str(heat_path),
+        "mask": str(mask_path),
+    }

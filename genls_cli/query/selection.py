@@ -56,9 +56,17 @@ def plan_levels(field: LangField, levels: tuple[str, ...] | None = None, cache=N
     return Plan(levels, grouped, c, cached, time.perf_counter() - t)
 
 
-def gaussian_relevancy(field: LangField, queries: Queries, levels: tuple[str, ...] | None = None,
-                       exact: bool = False, cache=None, threshold: float | None = None,
-                       info: dict | None = None, tolerance: float = TOLERANCE, plan: Plan | None = None) -> dict[str, np.ndarray]:
+def gaussian_relevancy(
+    field: LangField,
+    queries: Queries,
+    levels: tuple[str, ...] | None = None,
+    exact: bool = False,
+    cache=None,
+    threshold: float | None = None,
+    info: dict | None = None,
+    tolerance: float = TOLERANCE,
+    plan: Plan | None = None,
+) -> dict[str, np.ndarray]:
     """{level: (N, Q) float32} relevancy of each Gaussian's latent; 0 for Gaussians without a
     latent there. Numpy throughout (the field's :class:`~genls_cli.models.numpy_decoder.
     NumpyDecoder`): a 3D query never imports torch.
@@ -106,7 +114,7 @@ def _exact(field: LangField, queries: Queries, levels: tuple[str, ...], info: di
         rel = np.zeros((field.num, queries.num), np.float32)
         T, Q = queries.texts_matrix(), queries.num
         for s in range(0, len(idx), BATCH):
-            part = idx[s:s + BATCH]
+            part = idx[s : s + BATCH]
             d = field.decoder.dots(z[part], T)
             rel[part] = queries.scores_from_dots(d[:, :Q], d[:, Q:])
         out[lv] = rel
@@ -154,10 +162,16 @@ class Selection:
     def summary(self, means: np.ndarray) -> dict:
         pts = means[self.index].astype(np.float64)
         box = {"min": pts.min(0).round(6).tolist(), "max": pts.max(0).round(6).tolist()} if len(pts) else None
-        return {"query": self.text, "count": int(len(self.index)), "best_level": self.level,
-                "max_score": round(self.max_score, 6), "mean_score": round(self.mean_score, 6),
-                "centroid": pts.mean(0).round(6).tolist() if len(pts) else None, "bbox": box,
-                "levels": self.per_level}
+        return {
+            "query": self.text,
+            "count": int(len(self.index)),
+            "best_level": self.level,
+            "max_score": round(self.max_score, 6),
+            "mean_score": round(self.mean_score, 6),
+            "centroid": pts.mean(0).round(6).tolist() if len(pts) else None,
+            "bbox": box,
+            "levels": self.per_level,
+        }
 
 
 TIE = 1e-4  # levels whose maximum relevancy is within this of the top level's count as tied
@@ -181,15 +195,23 @@ def select(rel: dict[str, np.ndarray], texts: list[str], threshold: float) -> li
         r = rel[best][:, qi]
         idx = np.flatnonzero(r > threshold)
         sel = r[idx]
-        out.append(Selection(text, best, idx, float(r.max()) if len(r) else 0.0,
-                             float(sel.mean()) if len(sel) else 0.0, per))
+        out.append(
+            Selection(text, best, idx, float(r.max()) if len(r) else 0.0, float(sel.mean()) if len(sel) else 0.0, per)
+        )
     return out
 
 
 def query_doc(ply, queries: Queries, threshold: float, levels: tuple[str, ...], maps: str = "genls") -> dict:
     """The head of ``genls query``'s JSON document (the results follow under "gaussians" / "views")."""
-    return {"ply": str(ply), "queries": list(queries.texts), "threshold": threshold, "levels": list(levels),
-            "negatives": queries.negative_texts, "compete": queries.compete, "maps": maps}
+    return {
+        "ply": str(ply),
+        "queries": list(queries.texts),
+        "threshold": threshold,
+        "levels": list(levels),
+        "negatives": queries.negative_texts,
+        "compete": queries.compete,
+        "maps": maps,
+    }
 
 
 def write_selections(field: LangField, sels: list[Selection], output=None) -> list[dict]:

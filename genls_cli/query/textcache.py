@@ -28,9 +28,9 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable, Iterator, Sequence
 from importlib import metadata
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -55,15 +55,24 @@ class CachedTextEncoder:
     """``encode_text`` like :class:`genls_cli.models.clip.ClipEncoder`'s, from the store where
     every text is present, else through ``load()`` (called once, only on a miss)."""
 
-    def __init__(self, load: Callable, model: str, pretrained: str | None, device: str, folder: Path | None,
-                 precision: str | None = None):
+    def __init__(
+        self,
+        load: Callable,
+        model: str,
+        pretrained: str | None,
+        device: str,
+        folder: Path | None,
+        precision: str | None = None,
+    ):
         self._load, self._clip = load, None
         self._args = {"model": model, "pretrained": pretrained, "device": str(device), "precision": precision}
         dev = str(device).split(":")[0]
         if precision in (None, "auto"):
             precision = "fp16" if dev == "cuda" else "fp32"  # load_clip's default
-        self._ident = (f"{model}|{weights_identity(pretrained)}|{dev}|{precision}|"
-                       f"open_clip {_version('open_clip_torch')}|torch {_version('torch')}")
+        self._ident = (
+            f"{model}|{weights_identity(pretrained)}|{dev}|{precision}|"
+            f"open_clip {_version('open_clip_torch')}|torch {_version('torch')}"
+        )
         self.folder = folder
         self.loaded = False  # whether CLIP itself was loaded
         self._numpy_ok = dev == "cpu" and precision == "fp32"  # what the numpy text tower reproduces
@@ -158,8 +167,13 @@ class CachedTextEncoder:
         job = {**self._args, "folder": str(self.folder), "normalize_in": normalize_in, "texts": todo}
         root = str(Path(__file__).resolve().parents[2])  # the genls_cli package's parent, for the child's path
         env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
-        child = subprocess.Popen([sys.executable, "-m", "genls_cli.query.textcache"], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+        child = subprocess.Popen(
+            [sys.executable, "-m", "genls_cli.query.textcache"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
         done = False
         try:
             child.stdin.write(json.dumps(job).encode())
@@ -191,9 +205,14 @@ def _encode_job() -> int:
     job = json.load(sys.stdin)
     from genls_cli.models.clip import load_clip
 
-    enc = CachedTextEncoder(lambda: load_clip(job["model"], job["pretrained"], device=job["device"],
-                                              precision=job["precision"]),
-                            job["model"], job["pretrained"], job["device"], Path(job["folder"]), job["precision"])
+    enc = CachedTextEncoder(
+        lambda: load_clip(job["model"], job["pretrained"], device=job["device"], precision=job["precision"]),
+        job["model"],
+        job["pretrained"],
+        job["device"],
+        Path(job["folder"]),
+        job["precision"],
+    )
     enc.encode_text(job["texts"], job["normalize_in"])
     sys.stdout.write("stored\n")
     sys.stdout.flush()

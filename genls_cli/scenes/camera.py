@@ -22,8 +22,7 @@ MAX_UPSCALE = 4
 MAX_SIDE = 16384
 
 # COLMAP camera models genls understands, with the OpenCV distortion vector they map to.
-SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV",
-                    "OPENCV_FISHEYE")
+SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
 EXIF_ORIENTATION = 0x0112
 
 
@@ -48,8 +47,10 @@ def target_size(width: int, height: int, resolution: int | None = None) -> tuple
     if w < 1 or h < 1:
         raise GenlsError(f"--resolution {resolution}: a {width}x{height} image would shrink to {w}x{h} pixels")
     if w > min(MAX_UPSCALE * width, MAX_SIDE) or h > min(MAX_UPSCALE * height, MAX_SIDE):
-        raise GenlsError(f"--resolution {resolution}: would make a {width}x{height} image {w}x{h} pixels; "
-                         f"genls upscales at most {MAX_UPSCALE}x and to {MAX_SIDE} px per side")
+        raise GenlsError(
+            f"--resolution {resolution}: would make a {width}x{height} image {w}x{h} pixels; "
+            f"genls upscales at most {MAX_UPSCALE}x and to {MAX_SIDE} px per side"
+        )
     return int(w), int(h)
 
 
@@ -120,8 +121,10 @@ class Camera:
         """(viewmat, K) as float32 torch tensors on ``device``, as the rasterizer takes them."""
         import torch
 
-        return (torch.as_tensor(self.viewmat, dtype=torch.float32, device=device),
-                torch.as_tensor(self.K, dtype=torch.float32, device=device))
+        return (
+            torch.as_tensor(self.viewmat, dtype=torch.float32, device=device),
+            torch.as_tensor(self.K, dtype=torch.float32, device=device),
+        )
 
     @property
     def center(self) -> np.ndarray:
@@ -144,8 +147,9 @@ class Camera:
         if self.distortion is not None:
             assert self.source_K is not None and self._undistort_K is not None
             if self.fisheye:
-                m1, m2 = cv2.fisheye.initUndistortRectifyMap(self.source_K, self.distortion, np.eye(3),
-                                                             self._undistort_K, (w, h), cv2.CV_32FC1)
+                m1, m2 = cv2.fisheye.initUndistortRectifyMap(
+                    self.source_K, self.distortion, np.eye(3), self._undistort_K, (w, h), cv2.CV_32FC1
+                )
                 img = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             else:
                 img = cv2.undistort(img, self.source_K, self.distortion, None, self._undistort_K)
@@ -156,6 +160,7 @@ class Camera:
 
 
 # ---------------------------------------------------------------------------- image files
+
 
 def exif_orientation(path: Path) -> int:
     """The EXIF orientation tag (1..8) of an image file; 1 when it has none or it is unreadable."""
@@ -280,15 +285,18 @@ def make_camera(
     # the rasterizer checks only shapes per render (genls_cli.ops.check_inputs): a camera's values
     # are checked here, where it enters
     if not np.isfinite(K_src).all() or K_src[0, 0] <= 0 or K_src[1, 1] <= 0:
-        raise GenlsError(f"{image_path}: camera intrinsics must be finite with positive focal lengths "
-                         f"(fx {K_src[0, 0]}, fy {K_src[1, 1]})")
+        raise GenlsError(
+            f"{image_path}: camera intrinsics must be finite with positive focal lengths "
+            f"(fx {K_src[0, 0]}, fy {K_src[1, 1]})"
+        )
     if not np.isfinite(np.asarray(viewmat, np.float64)).all():
         raise GenlsError(f"{image_path}: camera pose contains NaN or inf")
     K_use = K_src
     if fisheye:
         distortion = np.zeros(4) if distortion is None else np.asarray(distortion, np.float64)
-        K_use = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K_src, distortion, (w, h), np.eye(3),
-                                                                        balance=0.0)
+        K_use = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
+            K_src, distortion, (w, h), np.eye(3), balance=0.0
+        )
     elif distortion is not None:
         K_use, _ = cv2.getOptimalNewCameraMatrix(K_src, distortion, (w, h), 0.0, (w, h))
     tw, th = target_size(w, h, resolution)

@@ -26,9 +26,9 @@ import math
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -61,8 +61,15 @@ class Start:
         return f"{text}; {self.note}" if self.note else text
 
 
-def initial_points(scene, cameras: list[Camera] | None = None, start: str = "auto", n: int = 100_000,
-                   seed: int = 0, threads: int | None = None, log: Log | None = None) -> Start:
+def initial_points(
+    scene,
+    cameras: list[Camera] | None = None,
+    start: str = "auto",
+    n: int = 100_000,
+    seed: int = 0,
+    threads: int | None = None,
+    log: Log | None = None,
+) -> Start:
     """The start of ``scene`` for ``cameras`` (default: all of the scene's cameras).
 
     ``n`` is the number of random points (``random``, or ``auto`` falling back to it).
@@ -73,8 +80,12 @@ def initial_points(scene, cameras: list[Camera] | None = None, start: str = "aut
     cams = list(scene.cameras if cameras is None else cameras)
     t0 = time.perf_counter()
     if start in ("auto", "points") and len(scene.points):
-        return Start(np.asarray(scene.points, np.float32), np.asarray(scene.colors, np.float32),
-                     "scene points", time.perf_counter() - t0)
+        return Start(
+            np.asarray(scene.points, np.float32),
+            np.asarray(scene.colors, np.float32),
+            "scene points",
+            time.perf_counter() - t0,
+        )
     if start == "points":
         raise GenlsError(f"--start points: {scene.root} has no 3D points (use --start triangulate or random)")
     note = ""
@@ -98,6 +109,7 @@ def initial_points(scene, cameras: list[Camera] | None = None, start: str = "aut
 
 # ---------------------------------------------------------------------------- random points
 
+
 def camera_spread(cameras: list[Camera]) -> float:
     """The largest distance of a camera centre from the centres' mean (0 for one camera)."""
     centers = np.stack([c.center for c in cameras])
@@ -114,8 +126,9 @@ def _checked_spread(cameras: list[Camera], root) -> float:
     return spread
 
 
-def region_views(cameras: list[Camera], pts: np.ndarray, near: float, far: float,
-                 chunk: int = 16_384) -> tuple[np.ndarray, np.ndarray]:
+def region_views(
+    cameras: list[Camera], pts: np.ndarray, near: float, far: float, chunk: int = 16_384
+) -> tuple[np.ndarray, np.ndarray]:
     """For world points ``pts``: (how many cameras see each inside their frustum at a depth in
     [near, far], whether some camera has it inside its image nearer than ``near``).
 
@@ -128,12 +141,17 @@ def region_views(cameras: list[Camera], pts: np.ndarray, near: float, far: float
     seen = np.zeros(len(pts), np.int32)
     too_near = np.zeros(len(pts), bool)
     for s in range(0, len(pts), chunk):
-        q = (pts[s:s + chunk] @ A + b).reshape(-1, len(cameras), 3)
+        q = (pts[s : s + chunk] @ A + b).reshape(-1, len(cameras), 3)
         z = q[:, :, 2]
-        inside = ((z > 0) & (q[:, :, 0] >= 0) & (q[:, :, 0] <= size[:, 0] * z)
-                  & (q[:, :, 1] >= 0) & (q[:, :, 1] <= size[:, 1] * z))
-        seen[s:s + chunk] = (inside & (z >= near) & (z <= far)).sum(1)
-        too_near[s:s + chunk] = (inside & (z < near)).any(1)
+        inside = (
+            (z > 0)
+            & (q[:, :, 0] >= 0)
+            & (q[:, :, 0] <= size[:, 0] * z)
+            & (q[:, :, 1] >= 0)
+            & (q[:, :, 1] <= size[:, 1] * z)
+        )
+        seen[s : s + chunk] = (inside & (z >= near) & (z <= far)).sum(1)
+        too_near[s : s + chunk] = (inside & (z < near)).any(1)
     return seen, too_near
 
 
@@ -143,8 +161,9 @@ def region_min_views(num_cameras: int) -> int:
     return min(num_cameras, max(2, math.ceil(REGION_FRACTION * num_cameras)))
 
 
-def in_region(cameras: list[Camera], n: int, seed: int = 0, bounds=None, root="scene",
-              batch: int = 65_536) -> tuple[np.ndarray, np.ndarray]:
+def in_region(
+    cameras: list[Camera], n: int, seed: int = 0, bounds=None, root="scene", batch: int = 65_536
+) -> tuple[np.ndarray, np.ndarray]:
     """``n`` points uniformly distributed in the region the cameras share, random colours.
 
     The region (what tests/test_point_start.py checks): every point is inside the frustum of at
@@ -164,8 +183,10 @@ def in_region(cameras: list[Camera], n: int, seed: int = 0, bounds=None, root="s
         seen, too_near = region_views(cameras, probe, near, far)
         probe = probe[(seen >= need) & ~too_near]
         if len(probe) == 0:
-            raise GenlsError(f"{root}: the scene has no 3D points and no region that {need} of its "
-                             f"{len(cameras)} cameras see together; add points (COLMAP points3D) or bounds")
+            raise GenlsError(
+                f"{root}: the scene has no 3D points and no region that {need} of its "
+                f"{len(cameras)} cameras see together; add points (COLMAP points3D) or bounds"
+            )
         lo, hi = probe.min(0), probe.max(0)
     out, total, tries = [], 0, 0
     while total < n:
@@ -177,16 +198,16 @@ def in_region(cameras: list[Camera], n: int, seed: int = 0, bounds=None, root="s
         tries += 1
         if tries >= 200 and total < n:  # under 1 in ~13000 candidates fits: the region is a sliver
             if total == 0:
-                raise GenlsError(f"{root}: no point of the scene bounds is seen by {need} of its "
-                                 f"{len(cameras)} cameras")
+                raise GenlsError(
+                    f"{root}: no point of the scene bounds is seen by {need} of its {len(cameras)} cameras"
+                )
             break
     pts = np.concatenate(out)[:n]
     colors = rng.uniform(0, 1, size=(len(pts), 3))
     return pts.astype(np.float32), colors.astype(np.float32)
 
 
-def _frusta_samples(cameras: list[Camera], n: int, near: float, far: float,
-                    rng: np.random.Generator) -> np.ndarray:
+def _frusta_samples(cameras: list[Camera], n: int, near: float, far: float, rng: np.random.Generator) -> np.ndarray:
     """``n`` points uniform in pixel position and depth in [near, far] along random cameras' frusta."""
     cam_idx = rng.integers(0, len(cameras), n)
     pts = np.empty((n, 3))
@@ -202,8 +223,9 @@ def _frusta_samples(cameras: list[Camera], n: int, near: float, far: float,
     return pts
 
 
-def random_in_frusta(cameras: list[Camera], n: int, seed: int = 0, bounds=None,
-                     root="scene") -> tuple[np.ndarray, np.ndarray]:
+def random_in_frusta(
+    cameras: list[Camera], n: int, seed: int = 0, bounds=None, root="scene"
+) -> tuple[np.ndarray, np.ndarray]:
     """genls's earlier start, for comparison: uniform in the scene bounds when known, else along
     random cameras' frusta between 0.05 and 2 camera spreads (:func:`camera_spread`)."""
     rng = np.random.default_rng(seed)
@@ -218,6 +240,7 @@ def random_in_frusta(cameras: list[Camera], n: int, seed: int = 0, bounds=None,
 
 
 # ---------------------------------------------------------------------------- triangulation
+
 
 class TriangulationError(Exception):
     """Triangulation could not run (pycolmap missing or failing, too few views)."""
@@ -236,15 +259,18 @@ def cache_key(cameras: list[Camera]) -> str:
     h = hashlib.sha256(f"v{CACHE_VERSION}|{MIN_TRIANGULATED}|{EXHAUSTIVE_MAX_VIEWS}|{POSE_NEIGHBOURS}".encode())
     for cam in cameras:
         st = cam.image_path.stat()
-        h.update(f"|{cam.name}|{cam.width}x{cam.height}|{cam.image_path.resolve()}|{st.st_size}|{st.st_mtime_ns}|"
-                 f"{cam.background}|{cam.distortion}".encode())
+        h.update(
+            f"|{cam.name}|{cam.width}x{cam.height}|{cam.image_path.resolve()}|{st.st_size}|{st.st_mtime_ns}|"
+            f"{cam.background}|{cam.distortion}".encode()
+        )
         h.update(np.ascontiguousarray(cam.K, np.float64).tobytes())
         h.update(np.ascontiguousarray(cam.viewmat, np.float64).tobytes())
     return h.hexdigest()[:32]
 
 
-def triangulate(cameras: list[Camera], threads: int | None = None, log: Log | None = None,
-                cache: bool = True) -> tuple[np.ndarray, np.ndarray, bool]:
+def triangulate(
+    cameras: list[Camera], threads: int | None = None, log: Log | None = None, cache: bool = True
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """Points triangulated from ``cameras`` with their poses fixed: (xyz, rgb in [0, 1], cached).
 
     Raises :class:`TriangulationError` when it cannot run; an empty result is not an error.
@@ -305,8 +331,10 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
         images.mkdir()
         names = [f"{i:06d}.png" for i in range(len(cameras))]
         if log:
-            log(f"start: triangulating points from {len(cameras)} views (SIFT, "
-                f"{'all pairs' if len(cameras) <= EXHAUSTIVE_MAX_VIEWS else f'{POSE_NEIGHBOURS} neighbours each'})")
+            log(
+                f"start: triangulating points from {len(cameras)} views (SIFT, "
+                f"{'all pairs' if len(cameras) <= EXHAUSTIVE_MAX_VIEWS else f'{POSE_NEIGHBOURS} neighbours each'})"
+            )
         for name, cam in zip(names, cameras):
             rgb8 = np.round(cam.load_image() * 255).astype(np.uint8)
             cv2.imwrite(str(images / name), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
@@ -319,14 +347,21 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = nthreads
         try:
-            pycolmap.extract_features(db_path, images, names, camera_mode=pycolmap.CameraMode.PER_IMAGE,
-                                      reader_options=reader, extraction_options=extraction)
+            pycolmap.extract_features(
+                db_path,
+                images,
+                names,
+                camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                reader_options=reader,
+                extraction_options=extraction,
+            )
             if len(cameras) <= EXHAUSTIVE_MAX_VIEWS:
                 pycolmap.match_exhaustive(db_path, matching_options=matching)
             else:
                 pairs_file = work / "pairs.txt"
-                pairs_file.write_text("".join(f"{names[i]} {names[j]}\n"
-                                              for i, j in _view_pairs(cameras, POSE_NEIGHBOURS)))
+                pairs_file.write_text(
+                    "".join(f"{names[i]} {names[j]}\n" for i, j in _view_pairs(cameras, POSE_NEIGHBOURS))
+                )
                 pairing = pycolmap.ImportedPairingOptions()
                 pairing.match_list_path = str(pairs_file)
                 pycolmap.match_image_pairs(db_path, matching_options=matching, pairing_options=pairing)
@@ -341,8 +376,9 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
             msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
             raise TriangulationError(f"COLMAP failed ({msg})") from None
         except (AttributeError, TypeError) as e:  # a pycolmap older than the 4.x API used here
-            raise TriangulationError(f"pycolmap {getattr(pycolmap, '__version__', '?')} lacks what is needed "
-                                     f"({e})") from None
+            raise TriangulationError(
+                f"pycolmap {getattr(pycolmap, '__version__', '?')} lacks what is needed ({e})"
+            ) from None
         pts = list(rec.points3D.values())
         xyz = np.array([p.xyz for p in pts], np.float32).reshape(-1, 3)
         rgb = (np.array([p.color for p in pts], np.float32).reshape(-1, 3) / 255.0).astype(np.float32)
@@ -360,14 +396,16 @@ def _posed_reconstruction(pycolmap, db_path: Path, names: list[str], cameras: li
         for im in db.read_all_images():
             cam = cameras[names.index(im.name)]
             K = cam.K
-            camera = pycolmap.Camera.create_from_model_name(im.camera_id, "PINHOLE", float(K[0, 0]),
-                                                            cam.width, cam.height)
+            camera = pycolmap.Camera.create_from_model_name(
+                im.camera_id, "PINHOLE", float(K[0, 0]), cam.width, cam.height
+            )
             camera.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
             db.update_camera(camera)
             rec.add_camera_with_trivial_rig(camera)
             pose = pycolmap.Rigid3d(pycolmap.Rotation3d(cam.viewmat[:3, :3]), cam.viewmat[:3, 3])
-            rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=im.camera_id,
-                                                            image_id=im.image_id), pose)
+            rec.add_image_with_trivial_frame(
+                pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id), pose
+            )
     finally:
         db.close()
     return rec

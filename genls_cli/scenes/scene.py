@@ -23,14 +23,14 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from genls_cli.errors import GenlsError, require_dir
-from genls_cli.scenes.camera import (DIVISORS, Camera, image_size, intrinsics_from_colmap, make_camera)
+from genls_cli.scenes.camera import DIVISORS, Camera, image_size, intrinsics_from_colmap, make_camera
 
 LLFF_HOLD = 8
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG")
@@ -100,14 +100,20 @@ class Scene:
 
 # ---------------------------------------------------------------------------- dispatch
 
+
 def stderr_warning(message: str) -> None:
     """The default ``warn``: one ``genls: warning: ...`` line on stderr."""
     sys.stderr.write("genls: warning: " + " ".join(message.split()) + "\n")
     sys.stderr.flush()
 
 
-def load_scene(path: str | Path, resolution: int | None = None, images: str = "images",
-               background=(0.0, 0.0, 0.0), warn: Warn | None = None) -> Scene:
+def load_scene(
+    path: str | Path,
+    resolution: int | None = None,
+    images: str = "images",
+    background=(0.0, 0.0, 0.0),
+    warn: Warn | None = None,
+) -> Scene:
     """Load a COLMAP or transforms.json scene (see the module docstring).
 
     ``resolution``: as :func:`~genls_cli.scenes.camera.target_size`. ``background``: the colour
@@ -121,9 +127,7 @@ def load_scene(path: str | Path, resolution: int | None = None, images: str = "i
     elif (root / "transforms.json").is_file() or (root / "transforms_train.json").is_file():
         scene = load_transforms(root, resolution, background, warn)
     else:
-        raise GenlsError(
-            f"{root}: not a scene (expected sparse/0 with a COLMAP model, or transforms.json)"
-        )
+        raise GenlsError(f"{root}: not a scene (expected sparse/0 with a COLMAP model, or transforms.json)")
     if not scene.cameras:
         raise GenlsError(f"{root}: the scene has no images")
     return scene
@@ -149,15 +153,18 @@ def downscaled_folder(root: Path, images: str, resolution: int | None) -> Path |
     return None
 
 
-def downscaled_intrinsics(path: Path, K: np.ndarray, size: tuple[int, int], factor: int,
-                          exif_upright: bool) -> tuple[np.ndarray, tuple[int, int]]:
+def downscaled_intrinsics(
+    path: Path, K: np.ndarray, size: tuple[int, int], factor: int, exif_upright: bool
+) -> tuple[np.ndarray, tuple[int, int]]:
     """(K, size) of a pre-downscaled copy of a ``size`` image: scaled by the file's actual size,
     which must be the full size divided by ``factor`` (rounded either way)."""
     w, h = size
     aw, ah = image_size(path, exif_upright)
     if abs(aw - w / factor) > 1 or abs(ah - h / factor) > 1:
-        raise GenlsError(f"{path}: is {aw}x{ah}, but images_{factor} should hold the {w}x{h} images "
-                         f"divided by {factor} ({w / factor:g}x{h / factor:g})")
+        raise GenlsError(
+            f"{path}: is {aw}x{ah}, but images_{factor} should hold the {w}x{h} images "
+            f"divided by {factor} ({w / factor:g}x{h / factor:g})"
+        )
     K = np.asarray(K, np.float64).copy()
     K[0, :] *= aw / w
     K[1, :] *= ah / h
@@ -166,8 +173,15 @@ def downscaled_intrinsics(path: Path, K: np.ndarray, size: tuple[int, int], fact
 
 # ---------------------------------------------------------------------------- COLMAP
 
-def load_colmap(root: Path, sparse: Path, resolution: int | None, images: str = "images",
-                background=(0.0, 0.0, 0.0), warn: Warn = stderr_warning) -> Scene:
+
+def load_colmap(
+    root: Path,
+    sparse: Path,
+    resolution: int | None,
+    images: str = "images",
+    background=(0.0, 0.0, 0.0),
+    warn: Warn = stderr_warning,
+) -> Scene:
     from genls_cli.signals import import_pycolmap
 
     pycolmap = import_pycolmap()
@@ -210,17 +224,22 @@ def load_colmap(root: Path, sparse: Path, resolution: int | None, images: str = 
             K, size = downscaled_intrinsics(path, K, size, resolution, exif_upright=False)
             res = 1
         # COLMAP reads the stored pixel grid and ignores EXIF orientation: so does genls.
-        cameras.append(make_camera(name, path, viewmat, K, size, dist, res, background, fisheye,
-                                   exif_upright=False))
+        cameras.append(make_camera(name, path, viewmat, K, size, dist, res, background, fisheye, exif_upright=False))
     folder = small_dir or image_dir
-    unlisted = sum(1 for p in folder.rglob("*") if p.suffix in IMAGE_EXTS and p.is_file()
-                   and p.relative_to(folder).as_posix() not in listed)
+    unlisted = sum(
+        1
+        for p in folder.rglob("*")
+        if p.suffix in IMAGE_EXTS and p.is_file() and p.relative_to(folder).as_posix() not in listed
+    )
     if missing:
         if not cameras:
-            raise GenlsError(f"{sparse}: none of the {len(posed)} images of the model is in "
-                             f"{folder} (first: {missing[0]})")
-        msg = (f"{sparse}: {len(missing)} of the {len(posed)} images of the model are not in {folder} "
-               f"and are skipped ({_first_names(missing)})")
+            raise GenlsError(
+                f"{sparse}: none of the {len(posed)} images of the model is in {folder} (first: {missing[0]})"
+            )
+        msg = (
+            f"{sparse}: {len(missing)} of the {len(posed)} images of the model are not in {folder} "
+            f"and are skipped ({_first_names(missing)})"
+        )
         if unlisted:
             msg += f"; {unlisted} image files in {folder.name}/ are not in the model and are ignored"
         warn(msg)
@@ -232,8 +251,15 @@ def load_colmap(root: Path, sparse: Path, resolution: int | None, images: str = 
         xyz, rgb = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
     if not np.all(np.isfinite(xyz)):
         raise GenlsError(f"{sparse}: points3D holds coordinates that are not finite")
-    info = {"format": "colmap", "model": str(sparse), "images_dir": str(folder), "images_listed": len(posed),
-            "images_missing": len(missing), "images_not_in_model": unlisted, "cameras": len(rec.cameras)}
+    info = {
+        "format": "colmap",
+        "model": str(sparse),
+        "images_dir": str(folder),
+        "images_listed": len(posed),
+        "images_missing": len(missing),
+        "images_not_in_model": unlisted,
+        "cameras": len(rec.cameras),
+    }
     return Scene(root, cameras, xyz, rgb, kind="colmap", info=info)
 
 
@@ -266,10 +292,12 @@ def rigid_matrix(value, what: str) -> np.ndarray:
     if m.shape == (3, 4):
         m = np.vstack([m, [0, 0, 0, 1]])
     R = m[:3, :3]
-    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R.T @ R, np.eye(3), atol=1e-3) \
-            or np.linalg.det(R) < 0:
-        raise GenlsError(f"{what} is not a rigid camera pose (rotation part not orthonormal, or last row "
-                         "not 0 0 0 1)")
+    if (
+        not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6)
+        or not np.allclose(R.T @ R, np.eye(3), atol=1e-3)
+        or np.linalg.det(R) < 0
+    ):
+        raise GenlsError(f"{what} is not a rigid camera pose (rotation part not orthonormal, or last row not 0 0 0 1)")
     return m
 
 
@@ -354,13 +382,16 @@ def _aabb(doc: dict, fpath: Path) -> tuple[np.ndarray, np.ndarray] | None:
     except (TypeError, ValueError):
         a = np.zeros(0)
     if a.shape != (2, 3) or not np.all(np.isfinite(a)) or np.any(a[0] > a[1]):
-        raise GenlsError(f"{fpath}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] (2x3 finite numbers, "
-                         f"min <= max), got {json.dumps(doc['aabb'])[:80]}")
+        raise GenlsError(
+            f"{fpath}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] (2x3 finite numbers, "
+            f"min <= max), got {json.dumps(doc['aabb'])[:80]}"
+        )
     return a[0], a[1]
 
 
-def load_transforms(root: Path, resolution: int | None, background=(0.0, 0.0, 0.0),
-                    warn: Warn = stderr_warning) -> Scene:
+def load_transforms(
+    root: Path, resolution: int | None, background=(0.0, 0.0, 0.0), warn: Warn = stderr_warning
+) -> Scene:
     files = [root / "transforms.json"]
     test_names: set[str] | None = None
     if not files[0].is_file():  # Blender: its own train/test split (val is not used, as in 3DGS)
@@ -424,8 +455,7 @@ def load_transforms(root: Path, resolution: int | None, background=(0.0, 0.0, 0.
     if missing:
         if not cameras:
             raise GenlsError(f"{where}: none of its {total} frames has an image file (first: {missing[0]})")
-        warn(f"{where}: {len(missing)} of {total} frames have no image file and are skipped "
-             f"({_first_names(missing)})")
+        warn(f"{where}: {len(missing)} of {total} frames have no image file and are skipped ({_first_names(missing)})")
     info.update(frames_listed=total, frames_missing=len(missing))
 
     points = np.zeros((0, 3), np.float32)

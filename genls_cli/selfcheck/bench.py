@@ -9,8 +9,8 @@ and how far the two images are apart.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 
@@ -86,7 +86,7 @@ def time_impl(impl: Impl, scene, viewmat, K, width, height, reps: int, budget_s:
         base = torch.cuda.memory_allocated()
         fwd_bwd()
         torch.cuda.synchronize()
-        row["peak_mb"] = round((torch.cuda.max_memory_allocated() - base) / 2 ** 20, 1)
+        row["peak_mb"] = round((torch.cuda.max_memory_allocated() - base) / 2**20, 1)
     for k in ("fwd_ms", "fwd_bwd_ms"):
         row[k] = round(row[k], 3)
     return row, image, alpha  # the inputs and gradients are freed with this frame
@@ -99,16 +99,26 @@ def agreement(a_img, a_alpha, b_img, b_alpha, tol: float) -> dict:
     """How far two renderings are apart; ``agree`` as defined by AGREE_FRACTION."""
     d = (a_img - b_img).abs()
     within = float((d.amax(-1) <= tol).float().mean())
-    return {"image_max_abs_diff": float(d.max()), "alpha_max_abs_diff": float((a_alpha - b_alpha).abs().max()),
-            "tolerance": tol, "pixels_within_tolerance": within, "agree": within >= AGREE_FRACTION}
+    return {
+        "image_max_abs_diff": float(d.max()),
+        "alpha_max_abs_diff": float((a_alpha - b_alpha).abs().max()),
+        "tolerance": tol,
+        "pixels_within_tolerance": within,
+        "agree": within >= AGREE_FRACTION,
+    }
 
 
-def run_case(case: Case, genls: Impl, baseline: Impl | None, baseline_skip: str | None, reps: int,
-             budget_s: float, tol: float) -> dict:
+def run_case(
+    case: Case, genls: Impl, baseline: Impl | None, baseline_skip: str | None, reps: int, budget_s: float, tol: float
+) -> dict:
     """One row: genls and (unless skipped, with the reason) the baseline on the same scene."""
     scene, viewmat, K, width, height = case.build()
-    row = {"case": case.name, "channels": case.channels, "gaussians": int(scene[0].shape[0]),
-           "size": f"{width}x{height}"}
+    row = {
+        "case": case.name,
+        "channels": case.channels,
+        "gaussians": int(scene[0].shape[0]),
+        "size": f"{width}x{height}",
+    }
     timing, img, alpha = time_impl(genls, scene, viewmat, K, width, height, reps, budget_s)
     _release(genls)
     row["genls"] = {"impl": genls.name, "device": genls.device, **timing}
@@ -132,17 +142,23 @@ def _release(impl: Impl) -> None:
 
 def table(rows: list[dict]) -> str:
     """The rows as a fixed-width text table (ratio = genls time / baseline time)."""
-    head = (f"{'case':<8}{'C':>4}{'N':>9}{'size':>11}  {'genls':<12}{'fwd ms':>9}{'f+b ms':>9}{'peak MB':>9}"
-            f"  {'baseline':<14}{'fwd ms':>9}{'f+b ms':>9}{'peak MB':>9}{'ratio f':>9}{'ratio f+b':>10}{'max|d|':>9}")
+    head = (
+        f"{'case':<8}{'C':>4}{'N':>9}{'size':>11}  {'genls':<12}{'fwd ms':>9}{'f+b ms':>9}{'peak MB':>9}"
+        f"  {'baseline':<14}{'fwd ms':>9}{'f+b ms':>9}{'peak MB':>9}{'ratio f':>9}{'ratio f+b':>10}{'max|d|':>9}"
+    )
     lines = [head]
     mb = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
     for r in rows:
         g, b = r["genls"], r["baseline"]
-        left = (f"{r['case']:<8}{r['channels']:>4}{r['gaussians']:>9}{r['size']:>11}  {g['impl']:<12}"
-                f"{g['fwd_ms']:>9.2f}{g['fwd_bwd_ms']:>9.2f}{mb(g['peak_mb']):>9}")
+        left = (
+            f"{r['case']:<8}{r['channels']:>4}{r['gaussians']:>9}{r['size']:>11}  {g['impl']:<12}"
+            f"{g['fwd_ms']:>9.2f}{g['fwd_bwd_ms']:>9.2f}{mb(g['peak_mb']):>9}"
+        )
         if "skipped" in b:
             lines.append(f"{left}  skipped: {b['skipped']}")
             continue
-        lines.append(f"{left}  {b['impl']:<14}{b['fwd_ms']:>9.2f}{b['fwd_bwd_ms']:>9.2f}{mb(b['peak_mb']):>9}"
-                     f"{r['ratio_fwd']:>9.3g}{r['ratio_fwd_bwd']:>10.3g}{r['agreement']['image_max_abs_diff']:>9.1e}")
+        lines.append(
+            f"{left}  {b['impl']:<14}{b['fwd_ms']:>9.2f}{b['fwd_bwd_ms']:>9.2f}{mb(b['peak_mb']):>9}"
+            f"{r['ratio_fwd']:>9.3g}{r['ratio_fwd_bwd']:>10.3g}{r['agreement']['image_max_abs_diff']:>9.1e}"
+        )
     return "\n".join(lines)

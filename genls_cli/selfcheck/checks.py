@@ -55,8 +55,9 @@ class Kernels:
 
     def render(self, scene, viewmat, K, width, height, background=None, antialias=False):
         if self.via_rasterize:
-            return rasterize(*scene, viewmat, K, width, height, background=background, backend="cuda",
-                             antialias=antialias)
+            return rasterize(
+                *scene, viewmat, K, width, height, background=background, backend="cuda", antialias=antialias
+            )
         m2d, con, dep, rad, op = kernels.project(self.mod, *scene[:4], viewmat, K, width, height, antialias)
         image, alpha = kernels.rasterize_pixels(self.mod, m2d, con, op, scene[4], background, rad, dep, width, height)
         return image, alpha, rad
@@ -73,8 +74,7 @@ def render_and_grads(render, scene, viewmat, K, width, height, device, backgroun
     w_alpha = torch.randn(alpha.shape, generator=g).to(device)
     ((image * w_img).sum() + (alpha * w_alpha).sum()).backward()
     grads = [t.grad for t in ins] + ([bg.grad] if bg is not None else [])
-    return (image.detach().cpu(), alpha.detach().cpu(), radii.cpu(),
-            [None if t is None else t.cpu() for t in grads])
+    return (image.detach().cpu(), alpha.detach().cpu(), radii.cpu(), [None if t is None else t.cpu() for t in grads])
 
 
 def torch_render(ins, viewmat, K, width, height, bg, antialias):
@@ -93,8 +93,10 @@ def check_stagewise(kern: Kernels, cpu, scene, viewmat, K, width, height, backgr
     notes = []
     # projection: the same header and rounding as the CPU kernel (logf aside: it only sets radii)
     p_cpu = cpu.project_forward(means, quats, scales, opac, viewmat, K, width, height, False)
-    p_mod = [t.cpu() for t in kern.mod.project_forward(*map(on, (means, quats, scales, opac, viewmat, K)),
-                                                      width, height, False)]
+    p_mod = [
+        t.cpu()
+        for t in kern.mod.project_forward(*map(on, (means, quats, scales, opac, viewmat, K)), width, height, False)
+    ]
     same_radii = (p_mod[3] == p_cpu[3]).all(1).float().mean().item()
     assert same_radii > 0.9999, f"radii agree for only {same_radii:.5f} of the Gaussians"
     vis = (p_cpu[3] > 0).all(1) & (p_mod[3] == p_cpu[3]).all(1)
@@ -116,8 +118,12 @@ def check_stagewise(kern: Kernels, cpu, scene, viewmat, K, width, height, backgr
     # compositing from identical inputs: identical decisions
     bgk = background if background is not None else feats.new_zeros(0)
     f_cpu = cpu.rasterize_forward(m2d, con, op, feats, bgk, rad, b_cpu[0], b_cpu[1], width, height)
-    f_mod = [t.cpu() for t in kern.mod.rasterize_forward(*map(on, (m2d, con, op, feats, bgk, rad, b_cpu[0], b_cpu[1])),
-                                                        width, height)]
+    f_mod = [
+        t.cpu()
+        for t in kern.mod.rasterize_forward(
+            *map(on, (m2d, con, op, feats, bgk, rad, b_cpu[0], b_cpu[1])), width, height
+        )
+    ]
     assert torch.equal(f_mod[2], f_cpu[2]), f"last differs at {(f_mod[2] != f_cpu[2]).sum().item()} pixels"
     assert torch.equal(f_mod[1], f_cpu[1]), f"t_final differs at {(f_mod[1] != f_cpu[1]).sum().item()} pixels"
     d_img = (f_mod[0] - f_cpu[0]).abs().max().item()
@@ -128,15 +134,20 @@ def check_stagewise(kern: Kernels, cpu, scene, viewmat, K, width, height, backgr
     a = [t.clone().requires_grad_(True) for t in (m2d, con, op, feats)]
     b = [on(t).requires_grad_(True) for t in (m2d, con, op, feats)]
     img_t, alpha_t = torch_backend.rasterize_pixels(*a, background, rad, dep, width, height)
-    img_m, alpha_m = kernels.rasterize_pixels(kern.mod, *b, None if background is None else on(background), on(rad),
-                                              on(dep), width, height)
-    d_ref = max((img_t - img_m.detach().cpu()).abs().max().item(), (alpha_t - alpha_m.detach().cpu()).abs().max().item())
+    img_m, alpha_m = kernels.rasterize_pixels(
+        kern.mod, *b, None if background is None else on(background), on(rad), on(dep), width, height
+    )
+    d_ref = max(
+        (img_t - img_m.detach().cpu()).abs().max().item(), (alpha_t - alpha_m.detach().cpu()).abs().max().item()
+    )
     assert d_ref < 1e-5, f"image/alpha differ from the torch reference by {d_ref:.2e}"
     g = torch.Generator().manual_seed(3)
     w_img, w_alpha = torch.randn(img_t.shape, generator=g), torch.randn(alpha_t.shape, generator=g)
     ((img_t * w_img).sum() + (alpha_t * w_alpha).sum()).backward()
     ((img_m * w_img.to(dev)).sum() + (alpha_m * w_alpha.to(dev)).sum()).backward()
-    worst = assert_grads([t.grad for t in a], [t.grad.cpu() for t in b], ["v_means2d", "v_conics", "v_opac", "v_features"])
+    worst = assert_grads(
+        [t.grad for t in a], [t.grad.cpu() for t in b], ["v_means2d", "v_conics", "v_opac", "v_features"]
+    )
     notes.append(f"vs torch img {d_ref:.0e} grads {worst:.0e}")
     return "; ".join(notes)
 
@@ -164,16 +175,24 @@ def kern_render(kern: Kernels):
 
 def check_hand_pixels(kern: Kernels):
     """Gaussians centred on one pixel centre, alpha = opacity there: clamp, stop and skip rules by hand."""
-    cases = {"clamp": ([1.0], [[1.0, 0.0]]), "stop": ([0.99, 0.99, 0.5], [[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]),
-             "skip": ([0.6, 0.0038, 0.5], [[0.2, 0.4], [50.0, 50.0], [1.0, 0.0]])}
+    cases = {
+        "clamp": ([1.0], [[1.0, 0.0]]),
+        "stop": ([0.99, 0.99, 0.5], [[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]),
+        "skip": ([0.6, 0.0038, 0.5], [[0.2, 0.4], [50.0, 50.0], [1.0, 0.0]]),
+    }
     bg = torch.tensor([0.25, 0.75])
     for name, (opac, cols) in cases.items():
         n = len(opac)
         K = torch.tensor([[10.0, 0, 1.5], [0, 10.0, 1.5], [0, 0, 1]])
         depth = torch.arange(1, n + 1, dtype=torch.float32) * 2.0
         means = torch.stack([torch.zeros(n), torch.zeros(n), depth], 1)
-        scene = [means, torch.tensor([[1.0, 0, 0, 0]] * n), torch.full((n, 3), 0.05) * depth[:, None],
-                 torch.tensor(opac), torch.tensor(cols)]
+        scene = [
+            means,
+            torch.tensor([[1.0, 0, 0, 0]] * n),
+            torch.full((n, 3), 0.05) * depth[:, None],
+            torch.tensor(opac),
+            torch.tensor(cols),
+        ]
         image, alpha, _, _ = render_and_grads(kern_render(kern), scene, torch.eye(4), K, 3, 3, kern.device, bg)
         T, out = 1.0, np.zeros(2)
         for a, c in zip(opac, cols):
@@ -217,8 +236,14 @@ def check_bad_inputs(kern: Kernels):
     else:
         raise AssertionError("host tensors were accepted")
     try:
-        rasterize(*[t.cuda().double() for t in (means, quats, scales, opac, feats)], viewmat.cuda(), K.cuda(), 10, 10,
-                  backend="cuda")
+        rasterize(
+            *[t.cuda().double() for t in (means, quats, scales, opac, feats)],
+            viewmat.cuda(),
+            K.cuda(),
+            10,
+            10,
+            backend="cuda",
+        )
     except ValueError as e:
         assert "float32" in str(e), str(e)
     else:
@@ -246,12 +271,16 @@ def check_scene_stagewise(kern: Kernels, scene, viewmat, K, width, height):
     w = torch.rand(img_t.shape, generator=torch.Generator().manual_seed(3))
     (img_t * w).sum().backward()
     (img_m * w.to(dev)).sum().backward()
-    worst = assert_grads([t.grad for t in a], [t.grad.cpu() for t in b], ["v_means2d", "v_conics", "v_opac", "v_features"])
+    worst = assert_grads(
+        [t.grad for t in a], [t.grad.cpu() for t in b], ["v_means2d", "v_conics", "v_opac", "v_features"]
+    )
     r_cpu = render_and_grads(cpu_render, scene, viewmat, K, width, height, "cpu")
     r_mod = render_and_grads(kern_render(kern), scene, viewmat, K, width, height, dev)
     diff = (r_cpu[0] - r_mod[0]).abs()
     frac = (diff < 1e-5).float().mean().item()
-    assert frac > 0.999 and diff.max().item() < 0.05, f"end to end: {frac:.5f} of pixels within 1e-5, max {diff.max():.2e}"
+    assert frac > 0.999 and diff.max().item() < 0.05, (
+        f"end to end: {frac:.5f} of pixels within 1e-5, max {diff.max():.2e}"
+    )
     rels = [((x - y).norm() / x.norm()).item() for x, y in zip(r_cpu[3], r_mod[3])]
     assert max(rels) < 1e-3, f"end-to-end gradients differ from the CPU kernel's: {rels}"
     return f"{width}x{height} radii {same:.5f}; stage img {d:.0e} grads {worst:.0e}; e2e vs cpu {frac:.5f} px, grads {max(rels):.0e}"

@@ -65,19 +65,34 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--json", type=Path, help="write the results as JSON here")
     ap.add_argument("--skip-bench", action="store_true", help="checks only, no timings")
     ap.add_argument("--no-gsplat", action="store_true", help="do not build or compare gsplat even if installed")
-    ap.add_argument("--reps", type=int, default=None, help="timed runs per measurement (default 10 on a GPU, 3 on the CPU)")
-    ap.add_argument("--budget", type=float, default=None, help="seconds at most per measurement (default 5 GPU, 20 CPU)")
+    ap.add_argument(
+        "--reps", type=int, default=None, help="timed runs per measurement (default 10 on a GPU, 3 on the CPU)"
+    )
+    ap.add_argument(
+        "--budget", type=float, default=None, help="seconds at most per measurement (default 5 GPU, 20 CPU)"
+    )
     ap.add_argument("--garden-channels", default="3,16,48", help="channel counts of the garden rows (default 3,16,48)")
-    ap.add_argument("--garden-scale", type=float, default=None,
-                    help="garden image scale (default 1 = 648x420 on a GPU, 0.25 on the CPU)")
+    ap.add_argument(
+        "--garden-scale",
+        type=float,
+        default=None,
+        help="garden image scale (default 1 = 648x420 on a GPU, 0.25 on the CPU)",
+    )
     ap.add_argument("--garden-points", type=int, default=GARDEN_POINTS, help="points of the generated garden")
-    ap.add_argument("--garden-npz", type=Path,
-                    help="gsplat's garden asset (.npz: means3d, viewmats, Ks, width, height): its points, not generated ones")
+    ap.add_argument(
+        "--garden-npz",
+        type=Path,
+        help="gsplat's garden asset (.npz: means3d, viewmats, Ks, width, height): its points, not generated ones",
+    )
     ap.add_argument("--random-channels", default="3,48", help="channel counts of the random rows (default 3,48)")
     ap.add_argument("--random-gaussians", type=int, default=None, help="default 1,000,000 on a GPU, 20,000 on the CPU")
     ap.add_argument("--random-size", default=None, help="WxH of the random rows (default 1920x1080 GPU, 320x180 CPU)")
-    ap.add_argument("--gsplat-build-timeout", type=float, default=420.0,
-                    help="seconds to wait for gsplat's first compile (default 420)")
+    ap.add_argument(
+        "--gsplat-build-timeout",
+        type=float,
+        default=420.0,
+        help="seconds to wait for gsplat's first compile (default 420)",
+    )
     args = ap.parse_args(argv)
     try:
         args.garden_channels = [int(c) for c in args.garden_channels.split(",") if c]
@@ -99,16 +114,25 @@ def environment(run: Run) -> None:
     if run.gpu and "TORCH_CUDA_ARCH_LIST" not in os.environ:
         os.environ["TORCH_CUDA_ARCH_LIST"] = "%d.%d" % torch.cuda.get_device_capability()
     torch.backends.cuda.matmul.allow_tf32 = False  # the torch reference on the GPU stays float32
-    run.env = {"python": platform.python_version(), "torch": torch.__version__, "torch_cuda": torch.version.cuda,
-               "host": platform.node(), "cpus": os.cpu_count(), "gpu": torch.cuda.get_device_name() if run.gpu else None,
-               "capability": "%d.%d" % torch.cuda.get_device_capability() if run.gpu else None,
-               "arch_list": os.environ.get("TORCH_CUDA_ARCH_LIST"), "gsplat": gsplat_compare.gsplat_version()}
+    run.env = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_cuda": torch.version.cuda,
+        "host": platform.node(),
+        "cpus": os.cpu_count(),
+        "gpu": torch.cuda.get_device_name() if run.gpu else None,
+        "capability": "%d.%d" % torch.cuda.get_device_capability() if run.gpu else None,
+        "arch_list": os.environ.get("TORCH_CUDA_ARCH_LIST"),
+        "gsplat": gsplat_compare.gsplat_version(),
+    }
     if not run.gpu:
         run.gpu_skip = "no CUDA device (torch.cuda.is_available() is False)"
     elif torch.version.cuda is None or not build.nvcc_available():
         run.gpu_skip = "needs nvcc and a CUDA build of torch"
-    log(f"genls self-check: torch {run.env['torch']} (CUDA {run.env['torch_cuda']}), {run.env['cpus']} CPUs, "
-        f"GPU: {run.env['gpu'] or 'none'}, gsplat: {run.env['gsplat'] or 'not installed'}")
+    log(
+        f"genls self-check: torch {run.env['torch']} (CUDA {run.env['torch_cuda']}), {run.env['cpus']} CPUs, "
+        f"GPU: {run.env['gpu'] or 'none'}, gsplat: {run.env['gsplat'] or 'not installed'}"
+    )
 
 
 def start_gsplat_build(run: Run) -> None:
@@ -132,8 +156,9 @@ def _start_cpu_build() -> subprocess.Popen:
     builds the CUDA kernel; both are cached."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     code = "from genls_cli.ops.build import load_cpu_kernels; load_cpu_kernels(required=True)"
-    return subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def build_kernels(run: Run) -> None:
@@ -170,12 +195,25 @@ def check_cuda(run: Run) -> None:
         why = run.gpu_skip or "the CUDA or the CPU kernel did not build"
         run.report.add("cuda checks", "SKIP", why)
         return
-    run_cuda_checks(run.report, checks.Kernels(run.cuda_mod, "cuda", True), run.cpu_mod,
-                    garden_channels=run.args.garden_channels, garden=lambda c: garden_scene(run.args, c, 0.25))
+    run_cuda_checks(
+        run.report,
+        checks.Kernels(run.cuda_mod, "cuda", True),
+        run.cpu_mod,
+        garden_channels=run.args.garden_channels,
+        garden=lambda c: garden_scene(run.args, c, 0.25),
+    )
 
 
-def run_cuda_checks(report: Report, kern: checks.Kernels, cpu, channels=CHECK_CHANNELS, sizes=CHECK_SIZES,
-                    backgrounds=(True, False), garden_channels=(), garden=None) -> None:
+def run_cuda_checks(
+    report: Report,
+    kern: checks.Kernels,
+    cpu,
+    channels=CHECK_CHANNELS,
+    sizes=CHECK_SIZES,
+    backgrounds=(True, False),
+    garden_channels=(),
+    garden=None,
+) -> None:
     """Every agreement check of ``kern`` (the test suite runs this on its host build of the CUDA
     sources, with fewer cases)."""
     for c in channels:
@@ -189,8 +227,18 @@ def run_cuda_checks(report: Report, kern: checks.Kernels, cpu, channels=CHECK_CH
                 report.check(f"end-to-end {tag}", checks.check_end_to_end, kern, scene, viewmat, K, *size, bg)
     for aa in (False, True):
         viewmat, K = camera(48, 40)
-        report.check(f"end-to-end antialias={aa} C=4 48x40", checks.check_end_to_end, kern,
-                     random_scene(n=120, channels=4, seed=7), viewmat, K, 48, 40, None, aa)
+        report.check(
+            f"end-to-end antialias={aa} C=4 48x40",
+            checks.check_end_to_end,
+            kern,
+            random_scene(n=120, channels=4, seed=7),
+            viewmat,
+            K,
+            48,
+            40,
+            None,
+            aa,
+        )
     report.check("hand-computed pixels", checks.check_hand_pixels, kern)
     report.check("empty view, zero Gaussians", checks.check_empty, kern)
     report.check("bad inputs", checks.check_bad_inputs, kern)
@@ -204,18 +252,33 @@ def check_cpu(run: Run) -> None:
     if run.cpu_mod is not None:
         for c, size in ((3, (67, 45)), (48, (17, 9))):
             viewmat, K = camera(*size)
-            run.report.check(f"cpu vs torch end-to-end C={c} {size[0]}x{size[1]}", checks.check_cpu_vs_torch,
-                             random_scene(channels=c, seed=c), viewmat, K, *size, torch.linspace(0.1, 0.9, c))
+            run.report.check(
+                f"cpu vs torch end-to-end C={c} {size[0]}x{size[1]}",
+                checks.check_cpu_vs_torch,
+                random_scene(channels=c, seed=c),
+                viewmat,
+                K,
+                *size,
+                torch.linspace(0.1, 0.9, c),
+            )
     else:
         run.report.add("cpu vs torch", "SKIP", "the CPU kernel did not build")
     if run.env["gsplat"] is None:
         run.report.add("gsplat torch projection", "SKIP", gsplat_compare.INSTALL_HINT)
         return
     viewmat, K = camera(67, 45)
-    run.report.check("gsplat torch projection, random C=3 67x45", checks.check_gsplat_projection,
-                     random_scene(n=500, seed=3), viewmat, K, 67, 45)
-    run.report.check("gsplat torch projection, garden 1/4", lambda: checks.check_gsplat_projection(
-        *garden_scene(run.args, 3, 0.25)))
+    run.report.check(
+        "gsplat torch projection, random C=3 67x45",
+        checks.check_gsplat_projection,
+        random_scene(n=500, seed=3),
+        viewmat,
+        K,
+        67,
+        45,
+    )
+    run.report.check(
+        "gsplat torch projection, garden 1/4", lambda: checks.check_gsplat_projection(*garden_scene(run.args, 3, 0.25))
+    )
 
 
 def garden_scene(args, channels: int, scale: float):
@@ -235,15 +298,20 @@ def wait_for_gsplat(run: Run) -> None:
     except subprocess.TimeoutExpired:
         run.gsplat_proc.kill()
         run.gsplat_proc.communicate()
-        run.gsplat_skip = f"gsplat's build did not finish in {run.args.gsplat_build_timeout:.0f} s (--gsplat-build-timeout)"
+        run.gsplat_skip = (
+            f"gsplat's build did not finish in {run.args.gsplat_build_timeout:.0f} s (--gsplat-build-timeout)"
+        )
     else:
         if run.gsplat_proc.returncode != 0:
             run.gsplat_skip = "gsplat's build failed: " + out.strip()[-300:]
     run.builds["gsplat_s"] = round(time.perf_counter() - run.gsplat_t0, 1)
     run.builds["gsplat_wait_s"] = round(time.perf_counter() - t0, 1)
-    run.report.add("build gsplat", "SKIP" if run.gsplat_skip else "PASS",
-                   run.gsplat_skip or f"{run.builds['gsplat_s']} s after start (0 when cached), "
-                                      f"{run.builds['gsplat_wait_s']} s of it waited for")
+    run.report.add(
+        "build gsplat",
+        "SKIP" if run.gsplat_skip else "PASS",
+        run.gsplat_skip
+        or f"{run.builds['gsplat_s']} s after start (0 when cached), {run.builds['gsplat_wait_s']} s of it waited for",
+    )
 
 
 def benchmark(run: Run) -> None:
@@ -274,17 +342,22 @@ def benchmark(run: Run) -> None:
         genls = bench.genls_impl("cpu", "cpu")
         baseline, skip, tol = bench.genls_impl("torch", "cpu"), None, 1e-5
         run.report.add("gsplat comparison", "SKIP", run.gsplat_skip)
-    log(f"benchmark: {genls.name} beside {baseline.name if baseline else 'nothing (' + skip + ')'}, "
-        f"{reps} runs each ...")
+    log(
+        f"benchmark: {genls.name} beside {baseline.name if baseline else 'nothing (' + skip + ')'}, "
+        f"{reps} runs each ..."
+    )
     for case in cases:
+
         def one(case=case):
             row = bench.run_case(case, genls, baseline, skip, reps, budget, tol)
             run.bench_rows.append(row)
             g = row["genls"]
             detail = f"{row['size']} {g['impl']} fwd {g['fwd_ms']:.2f} ms, fwd+bwd {g['fwd_bwd_ms']:.2f} ms"
             if "ratio_fwd" in row:
-                detail += (f"; x{row['ratio_fwd']:.3g} / x{row['ratio_fwd_bwd']:.3g} of {row['baseline']['impl']}, "
-                           f"max|d| {row['agreement']['image_max_abs_diff']:.1e}")
+                detail += (
+                    f"; x{row['ratio_fwd']:.3g} / x{row['ratio_fwd_bwd']:.3g} of {row['baseline']['impl']}, "
+                    f"max|d| {row['agreement']['image_max_abs_diff']:.1e}"
+                )
             return detail
 
         if run.report.check(f"bench {case.name} C={case.channels}", one) and "agreement" in run.bench_rows[-1]:
@@ -293,32 +366,46 @@ def benchmark(run: Run) -> None:
 
 def _agrees(row: dict) -> str:
     a = row["agreement"]
-    detail = (f"{a['pixels_within_tolerance']:.6f} of pixels within {a['tolerance']:g} of {row['baseline']['impl']}, "
-              f"max |d| {a['image_max_abs_diff']:.1e} (alpha {a['alpha_max_abs_diff']:.1e})")
+    detail = (
+        f"{a['pixels_within_tolerance']:.6f} of pixels within {a['tolerance']:g} of {row['baseline']['impl']}, "
+        f"max |d| {a['image_max_abs_diff']:.1e} (alpha {a['alpha_max_abs_diff']:.1e})"
+    )
     assert a["agree"], detail
     return detail
 
 
 def finish(run: Run, t_start: float) -> int:
     """The table on stdout, the summary, the JSON; the exit status."""
-    from genls_cli.formats.atomic import write_text_atomic
     import json
+
+    from genls_cli.formats.atomic import write_text_atomic
 
     if run.bench_rows:
         print(bench.table(run.bench_rows), flush=True)
-        print("ratio = genls time / baseline time (below 1: genls is faster); max|d| = largest image difference",
-              flush=True)
+        print(
+            "ratio = genls time / baseline time (below 1: genls is faster); max|d| = largest image difference",
+            flush=True,
+        )
     counts = run.report.counts()
     total_s = round(time.perf_counter() - t_start, 1)
-    log(f"{counts['PASS']} passed, {counts['FAIL']} failed, {counts['SKIP']} skipped in {total_s} s"
-        + (f"; GPU part skipped: {run.gpu_skip}" if run.gpu_skip else ""))
+    log(
+        f"{counts['PASS']} passed, {counts['FAIL']} failed, {counts['SKIP']} skipped in {total_s} s"
+        + (f"; GPU part skipped: {run.gpu_skip}" if run.gpu_skip else "")
+    )
     for c in run.report.failed():
         log(f"FAILED: {c['name']}: {c['detail']}")
     if run.args.json:
-        doc = {"env": run.env, "builds": run.builds, "gpu_part": "skipped: " + run.gpu_skip if run.gpu_skip else "ran",
-               "gsplat": "skipped: " + run.gsplat_skip if run.gsplat_skip else "compared",
-               "checks": run.report.checks, "bench": run.bench_rows, "summary": counts, "seconds": total_s,
-               "ok": not run.report.failed()}
+        doc = {
+            "env": run.env,
+            "builds": run.builds,
+            "gpu_part": "skipped: " + run.gpu_skip if run.gpu_skip else "ran",
+            "gsplat": "skipped: " + run.gsplat_skip if run.gsplat_skip else "compared",
+            "checks": run.report.checks,
+            "bench": run.bench_rows,
+            "summary": counts,
+            "seconds": total_s,
+            "ok": not run.report.failed(),
+        }
         write_text_atomic(run.args.json, json.dumps(doc, indent=2) + "\n")
         log(f"wrote {run.args.json}")
     return 1 if run.report.failed() else 0

@@ -42,8 +42,15 @@ def to_gsplat(scene, viewmat, K, background=None) -> dict:
     """genls inputs ([means, quats, scales, opacities, features], viewmat, K, background) as the
     tensors gsplat's API takes."""
     means, quats, scales, opacities, features = scene
-    g = {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "colors": features,
-         "viewmats": viewmat[None], "Ks": K[None]}
+    g = {
+        "means": means,
+        "quats": quats,
+        "scales": scales,
+        "opacities": opacities,
+        "colors": features,
+        "viewmats": viewmat[None],
+        "Ks": K[None],
+    }
     g["backgrounds"] = None if background is None else background[None]
     return g
 
@@ -62,15 +69,39 @@ def render(g: dict, width: int, height: int):
 
     ts = C.TILE_SIZE
     radii, means2d, depths, conics, _ = fully_fused_projection(
-        g["means"], None, g["quats"], g["scales"], g["viewmats"], g["Ks"], width, height, eps2d=C.EPS2D,
-        near_plane=C.NEAR_PLANE, far_plane=C.FAR_PLANE, radius_clip=0.0, packed=False, calc_compensations=False,
-        opacities=g["opacities"])
+        g["means"],
+        None,
+        g["quats"],
+        g["scales"],
+        g["viewmats"],
+        g["Ks"],
+        width,
+        height,
+        eps2d=C.EPS2D,
+        near_plane=C.NEAR_PLANE,
+        far_plane=C.FAR_PLANE,
+        radius_clip=0.0,
+        packed=False,
+        calc_compensations=False,
+        opacities=g["opacities"],
+    )
     tile_w, tile_h = math.ceil(width / ts), math.ceil(height / ts)
     _, isect_ids, flatten_ids = isect_tiles(means2d, radii, depths, ts, tile_w, tile_h, packed=False, n_images=1)
     offsets = isect_offset_encode(isect_ids, 1, tile_w, tile_h).reshape(1, tile_h, tile_w)
     opac = torch.broadcast_to(g["opacities"][None, :], (1, g["opacities"].shape[0]))
-    image, alpha = rasterize_to_pixels(means2d, conics, g["colors"][None], opac, width, height, ts, offsets,
-                                       flatten_ids, backgrounds=g["backgrounds"], packed=False)
+    image, alpha = rasterize_to_pixels(
+        means2d,
+        conics,
+        g["colors"][None],
+        opac,
+        width,
+        height,
+        ts,
+        offsets,
+        flatten_ids,
+        backgrounds=g["backgrounds"],
+        packed=False,
+    )
     return image[0], alpha[0], radii[0]
 
 
@@ -82,8 +113,16 @@ def torch_projection(g: dict, width: int, height: int):
 
     covars, _ = _quat_scale_to_covar_preci(g["quats"], g["scales"], compute_covar=True, compute_preci=False)
     radii, means2d, depths, conics, _ = _fully_fused_projection(
-        g["means"], covars, g["viewmats"], g["Ks"], width, height, eps2d=C.EPS2D, near_plane=C.NEAR_PLANE,
-        far_plane=C.FAR_PLANE)
+        g["means"],
+        covars,
+        g["viewmats"],
+        g["Ks"],
+        width,
+        height,
+        eps2d=C.EPS2D,
+        near_plane=C.NEAR_PLANE,
+        far_plane=C.FAR_PLANE,
+    )
     return radii[0], means2d[0], depths[0], conics[0]
 
 
@@ -91,9 +130,12 @@ def start_build(arch_list: str | None, cache_dir: str) -> subprocess.Popen:
     """Compile gsplat's CUDA extension in a second process (its first import builds it, minutes),
     so that it overlaps genls's own build and checks; ``cache_dir`` (TORCH_EXTENSIONS_DIR) keeps
     the result for a rerun."""
-    env = dict(os.environ, TORCH_EXTENSIONS_DIR=cache_dir, MAX_JOBS=os.environ.get("MAX_JOBS", str(os.cpu_count() or 4)))
+    env = dict(
+        os.environ, TORCH_EXTENSIONS_DIR=cache_dir, MAX_JOBS=os.environ.get("MAX_JOBS", str(os.cpu_count() or 4))
+    )
     if arch_list:
         env["TORCH_CUDA_ARCH_LIST"] = arch_list
     code = "from gsplat.cuda._backend import _C\nassert _C is not None, 'gsplat found no CUDA toolkit'"
-    return subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )

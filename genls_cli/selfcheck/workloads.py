@@ -45,9 +45,9 @@ def random_scene(n: int = 200, channels: int = 3, seed: int = 0, dtype=torch.flo
     if mix:
         k = n // 10
         means[:k, 2] = -torch.rand(k, generator=g) * 3 - 0.5  # behind the camera
-        scales[k:2 * k] = torch.rand(k, 3, generator=g) * 3 + 2  # huge
-        scales[2 * k:3 * k] = torch.rand(k, 3, generator=g) * 1e-3 + 1e-5  # tiny
-        means[3 * k:4 * k, 0] += 40.0  # far off-screen to the right
+        scales[k : 2 * k] = torch.rand(k, 3, generator=g) * 3 + 2  # huge
+        scales[2 * k : 3 * k] = torch.rand(k, 3, generator=g) * 1e-3 + 1e-5  # tiny
+        means[3 * k : 4 * k, 0] += 40.0  # far off-screen to the right
     quats = torch.randn(n, 4, generator=g)
     opac = torch.rand(n, generator=g) * 0.95 + 0.04
     feats = torch.randn(n, channels, generator=g)
@@ -99,7 +99,9 @@ def garden_like(channels: int = 3, scale: float = 1.0, n: int = GARDEN_POINTS, s
     ground = torch.randn(n_ground, 3, generator=g) * torch.tensor([0.9, 0.9, 0.015]) + torch.tensor([0.1, 0.0, -0.05])
     obj = torch.randn(n_object, 3, generator=g) * torch.tensor([0.35, 0.35, 0.0])
     obj[:, 2] = torch.rand(n_object, generator=g) * 0.45
-    clutter = (torch.rand(n_clutter, 3, generator=g) * 2 - 1) * torch.tensor([2.0, 2.0, 0.35]) + torch.tensor([0, 0, 0.25])
+    clutter = (torch.rand(n_clutter, 3, generator=g) * 2 - 1) * torch.tensor([2.0, 2.0, 0.35]) + torch.tensor(
+        [0, 0, 0.25]
+    )
     means = torch.cat([ground, obj, clutter]).clamp(-2.0, 2.0)
     means = means[torch.randperm(n, generator=g)]
     viewmat = look_at((-1.066, -0.332, 0.484), (0.938, 0.269, -0.220))

@@ -31,8 +31,14 @@ from genls_cli.synth.presets import PRESETS, Preset
 __all__ = ["PRESETS", "Preset", "generate", "read_manifest"]
 
 
-def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite: bool = False,
-             progress=None, format: str | None = None) -> dict:
+def generate(
+    out_dir: str | Path,
+    preset: str = "tiny",
+    seed: int = 0,
+    overwrite: bool = False,
+    progress=None,
+    format: str | None = None,
+) -> dict:
     """Write the ``preset`` scene for ``seed`` into ``out_dir``; returns the manifest (scene.json).
 
     See :func:`genls_cli.synth.writer.generate` for the files and the manifest's fields.

@@ -32,8 +32,16 @@ def intrinsics(width: int, height: int, focal_factor: float) -> np.ndarray:
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
-def orbit_views(count: int, width: int, height: int, radius: float, target, rng: np.random.Generator,
-                focal_factor: float = 1.05, elevation=(20.0, 50.0)) -> list[View]:
+def orbit_views(
+    count: int,
+    width: int,
+    height: int,
+    radius: float,
+    target,
+    rng: np.random.Generator,
+    focal_factor: float = 1.05,
+    elevation=(20.0, 50.0),
+) -> list[View]:
     """``count`` views on a spiral around ``target``, all looking at it.
 
     Azimuth steps evenly once around; elevation swings between ``elevation`` degrees (two swings

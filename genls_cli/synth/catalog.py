@@ -15,8 +15,8 @@ fruit bowl (a bowl with apples in it), toy blocks (blocks, one stacked).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -46,6 +46,7 @@ PartList = list[tuple[str | None, Shaped]]  # (part label or None for a partless
 
 # ---------------------------------------------------------------------------- surfaces
 
+
 def surface(rng: np.random.Generator, color: str, patterns=("stripes", "checker", "noise", "plain")) -> Texture:
     """A random smooth texture whose dominant colour is ``color``."""
     rgb = np.array(COLORS[color])
@@ -59,8 +60,16 @@ def surface(rng: np.random.Generator, color: str, patterns=("stripes", "checker"
         other = np.array(COLORS[str(rng.choice([c for c in ALL_COLORS if c != color]))])
     period = rng.uniform(0.12, 0.2)
     amount = rng.uniform(0.35, 0.6) if pattern != "plain" else rng.uniform(0.15, 0.3)
-    return Texture(pattern, rgb, other, amount=amount, period=period, sharpness=rng.uniform(1.5, 3.0),
-                   phase=rng.uniform(0, 2 * math.pi), waves=random_waves(rng, 2.0 * period))
+    return Texture(
+        pattern,
+        rgb,
+        other,
+        amount=amount,
+        period=period,
+        sharpness=rng.uniform(1.5, 3.0),
+        phase=rng.uniform(0, 2 * math.pi),
+        waves=random_waves(rng, 2.0 * period),
+    )
 
 
 def plain(rng: np.random.Generator, rgb) -> Texture:
@@ -69,6 +78,7 @@ def plain(rng: np.random.Generator, rgb) -> Texture:
 
 
 # ---------------------------------------------------------------------------- kinds
+
 
 def _ball(rng, color):
     r = rng.uniform(0.08, 0.12)
@@ -84,8 +94,7 @@ def _mug(rng, color):
     r, h = rng.uniform(0.075, 0.095), rng.uniform(0.15, 0.2)
     body = surface(rng, color)
     handle = Box((r + 0.02, 0.0, 0.55 * h), (0.035, 0.016, 0.3 * h))
-    return [("body", [(Frustum((0, 0, 0), h, r, r), body)]),
-            ("handle", [(handle, plain(rng, body.color))])]
+    return [("body", [(Frustum((0, 0, 0), h, r, r), body)]), ("handle", [(handle, plain(rng, body.color))])]
 
 
 def _teapot(rng, color):
@@ -94,8 +103,10 @@ def _teapot(rng, color):
     body = surface(rng, color)
     lid_tex = plain(rng, body.color + 0.35 * (1 - body.color))
     lid_z = zc + 0.8 * R
-    lid = [(Frustum((0, 0, lid_z), 0.3 * R, 0.5 * R, 0.4 * R), lid_tex),
-           (Sphere((0, 0, lid_z + 0.38 * R), 0.14 * R), lid_tex)]
+    lid = [
+        (Frustum((0, 0, lid_z), 0.3 * R, 0.5 * R, 0.4 * R), lid_tex),
+        (Sphere((0, 0, lid_z + 0.38 * R), 0.14 * R), lid_tex),
+    ]
     spout = [(Box((1.05 * R, 0, zc + 0.1 * R), (0.38 * R, 0.1 * R, 0.1 * R)), plain(rng, body.color))]
     handle = [(Box((-1.02 * R, 0, zc + 0.1 * R), (0.22 * R, 0.07 * R, 0.32 * R)), plain(rng, 0.6 * body.color))]
     return [("body", [(Sphere((0, 0, zc), R), body)]), ("lid", lid), ("spout", spout), ("handle", handle)]
@@ -118,9 +129,11 @@ def _lamp(rng, color):
     base = Frustum((0, 0, 0), 0.03, 0.1, 0.085)
     pole = Frustum((0, 0, 0.03), pole_h, 0.02, 0.02)
     shade = Frustum((0, 0, 0.03 + pole_h - 0.06), 0.12, rng.uniform(0.12, 0.14), 0.07)
-    return [("base", [(base, plain(rng, body.color))]),
-            ("pole", [(pole, plain(rng, COLORS["grey"]))]),
-            ("shade", [(shade, body)])]
+    return [
+        ("base", [(base, plain(rng, body.color))]),
+        ("pole", [(pole, plain(rng, COLORS["grey"]))]),
+        ("shade", [(shade, body)]),
+    ]
 
 
 def _vase(rng, color):
@@ -139,9 +152,11 @@ def _bottle(rng, color):
     neck = Frustum((0, 0, hb), 0.07, r, 0.4 * r)
     cap_color = COLORS[str(rng.choice(["white", "grey", "red", "blue"]))]
     cap = Frustum((0, 0, hb + 0.065), 0.035, 0.45 * r, 0.45 * r)
-    return [("body", [(Frustum((0, 0, 0), hb, r, r), body)]),
-            ("neck", [(neck, plain(rng, body.color))]),
-            ("cap", [(cap, plain(rng, cap_color))])]
+    return [
+        ("body", [(Frustum((0, 0, 0), hb, r, r), body)]),
+        ("neck", [(neck, plain(rng, body.color))]),
+        ("cap", [(cap, plain(rng, cap_color))]),
+    ]
 
 
 def _plant(rng, color):
@@ -149,10 +164,11 @@ def _plant(rng, color):
     r_top = rng.uniform(0.085, 0.095)
     leaves_r = rng.uniform(0.1, 0.12)
     green = np.array(COLORS["green"]) * rng.uniform(0.7, 1.0)
-    leaves = Texture("noise", green, 0.6 * green, amount=0.6, period=0.12, sharpness=2.0,
-                     waves=random_waves(rng, 0.15))
-    return [("pot", [(Frustum((0, 0, 0), h, 0.07, r_top), surface(rng, color))]),
-            ("leaves", [(Sphere((0, 0, h + 0.8 * leaves_r), leaves_r), leaves)])]
+    leaves = Texture("noise", green, 0.6 * green, amount=0.6, period=0.12, sharpness=2.0, waves=random_waves(rng, 0.15))
+    return [
+        ("pot", [(Frustum((0, 0, 0), h, 0.07, r_top), surface(rng, color))]),
+        ("leaves", [(Sphere((0, 0, h + 0.8 * leaves_r), leaves_r), leaves)]),
+    ]
 
 
 def _can(rng, color):
@@ -189,14 +205,20 @@ KINDS: dict[str, Kind] = {
     "vase": Kind("vase", _vase),
     "bowl": Kind("bowl", _bowl),
     "bottle": Kind("bottle", _bottle, ("green", "blue", "brown", "teal", "white", "red"), parts=True),
-    "plant": Kind("potted plant", _plant, ("red", "orange", "brown", "white", "blue", "grey", "teal"), parts=True,
-                  part_noun="plant"),
+    "plant": Kind(
+        "potted plant",
+        _plant,
+        ("red", "orange", "brown", "white", "blue", "grey", "teal"),
+        parts=True,
+        part_noun="plant",
+    ),
     "can": Kind("soda can", _can),
     "apple": Kind("apple", _apple, ("red", "green", "yellow")),
 }
 
 
 # ---------------------------------------------------------------------------- pieces and groups
+
 
 @dataclass
 class Piece:
@@ -206,9 +228,10 @@ class Piece:
     color: str
     parts: PartList
 
-    def moved(self, offset, yaw: float = 0.0) -> "Piece":
-        parts = [(label, [(s.moved(offset, yaw), t.moved(offset, yaw)) for s, t in shapes])
-                 for label, shapes in self.parts]
+    def moved(self, offset, yaw: float = 0.0) -> Piece:
+        parts = [
+            (label, [(s.moved(offset, yaw), t.moved(offset, yaw)) for s, t in shapes]) for label, shapes in self.parts
+        ]
         return Piece(self.kind, self.color, parts)
 
     def shapes(self) -> list[Shape]:
@@ -310,6 +333,7 @@ GROUPS: dict[str, GroupKind] = {
 
 # ---------------------------------------------------------------------------- scenes
 
+
 @dataclass
 class Layout:
     scene: SynthScene
@@ -399,16 +423,31 @@ def _assemble(rng, placed, place_radius: float) -> SynthScene:
     half_y = place_radius + rng.uniform(0.3, 0.45)
     if rng.random() < 0.6:
         light_wood = np.array([0.78, 0.6, 0.4]) * rng.uniform(0.85, 1.0)
-        ground_tex = Texture("wood", light_wood, 0.7 * light_wood, amount=rng.uniform(0.35, 0.55),
-                             period=rng.uniform(0.14, 0.22), phase=rng.uniform(0, 2 * math.pi),
-                             waves=random_waves(rng, 0.5))
+        ground_tex = Texture(
+            "wood",
+            light_wood,
+            0.7 * light_wood,
+            amount=rng.uniform(0.35, 0.55),
+            period=rng.uniform(0.14, 0.22),
+            phase=rng.uniform(0, 2 * math.pi),
+            waves=random_waves(rng, 0.5),
+        )
     else:
         cloth = np.array(COLORS[str(rng.choice(["red", "blue", "green", "teal", "grey"]))])
-        ground_tex = Texture("cloth", np.array([0.86, 0.85, 0.8]), cloth, amount=rng.uniform(0.4, 0.6),
-                             period=rng.uniform(0.3, 0.45), sharpness=rng.uniform(2.0, 3.0),
-                             phase=rng.uniform(0, 2 * math.pi))
+        ground_tex = Texture(
+            "cloth",
+            np.array([0.86, 0.85, 0.8]),
+            cloth,
+            amount=rng.uniform(0.4, 0.6),
+            period=rng.uniform(0.3, 0.45),
+            sharpness=rng.uniform(2.0, 3.0),
+            phase=rng.uniform(0, 2 * math.pi),
+        )
     azimuth = rng.uniform(0, 2 * math.pi)
     elevation = math.radians(rng.uniform(45, 65))
-    light = Lighting(np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth),
-                               math.sin(elevation)]))
+    light = Lighting(
+        np.array(
+            [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
+        )
+    )
     return SynthScene(objects, groups, Ground(half_x, half_y), ground_tex, (0.0, 0.0, 0.0), light)

@@ -59,12 +59,17 @@ def write_dialect(root: Path, fmt: str, test_names: set[str]) -> dict[str, str]:
     ``test_names``: the scene's test views (Blender's test split)."""
     if check_format(fmt) == "blender":
         return write_blender(root, test_names)
-    writer = {"colmap": write_colmap_binary, "colmap-text": write_colmap_text, "nerfstudio": write_nerfstudio,
-              "instant-ngp": write_instant_ngp}[fmt]
+    writer = {
+        "colmap": write_colmap_binary,
+        "colmap-text": write_colmap_text,
+        "nerfstudio": write_nerfstudio,
+        "instant-ngp": write_instant_ngp,
+    }[fmt]
     return writer(root)
 
 
 # ---------------------------------------------------------------------------- shared
+
 
 def _model(root: Path):
     from genls_cli.signals import import_pycolmap
@@ -117,6 +122,7 @@ def _same_names(rec) -> dict[str, str]:
 
 # ---------------------------------------------------------------------------- COLMAP
 
+
 def write_colmap_binary(root: Path) -> dict[str, str]:
     _replace_model(root, lambda rec, d: rec.write(d))
     return _same_names(_model(root))
@@ -128,6 +134,7 @@ def write_colmap_text(root: Path) -> dict[str, str]:
 
 
 # ---------------------------------------------------------------------------- nerfstudio
+
 
 def nerfstudio_applied_transform() -> np.ndarray:
     """nerfstudio's ``applied_transform`` (3x4): its world is COLMAP's with axes (x, z, -y)."""
@@ -145,31 +152,53 @@ def write_nerfstudio(root: Path) -> dict[str, str]:
         im = rec.images[image_id]
         cam = rec.cameras[im.camera_id]
         fx, fy, cx, cy = _pinhole(cam)
-        frames.append({
-            "file_path": f"images/{im.name}",
-            "transform_matrix": (A @ c2w_opengl(_w2c(im))).tolist(),
-            "colmap_im_id": int(image_id),
-            "w": int(cam.width), "h": int(cam.height),
-            "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy,
-            "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-            "camera_model": "OPENCV",
-        })
+        frames.append(
+            {
+                "file_path": f"images/{im.name}",
+                "transform_matrix": (A @ c2w_opengl(_w2c(im))).tolist(),
+                "colmap_im_id": int(image_id),
+                "w": int(cam.width),
+                "h": int(cam.height),
+                "fl_x": fx,
+                "fl_y": fy,
+                "cx": cx,
+                "cy": cy,
+                "k1": 0.0,
+                "k2": 0.0,
+                "p1": 0.0,
+                "p2": 0.0,
+                "camera_model": "OPENCV",
+            }
+        )
     ids = sorted(rec.points3D)
     xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
     rgb = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3)
     xyz_ns = xyz @ A[:3, :3].T + A[:3, 3]
-    lines = ["ply", "format ascii 1.0", f"element vertex {len(xyz_ns)}", "property float x", "property float y",
-             "property float z", "property uint8 red", "property uint8 green", "property uint8 blue", "end_header"]
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(xyz_ns)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uint8 red",
+        "property uint8 green",
+        "property uint8 blue",
+        "end_header",
+    ]
     lines += [f"{x:8f} {y:8f} {z:8f} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(xyz_ns, rgb)]
     (root / "sparse_pc.ply").write_text("\n".join(lines) + "\n")
-    _dump(root / "transforms.json", {"frames": frames, "applied_transform": A[:3].tolist(),
-                                     "ply_file_path": "sparse_pc.ply"})
+    _dump(
+        root / "transforms.json",
+        {"frames": frames, "applied_transform": A[:3].tolist(), "ply_file_path": "sparse_pc.ply"},
+    )
     (root / "colmap").mkdir()
     shutil.move(str(root / "sparse"), str(root / "colmap" / "sparse"))
     return _same_names(rec)
 
 
 # ---------------------------------------------------------------------------- instant-ngp
+
 
 def sharpness(path: Path) -> float:
     """colmap2nerf's frame sharpness: the variance of the Laplacian of the grey image."""
@@ -188,18 +217,40 @@ def write_instant_ngp(root: Path) -> dict[str, str]:
     cam = next(iter(rec.cameras.values()))
     fx, fy, cx, cy = _pinhole(cam)
     w, h = float(cam.width), float(cam.height)
-    frames = [{"file_path": f"./images/{im.name}", "sharpness": sharpness(root / "images" / im.name),
-               "transform_matrix": c2w_opengl(_w2c(im)).tolist()} for im in _images(rec)]
-    doc = {"camera_angle_x": math.atan(w / (fx * 2)) * 2, "camera_angle_y": math.atan(h / (fy * 2)) * 2,
-           "fl_x": fx, "fl_y": fy, "k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0, "p1": 0.0, "p2": 0.0,
-           "is_fisheye": False, "cx": cx, "cy": cy, "w": w, "h": h, "aabb_scale": INGP_AABB_SCALE,
-           "frames": frames}
+    frames = [
+        {
+            "file_path": f"./images/{im.name}",
+            "sharpness": sharpness(root / "images" / im.name),
+            "transform_matrix": c2w_opengl(_w2c(im)).tolist(),
+        }
+        for im in _images(rec)
+    ]
+    doc = {
+        "camera_angle_x": math.atan(w / (fx * 2)) * 2,
+        "camera_angle_y": math.atan(h / (fy * 2)) * 2,
+        "fl_x": fx,
+        "fl_y": fy,
+        "k1": 0.0,
+        "k2": 0.0,
+        "k3": 0.0,
+        "k4": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "is_fisheye": False,
+        "cx": cx,
+        "cy": cy,
+        "w": w,
+        "h": h,
+        "aabb_scale": INGP_AABB_SCALE,
+        "frames": frames,
+    }
     _dump(root / "transforms.json", doc)
     shutil.rmtree(root / "sparse")
     return _same_names(rec)
 
 
 # ---------------------------------------------------------------------------- Blender
+
 
 def write_blender(root: Path, test_names: set[str]) -> dict[str, str]:
     """NeRF-synthetic layout; the test split is ``test_names`` (the scene's test views)."""
@@ -212,14 +263,19 @@ def write_blender(root: Path, test_names: set[str]) -> dict[str, str]:
     rec = _model(root)
     cam = next(iter(rec.cameras.values()))
     fx, fy, cx, cy = _pinhole(cam)
-    if len(rec.cameras) != 1 or abs(fx - fy) > 1e-9 * fx or abs(cx - cam.width / 2) > 1e-9 \
-            or abs(cy - cam.height / 2) > 1e-9:
-        raise GenlsError("Blender's camera_angle_x needs one camera with square pixels and a centred "
-                         "principal point")
+    if (
+        len(rec.cameras) != 1
+        or abs(fx - fy) > 1e-9 * fx
+        or abs(cx - cam.width / 2) > 1e-9
+        or abs(cy - cam.height / 2) > 1e-9
+    ):
+        raise GenlsError("Blender's camera_angle_x needs one camera with square pixels and a centred principal point")
     images = sorted(_images(rec), key=lambda im: im.name)
-    splits = {"train": [im for im in images if im.name not in test_names],
-              "val": [im for im in images if im.name in test_names],
-              "test": [im for im in images if im.name in test_names]}
+    splits = {
+        "train": [im for im in images if im.name not in test_names],
+        "val": [im for im in images if im.name in test_names],
+        "test": [im for im in images if im.name in test_names],
+    }
     paths: dict[str, str] = {}
     for split, members in splits.items():
         (root / split).mkdir()
@@ -230,12 +286,19 @@ def write_blender(root: Path, test_names: set[str]) -> dict[str, str]:
             hit = np.isfinite(np.load(gt)["depth"]) if gt.is_file() else np.ones(bgr.shape[:2], bool)
             bgra = np.dstack([bgr, np.where(hit, 255, 0).astype(np.uint8)])
             write_png(root / split / f"r_{i}.png", bgra, bgr=True)
-            frames.append({"file_path": f"./{split}/r_{i}", "rotation": BLENDER_ROTATION,
-                           "transform_matrix": c2w_opengl(_w2c(im)).tolist()})
+            frames.append(
+                {
+                    "file_path": f"./{split}/r_{i}",
+                    "rotation": BLENDER_ROTATION,
+                    "transform_matrix": c2w_opengl(_w2c(im)).tolist(),
+                }
+            )
             if split != "val":
                 paths[im.name] = f"{split}/r_{i}.png"
-        _dump(root / f"transforms_{split}.json",
-              {"camera_angle_x": 2.0 * math.atan(cam.width / (2.0 * fx)), "frames": frames})
+        _dump(
+            root / f"transforms_{split}.json",
+            {"camera_angle_x": 2.0 * math.atan(cam.width / (2.0 * fx)), "frames": frames},
+        )
     shutil.rmtree(root / "images")
     shutil.rmtree(root / "sparse")
     return paths

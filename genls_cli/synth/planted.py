@@ -17,8 +17,8 @@ are in entity-id order; seg map values are global row indices, -1 where the leve
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -31,8 +31,9 @@ SOURCE_LEVEL = {"default": "m", "s": "s", "m": "m", "l": "l"}
 GT_INDEX = {"s": 0, "m": 1, "l": 2}
 
 
-def plant_features(scene_dir: str | Path, embed: Callable[[list[str]], np.ndarray],
-                   views: Iterable[str] | None = None) -> list[Path]:
+def plant_features(
+    scene_dir: str | Path, embed: Callable[[list[str]], np.ndarray], views: Iterable[str] | None = None
+) -> list[Path]:
     """Write planted feature files for ``views`` (names or stems; default all) and return their paths.
 
     ``embed`` maps a list of names to an (N, D) array (numpy or anything ``np.asarray`` takes);

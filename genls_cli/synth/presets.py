@@ -33,8 +33,10 @@ class Preset:
     purpose: str
 
     def summary(self) -> str:
-        return (f"{self.width}x{self.height} px, {self.views} views, {self.objects} objects, "
-                f"{self.groups} group{'s' if self.groups != 1 else ''}: {self.purpose}")
+        return (
+            f"{self.width}x{self.height} px, {self.views} views, {self.objects} objects, "
+            f"{self.groups} group{'s' if self.groups != 1 else ''}: {self.purpose}"
+        )
 
 
 PRESETS: dict[str, Preset] = {

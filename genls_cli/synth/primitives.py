@@ -63,7 +63,7 @@ class Sphere:
     def bound(self) -> tuple[np.ndarray, float]:
         return self.center, float(self.radius)
 
-    def moved(self, offset, yaw: float = 0.0) -> "Sphere":
+    def moved(self, offset, yaw: float = 0.0) -> Sphere:
         return Sphere(_move_point(self.center, offset, yaw), self.radius)
 
 
@@ -105,7 +105,7 @@ class Box:
     def bound(self) -> tuple[np.ndarray, float]:
         return self.center, float(np.linalg.norm(self.half))
 
-    def moved(self, offset, yaw: float = 0.0) -> "Box":
+    def moved(self, offset, yaw: float = 0.0) -> Box:
         return Box(_move_point(self.center, offset, yaw), self.half.copy(), self.yaw + yaw)
 
 
@@ -141,8 +141,10 @@ class Frustum:
         with np.errstate(divide="ignore", invalid="ignore"):
             quadratic = np.abs(a) > 1e-12 * np.einsum("ij,ij->i", d, d)
             root = np.sqrt(b * b - 4.0 * a * c)
-            roots = (np.where(quadratic, (-b - root) / (2.0 * a), -c / b),
-                     np.where(quadratic, (-b + root) / (2.0 * a), np.inf))
+            roots = (
+                np.where(quadratic, (-b - root) / (2.0 * a), -c / b),
+                np.where(quadratic, (-b + root) / (2.0 * a), np.inf),
+            )
             for tr in roots:
                 zr = z + tr * dz
                 ok = (tr > T_MIN) & (zr >= 0.0) & (zr <= h) & (r0 + k * zr >= 0.0) & (tr < t)
@@ -169,7 +171,7 @@ class Frustum:
         center = self.base + np.array([0.0, 0.0, 0.5 * self.height])
         return center, float(np.hypot(0.5 * self.height, max(self.r0, self.r1)))
 
-    def moved(self, offset, yaw: float = 0.0) -> "Frustum":
+    def moved(self, offset, yaw: float = 0.0) -> Frustum:
         return Frustum(_move_point(self.base, offset, yaw), self.height, self.r0, self.r1)
 
 

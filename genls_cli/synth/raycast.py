@@ -241,7 +241,7 @@ class SynthScene:
         return factor
 
     # ------------------------------------------------------------------ images
-    def render(self, view: View, samples: int = 2, rng: np.random.Generator | None = None) -> "Rendering":
+    def render(self, view: View, samples: int = 2, rng: np.random.Generator | None = None) -> Rendering:
         """Render one view: anti-aliased colour and pixel-centre ground truth.
 
         ``samples`` x ``samples`` jittered rays per pixel (stratified in the pixel, one random
@@ -274,8 +274,13 @@ class SynthScene:
                     p = np.where(np.isfinite(t_s)[:, None], o + np.where(np.isfinite(t_s), t_s, 0.0)[:, None] * d, 0.0)
                     acc += self.shade(p, index_s, normal_s)
             image = (acc / (samples * samples)).reshape(h, w, 3)
-        return Rendering(image.astype(np.float32), ids, depth, points.reshape(h, w, 3),
-                         centre_rgb.reshape(h, w, 3).astype(np.float32))
+        return Rendering(
+            image.astype(np.float32),
+            ids,
+            depth,
+            points.reshape(h, w, 3),
+            centre_rgb.reshape(h, w, 3).astype(np.float32),
+        )
 
 
 @dataclass

@@ -39,11 +39,21 @@ class Texture:
         self.waves = np.asarray(self.waves, np.float64).reshape(-1, 4)
         self.origin = np.asarray(self.origin, np.float64)
 
-    def moved(self, offset, yaw: float = 0.0) -> "Texture":
+    def moved(self, offset, yaw: float = 0.0) -> Texture:
         """The texture carried along when its object is turned by ``yaw`` and moved by ``offset``."""
         origin = rot_z(yaw) @ self.origin + np.asarray(offset, np.float64)
-        return Texture(self.pattern, self.color, self.color2, self.amount, self.period, self.sharpness,
-                       self.phase, self.waves, origin, self.yaw + yaw)
+        return Texture(
+            self.pattern,
+            self.color,
+            self.color2,
+            self.amount,
+            self.period,
+            self.sharpness,
+            self.phase,
+            self.waves,
+            origin,
+            self.yaw + yaw,
+        )
 
     def _noise(self, q: np.ndarray) -> np.ndarray:
         """Sum of long cosine waves, scaled to [-1, 1]."""
@@ -68,7 +78,9 @@ class Texture:
         if self.pattern == "noise":
             return 0.5 + 0.5 * np.tanh(g * self._noise(q))
         if self.pattern == "wood":  # grain along x: bands in y bent by long waves
-            grain = q[:, 1] + 0.35 * self.period * self._noise(q) + 0.25 * self.period * np.sin(0.9 * q[:, 0] + self.phase)
+            grain = (
+                q[:, 1] + 0.35 * self.period * self._noise(q) + 0.25 * self.period * np.sin(0.9 * q[:, 0] + self.phase)
+            )
             return (0.5 + 0.5 * np.sin(w2 * grain)) ** 2
         # cloth: a soft checker in the table plane
         s = np.sin(w2 * q[:, 0] + self.phase) * np.sin(w2 * q[:, 1])

@@ -28,8 +28,8 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -63,13 +63,15 @@ def check_out_dir(out_dir: str | Path, overwrite: bool) -> Path:
         if not overwrite:
             raise GenlsError(f"{out}: directory exists and is not empty (pass --overwrite to replace it)")
         if not (out / MANIFEST).is_file():  # a safety catch against `genls synth ~ --overwrite`
-            raise GenlsError(f"{out}: is not empty and holds no {MANIFEST} (not a synthetic scene); "
-                             "refusing to replace it")
+            raise GenlsError(
+                f"{out}: is not empty and holds no {MANIFEST} (not a synthetic scene); refusing to replace it"
+            )
     if out.is_dir():
         here = Path.cwd().resolve()
         if out.resolve() == here or out.resolve() in here.parents:
-            raise GenlsError(f"{out}: is or contains the current directory, which cannot be replaced; "
-                             "choose another OUT_DIR")
+            raise GenlsError(
+                f"{out}: is or contains the current directory, which cannot be replaced; choose another OUT_DIR"
+            )
     parent = out.absolute().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -80,8 +82,14 @@ def check_out_dir(out_dir: str | Path, overwrite: bool) -> Path:
     return out
 
 
-def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite: bool = False,
-             progress: Progress | None = None, format: str | None = None) -> dict:
+def generate(
+    out_dir: str | Path,
+    preset: str = "tiny",
+    seed: int = 0,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+    format: str | None = None,
+) -> dict:
     """Generate the ``preset`` scene for ``seed`` into ``out_dir`` and return its manifest.
 
     Everything is written into a temporary folder beside ``out_dir`` that is renamed into place
@@ -117,9 +125,17 @@ def generate(out_dir: str | Path, preset: str = "tiny", seed: int = 0, overwrite
     return manifest
 
 
-def synthesize(out_dir: str | Path, preset: str = "tiny", seed: int = 0, format: str | None = None,
-               overwrite: bool = False, plant: bool = False, clip_model: str = DEFAULT_CLIP_MODEL,
-               clip_pretrained: str = DEFAULT_CLIP_PRETRAINED, progress: Progress | None = None) -> dict:
+def synthesize(
+    out_dir: str | Path,
+    preset: str = "tiny",
+    seed: int = 0,
+    format: str | None = None,
+    overwrite: bool = False,
+    plant: bool = False,
+    clip_model: str = DEFAULT_CLIP_MODEL,
+    clip_pretrained: str = DEFAULT_CLIP_PRETRAINED,
+    progress: Progress | None = None,
+) -> dict:
     """``genls synth``: :func:`generate` (after the output check every command makes), then with
     ``plant`` the planted language features (genls_cli/synth/planted.py, text embeddings of
     ``clip_model``); returns the summary document ``genls synth --json`` prints."""
@@ -142,12 +158,22 @@ def synthesize(out_dir: str | Path, preset: str = "tiny", seed: int = 0, format:
         if progress:
             progress("planting features", spec.views, spec.views)
         plant_features(out_dir, load_clip(clip_model, clip_pretrained).encode_text)
-    return {"out_dir": str(Path(out_dir).absolute()), "preset": manifest["preset"], "seed": manifest["seed"],
-            "width": manifest["width"], "height": manifest["height"], "views": manifest["num_views"],
-            "test_views": manifest["test_views"], "objects": len(manifest["objects"]),
-            "groups": [g["name"] for g in manifest["groups"]], "levels": manifest["levels"],
-            "points": manifest["num_points"], "planted_features": plant, "format": format or "genls",
-            "seconds": round(time.perf_counter() - start, 3)}
+    return {
+        "out_dir": str(Path(out_dir).absolute()),
+        "preset": manifest["preset"],
+        "seed": manifest["seed"],
+        "width": manifest["width"],
+        "height": manifest["height"],
+        "views": manifest["num_views"],
+        "test_views": manifest["test_views"],
+        "objects": len(manifest["objects"]),
+        "groups": [g["name"] for g in manifest["groups"]],
+        "levels": manifest["levels"],
+        "points": manifest["num_points"],
+        "planted_features": plant,
+        "format": format or "genls",
+        "seconds": round(time.perf_counter() - start, 3),
+    }
 
 
 def _move_into_place(tmp: Path, out: Path) -> None:
@@ -165,8 +191,9 @@ def _move_into_place(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def write_scene(root: Path, spec: Preset, seed: int, progress: Progress | None = None,
-                format: str | None = None) -> dict:
+def write_scene(
+    root: Path, spec: Preset, seed: int, progress: Progress | None = None, format: str | None = None
+) -> dict:
     """Render and write every file of the scene into the (existing, empty) folder ``root``."""
     from genls_cli.formats.images import write_png
     from genls_cli.formats.labels import LabelFrame, OvsLabels, mask_to_objects, write_3dovs, write_lerf_frame
@@ -252,38 +279,57 @@ def write_colmap_text(model_dir: Path, views: list[View], xyz: np.ndarray, rgb: 
         "# Camera list with one line of data per camera:\n"
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
         "# Number of cameras: 1\n"
-        f"1 PINHOLE {w} {h} {fx} {fy} {cx} {cy}\n")
-    lines = ["# Image list with two lines of data per image:",
-             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-             "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-             f"# Number of images: {len(views)}, mean observations per image: 0"]
+        f"1 PINHOLE {w} {h} {fx} {fy} {cx} {cy}\n"
+    )
+    lines = [
+        "# Image list with two lines of data per image:",
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+        f"# Number of images: {len(views)}, mean observations per image: 0",
+    ]
     for i, v in enumerate(views, start=1):
         q = rotation_to_quaternion(v.viewmat[:3, :3])
         t = v.viewmat[:3, 3]
         nums = " ".join(repr(float(x)) for x in (*q, *t))
         lines += [f"{i} {nums} 1 {v.name}", ""]
     (model_dir / "images.txt").write_text("\n".join(lines) + "\n")
-    out = ["# 3D point list with one line of data per point:",
-           "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-           f"# Number of points: {len(xyz)}, mean track length: 0"]
+    out = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+        f"# Number of points: {len(xyz)}, mean track length: 0",
+    ]
     for i, (p, c) in enumerate(zip(xyz, rgb), start=1):
         out.append(f"{i} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g} {c[0]} {c[1]} {c[2]} 0")
     (model_dir / "points3D.txt").write_text("\n".join(out) + "\n")
 
 
-def build_manifest(spec: Preset, seed: int, scene: SynthScene, views: list[View], test_names: list[str],
-                   num_points: int, visible: dict[str, np.ndarray]) -> dict:
+def build_manifest(
+    spec: Preset,
+    seed: int,
+    scene: SynthScene,
+    views: list[View],
+    test_names: list[str],
+    num_points: int,
+    visible: dict[str, np.ndarray],
+) -> dict:
     K = views[0].K
     levels = scene.levels()
     objects = []
     for obj, (s_ids, m_id, l_id) in zip(scene.objects, scene.object_levels):
         center, radius = obj.bound()
-        objects.append({
-            "name": obj.name, "kind": obj.kind, "color": obj.color,
-            "parts": [levels["s"][s] for s in s_ids] if obj.has_parts else [],
-            "group": obj.group, "s_ids": list(s_ids), "m_id": m_id, "l_id": l_id,
-            "bound": {"center": [round(float(c), 6) for c in center], "radius": round(float(radius), 6)},
-        })
+        objects.append(
+            {
+                "name": obj.name,
+                "kind": obj.kind,
+                "color": obj.color,
+                "parts": [levels["s"][s] for s in s_ids] if obj.has_parts else [],
+                "group": obj.group,
+                "s_ids": list(s_ids),
+                "m_id": m_id,
+                "l_id": l_id,
+                "bound": {"center": [round(float(c), 6) for c in center], "radius": round(float(radius), 6)},
+            }
+        )
     return {
         "generator": "genls synth",
         "genls_version": __version__,
@@ -291,11 +337,19 @@ def build_manifest(spec: Preset, seed: int, scene: SynthScene, views: list[View]
         "seed": seed,
         "width": spec.width,
         "height": spec.height,
-        "intrinsics": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
-                       "K": K.tolist()},
+        "intrinsics": {
+            "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]),
+            "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]),
+            "K": K.tolist(),
+        },
         "background": list(scene.background),
-        "light": {"direction": scene.lighting.direction.tolist(), "ambient": scene.lighting.ambient,
-                  "diffuse": scene.lighting.diffuse},
+        "light": {
+            "direction": scene.lighting.direction.tolist(),
+            "ambient": scene.lighting.ambient,
+            "diffuse": scene.lighting.diffuse,
+        },
         "depth": "z-depth along the camera's +z axis; inf where nothing is hit",
         "num_views": len(views),
         "views": [{"name": v.name, "test": v.name in test_names, "viewmat": v.viewmat.tolist()} for v in views],

@@ -55,7 +55,10 @@ class Splats:
 
 def splats(cloud: GaussianCloud, max_splats: int = DEFAULT_MAX_SPLATS, seed: int = 0) -> Splats:
     idx = display_index(cloud.num, max_splats, seed)
-    return Splats(idx, np.ascontiguousarray(cloud.means[idx], np.float32),
-                  covariances(cloud.log_scales[idx], cloud.quats[idx]),
-                  cloud.colors()[idx].astype(np.float32),
-                  cloud.opacities()[idx, None].astype(np.float32))
+    return Splats(
+        idx,
+        np.ascontiguousarray(cloud.means[idx], np.float32),
+        covariances(cloud.log_scales[idx], cloud.quats[idx]),
+        cloud.colors()[idx].astype(np.float32),
+        cloud.opacities()[idx, None].astype(np.float32),
+    )

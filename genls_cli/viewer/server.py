@@ -17,9 +17,9 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -53,8 +53,10 @@ def check_port(host: str, port: int) -> None:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
         s.bind(addr)
     except OSError as e:
-        raise GenlsError(f"--port {port}: cannot listen on {host}:{port} ({e.strerror}); "
-                         "is another server using it? pick another port") from None
+        raise GenlsError(
+            f"--port {port}: cannot listen on {host}:{port} ({e.strerror}); "
+            "is another server using it? pick another port"
+        ) from None
     finally:
         s.close()
 
@@ -73,9 +75,17 @@ class Gui:
 class Viewer:
     """A running viewer: ``Viewer(session, ...)`` starts serving; ``url``; ``close()``."""
 
-    def __init__(self, session: ViewSession, host: str = "127.0.0.1", port: int = 8080, scene=None,
-                 view: str | None = None, threshold: float = 0.5, out_dir: Path = Path("view_export"),
-                 log: Callable[[str], None] = lambda m: None):
+    def __init__(
+        self,
+        session: ViewSession,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        scene=None,
+        view: str | None = None,
+        threshold: float = 0.5,
+        out_dir: Path = Path("view_export"),
+        log: Callable[[str], None] = lambda m: None,
+    ):
         import viser
 
         self.session, self.out_dir, self.log = session, Path(out_dir), log
@@ -96,8 +106,9 @@ class Viewer:
         self._notes_lock = threading.Lock()
         self.last_error: str | None = None
         sp = session.splats
-        self.splats = self.server.scene.add_gaussian_splats(SPLATS, centers=sp.centers, covariances=sp.covariances,
-                                                            rgbs=sp.rgbs, opacities=sp.opacities)
+        self.splats = self.server.scene.add_gaussian_splats(
+            SPLATS, centers=sp.centers, covariances=sp.covariances, rgbs=sp.rgbs, opacities=sp.opacities
+        )
         if scene is not None:
             self._add_cameras(scene, view)
         self.gui = self._build_gui(threshold)
@@ -118,11 +129,18 @@ class Viewer:
         start = scene.camera(view) if view is not None else cams[0]
         for i, c in enumerate(cams):
             wxyz, pos = viser_pose(c.viewmat)
-            self.server.scene.add_camera_frustum(f"/cameras/{i:04d}", fov=vertical_fov(c.K, c.height),
-                                                 aspect=c.width / c.height, scale=FRUSTUM_SCALE * max(extent, 1e-3),
-                                                 wxyz=tuple(wxyz), position=tuple(pos), color=(40, 90, 200),
-                                                 thickness=1.5, thickness_units="screen",
-                                                 visible=c is not start)  # seen from inside: a frame
+            self.server.scene.add_camera_frustum(
+                f"/cameras/{i:04d}",
+                fov=vertical_fov(c.K, c.height),
+                aspect=c.width / c.height,
+                scale=FRUSTUM_SCALE * max(extent, 1e-3),
+                wxyz=tuple(wxyz),
+                position=tuple(pos),
+                color=(40, 90, 200),
+                thickness=1.5,
+                thickness_units="screen",
+                visible=c is not start,
+            )  # seen from inside: a frame
         p = pose_of(start, self.session.cloud.means.mean(0))
         ic = self.server.initial_camera
         ic.position, ic.look_at, ic.up, ic.fov = tuple(p.position), tuple(p.look_at), tuple(p.up), p.fov
@@ -141,8 +159,9 @@ class Viewer:
         gui.current = g.add_dropdown("Current query", options=("(none)",), initial_value="(none)")
         gui.level = g.add_dropdown("Level", options=(AUTO, *s.levels), initial_value=AUTO)
         gui.threshold = g.add_slider("Threshold", min=0.0, max=1.0, step=0.01, initial_value=float(threshold))
-        gui.mode = g.add_dropdown("Colour", options=tuple(col.LABELS[m] for m in col.MODES),
-                                  initial_value=col.LABELS["rgb"])
+        gui.mode = g.add_dropdown(
+            "Colour", options=tuple(col.LABELS[m] for m in col.MODES), initial_value=col.LABELS["rgb"]
+        )
         gui.export = g.add_button("Export selection", hint=f"PLY + JSON into {self.out_dir}")
         gui.texts.on_update(lambda _: self.request("query"))
         gui.level.on_update(lambda _: self.request("query"))
@@ -166,8 +185,9 @@ class Viewer:
     def _on_connect(self, client) -> None:
         with self._notes_lock:
             if self.session.can_query and not self.session.cache_ready():
-                self._notes.append(client.add_notification("Preparing 3D queries", _BUILDING, loading=True,
-                                                           with_close_button=False))
+                self._notes.append(
+                    client.add_notification("Preparing 3D queries", _BUILDING, loading=True, with_close_button=False)
+                )
 
     # ------------------------------------------------------------------------- worker
 
@@ -230,8 +250,10 @@ class Viewer:
             g.current.value = opts[0]
         if g.mode.value == col.LABELS["rgb"]:
             g.mode.value = col.LABELS["relevancy"]  # a query in RGB mode would show nothing
-        lines = [f"'{sel.text}': {len(sel.index):,} Gaussians at level {sel.level} (max {sel.max_score:.2f})"
-                 for sel in r.selections]
+        lines = [
+            f"'{sel.text}': {len(sel.index):,} Gaussians at level {sel.level} (max {sel.max_score:.2f})"
+            for sel in r.selections
+        ]
         self._say("  \n".join(lines) + f"  \nquery: {r.seconds:.2f} s over {s.cloud.num:,} Gaussians")
 
     def current_index(self) -> int:
@@ -273,9 +295,18 @@ class Viewer:
 _BUILDING = "Building the 3D feature cache (once per field; minutes at a million Gaussians on a CPU)…"
 
 
-def serve(session: ViewSession, host: str = "127.0.0.1", port: int = 8080, scene=None, view: str | None = None,
-          threshold: float = 0.5, out_dir: Path = Path("view_export"), open_browser: bool = False,
-          on_url: Callable[[str], None] = print, log: Callable[[str], None] = lambda m: None) -> None:
+def serve(
+    session: ViewSession,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    scene=None,
+    view: str | None = None,
+    threshold: float = 0.5,
+    out_dir: Path = Path("view_export"),
+    open_browser: bool = False,
+    on_url: Callable[[str], None] = print,
+    log: Callable[[str], None] = lambda m: None,
+) -> None:
     """Serve ``session`` until SIGINT or SIGTERM, then stop cleanly."""
     stop = threading.Event()
     old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field as dc_field
+from collections.abc import Callable
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -150,8 +151,8 @@ class ViewSession:
         """Write the current selection as ``genls query -o`` does (one PLY per query, named after
         the queries) and the query's JSON document beside it; returns {"json", "plys", "doc"}."""
         from genls_cli.formats.atomic import write_text_atomic
-        from genls_cli.query.selection import query_doc, write_selections
         from genls_cli.query.outputs import slug
+        from genls_cli.query.selection import query_doc, write_selections
 
         r = self.result
         if r is None:
@@ -168,10 +169,19 @@ class ViewSession:
         return {"json": str(path), "plys": [g["output"] for g in doc["gaussians"] if g["output"]], "doc": doc}
 
 
-def open_session(ply: Path, ae: Path | None = None, clip_model: str = "ViT-B-16",
-                 clip_pretrained: str | None = "laion2b_s34b_b88k", device: str = "cpu",
-                 max_splats: int = DEFAULT_MAX_SPLATS, seed: int = 0, compete: bool = False,
-                 negatives=(), force: bool = False, warn: Callable[[str], None] | None = None) -> ViewSession:
+def open_session(
+    ply: Path,
+    ae: Path | None = None,
+    clip_model: str = "ViT-B-16",
+    clip_pretrained: str | None = "laion2b_s34b_b88k",
+    device: str = "cpu",
+    max_splats: int = DEFAULT_MAX_SPLATS,
+    seed: int = 0,
+    compete: bool = False,
+    negatives=(),
+    force: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> ViewSession:
     """Load the PLY (any 3DGS PLY) and, with ``ae``, the language field (the query package's
     checks: latents present, latent size, autoencoder sha256) and the CLIP text tower."""
     from genls_cli.errors import require_file

@@ -24,15 +24,15 @@ scene, one PNG render per view, all written together at the end or not at all.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
-from genls_cli.errors import GenlsError
 from genls_cli.choices import Space
+from genls_cli.errors import GenlsError
 from genls_cli.formats.ply import GaussianCloud, rgb_to_sh_dc
 
 SPACES = tuple(s.value for s in Space)
@@ -99,9 +99,17 @@ def fit_pca(x: torch.Tensor, lo: float = 1.0, hi: float = 99.0, n: int = 3) -> P
     return PCA(mean.float(), comps.float(), explained[:n], lo_v.float(), hi_v.float())
 
 
-def pca_colors(latents: torch.Tensor, space: str, ae=None, sample: int = DEFAULT_SAMPLE, seed: int = 0,
-               batch: int = DEFAULT_BATCH, lo: float = 1.0, hi: float = 99.0,
-               progress: Callable[[int, int], None] | None = None) -> tuple[torch.Tensor, PCA, int]:
+def pca_colors(
+    latents: torch.Tensor,
+    space: str,
+    ae=None,
+    sample: int = DEFAULT_SAMPLE,
+    seed: int = 0,
+    batch: int = DEFAULT_BATCH,
+    lo: float = 1.0,
+    hi: float = 99.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[torch.Tensor, PCA, int]:
     """(N, 3) colours in [0, 1] of every Gaussian, the PCA, and the subset size."""
     n = latents.shape[0]
     if not 0.0 <= lo < hi <= 100.0:
@@ -112,7 +120,7 @@ def pca_colors(latents: torch.Tensor, space: str, ae=None, sample: int = DEFAULT
     pca = fit_pca(features(latents[subset], space, ae, batch), lo, hi)
     out = torch.empty((n, 3), dtype=torch.float32, device=latents.device)
     for start in range(0, n, batch):
-        out[start:start + batch] = pca.colors(features(latents[start:start + batch], space, ae, batch))
+        out[start : start + batch] = pca.colors(features(latents[start : start + batch], space, ae, batch))
         if progress:
             progress(min(start + batch, n), n)
     return out, pca, int(subset.numel())
@@ -123,8 +131,9 @@ def colored_cloud(cloud: GaussianCloud, colors: np.ndarray) -> GaussianCloud:
     coefficients zero, no latents and no metadata: loads in any 3DGS viewer."""
     sh = np.zeros_like(cloud.sh)
     sh[:, 0, :] = rgb_to_sh_dc(np.asarray(colors, np.float32))
-    return GaussianCloud(means=cloud.means, sh=sh, opacity_logits=cloud.opacity_logits, log_scales=cloud.log_scales,
-                         quats=cloud.quats)
+    return GaussianCloud(
+        means=cloud.means, sh=sh, opacity_logits=cloud.opacity_logits, log_scales=cloud.log_scales, quats=cloud.quats
+    )
 
 
 def render_colors(g, colors: torch.Tensor, cam, background=(0.0, 0.0, 0.0), backend: str = "auto") -> np.ndarray:
@@ -135,6 +144,7 @@ def render_colors(g, colors: torch.Tensor, cam, background=(0.0, 0.0, 0.0), back
 
 
 # --------------------------------------------------------------------------- genls pca-viz
+
 
 @dataclass
 class PcaVizSettings:
@@ -186,8 +196,11 @@ def _levels(s: PcaVizSettings, cloud: GaussianCloud) -> tuple[str, ...]:
     return (str(s.level),)
 
 
-def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m: None,
-                progress: Callable[[str, int, int], None] | None = None) -> dict:
+def run_pca_viz(
+    settings: PcaVizSettings,
+    log: Callable[[str], None] = lambda m: None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
     """``genls pca-viz``: OUT/pca_<level>.ply and, with a scene, OUT/<level>/<view>.png, for
     every chosen level; returns the result document. ``log`` gets one line per level and any
     warning, ``progress`` (what, done, total) the colouring's progress."""
@@ -204,8 +217,11 @@ def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m:
     field = open_language_field(s.ply, s.ae, dev, s.force, warn=lambda m: log(f"warning: {m}"))
     cloud, model = field.cloud, field.ae
     levels = _levels(s, cloud)
-    check_outputs(files=[out / f"pca_{lv}.ply" for lv in levels],
-                  dirs=[out, *([out / lv for lv in levels] if s.scene is not None else [])], reads=[s.ply, s.ae])
+    check_outputs(
+        files=[out / f"pca_{lv}.ply" for lv in levels],
+        dirs=[out, *([out / lv for lv in levels] if s.scene is not None else [])],
+        reads=[s.ply, s.ae],
+    )
     cams = []
     if s.scene is not None:
         from genls_cli.scenes import load_scene
@@ -224,16 +240,22 @@ def run_pca_viz(settings: PcaVizSettings, log: Callable[[str], None] = lambda m:
             pngs = []
             for cam in cams:
                 png = out / lv / f"{cam.stem}.png"
-                staged.path(png).write_bytes(encode_png(render_colors(g, colors, cam, s.background, s.backend),
-                                                        name=png))
+                staged.path(png).write_bytes(
+                    encode_png(render_colors(g, colors, cam, s.background, s.backend), name=png)
+                )
                 pngs.append(str(png))
-            result["levels"][lv] = {"ply": str(ply_out), "pngs": pngs, "fitted_on": used,
-                                    "explained_variance": [round(v, 6) for v in pca.explained],
-                                    "percentiles": {"low": lo, "high": hi, "low_values": pca.lo.tolist(),
-                                                    "high_values": pca.hi.tolist()}}
+            result["levels"][lv] = {
+                "ply": str(ply_out),
+                "pngs": pngs,
+                "fitted_on": used,
+                "explained_variance": [round(v, 6) for v in pca.explained],
+                "percentiles": {"low": lo, "high": hi, "low_values": pca.lo.tolist(), "high_values": pca.hi.tolist()},
+            }
             ev = ", ".join(f"{100 * v:.1f}%" for v in pca.explained)
-            log(f"level {lv}: PCA on {used} of {cloud.num} Gaussians explains {ev}; wrote {ply_out}"
-                + (f" and {len(pngs)} PNGs in {out / lv}" if pngs else ""))
+            log(
+                f"level {lv}: PCA on {used} of {cloud.num} Gaussians explains {ev}; wrote {ply_out}"
+                + (f" and {len(pngs)} PNGs in {out / lv}" if pngs else "")
+            )
         staged.commit()
     result["seconds"] = round(time.perf_counter() - start, 2)
     return result

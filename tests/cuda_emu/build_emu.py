@@ -7,14 +7,14 @@ where no GPU is available; it says nothing about GPU-only behaviour (see cuda_ru
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 CSRC = HERE.parents[1] / "genls_cli" / "ops" / "csrc"
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_emulated_cuda():
     import hashlib
 
@@ -23,8 +23,12 @@ def load_emulated_cuda():
 
     from genls_cli.ops.build import cache_root
 
-    files = sorted(HERE.rglob("*.h")) + sorted(HERE.glob("*.cpp")) + sorted(CSRC.glob("*.h")) + [
-        CSRC / "cuda_raster.cpp", CSRC / "cuda_raster.cu"]
+    files = (
+        sorted(HERE.rglob("*.h"))
+        + sorted(HERE.glob("*.cpp"))
+        + sorted(CSRC.glob("*.h"))
+        + [CSRC / "cuda_raster.cpp", CSRC / "cuda_raster.cu"]
+    )
     h = hashlib.sha256(torch.__version__.encode())
     for p in files:
         h.update(p.name.encode())
