@@ -75,7 +75,8 @@ def main() -> None:
     for e in result["evaluations"]:
         print(f"  iteration {e['iteration']:>6}: test PSNR {e['psnr']:.2f} dB  SSIM {e['ssim']:.4f}")
     print(
-        f"final: test PSNR {result['test_psnr']:.2f} dB, SSIM {result['test_ssim']:.4f}, {result['gaussians']} Gaussians"
+        f"final: test PSNR {result['test_psnr']:.2f} dB, SSIM {result['test_ssim']:.4f}, "
+        f"{result['gaussians']} Gaussians"
     )
     print(f"time: {result['wall_s']} s wall, {result['cpu_s']} s CPU (user+sys, all threads)")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)

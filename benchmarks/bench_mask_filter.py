@@ -18,6 +18,7 @@ import json
 import platform
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -111,9 +112,9 @@ def main() -> None:
     for n in (int(s) for s in args.sizes.split(",")):
         masks, scores = random_masks(n, args.height, args.width, args.seed + n)
         mask_filter(masks[:4], scores[:4])  # warm-up: oneDNN kernel selection
-        t_loop, ref = median_of(lambda: loop_mask_nms(masks, scores), 1)
-        t_vec, got = median_of(lambda: mask_filter(masks, scores), args.repeats)
-        t_float, got_f = median_of(lambda: mask_filter(masks, scores, method="float"), max(1, args.repeats // 2))
+        t_loop, ref = median_of(partial(loop_mask_nms, masks, scores), 1)
+        t_vec, got = median_of(partial(mask_filter, masks, scores), args.repeats)
+        t_float, got_f = median_of(partial(mask_filter, masks, scores, method="float"), max(1, args.repeats // 2))
         same = torch.equal(ref, got) and torch.equal(ref, got_f)
         rows.append(
             {

@@ -19,15 +19,15 @@ decoding of all N x 3 latents, timed on the subset and scaled (measured in the s
 
     python benchmarks/bench_query.py [--gaussians 1000000] [--subset 100000] [-o bench_query.json]
 
-Whole processes (``--whole FIELD.ply --ae AE``): ``genls query FIELD "white teapot"`` run as a
-shell pipeline runs it, cold (fresh cache folder: no sidecar, no grouping, no feature cache, no
-stored text or text tower), warm (the same text again), warm with a new text (encoded by the
-stored text tower, or by CLIP where the tree stores none), and a new field with a known CLIP
-(a fresh cache folder holding only the text tower), 3 times each (medians), for this tree and for every ``--baseline TREE`` (another checkout, e.g. ``git
-worktree add /tmp/base <commit>``), wall and CPU seconds, and the selection of each compared
-with ``--exact`` (decoding every latent). The fields: ``--make-field DIR`` writes the synthetic
-ones (``--cases``) with their autoencoder, ``--make-field DIR --tile LANG_PLY`` a real lift
-field tiled to a million Gaussians::
+Whole processes (``--whole FIELD.ply --ae AE``): ``genls query FIELD "white teapot"`` run as a shell
+pipeline runs it, cold (fresh cache folder: no sidecar, no grouping, no feature cache, no stored
+text or text tower), warm (the same text again), warm with a new text (encoded by the stored text
+tower, or by CLIP where the tree stores none), and a new field with a known CLIP (a fresh cache
+folder holding only the text tower), 3 times each (medians), for this tree and for every
+``--baseline TREE`` (another checkout, e.g. ``git worktree add /tmp/base <commit>``), wall and CPU
+seconds, and the selection of each compared with ``--exact`` (decoding every latent). The fields:
+``--make-field DIR`` writes the synthetic ones (``--cases``) with their autoencoder, ``--make-field
+DIR --tile LANG_PLY`` a real lift field tiled to a million Gaussians::
 
     python benchmarks/bench_query.py --make-field /tmp/f --cases scene --gaussians 1000000
     python benchmarks/bench_query.py --whole /tmp/f/scene.ply --ae /tmp/f/ae.safetensors --baseline /tmp/base
@@ -43,6 +43,7 @@ import shutil
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,7 +192,8 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
     cloud = make_cloud(n, lat, rng)
     cloud.meta = {"ae_sha256": autoencoder_sha256(ae_path)}
     ply = tmp / f"{kind}.ply"
-    _, t_write = timed(lambda: write_ply(ply, cloud))
+    # partial binds the cloud now: a lambda would read a name the del below removes
+    _, t_write = timed(partial(write_ply, ply, cloud))
     del cloud
     _, t_read = timed(lambda: read_ply(ply))
     field, t_load = timed(lambda: load_field(ply, ae_path))
@@ -210,15 +212,14 @@ def run_case(kind: str, args, ae_path: Path, clip, mask_latents: np.ndarray, tmp
         "cache_load_s": t_warm,
         "cache": cache_cold.stats,
     }
+
+    def query(texts: list[str], info: dict):
+        q = encode_queries(clip, texts, compete=len(texts) > 1)
+        return select(gaussian_relevancy(field, q, cache=cache_warm, threshold=0.5, info=info), texts, 0.5)
+
     for nq in (1, 10):
-        texts = QUERIES[:nq]
         info: dict = {}
-
-        def query():
-            q = encode_queries(clip, texts, compete=nq > 1)
-            return select(gaussian_relevancy(field, q, cache=cache_warm, threshold=0.5, info=info), texts, 0.5)
-
-        _, row[f"query_{nq}_s"] = timed(query, repeat=3)
+        _, row[f"query_{nq}_s"] = timed(partial(query, QUERIES[:nq], info), repeat=3)
         row[f"query_{nq}_decoded_exactly"] = sum(v["decoded_exactly"] for v in info.values())
 
     # error against exact decoding on a subset (every level, 10 queries, compete)

@@ -163,8 +163,9 @@ def main() -> None:
     print("\nCPU kernel stages (ms): project | bin+sort | composite fwd | composite bwd | project bwd")
     for s in stages:
         print(
-            f"  C={s['channels']:>2}  {s['project_ms']:7.1f} | {s['bin_sort_ms']:8.1f} | {s['composite_forward_ms']:13.1f}"
-            f" | {s['composite_backward_ms']:13.1f} | {s['project_backward_ms']:11.1f}   ({s['keys']} tile keys)"
+            f"  C={s['channels']:>2}  {s['project_ms']:7.1f} | {s['bin_sort_ms']:8.1f}"
+            f" | {s['composite_forward_ms']:13.1f} | {s['composite_backward_ms']:13.1f}"
+            f" | {s['project_backward_ms']:11.1f}   ({s['keys']} tile keys)"
         )
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps({"threads": a.threads, "rows": rows, "cpu_stages": stages}, indent=2) + "\n")

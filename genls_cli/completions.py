@@ -96,9 +96,8 @@ def bash_script(cmds: list[Cmd]) -> str:
         if with_choices:
             out.append('            case "$prev" in')
             for o in with_choices:
-                out.append(
-                    f'                {"|".join(o.names)}) COMPREPLY=($(compgen -W "{" ".join(o.choices)}" -- "$cur")); return ;;'
-                )
+                reply = f'COMPREPLY=($(compgen -W "{" ".join(o.choices)}" -- "$cur")); return ;;'
+                out.append(f"                {'|'.join(o.names)}) {reply}")
             out.append("            esac")
         out.append("            ;;")
     out += [

@@ -1,7 +1,7 @@
 """The vectorised mask filter keeps exactly the masks LangSplat's mask_nms rule keeps.
 
-The reference below is LangSplat's rule as docs/design.md ("Deliberate differences") describes it, written as a plain loop over mask
-pairs with numpy counts: independent of the matrix-product code under test.
+The reference below is LangSplat's rule as docs/design.md ("Deliberate differences") describes it,
+written as a plain loop over mask pairs with numpy counts: independent of the matrix-product code under test.
 """
 
 from __future__ import annotations

@@ -3,6 +3,8 @@ differences and hand-computed cases, bad inputs, and the CUDA build."""
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pytest
 import torch
@@ -167,16 +169,14 @@ def test_torch_backend_matches_finite_differences():
     opac = torch.tensor([0.7, 0.5, 0.8], dtype=torch.float64)
     feats = torch.randn(3, 2, dtype=torch.float64)
     bg = torch.tensor([0.3, -0.2], dtype=torch.float64)
+
+    def f(m, q, s, o, c, b, *, antialias):
+        out = rasterize(m, q, s, o, c, viewmat, K, width, height, background=b, backend="torch", antialias=antialias)
+        return out.image, out.alpha
+
     for antialias in (False, True):
-
-        def f(m, q, s, o, c, b):
-            out = rasterize(
-                m, q, s, o, c, viewmat, K, width, height, background=b, backend="torch", antialias=antialias
-            )
-            return out.image, out.alpha
-
         assert torch.autograd.gradcheck(
-            f,
+            partial(f, antialias=antialias),
             [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, feats, bg)],
             eps=1e-6,
             atol=1e-6,

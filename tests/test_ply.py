@@ -29,7 +29,7 @@ def random_cloud(n=50, degree=3, levels=(), k=0, seed=0) -> GaussianCloud:
 def threedgs_names(degree: int) -> list[str]:
     """The property order of 3DGS's GaussianModel.construct_list_of_attributes, written out by hand."""
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-    names += ["f_rest_%d" % i for i in range(3 * ((degree + 1) ** 2 - 1))]
+    names += [f"f_rest_{i}" for i in range(3 * ((degree + 1) ** 2 - 1))]
     names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
     return names
 
@@ -96,7 +96,7 @@ def test_reads_a_3dgs_written_file(tmp_path):
     np.testing.assert_array_equal(cloud.means[:, 1], col["y"])
     np.testing.assert_array_equal(cloud.sh[:, 0, 2], col["f_dc_2"])
     # coefficient j of channel c is f_rest_{c*15 + j-1}
-    np.testing.assert_array_equal(cloud.sh[:, 7, 1], col["f_rest_%d" % (15 + 6)])
+    np.testing.assert_array_equal(cloud.sh[:, 7, 1], col[f"f_rest_{15 + 6}"])
     np.testing.assert_array_equal(cloud.opacity_logits, col["opacity"])
     np.testing.assert_array_equal(cloud.quats[:, 0], col["rot_0"])
     assert cloud.sh_degree == 3 and cloud.lang == {}

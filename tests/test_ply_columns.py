@@ -38,7 +38,7 @@ def random_cloud(n=60, degree=3, levels=("s", "m", "l"), k=16, seed=0) -> Gaussi
 def threedgs_names(degree: int) -> list[str]:
     """The property order of 3DGS's GaussianModel.construct_list_of_attributes, written out by hand."""
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-    names += ["f_rest_%d" % i for i in range(3 * ((degree + 1) ** 2 - 1))]
+    names += [f"f_rest_{i}" for i in range(3 * ((degree + 1) ** 2 - 1))]
     return names + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
 
 

@@ -194,7 +194,7 @@ def test_shards_cover_every_image_once_with_identical_results(done_scene, tmp_pa
     assert sorted(seen) == ["frame_000.png", "frame_001.png", "frame_002.png"]
     assert len(seen) == len(set(seen))
     full = feature_files(done_scene[0])
-    for name, data in feature_files(scene).items():
+    for name in feature_files(scene):
         a, b = load_npz(scene / "language_features" / name), load_npz(done_scene[0] / "language_features" / name)
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     assert set(feature_files(scene)) == set(full)

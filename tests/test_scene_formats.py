@@ -391,7 +391,7 @@ def test_multi_camera_colmap_every_model_undistorts_as_colmap_projects(tmp_path)
     for (model, _, _, params), (name, _) in zip(cams, images):
         cam = scene.camera(name)
         ref = pycolmap.Camera(model=model, width=w, height=h, params=list(params))
-        found, expected, uv = dot_test(cam, lambda pc: ref.img_from_cam(pc[None])[0], [1.35, -0.9, 3.0], w, h)
+        found, expected, uv = dot_test(cam, lambda pc, ref=ref: ref.img_from_cam(pc[None])[0], [1.35, -0.9, 3.0], w, h)
         assert np.linalg.norm(found - expected) < 0.75, (model, found, expected)
         if model not in ("SIMPLE_PINHOLE", "PINHOLE"):  # the distortion was not negligible
             assert np.linalg.norm(uv - (cam.source_K @ [0.45, -0.3, 1.0])[:2]) > 2.0, model

@@ -86,8 +86,9 @@ def eval_sums(
             for start in range(0, len(rows), batch):
                 x = torch.from_numpy(rows[start : start + batch]).to(device).float()
                 recon, _ = model(x)
-                l, m, c = loss_terms(recon, x, loss, cos_weight)
-                sums[g] += torch.stack([l.sum(), m.sum(), c.sum(), torch.tensor(float(len(x)), device=device)]).double()
+                per, mse, cos = loss_terms(recon, x, loss, cos_weight)
+                n_rows = torch.tensor(float(len(x)), device=device)
+                sums[g] += torch.stack([per.sum(), mse.sum(), cos.sum(), n_rows]).double()
     finally:
         model.train(was)
     return sums

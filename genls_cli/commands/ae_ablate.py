@@ -66,7 +66,9 @@ def ae_ablate(
 ) -> None:
     """Train one autoencoder per latent dim on the same scenes; compare them on held-out scenes.
 
-    Hidden layers narrower than k are widened to k for that run. The knee is the smallest k whose held-out cosine is within --knee-eps of the best one. Table on stderr, JSON on stdout (--json), CSV and a PNG plot in the output directory.
+    Hidden layers narrower than k are widened to k for that run. The knee is the smallest k whose
+    held-out cosine is within --knee-eps of the best one. Table on stderr, JSON on stdout (--json),
+    CSV and a PNG plot in the output directory.
 
     Example:
       genls ae-ablate train/*/ --dims 1,2,4,8,16,32,64 --val-scenes 'val/*' -o ablation/

@@ -65,7 +65,9 @@ def ae_pretrain(
 ) -> None:
     """Pretrain ONE language autoencoder (512 -> k -> 512) across scenes; no per-scene training later.
 
-    Features are streamed file by file through a shuffle pool (--buffer-rows), whole scenes given with --val-scenes are held out for early stopping and the reported metrics. Data-parallel with torchrun (gloo on CPU, NCCL on GPU); only rank 0 writes and prints.
+    Features are streamed file by file through a shuffle pool (--buffer-rows), whole scenes given
+    with --val-scenes are held out for early stopping and the reported metrics. Data-parallel with
+    torchrun (gloo on CPU, NCCL on GPU); only rank 0 writes and prints.
 
     Example:
       genls ae-pretrain train/*/ -o ae.safetensors --latent-dim 16 --val-scenes 'val/*'

@@ -168,7 +168,8 @@ def preprocess(
 
     Example: genls preprocess scenes/ramen --sam-checkpoint sam_vit_h_4b8939.pth --shard 0/4 --json
 
-    For tests only: --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same pipeline with tiny random-weight models, no downloads.
+    For tests only: --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same
+    pipeline with tiny random-weight models, no downloads.
     """
     from genls_cli.preprocess.batch import PreprocessSettings, raise_if_failed, run_preprocess, summary_line
     from genls_cli.preprocess.pipeline import FilterSettings

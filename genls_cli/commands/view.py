@@ -85,10 +85,11 @@ def view(
 ) -> None:
     """Explore a Gaussian scene in the browser, and query its language field with text.
 
-    Prints the viewer's URL (--json: a JSON document with it) and serves until Ctrl-C or SIGTERM. The browser gets at most --max-splats
-    Gaussians (SH DC colours); with --ae, a text box takes comma-separated queries, answered
-    over every Gaussian as `genls query` does, and shown as a relevancy heatmap, a selection or
-    the field's PCA colours. Export writes the selection (PLY) and the query's JSON into -o.
+    Prints the viewer's URL (--json: a JSON document with it) and serves until Ctrl-C or SIGTERM.
+    The browser gets at most --max-splats Gaussians (SH DC colours); with --ae, a text box takes
+    comma-separated queries, answered over every Gaussian as `genls query` does, and shown as a
+    relevancy heatmap, a selection or the field's PCA colours. Export writes the selection (PLY) and
+    the query's JSON into -o.
 
     Example: genls view scene_lang.ply --ae ae.safetensors --scene scenes/demo
     """

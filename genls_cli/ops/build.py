@@ -74,7 +74,7 @@ def _build(name: str, sources: list[Path], cuda: bool, verbose: bool = False):
     if cuda:
         arch = os.environ.get("TORCH_CUDA_ARCH_LIST", "")
         if not arch and torch.cuda.is_available():  # torch then builds for the visible GPU
-            arch = "%d.%d" % torch.cuda.get_device_capability()
+            arch = "{}.{}".format(*torch.cuda.get_device_capability())
     # The source folder is part of the key: ninja's build file names absolute paths, so two
     # checkouts sharing one cache would otherwise rebuild each other's kernel on every run.
     tag = _source_hash(sources, f"{torch.__version__}|{cflags}|{cuda_flags}|{arch}|{CSRC.resolve()}")

@@ -1,4 +1,6 @@
-"""The pure-PyTorch rasterizer: the readable specification of docs/design.md ("Rasterizer numerics"), differentiable by autograd.
+"""The pure-PyTorch rasterizer: the readable specification of docs/design.md ("Rasterizer numerics").
+
+Differentiable by autograd.
 
 Three stages, as the C++ and CUDA kernels have them:
 

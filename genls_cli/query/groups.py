@@ -22,7 +22,8 @@ W_lᵀ D_l y_l (t pulled back through the centre's activation pattern) give exac
     t·f(u) = t·f(v) + y_0·δ + Σ_l y_l·r_l,    |Σ_l y_l·r_l| ≤ E_t = Σ_l |y_l|·r̄_l,
 
 and |f(u)| lies within E_f = min(‖W_L‖₂ η_{L−1}, ||W_L| ē_{L−1}|) of |f(v) + W_L J_{L−1} δ|,
-whose square is |f(v)|² + 2 (Jᵀ W_Lᵀ f(v))·δ plus a term in [0, ‖W_L‖₂² ‖J‖₂² |δ|²]. Relevancy (LERF: the min over negatives n of the pairwise softmax
+whose square is |f(v)|² + 2 (Jᵀ W_Lᵀ f(v))·δ plus a term in [0, ‖W_L‖₂² ‖J‖₂² |δ|²].
+Relevancy (LERF: the min over negatives n of the pairwise softmax
 with the query q) is σ(τ·m), m = φ·q − max_n φ·n = g(f)/|f| with g(a) = a·q − max_n a·n, since a
 max commutes with a positive scale. The per-text intervals give g ∈ [q_lo − max_n n_hi,
 q_hi − max_n n_lo]; dividing by |f| ∈ [f_lo, f_hi] (f_lo > 0) gives [m_lo, m_hi]. A latent is

@@ -103,7 +103,7 @@ def check_stagewise(kern: Kernels, cpu, scene, viewmat, K, width, height, backgr
     diffs = [(p_mod[i][vis] - p_cpu[i][vis]).abs().max().item() if vis.any() else 0.0 for i in (0, 1, 2, 4)]
     assert max(diffs) < 1e-3 and diffs[1] < 1e-5, f"projection differs from the CPU kernel: {diffs}"
     bitwise = all(torch.equal(p_mod[i][vis], p_cpu[i][vis]) for i in (0, 1, 2, 4))
-    notes.append(f"proj radii {same_radii:.5f} {'bitwise' if bitwise else 'max|d| %.1e' % max(diffs)}")
+    notes.append(f"proj radii {same_radii:.5f} {'bitwise' if bitwise else f'max|d| {max(diffs):.1e}'}")
 
     # binning from the reference projection: the CPU kernel's lists element for element
     ref = torch_backend.project(means, quats, scales, opac, viewmat, K, width, height)
@@ -283,7 +283,10 @@ def check_scene_stagewise(kern: Kernels, scene, viewmat, K, width, height):
     )
     rels = [((x - y).norm() / x.norm()).item() for x, y in zip(r_cpu[3], r_mod[3])]
     assert max(rels) < 1e-3, f"end-to-end gradients differ from the CPU kernel's: {rels}"
-    return f"{width}x{height} radii {same:.5f}; stage img {d:.0e} grads {worst:.0e}; e2e vs cpu {frac:.5f} px, grads {max(rels):.0e}"
+    return (
+        f"{width}x{height} radii {same:.5f}; stage img {d:.0e} grads {worst:.0e}; "
+        f"e2e vs cpu {frac:.5f} px, grads {max(rels):.0e}"
+    )
 
 
 def check_cpu_vs_torch(scene, viewmat, K, width, height, background):

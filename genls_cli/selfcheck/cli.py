@@ -112,7 +112,7 @@ def environment(run: Run) -> None:
     architecture compiles fastest)."""
     run.gpu = torch.cuda.is_available()
     if run.gpu and "TORCH_CUDA_ARCH_LIST" not in os.environ:
-        os.environ["TORCH_CUDA_ARCH_LIST"] = "%d.%d" % torch.cuda.get_device_capability()
+        os.environ["TORCH_CUDA_ARCH_LIST"] = "{}.{}".format(*torch.cuda.get_device_capability())
     torch.backends.cuda.matmul.allow_tf32 = False  # the torch reference on the GPU stays float32
     run.env = {
         "python": platform.python_version(),
@@ -121,7 +121,7 @@ def environment(run: Run) -> None:
         "host": platform.node(),
         "cpus": os.cpu_count(),
         "gpu": torch.cuda.get_device_name() if run.gpu else None,
-        "capability": "%d.%d" % torch.cuda.get_device_capability() if run.gpu else None,
+        "capability": "{}.{}".format(*torch.cuda.get_device_capability()) if run.gpu else None,
         "arch_list": os.environ.get("TORCH_CUDA_ARCH_LIST"),
         "gsplat": gsplat_compare.gsplat_version(),
     }

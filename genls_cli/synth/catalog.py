@@ -3,8 +3,9 @@
 Object names are "<colour> <noun>" ("red mug"), part names "<noun> <part>" ("mug handle",
 "plant pot"; with the colour in front when two objects of the noun with parts are in the scene),
 group names fixed phrases ("tea set"). Names are distinct within each level, and a name on two
-levels always means the same pixels (an object without parts is also its own s entity). Everything is built in an object's own frame (origin on the table under its centre,
-z up) and then turned and moved into place.
+levels always means the same pixels (an object without parts is also its own s entity).
+Everything is built in an object's own frame (origin on the table under its centre, z up) and
+then turned and moved into place.
 
 Kinds with named parts: mug (body, handle), teapot (body, lid, spout, handle), lamp (base, pole,
 shade), bottle (body, neck, cap), potted plant (pot, leaves). Kinds without: ball, cup, book,
