@@ -234,6 +234,23 @@ def test_ctrl_c_saves_a_checkpoint_and_a_ply_then_resumes(tiny_scene, tmp_path):
     assert doc["resumed_from"] == done.iteration and doc["iterations"] == done.iteration + 5
 
 
+def test_resume_does_not_compute_the_start_it_replaces(tmp_path):
+    """A Blender scene has no points: a resumed run must not triangulate (the checkpoint replaces it)."""
+    from genls_cli.synth import generate
+
+    generate(tmp_path / "bl", preset="tiny", seed=1, format="blender")
+    out = tmp_path / "s.ply"
+    first = run_genls(
+        "fit-rgb", tmp_path / "bl", "-o", out, "--iterations", "4", "--save-every", "4", "--start", "random"
+    )
+    assert first.returncode == 0, first.stderr
+    proc = run_genls("fit-rgb", tmp_path / "bl", "-o", out, "--iterations", "6", "--resume", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "start: the checkpoint's Gaussians" in proc.stderr and "triangulat" not in proc.stderr, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["resumed_from"] == 4 and doc["iterations"] == 6 and doc["gaussians"] == read_ply(out).num > 1
+
+
 def test_bad_input_fails_before_work(tiny_scene, tmp_path):
     empty = tmp_path / "empty"
     (empty / "images").mkdir(parents=True)

@@ -687,13 +687,23 @@ def test_colmap_missing_and_unlisted_images_and_plain_sparse_folder(tmp_path):
     assert [c.name for c in scene.cameras] == names[:3]
     assert warn == [
         f"{tmp_path / 'sparse'}: 1 of the 4 images of the model are not in {tmp_path / 'images'} "
-        "and are skipped (b/4.png); 2 image files in images/ are not in the model and are ignored"
+        "and are skipped (b/4.png); 2 image files in images/ are not in the model and are ignored "
+        "(c/extra2.jpg, extra.png)"
     ]
     assert scene.info["images_not_in_model"] == 2 and scene.info["images_missing"] == 1
     (tmp_path / "images" / "b" / "4.png").write_bytes((tmp_path / "images" / "b" / "3.png").read_bytes())
     warn.clear()
-    assert len(load_scene(tmp_path, warn=warn).cameras) == 4 and warn == []
+    assert len(load_scene(tmp_path, warn=warn).cameras) == 4
+    # every model image is there: the two the model does not list still get their line
+    assert warn == [
+        f"{tmp_path / 'sparse'}: the model lists 4 images, {tmp_path / 'images'} holds 6: 2 image files in "
+        "images/ are not in the model and are ignored (c/extra2.jpg, extra.png)"
+    ]
     assert load_scene(tmp_path).info["images_not_in_model"] == 2
+    for extra in ("extra.png", "c/extra2.jpg"):
+        (tmp_path / "images" / extra).unlink()
+    warn.clear()
+    assert len(load_scene(tmp_path, warn=warn).cameras) == 4 and warn == []
 
 
 def test_images_n_folder_is_used_for_matching_resolution(tmp_path):

@@ -46,7 +46,11 @@ def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | No
     say = log or (lambda m: None)
     torch.manual_seed(run.cfg.seed)
     scene = load_scene(run.root, run.resolution, background=run.cfg.background)  # RGBA images are composited on it
-    trainer = RGBTrainer(scene, run.cfg, device=run.device, eval=run.eval, log=say)
+    from genls_cli.scenes.points import Start
+
+    # a resumed run's Gaussians come from the checkpoint: its start (a triangulation) is not computed
+    start = Start.resumed() if run.resume else None
+    trainer = RGBTrainer(scene, run.cfg, device=run.device, eval=run.eval, log=say, start=start)
     say(f"start: {trainer.start.describe()} in {trainer.start.seconds:.1f} s")
     render_cams = trainer.test_cams or trainer.train_cams
     if run.save_renders is not None:  # every render's file, before any work

@@ -47,6 +47,9 @@ CACHE_VERSION = 1
 Log = Callable[[str], None]
 
 
+RESUMED = "the checkpoint's Gaussians"
+
+
 @dataclass
 class Start:
     points: np.ndarray  # (P, 3) float32
@@ -55,8 +58,16 @@ class Start:
     seconds: float = 0.0
     note: str = ""  # why ``auto`` fell back, or where a result came from ("cached")
 
+    @classmethod
+    def resumed(cls) -> Start:
+        """The start of ``fit-rgb --resume``: one placeholder point that the checkpoint's Gaussians
+        replace before the first iteration, so no triangulation runs for a start nobody uses."""
+        return cls(np.zeros((1, 3), np.float32), np.full((1, 3), 0.5, np.float32), RESUMED)
+
     def describe(self) -> str:
         """One line for stderr and fit-rgb's --json: 'triangulated (12,345 points)'."""
+        if self.method == RESUMED:
+            return RESUMED
         text = f"{self.method} ({len(self.points):,} points)"
         return f"{text}; {self.note}" if self.note else text
 

@@ -226,23 +226,24 @@ def load_colmap(
         # COLMAP reads the stored pixel grid and ignores EXIF orientation: so does genls.
         cameras.append(make_camera(name, path, viewmat, K, size, dist, res, background, fisheye, exif_upright=False))
     folder = small_dir or image_dir
-    unlisted = sum(
-        1
+    unlisted = sorted(
+        p.relative_to(folder).as_posix()
         for p in folder.rglob("*")
         if p.suffix in IMAGE_EXTS and p.is_file() and p.relative_to(folder).as_posix() not in listed
     )
+    if missing and not cameras:
+        raise GenlsError(f"{sparse}: none of the {len(posed)} images of the model is in {folder} (first: {missing[0]})")
+    ignored = (
+        f"{len(unlisted)} image files in {folder.name}/ are not in the model and are ignored ({_first_names(unlisted)})"
+    )
     if missing:
-        if not cameras:
-            raise GenlsError(
-                f"{sparse}: none of the {len(posed)} images of the model is in {folder} (first: {missing[0]})"
-            )
         msg = (
             f"{sparse}: {len(missing)} of the {len(posed)} images of the model are not in {folder} "
             f"and are skipped ({_first_names(missing)})"
         )
-        if unlisted:
-            msg += f"; {unlisted} image files in {folder.name}/ are not in the model and are ignored"
-        warn(msg)
+        warn(msg + (f"; {ignored}" if unlisted else ""))
+    elif unlisted:  # a model that registered only some of the photos: say which were left out
+        warn(f"{sparse}: the model lists {len(posed)} images, {folder} holds {len(posed) + len(unlisted)}: {ignored}")
     pts = [(p.xyz, p.color) for _, p in sorted(rec.points3D.items())]
     if pts:
         xyz = np.array([p[0] for p in pts], np.float32)
@@ -257,7 +258,7 @@ def load_colmap(
         "images_dir": str(folder),
         "images_listed": len(posed),
         "images_missing": len(missing),
-        "images_not_in_model": unlisted,
+        "images_not_in_model": len(unlisted),
         "cameras": len(rec.cameras),
     }
     return Scene(root, cameras, xyz, rgb, kind="colmap", info=info)
