@@ -308,5 +308,4 @@ def test_ae_pretrain_input_errors(tmp_path, scenes):
     fails(train[0], train[1], "--val-scenes", train[1], needles=("both a training and a validation",))
     fails(train[0], train[0] / "language_features", needles=("given twice",))
     fails(train[0], "--loss", "huber", needles=("--loss huber",))
-    fails(train[0], "--batch-size", "100000", needles=("too few training features",))
     assert not out.exists()

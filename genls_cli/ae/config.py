@@ -10,6 +10,7 @@ from genls_cli.errors import GenlsError
 from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, NORMS
 
 LOSSES = ("l1", "l2")
+METHODS = ("mlp", "pca")
 
 
 @dataclass
@@ -20,7 +21,7 @@ class TrainConfig:
     norm: str = "layer"
     loss: str = "l1"
     cos_weight: float = 0.1
-    epochs: int = 100
+    epochs: int | None = None  # None: auto (genls_cli.ae.train.auto_epochs: a step budget)
     batch_size: int = 4096
     lr: float = 1e-3
     patience: int = 10
@@ -28,6 +29,8 @@ class TrainConfig:
     buffer_rows: int = 262144
     feature_dim: int = 512
     eval_batch: int = 65536
+    method: str = "mlp"  # or "pca": the closed-form linear autoencoder (genls_cli.ae.pca)
+    init: str | None = None  # continue from this autoencoder (its architecture replaces the widths above)
 
     def check(self, world: int = 1) -> None:
         if self.norm not in NORMS:
@@ -38,8 +41,12 @@ class TrainConfig:
             raise GenlsError(f"--cos-weight {self.cos_weight}: expected a finite number >= 0")
         if not math.isfinite(self.lr) or self.lr <= 0:
             raise GenlsError(f"--lr {self.lr}: expected a positive number")
+        if self.method not in METHODS:
+            raise GenlsError(f"--method {self.method}: expected one of {', '.join(METHODS)}")
+        if self.method == "pca" and self.init is not None:
+            raise GenlsError("--init continues training an autoencoder; --method pca has no training to continue")
         for name in ("epochs", "batch_size", "latent_dim", "buffer_rows", "feature_dim", "eval_batch"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise GenlsError(f"--{name.replace('_', '-')} {getattr(self, name)}: expected >= 1")
         if self.batch_size % world:
             raise GenlsError(

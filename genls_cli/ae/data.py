@@ -265,10 +265,13 @@ class RowSource:
         self.cached = self.rows <= cache_rows
         self._cache: dict[int, np.ndarray] = {}
 
-    def validate(self) -> None:
-        """Read every file once (keeping it when cached): surfaces bad rows before training."""
+    def validate(self, each: Callable[[np.ndarray], None] | None = None) -> None:
+        """Read every file once (keeping it when cached): surfaces bad rows before training.
+        ``each`` is given every file's rows (e.g. to accumulate their moments in the same pass)."""
         for i in range(len(self.files)):
-            self.load(i)
+            rows = self.load(i)
+            if each is not None:
+                each(rows)
 
     def load(self, i: int) -> np.ndarray:
         if i in self._cache:

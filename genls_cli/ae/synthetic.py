@@ -94,10 +94,15 @@ def write_synthetic_scenes(
         rng = np.random.default_rng([seed, s])
         codes = scene_codes(images * masks_per_image, manifold.intrinsic_dim, rng)
         feats = manifold.features(codes)
-        scene = root / f"{prefix}{s:03d}"
-        for i in range(images):
-            rows = feats[i * masks_per_image : (i + 1) * masks_per_image]
-            seg = np.broadcast_to(np.arange(len(rows), dtype=np.int32), (4, 1, len(rows)))
-            write_features(scene / FEATURE_DIR / f"frame_{i:05d}.npz", make_features(rows, seg))
-        scenes.append(scene)
+        scenes.append(write_feature_scene(root / f"{prefix}{s:03d}", feats, images))
     return scenes
+
+
+def write_feature_scene(scene: str | Path, features: np.ndarray, images: int = 1) -> Path:
+    """Write the rows of ``features`` (n, D) as a scene of ``images`` genls feature files (nearly
+    equal shares, each a 1 x M strip whose pixels are its masks at every level); returns it."""
+    scene = Path(scene)
+    for i, rows in enumerate(np.array_split(np.asarray(features, np.float32), images)):
+        seg = np.broadcast_to(np.arange(len(rows), dtype=np.int32), (4, 1, len(rows)))
+        write_features(scene / FEATURE_DIR / f"frame_{i:05d}.npz", make_features(rows, seg))
+    return scene

@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +42,10 @@ from genls_cli.ae.data import RowSource, Scene, partition, shuffled_batches
 from genls_cli.ae.distributed import Dist
 from genls_cli.errors import GenlsError, Interrupted
 from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder, save_autoencoder
+from genls_cli.models.feature_stats import FeatureStats, Moments
 
 RESUME_FORMAT = "genls-autoencoder-resume"
+RESUME_EVERY_S = 10.0  # the resume state is written after an epoch at most this often (and after the last)
 Event = Callable[..., None]
 
 
@@ -155,12 +157,15 @@ def train_autoencoder(
 ) -> TrainResult:
     """Train one autoencoder; see the module docstring. Only rank 0 writes files."""
     dist = dist or Dist()
+    cfg, parent = with_init(cfg)
     cfg.check(dist.world)
     data = _load_data(train_scenes, val_scenes, cfg, dist)
-    run = _build_run(data, cfg, dist, Path(output), resume, on_event or (lambda *a, **k: None))
+    run = _build_run(data, cfg, dist, Path(output), resume, on_event or (lambda *a, **k: None), parent)
+    if data.local_batch * dist.world < cfg.batch_size:
+        run.emit("batch_shrunk", requested=cfg.batch_size, batch=data.local_batch * dist.world, steps=data.steps)
     run.emit(
         "start",
-        epochs=cfg.epochs,
+        epochs=run.epochs,
         steps=data.steps,
         start_epoch=run.state["epoch"],
         start_step=run.start_step,
@@ -172,13 +177,13 @@ def train_autoencoder(
     )
     stopped_early = False
     with signals.deferred() as stop:
-        for epoch in range(run.state["epoch"], cfg.epochs):
+        for epoch in range(run.state["epoch"], run.epochs):
             sums, first, t0 = _train_epoch(run, epoch, stop)
             record = _end_epoch(run, epoch, sums, first, t0)
-            if record["heldout"] is not None and cfg.patience > 0 and run.state["bad_epochs"] >= cfg.patience:
+            if record["heldout"] is not None and run.patience > 0 and run.state["bad_epochs"] >= run.patience:
                 stopped_early = True
                 break
-            if run.state["epoch"] < cfg.epochs and _stop_requested(stop, dist):
+            if run.state["epoch"] < run.epochs and _stop_requested(stop, dist):
                 raise _interrupted(run, run.state["epoch"], 0, None)
         stop.pending = None  # a signal during the last epoch: the run is complete, finish it
     return _finish(run, stopped_early)
@@ -198,31 +203,32 @@ class _Data:
     steps: int  # per epoch, the same on every process
     local_batch: int
     train_rows: int
+    stats: FeatureStats  # of the training features (all processes)
 
 
 def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: TrainConfig, dist: Dist) -> _Data:
     """Shard by file and validate every row before the first step (an error names the first problem
     of any process)."""
-    local_batch = cfg.batch_size // dist.world
     train_files = [f for s in train_scenes for f in s.files]
     val_files = [f for s in val_scenes for f in s.files]
     train_shards = partition(train_files, dist.world, cfg.seed)
     val_shards = partition(val_files, dist.world, cfg.seed)
     shard_rows = [sum(train_files[i].rows for i in sh) for sh in train_shards]
-    steps = min(shard_rows) // local_batch
-    if steps < 1:
+    local_batch = fitted_batch(cfg.batch_size // dist.world, min(shard_rows))
+    if local_batch < 1:
         raise GenlsError(
             f"too few training features for one step: {sum(shard_rows)} rows in "
-            f"{len(train_files)} file(s) over {dist.world} process(es), per-process batch "
-            f"{local_batch}; lower --batch-size"
+            f"{len(train_files)} file(s) over {dist.world} process(es)"
         )
+    steps = min(shard_rows) // local_batch
     mine = train_shards[dist.rank]
     train_src = RowSource([train_files[i] for i in mine], cfg.feature_dim, cfg.buffer_rows)
     val_src = RowSource(val_files, cfg.feature_dim, cfg.buffer_rows)
     val_mine = val_shards[dist.rank]
     problems = []
+    moments = Moments(cfg.feature_dim)
     try:
-        train_src.validate()
+        train_src.validate(moments.add)
         for i in val_mine:
             val_src.load(i)
     except GenlsError as e:
@@ -231,8 +237,56 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
     if problems:
         raise GenlsError(problems[0])
     return _Data(
-        train_scenes, val_scenes, val_files, mine, val_mine, train_src, val_src, steps, local_batch, sum(shard_rows)
+        train_scenes,
+        val_scenes,
+        val_files,
+        mine,
+        val_mine,
+        train_src,
+        val_src,
+        steps,
+        local_batch,
+        sum(shard_rows),
+        FeatureStats.from_moments(reduce_moments(moments, dist)),
     )
+
+
+MIN_STEPS_PER_EPOCH = 16  # the batch shrinks below the requested one to give an epoch this many steps
+
+
+def fitted_batch(requested: int, rows: int) -> int:
+    """The per-process batch for ``rows`` training rows per process: the requested one, or
+    smaller so that an epoch has at least MIN_STEPS_PER_EPOCH steps (docs/design.md, "Autoencoder
+    training at any corpus size"); 0 when there are fewer rows than that many steps."""
+    return min(requested, rows // MIN_STEPS_PER_EPOCH)
+
+
+AUTO_STEPS = 8000  # what the default (auto) epochs give a small corpus at least ...
+AUTO_EPOCHS = (100, 500)  # ... within these many epochs
+
+
+def auto_epochs(cfg: TrainConfig, steps: int) -> tuple[int, int]:
+    """(epochs, patience) of a run with ``steps`` steps per epoch: as configured, or for
+    ``epochs=None`` (auto) enough epochs for AUTO_STEPS steps within AUTO_EPOCHS, the patience
+    raised to a tenth of them."""
+    if cfg.epochs is not None:
+        return cfg.epochs, cfg.patience
+    lo, hi = AUTO_EPOCHS
+    epochs = min(hi, max(lo, -(-AUTO_STEPS // steps)))
+    return epochs, max(cfg.patience, epochs // 10) if cfg.patience > 0 else 0
+
+
+def reduce_moments(m: Moments, dist: Dist) -> Moments:
+    """The moments summed over the processes (each holds those of its own shard)."""
+    if not dist.active:
+        return m
+    t = dist.all_reduce_sum(
+        torch.from_numpy(np.concatenate([[float(m.n)], m.s1, m.s2.ravel()])).to(dist.device, torch.float64)
+    ).cpu()
+    out = Moments(len(m.s1))
+    out.n, out.s1, out.s2 = int(round(float(t[0]))), t[1 : 1 + len(m.s1)].numpy(), t[1 + len(m.s1) :].numpy()
+    out.s2 = out.s2.reshape(len(m.s1), len(m.s1))
+    return out
 
 
 @dataclass
@@ -252,25 +306,58 @@ class _Run:
     base_meta: dict[str, Any]
     resumed_from: int
     start_step: int  # > 0: resumed inside an interrupted epoch
+    epochs: int  # cfg.epochs, or auto_epochs' choice
+    patience: int
     train_time: float = 0.0
     samples: int = 0
+    last_resume_write: float = 0.0
 
     @property
     def rpath(self) -> Path:
         return resume_path(self.output)
 
 
-def _build_run(data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: bool, emit: Event) -> _Run:
-    """The model, its optimiser and the state, from scratch or from ``<output>.resume``."""
+def with_init(cfg: TrainConfig) -> tuple[TrainConfig, dict[str, Any] | None]:
+    """``cfg`` with the architecture of the autoencoder ``cfg.init`` continues from (its latent
+    size, widths, norm and feature width replace the configured ones), and that file's lineage
+    record: path, weights sha256 and its own lineage (None without ``init``)."""
+    if cfg.init is None:
+        return cfg, None
+    from genls_cli.models.ae_file import architecture_args, checkpoint_header
+
+    p, _, meta = checkpoint_header(cfg.init)
+    a = architecture_args(meta["architecture"])
+    cfg = replace(
+        cfg,
+        latent_dim=a["latent_dim"],
+        encoder_dims=tuple(a["encoder_dims"]),
+        decoder_dims=tuple(a["decoder_dims"]),
+        norm=a["norm"],
+        feature_dim=a["in_dim"],
+    )
+    lineage = {"init": str(p), "parent_sha256": meta.get("weights_sha256"), "parent_lineage": meta.get("lineage")}
+    return cfg, lineage
+
+
+def _build_run(
+    data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: bool, emit: Event, parent: dict | None = None
+) -> _Run:
+    """The model, its optimiser and the state: from scratch, from the weights of ``cfg.init``
+    (``parent``: its lineage record), or from ``<output>.resume``."""
     device = dist.device
     torch.manual_seed(cfg.seed)
-    model = LanguageAutoencoder(cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm)
+    if cfg.init is not None:
+        model, _ = load_autoencoder(cfg.init)
+        model.train()
+    else:
+        model = LanguageAutoencoder(cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm)
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     fingerprint = {
         "config": cfg.fingerprint(),
         "train": [[str(s.path), s.rows] for s in data.train_scenes],
         "val": [[str(s.path), s.rows] for s in data.val_scenes],
+        "parent_sha256": parent["parent_sha256"] if parent else None,
     }
     state = {
         "epoch": 0,
@@ -288,6 +375,9 @@ def _build_run(data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: 
         from torch.nn.parallel import DistributedDataParallel
 
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    epochs, patience = (
+        auto_epochs(cfg, data.steps) if cfg.init is None else (cfg.epochs or AUTO_EPOCHS[0], cfg.patience)
+    )
     return _Run(
         data,
         cfg,
@@ -299,16 +389,22 @@ def _build_run(data: _Data, cfg: TrainConfig, dist: Dist, output: Path, resume: 
         opt,
         state,
         fingerprint,
-        _base_meta(data, cfg, dist),
+        _base_meta(data, cfg, dist, epochs, patience, parent),
         resumed_from=state["epoch"],
         start_step=int(state.get("step", 0)),
+        epochs=epochs,
+        patience=patience,
     )
 
 
-def _base_meta(data: _Data, cfg: TrainConfig, dist: Dist) -> dict[str, Any]:
+def _base_meta(
+    data: _Data, cfg: TrainConfig, dist: Dist, epochs: int, patience: int, parent: dict | None
+) -> dict[str, Any]:
     """The checkpoint metadata every write of this run shares."""
     tr, va = data.train_scenes, data.val_scenes
     return {
+        "method": "mlp",
+        "lineage": parent,
         "kind": "genls generalized language autoencoder (Gen-LangSplat)",
         "loss": {
             "reconstruction": cfg.loss,
@@ -322,9 +418,11 @@ def _base_meta(data: _Data, cfg: TrainConfig, dist: Dist) -> dict[str, Any]:
             "heldout_features": sum(s.rows for s in va),
             "optimizer": "adam",
             "lr": cfg.lr,
-            "batch_size": cfg.batch_size,
-            "epochs": cfg.epochs,
-            "patience": cfg.patience,
+            "batch_size": data.local_batch * dist.world,
+            "batch_size_requested": cfg.batch_size,
+            "epochs": epochs,
+            "epochs_requested": cfg.epochs,
+            "patience": patience,
             "seed": cfg.seed,
             "buffer_rows": cfg.buffer_rows,
             "steps_per_epoch": data.steps,
@@ -375,7 +473,7 @@ def _end_epoch(run: _Run, epoch: int, sums: torch.Tensor, first: int, t0: float)
     if dist.device.type == "cuda":
         torch.cuda.synchronize(dist.device)
     run.train_time += time.perf_counter() - t0
-    run.samples += (data.steps - first) * cfg.batch_size
+    run.samples += (data.steps - first) * data.local_batch * dist.world
     train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
     held_m = None
     if data.val_files:
@@ -412,8 +510,10 @@ def _end_epoch(run: _Run, epoch: int, sums: torch.Tensor, first: int, t0: float)
     state["step"] = 0
     if dist.is_main:
         if improved:
-            save_autoencoder(run.output, run.model, _meta(run.base_meta, state, finished=False))
-        _save_resume(run.rpath, run.model, run.opt, state, run.fingerprint)
+            save_autoencoder(run.output, run.model, _meta(run.base_meta, state, finished=False), data.stats)
+        if time.perf_counter() - run.last_resume_write >= RESUME_EVERY_S or state["epoch"] == run.epochs:
+            _save_resume(run.rpath, run.model, run.opt, state, run.fingerprint)
+            run.last_resume_write = time.perf_counter()
     dist.barrier()
     run.emit("epoch", **record, best_epoch=state["best_epoch"])
     return record
@@ -428,11 +528,14 @@ def _interrupted(run: _Run, epoch: int, step: int, sums: torch.Tensor | None) ->
             _save_resume(
                 run.rpath, run.model, run.opt, {**run.state, "step": step, "sums": sums.cpu().tolist()}, run.fingerprint
             )
+        else:  # between epochs (the per-epoch write is throttled: RESUME_EVERY_S)
+            _save_resume(run.rpath, run.model, run.opt, run.state, run.fingerprint)
         if not run.output.exists():  # no epoch finished yet: the current weights, marked unfinished
             save_autoencoder(
                 run.output,
                 run.model,
                 {**_meta(run.base_meta, run.state, finished=False), "interrupted": {"epoch": epoch, "step": step}},
+                run.data.stats,
             )
             wrote.append(str(run.output))
     run.dist.barrier()
@@ -455,7 +558,7 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
             samples_per_s=round(run.samples / run.train_time, 1) if run.train_time else None,
         )
         meta["history"] = state["history"]
-        sha = save_autoencoder(run.output, best_model, meta)
+        sha = save_autoencoder(run.output, best_model, meta, run.data.stats)
         run.rpath.unlink(missing_ok=True)
     dist.barrier()
     sha = dist.gather_objects(sha)[0]

@@ -21,6 +21,7 @@ from genls_cli import __version__
 from genls_cli.errors import GenlsError, require_file
 from genls_cli.formats.tensorfile import TensorInfo, load_tensors, read_header
 from genls_cli.models.autoencoder_spec import MAX_WIDTH, NORMS
+from genls_cli.models.feature_stats import STATS_PREFIX, FeatureStats
 
 FORMAT = "genls-autoencoder"
 FORMAT_VERSION = 1
@@ -55,11 +56,31 @@ def checkpoint_header(path: str | Path) -> tuple[Path, dict[str, TensorInfo], di
 
 
 def read_weights(p: Path, framework: str = "pt") -> dict:
-    """All tensors of the checkpoint ``p`` (torch tensors, or numpy arrays with ``"np"``)."""
+    """The weights of the checkpoint ``p`` (torch tensors, or numpy arrays with ``"np"``): every
+    tensor but the training statistics (``stats.*``, :func:`read_feature_stats`)."""
     try:
-        return load_tensors(p, framework=framework)
+        tensors = load_tensors(p, framework=framework)
     except ValueError as e:
         raise GenlsError(f"{p}: unreadable autoencoder weights ({e})") from None
+    return {k: v for k, v in tensors.items() if not k.startswith(STATS_PREFIX)}
+
+
+def read_feature_stats(path: str | Path) -> FeatureStats | None:
+    """The statistics of the features the autoencoder at ``path`` was trained on
+    (:mod:`genls_cli.models.feature_stats`), or None for a file that records none (written
+    before genls recorded them, or by another tool)."""
+    p, infos, meta = checkpoint_header(path)
+    check_architecture(p, infos, meta)
+    names = [n for n in infos if n.startswith(STATS_PREFIX)]
+    if not names:
+        return None
+    try:
+        arrays = load_tensors(p, names=names, framework="np")
+    except ValueError as e:
+        raise GenlsError(f"{p}: unreadable autoencoder statistics ({e})") from None
+    if not all(np.isfinite(np.asarray(a, np.float32)).all() for a in arrays.values()):
+        raise GenlsError(f"{p}: the recorded training statistics hold NaN or inf")
+    return FeatureStats.from_file(arrays, meta["feature_stats"])
 
 
 def what_is_it(p: Path) -> str:
@@ -178,6 +199,8 @@ def check_architecture(p: Path, infos: Mapping[str, TensorInfo], meta: Mapping[s
         arch = architecture_args(meta["architecture"])
     except GenlsError as e:
         raise GenlsError(f"{p}: {e}") from None
+    _check_stats(p, {n: i for n, i in infos.items() if n.startswith(STATS_PREFIX)}, arch["in_dim"], meta)
+    infos = {n: i for n, i in infos.items() if not n.startswith(STATS_PREFIX)}
     expected = expected_tensors(arch)
     if set(infos) != set(expected):
         missing, extra = sorted(set(expected) - set(infos)), sorted(set(infos) - set(expected))
@@ -190,3 +213,22 @@ def check_architecture(p: Path, infos: Mapping[str, TensorInfo], meta: Mapping[s
                 f"{p}: tensor {name} is {infos[name].describe()}, the recorded architecture needs {need.describe()}"
             )
     return arch
+
+
+def _check_stats(p: Path, infos: Mapping[str, TensorInfo], in_dim: int, meta: Mapping[str, Any]) -> None:
+    """The training statistics are absent, or all three tensors with the shapes of one set of
+    m <= in_dim directions and a ``feature_stats`` metadata entry with a total variance."""
+    if not infos:
+        return
+    m = infos.get(STATS_PREFIX + "variances", TensorInfo("", (-1,))).shape[0]
+    need = {
+        STATS_PREFIX + "mean": (("F32",), (in_dim,)),
+        STATS_PREFIX + "directions": (("F16", "F32"), (m, in_dim)),
+        STATS_PREFIX + "variances": (("F32",), (m,)),
+    }
+    ok = set(infos) == set(need) and 1 <= m <= in_dim
+    ok = ok and all(infos[n].dtype in d and infos[n].shape == s for n, (d, s) in need.items())
+    fs = meta.get("feature_stats")
+    if not ok or not isinstance(fs, dict) or not isinstance(fs.get("total_variance"), (int, float)):
+        got = ", ".join(f"{n} {i.describe()}" for n, i in sorted(infos.items()))
+        raise GenlsError(f"{p}: malformed training statistics ({got}; metadata feature_stats {fs!r:.60})")

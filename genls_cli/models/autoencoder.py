@@ -56,6 +56,7 @@ from genls_cli.models.ae_file import (
     weights_sha256,
 )
 from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, IN_DIM
+from genls_cli.models.feature_stats import FeatureStats
 
 _EPS = 1e-6
 
@@ -144,12 +145,20 @@ def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
 # --------------------------------------------------------------------------- save / load
 
 
-def save_autoencoder(path: str | Path, model: LanguageAutoencoder, meta: Mapping[str, Any] | None = None) -> str:
+def save_autoencoder(
+    path: str | Path,
+    model: LanguageAutoencoder,
+    meta: Mapping[str, Any] | None = None,
+    stats: FeatureStats | None = None,
+) -> str:
     """Write ``model`` and ``meta`` atomically as a genls autoencoder; returns the weights sha256.
 
     The architecture, normalisation, genls version and digest are filled in from the model and
     override keys of the same name in ``meta``; everything else in ``meta`` (loss, training
     scenes and their feature counts, held-out metrics, ...) is stored as given (JSON).
+    ``stats``: the training features' statistics (:mod:`genls_cli.models.feature_stats`), stored
+    as ``stats.*`` tensors beside the weights (not part of the weights digest) and
+    ``feature_stats`` in the metadata.
     """
     from safetensors.torch import save_file
 
@@ -167,6 +176,10 @@ def save_autoencoder(path: str | Path, model: LanguageAutoencoder, meta: Mapping
             "weights_sha256": sha,
         }
     )
+    doc.pop("feature_stats", None)
+    if stats is not None:
+        doc["feature_stats"] = stats.meta()
+        tensors.update({k: torch.from_numpy(v) for k, v in stats.tensors().items()})
     try:
         text = json.dumps(doc, sort_keys=True, allow_nan=False, default=json_default)
     except ValueError as e:
