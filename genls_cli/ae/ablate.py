@@ -1,5 +1,10 @@
 """Latent-dimension ablation (``genls ae-ablate``): one autoencoder per k, held-out MSE/cosine vs k.
 
+Beside every MLP the closed-form PCA autoencoder of the same k (:mod:`genls_cli.ae.pca`, from the
+training moments computed once) is measured the same way: the linear baseline the MLP has to
+beat. Both also get the label-free neighbours kept of :mod:`genls_cli.ae.fidelity` on a sample of
+the held-out features.
+
 Every k is trained on the same training scenes with the same settings and seed and measured on the
 same held-out scenes (the best epoch's held-out metrics). Hidden layers narrower than k are
 widened to k for that run (the default encoder ends in a 32-wide layer, which would otherwise cap
@@ -33,6 +38,10 @@ CSV_FIELDS = (
     "heldout_mse",
     "heldout_cosine",
     "heldout_loss",
+    "heldout_neighbours_kept",
+    "pca_heldout_mse",
+    "pca_heldout_cosine",
+    "pca_heldout_neighbours_kept",
     "train_mse",
     "train_cosine",
     "best_epoch",
@@ -43,6 +52,7 @@ CSV_FIELDS = (
     "knee",
     "checkpoint",
     "weights_sha256",
+    "pca_checkpoint",
 )
 
 
@@ -73,11 +83,14 @@ def run_ablation(
     if len(set(dims)) != len(dims):
         raise GenlsError(f"--dims {','.join(map(str, dims))}: a latent dim is listed twice")
     from genls_cli.ae.distributed import Dist
+    from genls_cli.ae.pca import fit_pca, scene_moments
     from genls_cli.ae.train import train_autoencoder
 
     dist = dist or Dist()
     out = Path(out_dir)
     rows = []
+    moments = scene_moments(train, cfg.feature_dim, dist)  # once for the PCA of every k
+    held = heldout_sample(val, cfg.feature_dim)
     for k in sorted(dims):
         run_cfg = TrainConfig(
             **{
@@ -91,7 +104,9 @@ def run_ablation(
             on_event("ablation_dim", latent_dim=k)
         ckpt = out / f"ae_k{k}.safetensors"
         res = train_autoencoder(train, val, run_cfg, ckpt, dist=dist, on_event=on_event)
-        from genls_cli.models.autoencoder import LanguageAutoencoder
+        pca_ckpt = out / f"pca_k{k}.safetensors"
+        pca = fit_pca(train, val, run_cfg, pca_ckpt, dist=dist, moments=moments)
+        from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder
 
         params = LanguageAutoencoder(
             run_cfg.feature_dim, k, run_cfg.encoder_dims, run_cfg.decoder_dims, run_cfg.norm
@@ -102,6 +117,10 @@ def run_ablation(
                 "heldout_mse": res.heldout["mse"],
                 "heldout_cosine": res.heldout["cosine"],
                 "heldout_loss": res.heldout["loss"],
+                "heldout_neighbours_kept": _kept(load_autoencoder(ckpt, dist.device)[0], held),
+                "pca_heldout_mse": pca.heldout["mse"],
+                "pca_heldout_cosine": pca.heldout["cosine"],
+                "pca_heldout_neighbours_kept": _kept(load_autoencoder(pca_ckpt, dist.device)[0], held),
                 "train_mse": res.train["mse"],
                 "train_cosine": res.train["cosine"],
                 "best_epoch": res.best_epoch,
@@ -111,6 +130,7 @@ def run_ablation(
                 "decoder_dims": list(run_cfg.decoder_dims),
                 "checkpoint": str(ckpt),
                 "weights_sha256": res.weights_sha256,
+                "pca_checkpoint": str(pca_ckpt),
             }
         )
     k_knee = knee([r["latent_dim"] for r in rows], [r["heldout_cosine"] for r in rows], eps)
@@ -139,6 +159,25 @@ def run_ablation(
     return doc
 
 
+def heldout_sample(val: Sequence[Scene], feature_dim: int):
+    """A seeded sample of at most fidelity.MAX_ROWS held-out rows (what neighbours kept is measured on)."""
+    import numpy as np
+
+    from genls_cli.ae.data import read_rows
+    from genls_cli.ae.fidelity import MAX_ROWS
+
+    x = np.concatenate([read_rows(f, feature_dim) for s in val for f in s.files]).astype(np.float32)
+    if len(x) > MAX_ROWS:
+        x = x[np.sort(np.random.default_rng(0).choice(len(x), MAX_ROWS, replace=False))]
+    return x
+
+
+def _kept(model, x) -> float | None:
+    from genls_cli.ae.fidelity import measure_fidelity
+
+    return measure_fidelity(model, {"all": x})["neighbours_kept"]
+
+
 def write_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> None:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, lineterminator="\n")
@@ -157,10 +196,13 @@ def plot_ablation(rows: Sequence[dict[str, Any]], k_knee: int, path: str | Path,
 
     ks = [r["latent_dim"] for r in rows]
     fig, (a_mse, a_cos) = plt.subplots(1, 2, figsize=(9, 3.6), constrained_layout=True)
-    a_mse.plot(ks, [r["heldout_mse"] for r in rows], "o-", color="tab:red")
+    a_mse.plot(ks, [r["heldout_mse"] for r in rows], "o-", color="tab:red", label="MLP")
+    a_mse.plot(ks, [r["pca_heldout_mse"] for r in rows], "s--", color="tab:gray", label="PCA (linear)")
     a_mse.set_yscale("log")
     a_mse.set_ylabel("held-out MSE")
-    a_cos.plot(ks, [r["heldout_cosine"] for r in rows], "o-", color="tab:blue")
+    a_mse.legend(loc="upper right")
+    a_cos.plot(ks, [r["heldout_cosine"] for r in rows], "o-", color="tab:blue", label="MLP")
+    a_cos.plot(ks, [r["pca_heldout_cosine"] for r in rows], "s--", color="tab:gray", label="PCA (linear)")
     a_cos.set_ylabel("held-out cosine")
     for ax in (a_mse, a_cos):
         ax.set_xscale("log", base=2)

@@ -171,3 +171,11 @@ def level_features(paths: Sequence[str | Path], levels: Sequence[str]) -> dict[s
             ids = np.unique(f.seg_maps[FEATURE_LEVELS.index(lv)])
             out.setdefault(lv, []).append(f.features[ids[ids >= 0]].astype(np.float32))
     return {lv: np.concatenate(parts) for lv, parts in out.items()}
+
+
+def scenes_fidelity(model, scenes, stats=None, levels: Sequence[str] = ("s", "m", "l")) -> dict[str, Any]:
+    """:func:`measure_fidelity` of each of ``scenes`` (:class:`genls_cli.ae.data.Scene`): {"ok"
+    (every scene's), "scenes": {name: report}, "message": the first low scene's line or None}."""
+    per = {s.name: measure_fidelity(model, level_features([f.path for f in s.files], levels), stats) for s in scenes}
+    low = [name for name, doc in per.items() if not doc["ok"]]
+    return {"ok": not low, "scenes": per, "message": f"{low[0]}: {per[low[0]]['message']}" if low else None}

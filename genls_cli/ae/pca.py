@@ -66,14 +66,16 @@ def fit_pca(
     output: str | Path,
     dist: Dist | None = None,
     on_event: Callable[..., None] | None = None,
+    moments: Moments | None = None,
 ):
     """Write the PCA autoencoder of ``train`` to ``output`` (rank 0) with its train and held-out
-    metrics (the same measures as a trained one); returns a TrainResult."""
+    metrics (the same measures as a trained one); returns a TrainResult. ``moments``: those of
+    ``train`` when the caller has them (:func:`scene_moments`)."""
     from genls_cli.ae.train import TrainResult, evaluate_scenes
 
     dist = dist or Dist()
     t0 = time.perf_counter()
-    mom = scene_moments(train, cfg.feature_dim, dist)
+    mom = moments if moments is not None else scene_moments(train, cfg.feature_dim, dist)
     model, explained = pca_autoencoder(mom, cfg.latent_dim)
     model.to(dist.device)
     seconds = time.perf_counter() - t0

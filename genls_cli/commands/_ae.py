@@ -64,7 +64,14 @@ NormOpt = Annotated[
 ]
 LossOpt = Annotated[str, typer.Option("--loss", help="Reconstruction term: l1 or l2 (mean over the 512 dims).")]
 CosOpt = Annotated[float, typer.Option("--cos-weight", help="Weight of the (1 - cosine) term added to the loss.")]
-EpochsOpt = Annotated[int, typer.Option("--epochs", help="Maximum number of passes over the training features.")]
+EpochsOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--epochs",
+        show_default="auto",
+        help="Maximum number of passes over the training features (default: enough for 8000 steps, 100 to 500).",
+    ),
+]
 BatchOpt = Annotated[
     int, typer.Option("--batch-size", help="Global batch size (split evenly over torchrun processes).")
 ]
@@ -120,6 +127,13 @@ def fmt(m: dict | None, key: str, spec: str) -> str:
     return "-" if not m else format(m[key], spec)
 
 
+NOTES = {  # one stderr line per event of genls_cli.ae.train and genls_cli.ae.pca
+    "batch_shrunk": "batch {requested} is more than the training features allow; "
+    "using {batch} ({steps} steps per epoch)",
+    "pca": "principal subspace of {features} features in {seconds:.2f} s ({explained:.1%} of their energy)",
+}
+
+
 class TrainProgress:
     """The event callback of genls_cli.ae.train drawn as a rich progress bar (rank 0 only)."""
 
@@ -145,6 +159,8 @@ class TrainProgress:
             return
         if event == "ablation_dim":
             self.label = f"k={kw['latent_dim']}"
+        elif event in NOTES:
+            console().print(f"{self.label}: " + NOTES[event].format(**kw), markup=False, soft_wrap=True)
         elif event == "start":
             total = (kw["epochs"] - kw["start_epoch"]) * kw["steps"]
             if self.task is not None:
@@ -152,7 +168,8 @@ class TrainProgress:
             self.task = self.bar.add_task(self.label, total=total, status="")
             console().print(
                 f"{self.label}: {kw['train_rows']} training and {kw['val_rows']} held-out features, "
-                f"{kw['steps']} steps per epoch, {kw['params']} parameters, {kw['world']} process(es)"
+                f"{kw['steps']} steps per epoch, {kw['epochs']} epochs, {kw['params']} parameters, "
+                f"{kw['world']} process(es)"
                 + (
                     f", resuming at epoch {kw['start_epoch'] + 1} step {kw['start_step']}"
                     if kw.get("start_step")

@@ -102,7 +102,7 @@ _CONSOLE = None
 
 
 def log(message: str) -> None:
-    console().print(message, markup=False)
+    console().print(message, markup=False, soft_wrap=True)  # one line per message, whatever the width
 
 
 def emit_json(doc: Any) -> None:

@@ -38,7 +38,8 @@ def ae_ablate(
         typer.Option(
             "--output",
             "-o",
-            help="Output directory: ae_k<k>.safetensors per k, ablation.csv, ablation.json, ablation.png.",
+            help="Output directory: ae_k<k>.safetensors and pca_k<k>.safetensors per k, ablation.csv, "
+            "ablation.json, ablation.png.",
         ),
     ],
     dims: Annotated[
@@ -54,7 +55,7 @@ def ae_ablate(
     norm: NormOpt = "layer",
     loss: LossOpt = "l1",
     cos_weight: CosOpt = 0.1,
-    epochs: EpochsOpt = 100,
+    epochs: EpochsOpt = None,
     batch_size: BatchOpt = 4096,
     lr: LrOpt = 1e-3,
     patience: PatienceOpt = 10,
@@ -106,6 +107,7 @@ def ae_ablate(
         check_ae_outputs(
             [output / f"ae_k{k}.safetensors" for k in ks]
             + [output / f"ae_k{k}.safetensors.resume" for k in ks]
+            + [output / f"pca_k{k}.safetensors" for k in ks]
             + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")],
             [output],
             [*train, *val],
@@ -132,13 +134,27 @@ def _table(doc) -> None:
         title=f"latent-dim ablation on {len(doc['heldout_scenes'])} held-out scene(s)  "
         f"(knee k={doc['knee']}: {doc['knee_rule']})"
     )
-    for col in ("k", "held-out MSE", "held-out cosine", "train cosine", "best epoch", "parameters", ""):
+    for col in (
+        "k",
+        "held-out MSE",
+        "held-out cosine",
+        "PCA cosine",
+        "neighbours kept",
+        "PCA neighbours",
+        "train cosine",
+        "best epoch",
+        "parameters",
+        "",
+    ):
         t.add_column(col, justify="right")
     for r in doc["rows"]:
         t.add_row(
             str(r["latent_dim"]),
             f"{r['heldout_mse']:.3e}",
             f"{r['heldout_cosine']:.4f}",
+            f"{r['pca_heldout_cosine']:.4f}",
+            f"{r['heldout_neighbours_kept']:.3f}",
+            f"{r['pca_heldout_neighbours_kept']:.3f}",
             f"{r['train_cosine']:.4f}",
             f"{r['best_epoch']}/{r['epochs_run']}",
             f"{r['parameters']:,}",

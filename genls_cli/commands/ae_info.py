@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from genls_cli.commands._ae import DirsArg, quiet_on_other_ranks
-from genls_cli.commands._common import DeviceOpt, JsonOpt, console, emit_json
+from genls_cli.commands._common import DeviceOpt, JsonOpt, console, emit_json, log
 
 AeArg = Annotated[Path, typer.Argument(help="A genls autoencoder (.safetensors).", show_default=False)]
 
@@ -37,15 +37,18 @@ def ae_eval(
     device: DeviceOpt = "auto",
     json_out: JsonOpt = False,
 ) -> None:
-    """Reconstruction MSE and cosine of a genls autoencoder on the features of the given scenes.
+    """Reconstruction MSE and cosine of a genls autoencoder on the features of the given scenes, and its
+    fidelity on each (neighbours kept, share outside its training data; a warning when low).
 
     Example:
       genls ae-eval ae.safetensors lerf/ramen lerf/teatime --json
     """
     from genls_cli.ae.data import scan_scenes
     from genls_cli.ae.distributed import init_distributed
+    from genls_cli.ae.fidelity import scenes_fidelity
     from genls_cli.ae.train import evaluate_scenes
     from genls_cli.errors import GenlsError
+    from genls_cli.models.ae_file import read_feature_stats
     from genls_cli.models.autoencoder import load_autoencoder
 
     with quiet_on_other_ranks():
@@ -66,14 +69,10 @@ def ae_eval(
                 model.in_dim,
             )
             if dist.is_main:
-                from rich.table import Table
-
-                t = Table(title=f"{checkpoint} (k={model.latent_dim})")
-                for col in ("scene", "features", "MSE", "cosine"):
-                    t.add_column(col, justify="right")
-                for r in res["scenes"] + [{"name": "all", **res["overall"]}]:
-                    t.add_row(r["name"], str(r["features"]), f"{r['mse']:.3e}", f"{r['cosine']:.4f}")
-                console().print(t)
+                fid = scenes_fidelity(model, scenes, read_feature_stats(checkpoint))
+                _eval_table(checkpoint, model.latent_dim, res, fid)
+                if fid["message"]:
+                    log(f"warning: {fid['message']}")
                 if json_out:
                     emit_json(
                         {
@@ -81,10 +80,31 @@ def ae_eval(
                             "weights_sha256": meta["weights_sha256"],
                             "latent_dim": model.latent_dim,
                             **res,
+                            "fidelity": fid,
                         }
                     )
         finally:
             dist.close()
+
+
+def _eval_table(checkpoint: Path, k: int, res: dict, fid: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{checkpoint} (k={k})")
+    for col in ("scene", "features", "MSE", "cosine", "neighbours kept", "outside share", "fidelity"):
+        t.add_column(col, justify="right")
+    for r in res["scenes"] + [{"name": "all", **res["overall"]}]:
+        f = fid["scenes"].get(r["name"])
+        t.add_row(
+            r["name"],
+            str(r["features"]),
+            f"{r['mse']:.3e}",
+            f"{r['cosine']:.4f}",
+            "-" if f is None or f["neighbours_kept"] is None else f"{f['neighbours_kept']:.3f}",
+            "-" if f is None or f["outside_share"] is None else f"{f['outside_share']:.3f}",
+            "" if f is None else "ok" if f["ok"] else "LOW",
+        )
+    console().print(t)
 
 
 def _print_info(path: Path, meta: dict) -> None:

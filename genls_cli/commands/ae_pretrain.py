@@ -48,7 +48,7 @@ def ae_pretrain(
     norm: NormOpt = "layer",
     loss: LossOpt = "l1",
     cos_weight: CosOpt = 0.1,
-    epochs: EpochsOpt = 100,
+    epochs: EpochsOpt = None,
     batch_size: BatchOpt = 4096,
     lr: LrOpt = 1e-3,
     val_scenes: ValOpt = None,
@@ -56,6 +56,23 @@ def ae_pretrain(
     patience: PatienceOpt = 10,
     buffer_rows: BufferOpt = 262144,
     feature_dim: FeatDimOpt = 512,
+    method: Annotated[
+        str,
+        typer.Option(
+            "--method",
+            help="mlp: train the MLP autoencoder; pca: write the closed-form linear one (the principal subspace "
+            "of the features, streamed; seconds, no training), in the same file format.",
+        ),
+    ] = "mlp",
+    init: Annotated[
+        Path | None,
+        typer.Option(
+            "--init",
+            show_default=False,
+            help="Continue from this genls autoencoder (its architecture and weights; the widths flags are "
+            "ignored): adapt a pretrained one to new scenes in a few epochs. The output records the lineage.",
+        ),
+    ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from OUTPUT.resume (written after every epoch) if it exists.")
     ] = False,
@@ -91,6 +108,8 @@ def ae_pretrain(
             seed=seed,
             buffer_rows=buffer_rows,
             feature_dim=feature_dim,
+            method=method,
+            init=None if init is None else str(init),
         )
         cfg.check(world_size())
         train, val = split_scenes(feature_dirs, val_scenes or [], feature_dim, allow_shared_parent)
@@ -98,7 +117,7 @@ def ae_pretrain(
             for line in describe_split(train, val):
                 console().print(line, markup=False, highlight=False)
         from genls_cli.ae.distributed import init_distributed
-        from genls_cli.ae.train import resume_path, train_autoencoder
+        from genls_cli.ae.train import pretrain, resume_path
 
         check_ae_outputs([output, resume_path(output)], [], [*train, *val])
 
@@ -106,20 +125,20 @@ def ae_pretrain(
         try:
             if resume and dist.is_main and not resume_path(output).exists():
                 console().print(f"no {resume_path(output)}: nothing to resume, starting from scratch", markup=False)
-            if not val and dist.is_main:
+            if not val and dist.is_main and method != "pca":
                 console().print(
                     "warning: no --val-scenes: no held-out metrics and no early stopping; "
                     "the checkpoint is rewritten after every epoch",
                     markup=False,
                 )
             with TrainProgress(dist.is_main) as bar:
-                res = train_autoencoder(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
+                res = pretrain(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
             if dist.is_main:
                 _report(res)
                 if json_out:
                     emit_json(
                         {
-                            "latent_dim": latent_dim,
+                            "latent_dim": res.meta.get("architecture", {}).get("latent_dim", latent_dim),
                             **res.to_json(),
                             "training_scenes": [s.summary() for s in train],
                             "heldout_scenes": [s.summary() for s in val],

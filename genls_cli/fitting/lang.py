@@ -194,6 +194,17 @@ def _read_inputs(
     return cloud, model, sha, train, test
 
 
+def scene_fidelity(model, ae_path: str | Path, root: Path, cameras, levels: Sequence[str]) -> dict:
+    """The autoencoder's fidelity on the per-mask features of the training views ``cameras``
+    (:func:`genls_cli.ae.fidelity.measure_fidelity`, with the file's training statistics)."""
+    from genls_cli.ae.fidelity import level_features, measure_fidelity
+    from genls_cli.formats.features import feature_path
+    from genls_cli.models.ae_file import read_feature_stats
+
+    feats = level_features([feature_path(root, c.stem) for c in cameras], levels)
+    return measure_fidelity(model, feats, read_feature_stats(ae_path))
+
+
 def _fit_error(result: LangResult, cfg: LangConfig, views: Sequence[ViewTargets]):
     """fit_error of the fitted latents on ``views`` (None without views)."""
     if not views:
@@ -203,12 +214,23 @@ def _fit_error(result: LangResult, cfg: LangConfig, views: Sequence[ViewTargets]
 
 
 def lang_meta(
-    result: LangResult, cfg: LangConfig, ae_sha256: str, base: dict[str, str] | None = None
+    result: LangResult,
+    cfg: LangConfig,
+    ae_sha256: str,
+    base: dict[str, str] | None = None,
+    fidelity: dict | None = None,
 ) -> dict[str, str]:
-    """The ``comment genls`` header entries of a language PLY (write_ply adds lang_dim and levels)."""
+    """The ``comment genls`` header entries of a language PLY (write_ply adds lang_dim and levels),
+    with the autoencoder's fidelity on the scene (:func:`genls_cli.ae.fidelity.measure_fidelity`)
+    when given: ``ae_fidelity_ok`` (1 or 0) and the worst level's cosine and neighbours kept."""
     from genls_cli import __version__
 
     meta = dict(base or {})
+    if fidelity is not None:
+        meta["ae_fidelity_ok"] = "1" if fidelity["ok"] else "0"
+        for key, name in (("cosine", "cosine"), ("neighbours_kept", "neighbours"), ("outside_share", "outside")):
+            if fidelity.get(key) is not None:
+                meta[f"ae_fidelity_{name}"] = f"{fidelity[key]:.4f}"
     meta.update(
         {
             "genls_version": __version__,
@@ -246,6 +268,9 @@ def fit_lang_files(
     root = require_dir(scene_dir, "scene directory")
     check_writable(output)
     cloud, model, sha, train, test = _read_inputs(root, scene_ply, ae_path, eval, resolution, device)
+    fidelity = scene_fidelity(model, ae_path, root, train, cfg.levels)
+    if fidelity["message"]:
+        say(f"warning: {fidelity['message']}")
     t0 = time.perf_counter()
     train_views = load_targets(root, train, model, cfg.levels, device)
     load_seconds = time.perf_counter() - t0
@@ -257,7 +282,7 @@ def fit_lang_files(
         f"{','.join(cfg.levels)}, {model.latent_dim}-d latents, device {device}"
     )
     result = fit_language(g, train_views, cfg, progress)
-    write_ply(output, result.gaussians.to_cloud(lang_meta(result, cfg, sha, base_meta)))
+    write_ply(output, result.gaussians.to_cloud(lang_meta(result, cfg, sha, base_meta, fidelity)))
 
     no_features = {c.name for c in missing_feature_files(root, test)}
     err_views = (
@@ -283,6 +308,7 @@ def fit_lang_files(
         "final_loss": result.final_loss,
         "train_views": len(train_views),
         "ae_sha256": sha,
+        "fidelity": fidelity,
         "device": str(device),
         "fit_error": {"views": "heldout" if eval else "train", "count": len(err_views), "levels": error}
         if error

@@ -189,11 +189,32 @@ def open_language_field(
     for lv in src.levels:
         if lv not in LEVELS:
             raise GenlsError(f"{ply}: unknown level {lv}")
+    if ae is not None and matches is not False:
+        note = low_fidelity_note(ply, src.meta)
+        if note:
+            (warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=2)))(note)
     if device != "auto":
         from genls_cli.device import resolve_device
 
         device = resolve_device(device)
     return LangField(ply, cloud, ae, sha, matches, device, None if cloud is not None else src, decoder)
+
+
+def low_fidelity_note(ply: Path, meta) -> str | None:
+    """The one line for a field whose fit-lang recorded a low autoencoder fidelity
+    (docs/design.md, "Autoencoder fidelity"), else None (fidelity fine, or not recorded)."""
+    if meta.get("ae_fidelity_ok") != "0":
+        return None
+    got = ", ".join(
+        f"{name} {meta[key]}"
+        for key, name in (("ae_fidelity_cosine", "cosine"), ("ae_fidelity_neighbours", "neighbours kept"))
+        if key in meta
+    )
+    return (
+        f"{ply}: fit-lang found that its autoencoder loses this scene's language ({got}): relevancy and "
+        "selections are unreliable; refit it with an autoencoder trained on scenes like it "
+        "(ae-pretrain --init, or --method pca)"
+    )
 
 
 def check_autoencoder(
