@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb pca-viz preprocess query synth view --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb import pca-viz preprocess query synth view --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -60,6 +60,13 @@ _genls() {
             case "$prev" in
                 --start) COMPREPLY=($(compgen -W "auto points triangulate random" -- "$cur")); return ;;
                 --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
+            ;;
+        import)
+            opts="--output -o --from --autoencoder --ae --ae-out --topk --device --json --help -h"
+            case "$prev" in
+                --from) COMPREPLY=($(compgen -W "auto langsplat langsplatv2 occam" -- "$cur")); return ;;
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
             ;;

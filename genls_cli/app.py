@@ -26,6 +26,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("ae-info", "ae_info", "ae_info"),
     ("fit-rgb", "fit_rgb", "fit_rgb"),
     ("fit-lang", "fit_lang", "fit_lang"),
+    ("import", "import_field", "import_field"),
     ("query", "query", "query"),
     ("eval", "eval", "evaluate"),
     ("pca-viz", "pca_viz", "pca_viz"),

@@ -85,3 +85,12 @@ class Maps(Choice):
 
     genls = "genls"
     langsplat = "langsplat"
+
+
+class Source(Choice):
+    """``import --from``: what the checkpoints are (genls_cli.migrate.captures.SOURCES)."""
+
+    auto = "auto"
+    langsplat = "langsplat"
+    langsplatv2 = "langsplatv2"
+    occam = "occam"
