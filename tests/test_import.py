@@ -345,7 +345,7 @@ def test_langsplatv2_import_is_the_top_k_softmax_codebook_feature(world, tmp_pat
     for lv, lg in zip("sml", world["v2_logits"]):
         want = _unit(_v2_features(lg, world["books"], 4))  # in the autoencoder's span: reconstructed exactly
         assert np.abs(decoder(cloud.lang[lv]) - want).max() < 1e-5
-        assert doc["fidelity"][lv]["cosine_p05"] > 0.9999
+        assert doc["fidelity"]["levels"][lv]["cosine"] > 0.9999
     # another top-k gives other features: the formula, not just the codebook, is checked
     other = _unit(_v2_features(world["v2_logits"][0], world["books"], 1))
     assert np.abs(decoder(cloud.lang["s"]) - other).max() > 1e-3
@@ -383,8 +383,8 @@ def test_occam_levels_merge_into_one_field_by_exact_geometry(world, tmp_path):
         assert np.abs(_unit(z @ q.T.astype(np.float64)) - _unit(proj)).max() < 1e-5
         # the reported fidelity: the cosine of a feature with its reconstruction
         cos = np.linalg.norm(proj, axis=1)
-        assert doc["fidelity"][lv]["cosine_mean"] == pytest.approx(cos.mean(), abs=1e-5)
-        assert doc["fidelity"][lv]["zero"] == 1
+        assert doc["fidelity"]["levels"][lv]["cosine"] == pytest.approx(cos.mean(), abs=1e-5)
+        assert doc["fidelity"]["levels"][lv]["measured"] == len(f) - 1  # the zero feature has no language
     got = _cluster_of(_select(world, out, root / "occam_ae.safetensors", "wooden chair"))
     assert (got == 2).all() and len(got) >= CLUSTER // 2, np.bincount(got + 1)
 

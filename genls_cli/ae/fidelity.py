@@ -107,6 +107,17 @@ def summarize(levels: dict[str, dict[str, Any]], stats, neighbours: int) -> dict
     return doc
 
 
+def fidelity_meta(doc: Mapping[str, Any]) -> dict[str, str]:
+    """The ``comment genls`` entries a field records of a fidelity report (fit-lang, import):
+    ``ae_fidelity_ok`` (1 or 0) and the worst level's cosine, neighbours kept and outside share,
+    which query, eval, pca-viz and view read (:func:`genls_cli.query.field.low_fidelity_note`)."""
+    meta = {"ae_fidelity_ok": "1" if doc["ok"] else "0"}
+    for key, name in (("cosine", "cosine"), ("neighbours_kept", "neighbours"), ("outside_share", "outside")):
+        if doc.get(key) is not None:
+            meta[f"ae_fidelity_{name}"] = f"{doc[key]:.4f}"
+    return meta
+
+
 def fidelity_message(doc: Mapping[str, Any]) -> str:
     """The one warning line for a low fidelity report."""
     worst = min(doc["low_levels"], key=lambda lv: doc["levels"][lv]["cosine"])

@@ -227,10 +227,9 @@ def lang_meta(
 
     meta = dict(base or {})
     if fidelity is not None:
-        meta["ae_fidelity_ok"] = "1" if fidelity["ok"] else "0"
-        for key, name in (("cosine", "cosine"), ("neighbours_kept", "neighbours"), ("outside_share", "outside")):
-            if fidelity.get(key) is not None:
-                meta[f"ae_fidelity_{name}"] = f"{fidelity[key]:.4f}"
+        from genls_cli.ae.fidelity import fidelity_meta
+
+        meta.update(fidelity_meta(fidelity))
     meta.update(
         {
             "genls_version": __version__,

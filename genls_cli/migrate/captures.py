@@ -39,17 +39,22 @@ class Features:
 
     def rows(self, start: int, stop: int):
         """(stop - start, dim) float32 torch features; a non-finite value is a GenlsError."""
+        return self.take(slice(start, stop), start)
+
+    def take(self, index, first: int = 0):
+        """The float32 torch features of the rows ``index`` (a slice from row ``first``, or an
+        integer array), checked finite."""
         import torch
 
         if self.stored is not None:
-            f = self.stored[start:stop].detach().to(torch.float32)
+            f = self.stored[index].detach().to(torch.float32)
         else:
-            f = codebook_features(self.logits[start:stop].detach(), self.codebooks.detach(), self.topk)
+            f = codebook_features(self.logits[index].detach(), self.codebooks.detach(), self.topk)
         bad = ~torch.isfinite(f).all(dim=1)
         if bad.any():
-            raise GenlsError(
-                f"{self.path}: Gaussian {start + int(bad.nonzero()[0, 0])}: its language feature is not finite"
-            )
+            i = int(bad.nonzero()[0, 0])
+            row = first + i if isinstance(index, slice) else int(index[i])
+            raise GenlsError(f"{self.path}: Gaussian {row}: its language feature is not finite")
         return f
 
 

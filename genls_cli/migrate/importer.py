@@ -205,6 +205,8 @@ def _import_langsplat(req: ImportRequest, levels: list[LevelCheckpoint], scene: 
 
 
 def _import_features(req: ImportRequest, levels: list[LevelCheckpoint], log) -> dict:
+    from genls_cli.ae.fidelity import MAX_ROWS, measure_fidelity
+    from genls_cli.models.ae_file import read_feature_stats
     from genls_cli.models.autoencoder import load_autoencoder
     from genls_cli.output_guard import check_outputs
 
@@ -228,19 +230,22 @@ def _import_features(req: ImportRequest, levels: list[LevelCheckpoint], log) -> 
         base, index = levels[0].cloud, [np.arange(first.cloud.num)] * 3
     else:
         base, index = union_of_levels(levels)
-    lang, fidelity = {}, {}
+    fidelity = measure_fidelity(
+        model,
+        {lv: fidelity_sample(lc.features, MAX_ROWS) for lv, lc in zip(LEVELS, levels)},
+        read_feature_stats(req.ae),
+    )
+    for level, f in fidelity["levels"].items():
+        log(f"level {level}: reconstruction cosine {f['cosine']:.3f}, {f['neighbours_kept']:.0%} of neighbours kept")
+    if fidelity["message"]:
+        log(f"warning: {fidelity['message']}")
+    lang = {}
     for level, lc, idx in zip(LEVELS, levels, index):
-        z, fidelity[level] = compress(model, lc.features, req.device)
         lang[level] = np.zeros((base.num, model.latent_dim), np.float32)
-        lang[level][idx] = z
-        f = fidelity[level]
-        log(
-            f"level {level}: reconstruction cosine {f['cosine_mean']:.3f} mean, {f['cosine_p05']:.3f} at the "
-            f"5th percentile, over {f['features']} features"
-        )
+        lang[level][idx] = compress(model, lc.features, req.device)
     sha = meta["weights_sha256"]
     cloud = GaussianCloud(
-        base.means, base.sh, base.opacity_logits, base.log_scales, base.quats, lang, _meta(kind, sha, levels)
+        base.means, base.sh, base.opacity_logits, base.log_scales, base.quats, lang, _meta(kind, sha, levels, fidelity)
     )
     write_ply(req.output, cloud)
     log(f"wrote {req.output}: {cloud.num} Gaussians, {model.latent_dim}-d latents of {req.ae}")
@@ -325,39 +330,39 @@ def union_of_levels(levels: list[LevelCheckpoint]) -> tuple[GaussianCloud, list[
     return cloud, index
 
 
-def compress(model, features, device: str = "cpu") -> tuple[np.ndarray, dict]:
-    """(latents (N, k) of the L2-normalised features, zero for a zero feature; the autoencoder's
-    fidelity on them: mean and 5th-percentile cosine of decode(encode(f)) with f)."""
-    from genls_cli.models.autoencoder import decode, encode
+def compress(model, features, device: str = "cpu") -> np.ndarray:
+    """Latents (N, k) of the L2-normalised features; zero for a zero feature (no language)."""
+    from genls_cli.models.autoencoder import encode
 
     n = features.num
     z = np.zeros((n, model.latent_dim), np.float32)
-    cos = np.full(n, np.nan, np.float32)
     for s in range(0, n, BATCH):
         e = min(n, s + BATCH)
         f = features.rows(s, e)
         norm = f.norm(dim=1)
         has = (norm > 0).numpy()
-        if not has.any():
-            continue
-        u = f[has] / norm[has, None]
-        zz = encode(model, u, device=device, half=False)
-        rec = decode(model, zz, half=False)
-        z[s:e][has] = zz.cpu().numpy()
-        cos[s:e][has] = (rec * u.to(rec.device)).sum(1).cpu().numpy()
-    ok = cos[np.isfinite(cos)]
-    return z, {
-        "features": int(len(ok)),
-        "zero": int(n - len(ok)),
-        "cosine_mean": float(ok.mean()) if len(ok) else float("nan"),
-        "cosine_p05": float(np.percentile(ok, 5)) if len(ok) else float("nan"),
-    }
+        if has.any():
+            z[s:e][has] = encode(model, f[has] / norm[has, None], device=device, half=False).cpu().numpy()
+    return z
 
 
-def _meta(kind: str, sha: str, levels: list[LevelCheckpoint]) -> dict[str, str]:
+def fidelity_sample(features, max_rows: int, seed: int = 0) -> np.ndarray:
+    """(n, D) float32: the non-zero features of a seeded sample of at most ``max_rows`` rows
+    (what :func:`genls_cli.ae.fidelity.measure_fidelity` measures the autoencoder on)."""
+    n = features.num
+    index = np.arange(n) if n <= max_rows else np.sort(np.random.default_rng(seed).choice(n, max_rows, replace=False))
+    f = features.take(index).numpy()
+    return f[np.any(f != 0, axis=1)]
+
+
+def _meta(kind: str, sha: str, levels: list[LevelCheckpoint], fidelity: dict | None = None) -> dict[str, str]:
+    """The field's ``comment genls`` entries, with ``fidelity``'s ones as fit-lang records them."""
     from genls_cli import __version__
+    from genls_cli.ae.fidelity import fidelity_meta
 
+    meta = fidelity_meta(fidelity) if fidelity is not None else {}
     return {
+        **meta,
         "genls_version": __version__,
         "ae_sha256": sha,
         "imported_from": kind,

@@ -211,7 +211,8 @@ def low_fidelity_note(ply: Path, meta) -> str | None:
         if key in meta
     )
     return (
-        f"{ply}: fit-lang found that its autoencoder loses this scene's language ({got}): relevancy and "
+        f"{ply}: {'genls import' if meta.get('imported_from') else 'fit-lang'} found that its autoencoder loses "
+        f"this scene's language ({got}): relevancy and "
         "selections are unreliable; refit it with an autoencoder trained on scenes like it "
         "(ae-pretrain --init, or --method pca)"
     )
