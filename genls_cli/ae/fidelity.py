@@ -53,8 +53,9 @@ def measure_fidelity(
     ``features`` = {level: (n, D) features} (see the module docstring). ``stats``: the
     autoencoder's :class:`~genls_cli.models.feature_stats.FeatureStats` or None. Returns
     {"ok", "levels": {level: {"features", "measured", "cosine", "neighbours_kept",
-    "outside_share"}}, "cosine", "neighbours_kept" (the worst level's), "outside_share" (the
-    largest), "train_outside_share", "neighbours", "thresholds", "message"}."""
+    "outside_share", "outside_excess"}}, "cosine", "neighbours_kept" (the worst level's),
+    "outside_share", "outside_excess" (the largest), "train_outside_share", "neighbours",
+    "thresholds", "low_levels", "message"}."""
     from genls_cli.models.autoencoder import decode, encode
 
     levels: dict[str, dict[str, Any]] = {}
@@ -98,6 +99,7 @@ def summarize(levels: dict[str, dict[str, Any]], stats, neighbours: int) -> dict
         "cosine": cos,
         "neighbours_kept": kept,
         "outside_share": max(outside) if outside else None,
+        "outside_excess": max((v["outside_excess"] for v in vals if v["outside_excess"] is not None), default=None),
         "train_outside_share": train_out,
         "neighbours": neighbours,
         "thresholds": {"cosine": COSINE_MIN, "neighbours_kept": NEIGHBOURS_MIN, "outside_excess": OUTSIDE_EXCESS_MAX},
