@@ -27,7 +27,7 @@ _genls() {
             opts="--json --help -h"
             ;;
         ae-pretrain)
-            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --resume --device --seed --json --help -h"
+            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --method --init --resume --device --seed --json --help -h"
             case "$prev" in
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac

@@ -7,6 +7,7 @@ the command functions so that ``genls --help`` and shell completion stay fast.
 from __future__ import annotations
 
 import importlib
+import inspect
 import sys
 
 import click
@@ -60,9 +61,26 @@ def root(
     """Build and query open-vocabulary 3D language fields with Gaussian Splatting (Gen-LangSplat)."""
 
 
+def flowing(doc: str) -> str:
+    """A command's docstring as --help shows it: the lines of each paragraph joined (rich wraps
+    them to the terminal, and keeps a docstring's own line breaks), indented lines (examples) and
+    bullets kept on lines of their own."""
+    paragraphs = []
+    for para in inspect.cleandoc(doc or "").split("\n\n"):
+        lines = para.split("\n")
+        out = [lines[0]]
+        for line in lines[1:]:
+            if line.startswith((" ", "- ", "* ")) or out[-1].endswith(":"):
+                out.append(line)
+            else:
+                out[-1] += " " + line
+        paragraphs.append("\n".join(out))
+    return "\n\n".join(paragraphs)
+
+
 for _name, _module, _func in COMMANDS:
-    _mod = importlib.import_module(f"genls_cli.commands.{_module}")
-    app.command(_name)(getattr(_mod, _func))
+    _fn = getattr(importlib.import_module(f"genls_cli.commands.{_module}"), _func)
+    app.command(_name, help=flowing(_fn.__doc__))(_fn)
 
 
 def main(argv: list[str] | None = None) -> None:

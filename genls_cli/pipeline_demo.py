@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from genls_cli.errors import GenlsError
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL
 
 MARKER = "demo.json"
 TINY_CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]
@@ -44,7 +45,7 @@ class DemoConfig:
     device: str = "auto"
     sam_checkpoint: Path | None = None
     sam_model: str = "vit_h"
-    clip_model: str = "ViT-B-16"
+    clip_model: str = DEFAULT_CLIP_MODEL
     clip_pretrained: str | None = None
     verbose: bool = False
 

@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from genls_cli.errors import GenlsError
-from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, NORMS
+from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, NORMS
+from genls_cli.settings import setting
 
 LOSSES = ("l1", "l2")
 METHODS = ("mlp", "pca")
@@ -15,22 +16,50 @@ METHODS = ("mlp", "pca")
 
 @dataclass
 class TrainConfig:
-    latent_dim: int = 16
-    encoder_dims: tuple[int, ...] = DEFAULT_ENCODER_DIMS
-    decoder_dims: tuple[int, ...] = DEFAULT_DECODER_DIMS
-    norm: str = "layer"
-    loss: str = "l1"
-    cos_weight: float = 0.1
-    epochs: int | None = None  # None: auto (genls_cli.ae.train.auto_epochs: a step budget)
-    batch_size: int = 4096
-    lr: float = 1e-3
-    patience: int = 10
+    """One autoencoder training run; the defaults and help of ae-pretrain's and ae-ablate's flags."""
+
+    latent_dim: int = setting(DEFAULT_LATENT_DIM, "Latent width k.")
+    encoder_dims: tuple[int, ...] = setting(
+        DEFAULT_ENCODER_DIMS,
+        "Hidden widths of the encoder, input and latent excluded (LangSplat: 512-256-128-64-32-k).",
+    )
+    decoder_dims: tuple[int, ...] = setting(
+        DEFAULT_DECODER_DIMS,
+        "Hidden widths of the decoder, latent and output excluded (LangSplat: k-32-64-128-256-256-512).",
+    )
+    norm: str = setting(
+        "layer",
+        "Between encoder layers: layer (LayerNorm, default: batch-independent), batch (LangSplat's "
+        "BatchNorm, running stats saved) or none.",
+    )
+    loss: str = setting("l1", "Reconstruction term: l1 or l2 (mean over the 512 dims).")
+    cos_weight: float = setting(0.1, "Weight of the (1 - cosine) term added to the loss.")
+    # None: auto (genls_cli.ae.train.auto_epochs: a step budget)
+    epochs: int | None = setting(
+        None, "Maximum number of passes over the training features (default: enough for 8000 steps, 100 to 500)."
+    )
+    batch_size: int = setting(4096, "Global batch size (split evenly over torchrun processes).")
+    lr: float = setting(1e-3, "Adam learning rate (constant).")
+    patience: int = setting(10, "Stop after this many epochs without a held-out improvement (0: never stop early).")
     seed: int = 0
-    buffer_rows: int = 262144
-    feature_dim: int = 512
+    buffer_rows: int = setting(
+        262144,
+        "Shuffle pool size in feature rows (1 KiB each): the bound on training rows held in memory per process.",
+    )
+    feature_dim: int = setting(512, "Expected feature width (512 for CLIP ViT-B/16).")
     eval_batch: int = 65536
-    method: str = "mlp"  # or "pca": the closed-form linear autoencoder (genls_cli.ae.pca)
-    init: str | None = None  # continue from this autoencoder (its architecture replaces the widths above)
+    # or "pca": the closed-form linear autoencoder (genls_cli.ae.pca)
+    method: str = setting(
+        "mlp",
+        "mlp: train the MLP autoencoder; pca: write the closed-form linear one (the principal subspace "
+        "of the features, streamed; seconds, no training), in the same file format.",
+    )
+    # continue from this autoencoder (its architecture replaces the widths above)
+    init: str | None = setting(
+        None,
+        "Continue from this genls autoencoder (its architecture and weights; the widths flags are "
+        "ignored): adapt a pretrained one to new scenes in a few epochs. The output records the lineage.",
+    )
 
     def check(self, world: int = 1) -> None:
         if self.norm not in NORMS:

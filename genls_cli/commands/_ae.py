@@ -10,7 +10,8 @@ from typing import Annotated
 
 import typer
 
-from genls_cli.commands._common import console
+from genls_cli.ae.config import TrainConfig
+from genls_cli.commands._common import comma_list, console, setting_option
 
 DirsArg = Annotated[
     list[Path],
@@ -40,56 +41,20 @@ SharedParentOpt = Annotated[
         "refused: it is what an unquoted --val-scenes glob looks like after the shell expanded it).",
     ),
 ]
-EncOpt = Annotated[
-    str,
-    typer.Option(
-        "--encoder-dims",
-        help="Hidden widths of the encoder, input and latent excluded (LangSplat: 512-256-128-64-32-k).",
-    ),
-]
-DecOpt = Annotated[
-    str,
-    typer.Option(
-        "--decoder-dims",
-        help="Hidden widths of the decoder, latent and output excluded (LangSplat: k-32-64-128-256-256-512).",
-    ),
-]
-NormOpt = Annotated[
-    str,
-    typer.Option(
-        "--norm",
-        help="Between encoder layers: layer (LayerNorm, default: batch-"
-        "independent), batch (LangSplat's BatchNorm, running stats saved) or none.",
-    ),
-]
-LossOpt = Annotated[str, typer.Option("--loss", help="Reconstruction term: l1 or l2 (mean over the 512 dims).")]
-CosOpt = Annotated[float, typer.Option("--cos-weight", help="Weight of the (1 - cosine) term added to the loss.")]
-EpochsOpt = Annotated[
-    int | None,
-    typer.Option(
-        "--epochs",
-        show_default="auto",
-        help="Maximum number of passes over the training features (default: enough for 8000 steps, 100 to 500).",
-    ),
-]
-BatchOpt = Annotated[
-    int, typer.Option("--batch-size", help="Global batch size (split evenly over torchrun processes).")
-]
-LrOpt = Annotated[float, typer.Option("--lr", help="Adam learning rate (constant).")]
-PatienceOpt = Annotated[
-    int,
-    typer.Option(
-        "--patience", help="Stop after this many epochs without a held-out improvement (0: never stop early)."
-    ),
-]
-BufferOpt = Annotated[
-    int,
-    typer.Option(
-        "--buffer-rows",
-        help="Shuffle pool size in feature rows (1 KiB each): the bound on training rows held in memory per process.",
-    ),
-]
-FeatDimOpt = Annotated[int, typer.Option("--feature-dim", help="Expected feature width (512 for CLIP ViT-B/16).")]
+EncOpt = Annotated[str, setting_option(TrainConfig, "encoder_dims", "--encoder-dims")]
+DecOpt = Annotated[str, setting_option(TrainConfig, "decoder_dims", "--decoder-dims")]
+NormOpt = Annotated[str, setting_option(TrainConfig, "norm", "--norm")]
+LossOpt = Annotated[str, setting_option(TrainConfig, "loss", "--loss")]
+CosOpt = Annotated[float, setting_option(TrainConfig, "cos_weight", "--cos-weight")]
+EpochsOpt = Annotated[int | None, setting_option(TrainConfig, "epochs", "--epochs", show_default="auto")]
+BatchOpt = Annotated[int, setting_option(TrainConfig, "batch_size", "--batch-size")]
+LrOpt = Annotated[float, setting_option(TrainConfig, "lr", "--lr")]
+PatienceOpt = Annotated[int, setting_option(TrainConfig, "patience", "--patience")]
+BufferOpt = Annotated[int, setting_option(TrainConfig, "buffer_rows", "--buffer-rows")]
+FeatDimOpt = Annotated[int, setting_option(TrainConfig, "feature_dim", "--feature-dim")]
+# the defaults of the two widths flags, as comma lists (ae-pretrain and ae-ablate write them after '=')
+ENCODER_DIMS = comma_list(TrainConfig.encoder_dims)
+DECODER_DIMS = comma_list(TrainConfig.decoder_dims)
 
 
 def rank() -> int:

@@ -10,6 +10,22 @@ import typer
 
 from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space, Start  # noqa: F401
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
+from genls_cli.settings import help_of
+
+
+def setting_option(cls: type, name: str, *decls: str, **kw: Any) -> Any:
+    """The typer option of the settings field ``cls.name``: its help is the field's, and the
+    parameter's default is written ``= cls.name`` (genls_cli/settings.py). ``setting`` records the
+    field for tests/test_defaults.py, which checks every such default against the library's."""
+    info = typer.Option(*decls, help=help_of(cls, name), **kw)
+    info.setting = (cls, name)
+    return info
+
+
+def comma_list(values: tuple) -> str:
+    """(256, 128) -> "256,128", (0.0, 1.0) -> "0,1": a tuple default as the comma list its flag takes."""
+    return ",".join(f"{v:g}" for v in values)
+
 
 # Options with the same name and meaning on every command.
 DeviceOpt = Annotated[

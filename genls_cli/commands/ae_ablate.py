@@ -7,7 +7,10 @@ from typing import Annotated
 
 import typer
 
+from genls_cli.ae.config import TrainConfig
 from genls_cli.commands._ae import (
+    DECODER_DIMS,
+    ENCODER_DIMS,
     BatchOpt,
     BufferOpt,
     CosOpt,
@@ -50,17 +53,17 @@ def ae_ablate(
     knee_eps: Annotated[
         float, typer.Option("--knee-eps", help="Knee: the smallest k whose held-out cosine is within this of the best.")
     ] = 0.01,
-    encoder_dims: EncOpt = "256,128,64,32",
-    decoder_dims: DecOpt = "32,64,128,256,256",
-    norm: NormOpt = "layer",
-    loss: LossOpt = "l1",
-    cos_weight: CosOpt = 0.1,
-    epochs: EpochsOpt = None,
-    batch_size: BatchOpt = 4096,
-    lr: LrOpt = 1e-3,
-    patience: PatienceOpt = 10,
-    buffer_rows: BufferOpt = 262144,
-    feature_dim: FeatDimOpt = 512,
+    encoder_dims: EncOpt = ENCODER_DIMS,
+    decoder_dims: DecOpt = DECODER_DIMS,
+    norm: NormOpt = TrainConfig.norm,
+    loss: LossOpt = TrainConfig.loss,
+    cos_weight: CosOpt = TrainConfig.cos_weight,
+    epochs: EpochsOpt = TrainConfig.epochs,
+    batch_size: BatchOpt = TrainConfig.batch_size,
+    lr: LrOpt = TrainConfig.lr,
+    patience: PatienceOpt = TrainConfig.patience,
+    buffer_rows: BufferOpt = TrainConfig.buffer_rows,
+    feature_dim: FeatDimOpt = TrainConfig.feature_dim,
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
@@ -74,7 +77,7 @@ def ae_ablate(
     Example:
       genls ae-ablate train/*/ --dims 1,2,4,8,16,32,64 --val-scenes 'val/*' -o ablation/
     """
-    from genls_cli.ae.config import TrainConfig, parse_dims
+    from genls_cli.ae.config import parse_dims
     from genls_cli.ae.data import describe_split, split_scenes
     from genls_cli.errors import GenlsError
 

@@ -7,7 +7,10 @@ from typing import Annotated
 
 import typer
 
+from genls_cli.ae.config import TrainConfig
 from genls_cli.commands._ae import (
+    DECODER_DIMS,
+    ENCODER_DIMS,
     BatchOpt,
     BufferOpt,
     CosOpt,
@@ -29,7 +32,7 @@ from genls_cli.commands._ae import (
     rank,
     world_size,
 )
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
+from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json, setting_option
 
 
 def ae_pretrain(
@@ -42,37 +45,24 @@ def ae_pretrain(
             help="Checkpoint to write (.safetensors); rewritten atomically at every held-out improvement.",
         ),
     ],
-    latent_dim: Annotated[int, typer.Option("--latent-dim", "-k", help="Latent width k.")] = 16,
-    encoder_dims: EncOpt = "256,128,64,32",
-    decoder_dims: DecOpt = "32,64,128,256,256",
-    norm: NormOpt = "layer",
-    loss: LossOpt = "l1",
-    cos_weight: CosOpt = 0.1,
-    epochs: EpochsOpt = None,
-    batch_size: BatchOpt = 4096,
-    lr: LrOpt = 1e-3,
+    latent_dim: Annotated[
+        int, setting_option(TrainConfig, "latent_dim", "--latent-dim", "-k")
+    ] = TrainConfig.latent_dim,
+    encoder_dims: EncOpt = ENCODER_DIMS,
+    decoder_dims: DecOpt = DECODER_DIMS,
+    norm: NormOpt = TrainConfig.norm,
+    loss: LossOpt = TrainConfig.loss,
+    cos_weight: CosOpt = TrainConfig.cos_weight,
+    epochs: EpochsOpt = TrainConfig.epochs,
+    batch_size: BatchOpt = TrainConfig.batch_size,
+    lr: LrOpt = TrainConfig.lr,
     val_scenes: ValOpt = None,
     allow_shared_parent: SharedParentOpt = False,
-    patience: PatienceOpt = 10,
-    buffer_rows: BufferOpt = 262144,
-    feature_dim: FeatDimOpt = 512,
-    method: Annotated[
-        str,
-        typer.Option(
-            "--method",
-            help="mlp: train the MLP autoencoder; pca: write the closed-form linear one (the principal subspace "
-            "of the features, streamed; seconds, no training), in the same file format.",
-        ),
-    ] = "mlp",
-    init: Annotated[
-        Path | None,
-        typer.Option(
-            "--init",
-            show_default=False,
-            help="Continue from this genls autoencoder (its architecture and weights; the widths flags are "
-            "ignored): adapt a pretrained one to new scenes in a few epochs. The output records the lineage.",
-        ),
-    ] = None,
+    patience: PatienceOpt = TrainConfig.patience,
+    buffer_rows: BufferOpt = TrainConfig.buffer_rows,
+    feature_dim: FeatDimOpt = TrainConfig.feature_dim,
+    method: Annotated[str, setting_option(TrainConfig, "method", "--method")] = TrainConfig.method,
+    init: Annotated[Path | None, setting_option(TrainConfig, "init", "--init", show_default=False)] = TrainConfig.init,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from OUTPUT.resume (written after every epoch) if it exists.")
     ] = False,
@@ -90,7 +80,7 @@ def ae_pretrain(
       genls ae-pretrain train/*/ -o ae.safetensors --latent-dim 16 --val-scenes 'val/*'
       torchrun --nproc_per_node 4 -m genls_cli ae-pretrain train/*/ -o ae.safetensors
     """
-    from genls_cli.ae.config import TrainConfig, parse_dims
+    from genls_cli.ae.config import parse_dims
     from genls_cli.ae.data import describe_split, split_scenes
 
     with quiet_on_other_ranks():

@@ -14,11 +14,14 @@ from genls_cli.commands._common import (
     ResolutionOpt,
     SeedOpt,
     Start,
+    comma_list,
     emit_json,
     log,
     parse_background,
     progress,
+    setting_option,
 )
+from genls_cli.fitting.rgb_config import DensifyConfig, RGBConfig
 
 _TRAIN = "Training (3DGS defaults)"
 _DENSE = "Densification"
@@ -33,56 +36,39 @@ def fit_rgb(
         Path | None,
         typer.Option("--output", "-o", show_default=False, help="Output PLY (default: SCENE_DIR/scene.ply)."),
     ] = None,
-    iterations: Annotated[int, typer.Option("--iterations", min=1, rich_help_panel=_TRAIN)] = 30_000,
+    iterations: Annotated[
+        int, setting_option(RGBConfig, "iterations", "--iterations", min=1, rich_help_panel=_TRAIN)
+    ] = RGBConfig.iterations,
     sh_degree: Annotated[
-        int,
-        typer.Option(
-            "--sh-degree",
-            min=0,
-            max=3,
-            rich_help_panel=_TRAIN,
-            help="Largest SH degree, reached one step per 1000 iterations.",
-        ),
-    ] = 3,
+        int, setting_option(RGBConfig, "sh_degree", "--sh-degree", min=0, max=3, rich_help_panel=_TRAIN)
+    ] = RGBConfig.sh_degree,
     resolution: ResolutionOpt = None,
     lambda_dssim: Annotated[
-        float, typer.Option("--lambda-dssim", rich_help_panel=_TRAIN, help="Weight of (1 - SSIM) in the loss.")
-    ] = 0.2,
+        float, setting_option(RGBConfig, "lambda_dssim", "--lambda-dssim", rich_help_panel=_TRAIN)
+    ] = RGBConfig.lambda_dssim,
     random_background: Annotated[
-        bool,
-        typer.Option("--random-background", rich_help_panel=_TRAIN, help="Render on a random colour each iteration."),
-    ] = False,
+        bool, setting_option(RGBConfig, "random_background", "--random-background", rich_help_panel=_TRAIN)
+    ] = RGBConfig.random_background,
     background: Annotated[
-        str,
-        typer.Option(
-            "--background",
-            rich_help_panel=_TRAIN,
-            help="Background colour R,G,B in [0, 1]; RGBA images are composited on it "
-            "(1,1,1 for Blender scenes, as 3DGS's --white_background).",
-        ),
-    ] = "0,0,0",
-    densify_from: Annotated[int, typer.Option("--densify-from", rich_help_panel=_DENSE)] = 500,
+        str, setting_option(RGBConfig, "background", "--background", rich_help_panel=_TRAIN)
+    ] = comma_list(RGBConfig.background),
+    densify_from: Annotated[
+        int, setting_option(RGBConfig, "densify_from", "--densify-from", rich_help_panel=_DENSE)
+    ] = RGBConfig.densify_from,
     densify_until: Annotated[
         int | None,
-        typer.Option(
-            "--densify-until",
-            rich_help_panel=_DENSE,
-            show_default=False,
-            help="Last densification (and opacity reset) iteration (default: half the run, at most 15000).",
-        ),
-    ] = None,
-    densify_interval: Annotated[int, typer.Option("--densify-interval", min=1, rich_help_panel=_DENSE)] = 100,
+        setting_option(RGBConfig, "densify_until", "--densify-until", rich_help_panel=_DENSE, show_default=False),
+    ] = RGBConfig.densify_until,
+    densify_interval: Annotated[
+        int, setting_option(RGBConfig, "densify_interval", "--densify-interval", min=1, rich_help_panel=_DENSE)
+    ] = RGBConfig.densify_interval,
     densify_grad_threshold: Annotated[
-        float,
-        typer.Option(
-            "--densify-grad-threshold",
-            rich_help_panel=_DENSE,
-            help="Mean view-space gradient (NDC units) that triggers clone/split.",
-        ),
-    ] = 0.0002,
+        float, setting_option(DensifyConfig, "grad_threshold", "--densify-grad-threshold", rich_help_panel=_DENSE)
+    ] = DensifyConfig.grad_threshold,
     opacity_reset_interval: Annotated[
-        int, typer.Option("--opacity-reset-interval", min=1, rich_help_panel=_DENSE)
-    ] = 3000,
+        int,
+        setting_option(RGBConfig, "opacity_reset_interval", "--opacity-reset-interval", min=1, rich_help_panel=_DENSE),
+    ] = RGBConfig.opacity_reset_interval,
     eval: Annotated[
         bool,
         typer.Option(
@@ -129,16 +115,8 @@ def fit_rgb(
         ),
     ] = None,
     start: Annotated[
-        Start,
-        typer.Option(
-            "--start",
-            rich_help_panel=_TRAIN,
-            case_sensitive=False,
-            help="Initial points: auto (the scene's points, else triangulated from the poses, else random), "
-            "points, triangulate (SIFT + COLMAP with the poses fixed, cached in ~/.cache/genls/points) "
-            "or random (in the region the cameras share).",
-        ),
-    ] = "auto",
+        Start, setting_option(RGBConfig, "start", "--start", rich_help_panel=_TRAIN, case_sensitive=False)
+    ] = RGBConfig.start,
     backend: BackendOpt = "auto",
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
@@ -162,8 +140,6 @@ def fit_rgb(
     bg = parse_background(background)
 
     from genls_cli.device import resolve_device
-    from genls_cli.fitting.densify import DensifyConfig
-    from genls_cli.fitting.rgb import RGBConfig
     from genls_cli.fitting.rgb_run import RGBRun, run_fit_rgb
 
     cfg = RGBConfig(

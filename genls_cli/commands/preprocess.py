@@ -8,8 +8,6 @@ from typing import Annotated
 import typer
 
 from genls_cli.commands._common import (
-    DEFAULT_CLIP_MODEL,
-    DEFAULT_CLIP_PRETRAINED,
     ClipModelOpt,
     ClipPrecisionOpt,
     ClipPretrainedOpt,
@@ -19,7 +17,9 @@ from genls_cli.commands._common import (
     emit_json,
     log,
     progress,
+    setting_option,
 )
+from genls_cli.preprocess.run_config import FilterSettings, GeneratorSettings, PreprocessSettings
 
 _SAM = "SAM"
 _GEN = "SAM mask generator (LangSplat's settings)"
@@ -42,83 +42,68 @@ def preprocess(
         ),
     ] = None,
     sam_model: Annotated[
-        str, typer.Option("--sam-model", help="vit_h, vit_l or vit_b, matching --sam-checkpoint.", rich_help_panel=_SAM)
-    ] = "vit_h",
-    clip_model: ClipModelOpt = DEFAULT_CLIP_MODEL,
-    clip_pretrained: ClipPretrainedOpt = DEFAULT_CLIP_PRETRAINED,
+        str, setting_option(PreprocessSettings, "sam_model", "--sam-model", rich_help_panel=_SAM)
+    ] = PreprocessSettings.sam_model,
+    clip_model: ClipModelOpt = PreprocessSettings.clip_model,
+    clip_pretrained: ClipPretrainedOpt = PreprocessSettings.clip_pretrained,
     clip_precision: ClipPrecisionOpt = "auto",
     clip_batch_size: Annotated[
-        int, typer.Option("--clip-batch-size", help="Crops per CLIP forward pass.", rich_help_panel=_CLIP, min=1)
-    ] = 64,
+        int, setting_option(PreprocessSettings, "clip_batch_size", "--clip-batch-size", rich_help_panel=_CLIP, min=1)
+    ] = PreprocessSettings.clip_batch_size,
     points_per_side: Annotated[
-        int, typer.Option("--points-per-side", rich_help_panel=_GEN, min=1, help="Point grid per side.")
-    ] = 32,
+        int, setting_option(GeneratorSettings, "points_per_side", "--points-per-side", rich_help_panel=_GEN, min=1)
+    ] = GeneratorSettings.points_per_side,
     points_per_batch: Annotated[
-        int, typer.Option("--points-per-batch", rich_help_panel=_GEN, min=1, help="Points per decoder pass.")
-    ] = 64,
+        int, setting_option(GeneratorSettings, "points_per_batch", "--points-per-batch", rich_help_panel=_GEN, min=1)
+    ] = GeneratorSettings.points_per_batch,
     pred_iou_thresh: Annotated[
-        float, typer.Option("--pred-iou-thresh", rich_help_panel=_GEN, help="Keep masks with predicted IoU above this.")
-    ] = 0.7,
+        float, setting_option(GeneratorSettings, "pred_iou_thresh", "--pred-iou-thresh", rich_help_panel=_GEN)
+    ] = GeneratorSettings.pred_iou_thresh,
     stability_score_thresh: Annotated[
         float,
-        typer.Option("--stability-score-thresh", rich_help_panel=_GEN, help="Keep masks with stability at least this."),
-    ] = 0.85,
+        setting_option(GeneratorSettings, "stability_score_thresh", "--stability-score-thresh", rich_help_panel=_GEN),
+    ] = GeneratorSettings.stability_score_thresh,
     stability_score_offset: Annotated[
         float,
-        typer.Option("--stability-score-offset", rich_help_panel=_GEN, help="Logit offset of the stability score."),
-    ] = 1.0,
+        setting_option(GeneratorSettings, "stability_score_offset", "--stability-score-offset", rich_help_panel=_GEN),
+    ] = GeneratorSettings.stability_score_offset,
     box_nms_thresh: Annotated[
-        float, typer.Option("--box-nms-thresh", rich_help_panel=_GEN, help="Box IoU of duplicates within a crop.")
-    ] = 0.7,
+        float, setting_option(GeneratorSettings, "box_nms_thresh", "--box-nms-thresh", rich_help_panel=_GEN)
+    ] = GeneratorSettings.box_nms_thresh,
     crop_n_layers: Annotated[
-        int,
-        typer.Option(
-            "--crop-n-layers", rich_help_panel=_GEN, min=0, help="Layers of image crops (layer i has 4^i crops)."
-        ),
-    ] = 1,
+        int, setting_option(GeneratorSettings, "crop_n_layers", "--crop-n-layers", rich_help_panel=_GEN, min=0)
+    ] = GeneratorSettings.crop_n_layers,
     crop_nms_thresh: Annotated[
-        float, typer.Option("--crop-nms-thresh", rich_help_panel=_GEN, help="Box IoU of duplicates between crops.")
-    ] = 0.7,
+        float, setting_option(GeneratorSettings, "crop_nms_thresh", "--crop-nms-thresh", rich_help_panel=_GEN)
+    ] = GeneratorSettings.crop_nms_thresh,
     crop_overlap_ratio: Annotated[
-        float,
-        typer.Option("--crop-overlap-ratio", rich_help_panel=_GEN, help="Crop overlap, fraction of the short side."),
-    ] = 512 / 1500,
+        float, setting_option(GeneratorSettings, "crop_overlap_ratio", "--crop-overlap-ratio", rich_help_panel=_GEN)
+    ] = GeneratorSettings.crop_overlap_ratio,
     crop_n_points_downscale_factor: Annotated[
         int,
-        typer.Option(
+        setting_option(
+            GeneratorSettings,
+            "crop_n_points_downscale_factor",
             "--crop-n-points-downscale-factor",
             rich_help_panel=_GEN,
             min=1,
-            help="Points per side shrink by this per crop layer.",
         ),
-    ] = 1,
+    ] = GeneratorSettings.crop_n_points_downscale_factor,
     min_mask_region_area: Annotated[
         int,
-        typer.Option(
-            "--min-mask-region-area",
-            rich_help_panel=_GEN,
-            min=0,
-            help="Remove holes and islands smaller than this (pixels); 0 = off.",
+        setting_option(
+            GeneratorSettings, "min_mask_region_area", "--min-mask-region-area", rich_help_panel=_GEN, min=0
         ),
-    ] = 100,
+    ] = GeneratorSettings.min_mask_region_area,
     nms_iou_thr: Annotated[
-        float,
-        typer.Option(
-            "--nms-iou-thr", rich_help_panel=_FILTER, help="Drop a mask whose IoU with a better one is above this."
-        ),
-    ] = 0.8,
+        float, setting_option(FilterSettings, "iou_thr", "--nms-iou-thr", rich_help_panel=_FILTER)
+    ] = FilterSettings.iou_thr,
     nms_score_thr: Annotated[
-        float,
-        typer.Option(
-            "--nms-score-thr", rich_help_panel=_FILTER, help="Drop masks whose stability x IoU is at most this."
-        ),
-    ] = 0.7,
+        float, setting_option(FilterSettings, "score_thr", "--nms-score-thr", rich_help_panel=_FILTER)
+    ] = FilterSettings.score_thr,
     nms_inner_thr: Annotated[
-        float,
-        typer.Option(
-            "--nms-inner-thr", rich_help_panel=_FILTER, help="LangSplat's inner_thr for masks inside larger ones."
-        ),
-    ] = 0.5,
+        float, setting_option(FilterSettings, "inner_thr", "--nms-inner-thr", rich_help_panel=_FILTER)
+    ] = FilterSettings.inner_thr,
     resolution: ResolutionOpt = None,
     images: Annotated[
         str | None,
@@ -139,8 +124,8 @@ def preprocess(
         ),
     ] = None,
     overwrite: Annotated[
-        bool, typer.Option("--overwrite", rich_help_panel=_IO, help="Redo images whose feature file already exists.")
-    ] = False,
+        bool, setting_option(PreprocessSettings, "overwrite", "--overwrite", rich_help_panel=_IO)
+    ] = PreprocessSettings.overwrite,
     from_langsplat: Annotated[
         Path | None,
         typer.Option(
@@ -171,9 +156,7 @@ def preprocess(
     For tests only: --sam-model tiny --clip-model genls-tiny --clip-pretrained none run the same
     pipeline with tiny random-weight models, no downloads.
     """
-    from genls_cli.preprocess.batch import PreprocessSettings, raise_if_failed, run_preprocess, summary_line
-    from genls_cli.preprocess.pipeline import FilterSettings
-    from genls_cli.preprocess.sam_levels import GeneratorSettings
+    from genls_cli.preprocess.batch import raise_if_failed, run_preprocess, summary_line
 
     gen = GeneratorSettings(
         points_per_side,

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from genls_cli.fitting.adam import Adam
+from genls_cli.fitting.rgb_config import DensifyConfig
 from genls_cli.ops.torch_backend import quat_to_rotmat
 from genls_cli.splats import PARAMS, Gaussians, inverse_sigmoid
 
@@ -49,16 +50,6 @@ class DensifyStats:
     def keep(self, mask: torch.Tensor) -> None:
         for name in ("grad_accum", "denom", "max_radii"):
             setattr(self, name, getattr(self, name)[mask])
-
-
-@dataclass
-class DensifyConfig:
-    grad_threshold: float = 0.0002
-    percent_dense: float = 0.01
-    min_opacity: float = 0.005
-    max_screen_size: float = 20.0
-    max_world_fraction: float = 0.1
-    split_copies: int = 2
 
 
 def _append(g: Gaussians, new: dict[str, torch.Tensor]) -> None:

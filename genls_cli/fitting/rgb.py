@@ -14,7 +14,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -26,35 +26,10 @@ from genls_cli.fitting import densify as D
 from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.init_points import init_from_points
 from genls_cli.fitting.metrics import psnr, ssim
+from genls_cli.fitting.rgb_config import RGBConfig
 from genls_cli.scenes import Camera, Scene
 from genls_cli.scenes.points import Start, initial_points
 from genls_cli.splats import PARAMS, Gaussians
-
-
-@dataclass
-class RGBConfig:
-    iterations: int = 30_000
-    sh_degree: int = 3
-    sh_interval: int = 1000
-    position_lr_init: float = 0.00016
-    position_lr_final: float = 0.0000016
-    position_lr_max_steps: int | None = None  # None: decay over the whole run (3DGS: 30000 = iterations)
-    feature_lr: float = 0.0025
-    opacity_lr: float = 0.05
-    scaling_lr: float = 0.005
-    rotation_lr: float = 0.001
-    lambda_dssim: float = 0.2
-    densify_from: int = 500
-    densify_until: int | None = None  # None: half the run, at most 15000 (3DGS: 15000 of 30000)
-    densify_interval: int = 100
-    opacity_reset_interval: int = 3000
-    densify: D.DensifyConfig = field(default_factory=D.DensifyConfig)
-    random_background: bool = False
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    start: str = "auto"  # auto, points, triangulate or random: see genls_cli.scenes.points
-    max_points: int = 100_000  # random initial points (the random start)
-    seed: int = 0
-    backend: str = "auto"
 
 
 def expon_lr(step: int, init: float, final: float, max_steps: int) -> float:

@@ -21,9 +21,9 @@ from pathlib import Path
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.features import feature_path, is_valid_feature_file, write_features
-from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
-from genls_cli.preprocess.pipeline import STAGES, FilterSettings, ImageResult, Preprocessor
-from genls_cli.preprocess.sam_levels import LEVELS, GeneratorSettings
+from genls_cli.preprocess.pipeline import STAGES, ImageResult, Preprocessor
+from genls_cli.preprocess.run_config import PreprocessSettings
+from genls_cli.preprocess.sam_levels import LEVELS
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -145,28 +145,6 @@ class Summary:
 
 
 # --------------------------------------------------------------------------- genls preprocess
-
-
-@dataclass
-class PreprocessSettings:
-    """One ``genls preprocess`` run (the fields are its flags)."""
-
-    scene: Path
-    sam_checkpoint: Path | None = None
-    sam_model: str = "vit_h"
-    clip_model: str = DEFAULT_CLIP_MODEL
-    clip_pretrained: str = DEFAULT_CLIP_PRETRAINED
-    clip_precision: str = "auto"  # fp16 on CUDA, fp32 on CPU
-    clip_batch_size: int = 64
-    generator: GeneratorSettings = field(default_factory=GeneratorSettings)
-    filter: FilterSettings = field(default_factory=FilterSettings)
-    resolution: int | None = None
-    images: str | None = None  # a glob on image names or stems
-    shard: str | None = None  # "I/N"
-    overwrite: bool = False
-    from_langsplat: Path | None = None  # import LangSplat's files instead of computing
-    to_langsplat: Path | None = None  # export the scene's files in LangSplat's layout instead
-    device: str = "auto"
 
 
 def run_preprocess(

@@ -11,28 +11,17 @@ each other, and before the crop, where LangSplat would fail on them.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from genls_cli.formats.features import ImageFeatures, make_features
 from genls_cli.preprocess.crops import crops_to_tensor, level_map, mask_crop
 from genls_cli.preprocess.mask_filter import mask_filter
-from genls_cli.preprocess.sam_levels import LEVELS, GeneratorSettings, HierarchicalMaskGenerator
+from genls_cli.preprocess.run_config import FilterSettings, GeneratorSettings
+from genls_cli.preprocess.sam_levels import LEVELS, HierarchicalMaskGenerator
 
 STAGES = ("sam", "filter", "clip", "write")
-
-
-@dataclass
-class FilterSettings:
-    """LangSplat's mask_nms arguments in its preprocess.py."""
-
-    iou_thr: float = 0.8
-    score_thr: float = 0.7
-    inner_thr: float = 0.5
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

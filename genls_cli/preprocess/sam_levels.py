@@ -15,33 +15,14 @@ the official generator gives them, so the level lists match the fork's.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from genls_cli.formats.features import FEATURE_LEVELS
+from genls_cli.preprocess.run_config import GeneratorSettings
 
 LEVELS = FEATURE_LEVELS  # the feature files' level order: default, s, m, l
-
-
-@dataclass
-class GeneratorSettings:
-    """SamAutomaticMaskGenerator's arguments, at LangSplat's values (other ones at SAM's)."""
-
-    points_per_side: int = 32
-    points_per_batch: int = 64
-    pred_iou_thresh: float = 0.7
-    stability_score_thresh: float = 0.85
-    stability_score_offset: float = 1.0
-    box_nms_thresh: float = 0.7
-    crop_n_layers: int = 1
-    crop_nms_thresh: float = 0.7
-    crop_overlap_ratio: float = 512 / 1500
-    crop_n_points_downscale_factor: int = 1
-    min_mask_region_area: int = 100
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

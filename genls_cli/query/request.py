@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from genls_cli.choices import Maps
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 
 
 @dataclass
@@ -44,8 +45,8 @@ class QueryRequest:
     backend: str = "auto"
     device: str = "auto"
     force: bool = False
-    clip_model: str = "ViT-B-16"
-    clip_pretrained: str | None = "laion2b_s34b_b88k"
+    clip_model: str = DEFAULT_CLIP_MODEL
+    clip_pretrained: str | None = DEFAULT_CLIP_PRETRAINED
 
     @property
     def folder(self) -> Path | None:

@@ -19,6 +19,7 @@ import numpy as np
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.ply import GaussianCloud
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 from genls_cli.viewer import colors as col
 from genls_cli.viewer.display import DEFAULT_MAX_SPLATS, Splats, splats
 
@@ -172,8 +173,8 @@ class ViewSession:
 def open_session(
     ply: Path,
     ae: Path | None = None,
-    clip_model: str = "ViT-B-16",
-    clip_pretrained: str | None = "laion2b_s34b_b88k",
+    clip_model: str = DEFAULT_CLIP_MODEL,
+    clip_pretrained: str | None = DEFAULT_CLIP_PRETRAINED,
     device: str = "cpu",
     max_splats: int = DEFAULT_MAX_SPLATS,
     seed: int = 0,
