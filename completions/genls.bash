@@ -12,7 +12,7 @@ _genls() {
     local opts=""
     case "$cmd" in
         ae-ablate)
-            opts="--output -o --dims --val-scenes --val --allow-shared-parent --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --help -h"
+            opts="--output -o --dims --val-scenes --val --allow-shared-parent --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
@@ -27,13 +27,13 @@ _genls() {
             opts="--json --help -h"
             ;;
         ae-pretrain)
-            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --method --init --resume --device --seed --json --help -h"
+            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --method --init --resume --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
             ;;
         demo)
-            opts="--quick --overwrite --sam-checkpoint --sam-model --clip-model --clip-pretrained --verbose -v --device --seed --json --help -h"
+            opts="--quick --overwrite --sam-checkpoint --sam-model --clip-model --clip-pretrained --verbose -v --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
@@ -48,7 +48,7 @@ _genls() {
             esac
             ;;
         fit-lang)
-            opts="--ae --output -o --method --iterations --levels --min-coverage --lr --cos-weight --resolution -r --eval --no-eval --prune-unseen --backend --device --seed --json --help -h"
+            opts="--ae --output -o --method --iterations --levels --min-coverage --lr --cos-weight --resolution -r --eval --no-eval --prune-unseen --backend --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --method) COMPREPLY=($(compgen -W "lift gradient lift+gradient" -- "$cur")); return ;;
                 --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
@@ -56,7 +56,7 @@ _genls() {
             esac
             ;;
         fit-rgb)
-            opts="--output -o --iterations --sh-degree --resolution -r --lambda-dssim --random-background --background --densify-from --densify-until --densify-interval --densify-grad-threshold --opacity-reset-interval --eval --test-every --save-every --checkpoint --resume --save-renders --start --backend --device --seed --json --help -h"
+            opts="--output -o --iterations --sh-degree --resolution -r --lambda-dssim --random-background --background --densify-from --densify-until --densify-interval --densify-grad-threshold --opacity-reset-interval --eval --test-every --save-every --checkpoint --resume --save-renders --start --backend --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --start) COMPREPLY=($(compgen -W "auto points triangulate random" -- "$cur")); return ;;
                 --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
@@ -80,7 +80,7 @@ _genls() {
             esac
             ;;
         preprocess)
-            opts="--sam-checkpoint --sam-model --clip-model --clip-pretrained --clip-precision --clip-batch-size --points-per-side --points-per-batch --pred-iou-thresh --stability-score-thresh --stability-score-offset --box-nms-thresh --crop-n-layers --crop-nms-thresh --crop-overlap-ratio --crop-n-points-downscale-factor --min-mask-region-area --nms-iou-thr --nms-score-thr --nms-inner-thr --resolution -r --images --shard --overwrite --from-langsplat --to-langsplat --device --json --help -h"
+            opts="--sam-checkpoint --sam-model --clip-model --clip-pretrained --clip-precision --clip-batch-size --points-per-side --points-per-batch --pred-iou-thresh --stability-score-thresh --stability-score-offset --box-nms-thresh --crop-n-layers --crop-nms-thresh --crop-overlap-ratio --crop-n-points-downscale-factor --min-mask-region-area --nms-iou-thr --nms-score-thr --nms-inner-thr --resolution -r --images --shard --overwrite --from-langsplat --to-langsplat --device --json --quiet -q --help -h"
             case "$prev" in
                 --clip-precision) COMPREPLY=($(compgen -W "auto fp16 fp32" -- "$cur")); return ;;
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;

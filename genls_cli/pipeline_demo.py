@@ -111,11 +111,15 @@ def prepare_out_dir(out: Path, overwrite: bool) -> None:
 
 
 class Runner:
-    """Runs genls commands in subprocesses, records them, reports their JSON."""
+    """Runs genls commands in subprocesses, records them, reports their JSON. The children's
+    progress lines (genls_cli.terminal: their stderr is a pipe) go to ``on_progress`` as they come."""
 
-    def __init__(self, cfg: DemoConfig, on_start: Callable[[str], None]):
+    def __init__(
+        self, cfg: DemoConfig, on_start: Callable[[str], None], on_progress: Callable[[str], None] | None = None
+    ):
         self.cfg = cfg
         self.on_start = on_start
+        self.on_progress = on_progress
         self.env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])
         self.env["PYTHONPATH"] = root + os.pathsep + self.env.get("PYTHONPATH", "")
@@ -124,13 +128,7 @@ class Runner:
         args = [str(a) for a in args]
         stage.commands.append("genls " + " ".join(_quote(a) for a in args))
         self.on_start(f"{stage.name}: genls {args[0]}")
-        proc = subprocess.run(
-            [sys.executable, "-m", "genls_cli", *args],
-            env=self.env,
-            text=True,
-            stdout=subprocess.PIPE,
-            stderr=None if self.cfg.verbose else subprocess.PIPE,
-        )
+        proc = self._run(args)
         if proc.returncode != 0:
             tail = (proc.stderr or "").strip().splitlines()
             why = next((ln for ln in reversed(tail) if ln.startswith("genls: error:")), tail[-1] if tail else "")
@@ -145,6 +143,29 @@ class Runner:
             return {}
         out = proc.stdout.strip()
         return json.loads(out) if out else {}
+
+    def _run(self, args: list[str]) -> subprocess.CompletedProcess:
+        """The child with stdout captured; its stderr read line by line (progress lines passed on)
+        unless --verbose shows it as it is."""
+        import threading
+
+        from genls_cli.terminal import PROGRESS_LINE
+
+        cmd = [sys.executable, "-m", "genls_cli", *args]
+        if self.cfg.verbose:
+            return subprocess.run(cmd, env=self.env, text=True, stdout=subprocess.PIPE)
+        with subprocess.Popen(cmd, env=self.env, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as child:
+            out: list[str] = []
+            reader = threading.Thread(target=lambda: out.append(child.stdout.read()), daemon=True)
+            reader.start()
+            err = []
+            for line in child.stderr:
+                err.append(line)
+                if self.on_progress is not None and PROGRESS_LINE.match(line):
+                    self.on_progress(line.rstrip("\n"))
+            reader.join()
+            child.wait()
+        return subprocess.CompletedProcess(cmd, child.returncode, "".join(out), "".join(err))
 
 
 def _quote(a: str) -> str:
@@ -422,13 +443,18 @@ STAGES: list[tuple[str, Callable[[DemoRun, Stage], None]]] = [
 
 
 def run_demo(
-    cfg: DemoConfig, overwrite: bool, on_start: Callable[[str], None], on_done: Callable[[Stage], None]
+    cfg: DemoConfig,
+    overwrite: bool,
+    on_start: Callable[[str], None],
+    on_done: Callable[[Stage], None],
+    on_progress: Callable[[str], None] | None = None,
 ) -> dict:
-    """Every stage of :data:`STAGES` in order, then the overview picture and ``demo.json``."""
+    """Every stage of :data:`STAGES` in order, then the overview picture and ``demo.json``.
+    ``on_progress`` gets the stages' progress lines as they come."""
     check_config(cfg, overwrite)
     out = Path(cfg.out_dir)
     prepare_out_dir(out, overwrite)
-    d = DemoRun(cfg, Runner(cfg, on_start), out)
+    d = DemoRun(cfg, Runner(cfg, on_start, on_progress), out)
     t_start = time.perf_counter()
     stages: list[Stage] = []
     for name, step in STAGES:

@@ -39,6 +39,11 @@ def test_quick_demo_runs_every_stage_in_under_two_minutes(demo):
         assert st["commands"] and all(c.startswith("genls ") for c in st["commands"]), st
     # it says plainly where its features came from, in the JSON and in the human output
     assert doc["features"].startswith("planted") and "planted" in proc.stderr
+    # stderr is a pipe here, as in a cluster's log file: the stages' progress comes through as lines
+    from genls_cli.terminal import PROGRESS_LINE
+
+    fit = [ln for ln in proc.stderr.splitlines() if PROGRESS_LINE.match(ln) and ln.startswith("fit-rgb: ")]
+    assert len(fit) >= 10 and fit[-1].split()[1].split("/")[0] == fit[-1].split()[1].split("/")[1], fit
     for f in doc["files"].values():
         assert Path(f).exists(), f
 

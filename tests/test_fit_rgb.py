@@ -38,6 +38,29 @@ def test_short_fit_raises_test_psnr(tiny_scene):
     assert trainer.gaussians.num != 1500  # densification changed the count
 
 
+def test_densification_schedule_scales_with_the_run(tiny_scene):
+    """Unset, the schedule is 3DGS's for long runs and scales down for short ones, so a 1000-iteration
+    run from a sparse start grows (3DGS's 500..iterations/2 never densified it)."""
+    from genls_cli.scenes.points import Start
+
+    assert RGBConfig(iterations=30_000).densify_schedule() == (500, 15_000, 100)
+    assert RGBConfig(iterations=2000).densify_schedule() == (100, 1600, 100)
+    assert RGBConfig(iterations=1000).densify_schedule() == (100, 800, 100)
+    assert RGBConfig(iterations=200).densify_schedule() == (100, 160, 100)  # too short: no densification
+    assert RGBConfig(iterations=1000, densify_from=7, densify_until=9, densify_interval=3).densify_schedule() == (
+        7,
+        9,
+        3,
+    )
+    scene = load_scene(tiny_scene)
+    sparse = Start(scene.points[::60].copy(), scene.colors[::60].copy(), "scene points")
+    trainer = RGBTrainer(scene, RGBConfig(iterations=1000, sh_degree=0), start=sparse)
+    n0 = trainer.gaussians.num
+    grown = []
+    train(trainer, 201, on_step=lambda it, info: grown.append(info.get("cloned", 0) + info.get("split", 0)))
+    assert n0 == len(scene.points[::60]) and sum(grown) > 0 and trainer.gaussians.num > n0, (n0, grown)
+
+
 def test_initialisation_follows_3dgs():
     pts = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3], [5, 5, 5]], np.float32)
     cols = np.array([[0.5, 0.5, 0.5], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.2, 0.4, 0.6]], np.float32)

@@ -11,6 +11,7 @@ import typer
 from genls_cli.choices import Backend, ClipPrecision, Device, Level, Maps, Method, Protocol, Space, Start  # noqa: F401
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED  # noqa: F401  (defaults of the CLIP flags)
 from genls_cli.settings import help_of
+from genls_cli.terminal import console, log, progress, set_quiet  # noqa: F401  (the one owner of stderr)
 
 
 def setting_option(cls: type, name: str, *decls: str, **kw: Any) -> Any:
@@ -76,6 +77,24 @@ ViewsOpt = Annotated[
     str | None,
     typer.Option("--views", show_default=False, help="Comma list of image names or stems, or all (needs --scene)."),
 ]
+
+
+def _quiet(value: bool) -> bool:
+    if value:
+        set_quiet()
+    return value
+
+
+QuietOpt = Annotated[
+    bool,
+    typer.Option(
+        "--quiet",
+        "-q",
+        callback=_quiet,
+        help="Only warnings and errors on stderr (no progress, no tables). Off a terminal, progress is "
+        "one line per 5% or 30 s.",
+    ),
+]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, same output on the same backend.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document with the results on stdout.")]
 MapsOpt = Annotated[
@@ -104,48 +123,8 @@ def parse_background(text: str) -> tuple[float, float, float]:
     return bg
 
 
-def console():
-    """A rich console on stderr: progress, logs and tables never pollute stdout."""
-    from rich.console import Console
-
-    global _CONSOLE
-    if _CONSOLE is None:
-        _CONSOLE = Console(stderr=True, highlight=False)
-    return _CONSOLE
-
-
-_CONSOLE = None
-
-
-def log(message: str) -> None:
-    console().print(message, markup=False, soft_wrap=True)  # one line per message, whatever the width
-
-
 def emit_json(doc: Any) -> None:
     from genls_cli.jsonable import json_default_report
 
     sys.stdout.write(json.dumps(doc, indent=2, default=json_default_report) + "\n")
     sys.stdout.flush()
-
-
-def progress(transient: bool = False):
-    """A rich progress bar on stderr with a description, bar, counts, rate and time left."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[status]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console(),
-        transient=transient,
-    )

@@ -31,7 +31,7 @@ from genls_cli.commands._ae import (
     rank,
     world_size,
 )
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json
+from genls_cli.commands._common import DeviceOpt, JsonOpt, QuietOpt, SeedOpt, console, emit_json
 
 
 def ae_ablate(
@@ -67,6 +67,7 @@ def ae_ablate(
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Train one autoencoder per latent dim on the same scenes; compare them on held-out scenes.
 

@@ -32,7 +32,7 @@ from genls_cli.commands._ae import (
     rank,
     world_size,
 )
-from genls_cli.commands._common import DeviceOpt, JsonOpt, SeedOpt, console, emit_json, setting_option
+from genls_cli.commands._common import DeviceOpt, JsonOpt, QuietOpt, SeedOpt, console, emit_json, setting_option
 
 
 def ae_pretrain(
@@ -69,6 +69,7 @@ def ae_pretrain(
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Pretrain ONE language autoencoder (512 -> k -> 512) across scenes; no per-scene training later.
 

@@ -13,6 +13,7 @@ from genls_cli.commands._common import (
     ClipPretrainedOpt,
     DeviceOpt,
     JsonOpt,
+    QuietOpt,
     SeedOpt,
     console,
     emit_json,
@@ -47,6 +48,7 @@ def demo(
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Run Gen-LangSplat end to end on synthetic scenes: pretrain ONE autoencoder on several scenes,
     then build and query the language field of an UNSEEN scene.
@@ -73,19 +75,22 @@ def demo(
         verbose=verbose,
     )
     con = console()
-    status = None if verbose else con.status("genls demo", spinner="dots")
+    # a spinner on a terminal; in a file, one line per stage and the stages' own progress lines
+    status = con.status("genls demo", spinner="dots") if con.is_terminal and not verbose else None
+    now = ["genls demo"]
 
-    def on_start(what: str) -> None:
+    def say(line: str, stage: bool = False) -> None:  # a stage starts (stage) or reports progress
+        now[0] = f"genls demo: {line}" if stage else now[0]
         if status is not None:
-            status.update(f"genls demo: {what}")
+            status.update(now[0] if stage else f"{now[0]}  {line}")
         else:
-            log(f"--- {what}")
+            log(f"--- {line}" if stage else line)
 
     def on_done(stage) -> None:
         con.print(f"[green]done[/green] {stage.name:<12} {stage.seconds:>7.1f} s  {stage.metric}", highlight=False)
 
     with status or contextlib.nullcontext():
-        result = run_demo(cfg, overwrite, on_start, on_done)
+        result = run_demo(cfg, overwrite, lambda what: say(what, True), on_done, say)
     for part in report(result):
         con.print(part)
     if json_out:

@@ -13,6 +13,7 @@ from genls_cli.commands._common import (
     JsonOpt,
     LevelsOpt,
     Method,
+    QuietOpt,
     ResolutionOpt,
     SeedOpt,
     emit_json,
@@ -98,6 +99,7 @@ def fit_lang(
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Fit the 3D language field: a latent per Gaussian for each level s, m, l, all levels in one pass.
 

@@ -11,6 +11,7 @@ from genls_cli.commands._common import (
     BackendOpt,
     DeviceOpt,
     JsonOpt,
+    QuietOpt,
     ResolutionOpt,
     SeedOpt,
     Start,
@@ -53,14 +54,18 @@ def fit_rgb(
         str, setting_option(RGBConfig, "background", "--background", rich_help_panel=_TRAIN)
     ] = comma_list(RGBConfig.background),
     densify_from: Annotated[
-        int, setting_option(RGBConfig, "densify_from", "--densify-from", rich_help_panel=_DENSE)
+        int | None,
+        setting_option(RGBConfig, "densify_from", "--densify-from", rich_help_panel=_DENSE, show_default=False),
     ] = RGBConfig.densify_from,
     densify_until: Annotated[
         int | None,
         setting_option(RGBConfig, "densify_until", "--densify-until", rich_help_panel=_DENSE, show_default=False),
     ] = RGBConfig.densify_until,
     densify_interval: Annotated[
-        int, setting_option(RGBConfig, "densify_interval", "--densify-interval", min=1, rich_help_panel=_DENSE)
+        int | None,
+        setting_option(
+            RGBConfig, "densify_interval", "--densify-interval", min=1, rich_help_panel=_DENSE, show_default=False
+        ),
     ] = RGBConfig.densify_interval,
     densify_grad_threshold: Annotated[
         float, setting_option(DensifyConfig, "grad_threshold", "--densify-grad-threshold", rich_help_panel=_DENSE)
@@ -121,6 +126,7 @@ def fit_rgb(
     device: DeviceOpt = "auto",
     seed: SeedOpt = 0,
     json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Fit a 3D Gaussian Splatting scene to posed images (the geometry the language field attaches to).
 

@@ -13,6 +13,7 @@ from genls_cli.commands._common import (
     ClipPretrainedOpt,
     DeviceOpt,
     JsonOpt,
+    QuietOpt,
     ResolutionOpt,
     emit_json,
     log,
@@ -146,6 +147,7 @@ def preprocess(
     ] = None,
     device: DeviceOpt = "auto",
     json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Compute SAM masks (levels default, s, m, l) and a 512-d CLIP feature per mask for each image.
 

@@ -48,6 +48,15 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return ssim_map(a, b).mean()
 
 
+def view_metrics(image: torch.Tensor, photo: torch.Tensor, lpips=None) -> dict[str, float]:
+    """The metrics of one rendered view against its photo, both (H, W, 3) in [0, 1]: what
+    fit-rgb --eval and genls render report (the photo as fitting sees it: 8-bit, ImageCache)."""
+    out = {"psnr": psnr(image, photo), "ssim": float(ssim(image, photo))}
+    if lpips is not None:
+        out["lpips"] = lpips(image, photo)
+    return out
+
+
 def lpips_fn(device):
     """An LPIPS function if the ``lpips`` package (and its weights) is installed, else None."""
     try:

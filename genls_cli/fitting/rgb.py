@@ -3,7 +3,8 @@
 The recipe is 3DGS's: initialisation from the scene's points, SH degree raised every 1000
 iterations, Adam with the paper's learning rates (position decayed exponentially and scaled by
 the scene extent), loss (1 - λ) L1 + λ (1 - SSIM), densification from 500 to 15000 every 100
-iterations, opacity reset every 3000. Everything the loop depends on (parameters, Adam moments,
+iterations (scaled down for runs under 18750 iterations: ``RGBConfig.densify_schedule``),
+opacity reset every 3000. Everything the loop depends on (parameters, Adam moments,
 densification statistics, the random generator, the camera order) is in the checkpoint, so a
 resumed run continues to the same state as an uninterrupted one.
 """
@@ -25,7 +26,7 @@ from genls_cli.errors import GenlsError
 from genls_cli.fitting import densify as D
 from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.init_points import init_from_points
-from genls_cli.fitting.metrics import psnr, ssim
+from genls_cli.fitting.metrics import psnr, ssim, view_metrics
 from genls_cli.fitting.rgb_config import RGBConfig
 from genls_cli.scenes import Camera, Scene
 from genls_cli.scenes.points import Start, initial_points
@@ -122,16 +123,11 @@ class RGBTrainer:
         return g.render(cam, colors, bg, self.cfg.backend)
 
     # ------------------------------------------------------------------ training
-    @property
-    def densify_until(self) -> int:
-        c = self.cfg
-        return c.densify_until if c.densify_until is not None else min(15_000, c.iterations // 2)
-
     def step(self, report: Callable[[int], None] | None = None) -> dict[str, float]:
         """One iteration. ``report(iteration)`` runs after the parameter update and before
         densification and the opacity reset, where 3DGS reports its test metrics."""
         c = self.cfg
-        until = self.densify_until
+        start, until, every = c.densify_schedule()
         self.iteration += 1
         it = self.iteration
         self.opt.lrs = self._lrs(it)
@@ -159,7 +155,7 @@ class RGBTrainer:
             report(it)
         with torch.no_grad():
             if it < until:
-                if it > c.densify_from and it % c.densify_interval == 0:
+                if it > start and it % every == 0:
                     screen = c.densify.max_screen_size if it > c.opacity_reset_interval else None
                     info.update(
                         D.densify_and_prune(
@@ -178,13 +174,8 @@ class RGBTrainer:
         if not cams:
             return {}
         cache = self.test_images if cameras is None else ImageCache(cams, self.device)
-        ps, ss = [], []
-        for cam in cams:
-            img = self.render(cam).image.clamp(0, 1)
-            gt = cache.get(cam)
-            ps.append(psnr(img, gt))
-            ss.append(float(ssim(img, gt)))
-        return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cams)}
+        rows = [view_metrics(self.render(cam).image.clamp(0, 1), cache.get(cam)) for cam in cams]
+        return {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim")} | {"views": len(cams)}
 
     # ------------------------------------------------------------------ checkpoints
     def state_tensors(self) -> dict[str, torch.Tensor]:

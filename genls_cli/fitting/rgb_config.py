@@ -35,12 +35,17 @@ class RGBConfig:
     scaling_lr: float = 0.005
     rotation_lr: float = 0.001
     lambda_dssim: float = setting(0.2, "Weight of (1 - SSIM) in the loss.")
-    densify_from: int = setting(500, "Densify (clone, split, prune) after this iteration.")
-    # None: half the run, at most 15000 (3DGS: 15000 of 30000)
-    densify_until: int | None = setting(
-        None, "Last densification (and opacity reset) iteration (default: half the run, at most 15000)."
+    # None: scaled with the run (docs/design.md, "Densification schedule"): 3DGS's 500 / 15000 / 100
+    # from 18750 iterations on; shorter runs start at a twentieth (at least 100) and stop at 4/5
+    densify_from: int | None = setting(
+        None,
+        "Densify (clone, split, prune) after this iteration "
+        "(default: 500; a twentieth of runs under 10000 iterations, at least 100).",
     )
-    densify_interval: int = setting(100, "Densify every N iterations.")
+    densify_until: int | None = setting(
+        None, "Last densification (and opacity reset) iteration (default: 4/5 of the run, at most 15000)."
+    )
+    densify_interval: int | None = setting(None, "Densify every N iterations (default: 100).")
     opacity_reset_interval: int = setting(
         3000, "Clamp every opacity to at most 0.01 every N iterations (until --densify-until)."
     )
@@ -60,3 +65,14 @@ class RGBConfig:
     max_points: int = 100_000  # random initial points (the random start)
     seed: int = 0
     backend: str = "auto"
+
+    def densify_schedule(self) -> tuple[int, int, int]:
+        """(from, until, interval): densification runs at the iterations ``it`` with from < it < until
+        and it % interval == 0. Unset values scale with ``iterations``, so a run of 1000 iterations
+        densifies 6 times and one of 2000 14 times (3DGS's fixed 500..iterations/2 never densified
+        a run of 1000)."""
+        n = self.iterations
+        start = self.densify_from if self.densify_from is not None else min(500, max(100, n // 20))
+        until = self.densify_until if self.densify_until is not None else min(15_000, 4 * n // 5)
+        every = self.densify_interval if self.densify_interval is not None else 100
+        return start, until, every
