@@ -6,7 +6,7 @@ _genls() {
         case "${COMP_WORDS[i]}" in -*) ;; *) cmd="${COMP_WORDS[i]}"; break ;; esac
     done
     if [[ -z "$cmd" ]]; then
-        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb import pca-viz preprocess query synth view --help --version" -- "$cur"))
+        COMPREPLY=($(compgen -W "ae-ablate ae-eval ae-info ae-pretrain demo eval fit-lang fit-rgb import pca-viz preprocess query render synth view --help --version" -- "$cur"))
         return
     fi
     local opts=""
@@ -90,6 +90,16 @@ _genls() {
             opts="--ae --clip-model --clip-pretrained --threshold --levels --negative --compete --exact --maps --output -o --scene --views --out-dir --resolution -r --stdin --force --backend --device --json --help -h"
             case "$prev" in
                 --maps) COMPREPLY=($(compgen -W "genls langsplat" -- "$cur")); return ;;
+                --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
+                --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
+            esac
+            ;;
+        render)
+            opts="--scene --output -o --views --resolution -r --compare --path --frames --fps --pca --query --ae --level --space --force --clip-model --clip-pretrained --background --backend --device --seed --json --quiet -q --help -h"
+            case "$prev" in
+                --path) COMPREPLY=($(compgen -W "orbit spiral interpolate" -- "$cur")); return ;;
+                --level) COMPREPLY=($(compgen -W "s m l" -- "$cur")); return ;;
+                --space) COMPREPLY=($(compgen -W "decoded latent" -- "$cur")); return ;;
                 --backend) COMPREPLY=($(compgen -W "auto torch cpu cuda" -- "$cur")); return ;;
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac

@@ -31,6 +31,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("query", "query", "query"),
     ("eval", "eval", "evaluate"),
     ("pca-viz", "pca_viz", "pca_viz"),
+    ("render", "render", "render"),
     ("view", "view", "view"),
     ("demo", "demo", "demo"),
 ]

@@ -72,6 +72,14 @@ class Space(Choice):
     latent = "latent"
 
 
+class CameraPath(Choice):
+    """genls render --path: genls_cli.scenes.camera_path."""
+
+    orbit = "orbit"
+    spiral = "spiral"
+    interpolate = "interpolate"
+
+
 class Protocol(Choice):
     """``eval --protocol``: LERF-OVS localization and IoU, or 3D-OVS mIoU (genls_cli.evaluation)."""
 
