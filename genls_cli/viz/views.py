@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from genls_cli.errors import GenlsError
+from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 
 ERROR_GAIN = 4.0
 HEAT_WEIGHT = 0.6
@@ -57,8 +58,8 @@ class RenderSettings:
     space: str = "decoded"
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     force: bool = False
-    clip_model: str = "ViT-B-16"
-    clip_pretrained: str | None = "laion2b_s34b_b88k"
+    clip_model: str = DEFAULT_CLIP_MODEL
+    clip_pretrained: str | None = DEFAULT_CLIP_PRETRAINED
     backend: str = "auto"
     device: str = "auto"
     seed: int = 0
