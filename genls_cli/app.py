@@ -9,12 +9,34 @@ from __future__ import annotations
 import importlib
 import inspect
 import sys
+from types import ModuleType
 
-import click
 import typer
+import typer.core
 
 from genls_cli import __version__, signals
 from genls_cli.errors import GenlsError
+
+
+def click_module() -> ModuleType:
+    """The click that typer runs on, found through typer's own command class: the installed click
+    for typer < 0.26, the copy typer bundles from 0.26 on (there ``import click`` would be another
+    click, or none, whose exceptions and classes typer never uses)."""
+    base = next(c for c in typer.core.TyperCommand.__mro__[1:] if c.__name__ == "Command")
+    return importlib.import_module(base.__module__.rpartition(".")[0])
+
+
+click = click_module()
+
+
+def option_choices(param) -> list[str]:
+    """The values a choice option takes (Enum values, as typer passes them on): click's Choice
+    type before typer 0.26, typer's type descriptor after."""
+    choices = getattr(getattr(param, "type", None), "choices", None)
+    if choices is None:
+        choices = getattr(getattr(param, "type_descriptor", None), "choices", None)
+    return [str(getattr(c, "value", c)) for c in choices or ()]
+
 
 # (command name, module under genls_cli.commands, function name). A command is listed here only
 # once it works end to end.
@@ -123,13 +145,13 @@ def _run(argv: list[str] | None) -> None:
         sys.exit(rv)
 
 
-def choice_message(e: click.ClickException) -> str | None:
+def choice_message(e: Exception) -> str | None:
     """A bad value of a choice flag as every genls error reads: ``--method magic: expected lift,
     gradient or lift+gradient`` (click says "Invalid value for '--method': 'magic' is not one of ...")."""
     import re
 
     param = getattr(e, "param", None)
-    choices = [str(c) for c in getattr(getattr(param, "type", None), "choices", None) or ()]
+    choices = option_choices(param)
     bad = re.search(r"'(.*)' is not one of", getattr(e, "message", "") or "")
     if not (choices and bad and getattr(param, "opts", None)):
         return None

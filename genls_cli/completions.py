@@ -31,10 +31,9 @@ class Cmd:
 
 
 def command_tree() -> list[Cmd]:
-    import click
     import typer
 
-    from genls_cli.app import app
+    from genls_cli.app import app, click, option_choices
 
     group = typer.main.get_command(app)
     ctx = click.Context(group)
@@ -47,20 +46,14 @@ def command_tree() -> list[Cmd]:
             # click have option classes unrelated to the installed click's.
             if getattr(p, "param_type_name", "") != "option" or getattr(p, "hidden", False):
                 continue
-            opts.append(Opt(list(p.opts) + list(p.secondary_opts), _first_line(p.help), not p.is_flag, _choices(p)))
+            opts.append(
+                Opt(list(p.opts) + list(p.secondary_opts), _first_line(p.help), not p.is_flag, option_choices(p))
+            )
         if not opts and any(getattr(p, "param_type_name", "") == "option" for p in cmd.params):
             raise RuntimeError(f"completions: no options found for {name}; typer's parameter classes changed")
         opts.append(Opt(["--help", "-h"], "Show help and exit.", False, []))
         cmds.append(Cmd(name, _first_line(cmd.help or ""), opts))
     return cmds
-
-
-def _choices(param) -> list[str]:
-    """The values a choice option takes (Enum values, as typer passes them to click.Choice)."""
-    choices = getattr(getattr(param, "type", None), "choices", None)
-    if choices is None:  # typer >= 0.26: the choices live in its type descriptor
-        choices = getattr(getattr(param, "type_descriptor", None), "choices", None)
-    return [str(getattr(c, "value", c)) for c in choices or ()]
 
 
 def _first_line(text: str | None) -> str:
