@@ -24,11 +24,27 @@ def parse_views(text: str | None) -> list[str] | None:
     return None if not names or [n.lower() for n in names] == ["all"] else names
 
 
+def utf8_text(text: str, what: str) -> str:
+    """``text`` if it is valid Unicode; one error naming ``what`` and the bytes otherwise. Python
+    turns argv (and genls's stdin) bytes that are not UTF-8 into lone surrogates, which no encoder
+    takes: a terminal in another encoding (Latin-1 'théière') would end in a traceback."""
+    bad = [c for c in text if "\ud800" <= c <= "\udfff"]
+    if bad:
+        raw = bytes(ord(c) - 0xDC00 for c in bad if ord(c) >= 0xDC80)
+        shown = f" (bytes {raw[:8].hex(' ')})" if raw else ""
+        raise GenlsError(
+            f"{what} is not valid UTF-8{shown}: write it in UTF-8 "
+            "(a terminal in another encoding: iconv -f latin1 -t utf-8)"
+        )
+    return text
+
+
 def clean_queries(texts: Sequence[str]) -> list[str]:
-    """Collapse white space in each query; an empty one is an error naming its position."""
+    """Collapse white space in each query; an empty one, or one that is not valid UTF-8, is an
+    error naming its position."""
     out = []
     for i, t in enumerate(texts):
-        s = " ".join(str(t).split())
+        s = " ".join(utf8_text(str(t), f"query {i + 1}").split())
         if not s:
             raise GenlsError(f'query {i + 1} is empty: give a non-empty text, e.g. "red teapot"')
         out.append(s)

@@ -148,13 +148,14 @@ def test_unmasked_pixels_are_minus_one(done_scene):
 
 
 def test_zero_masks_give_minus_one_maps_and_empty_features(tmp_path):
-    scene = make_scene(tmp_path / "scene", n=1)
+    """An image without masks is written (seg -1, no rows) with a warning; when no image of the run
+    has any (a wrong or damaged SAM checkpoint), the run ends with one error and leaves no empty file."""
+    scene = make_scene(tmp_path / "scene", n=2)
     proc, doc = preprocess(scene, "--pred-iou-thresh", "1000")  # no mask can pass
-    assert proc.returncode == 0, proc.stderr
-    assert doc["masks"] == dict.fromkeys(LEVELS, 0)
-    features, seg = load_npz(scene / "language_features" / "frame_000.npz")
-    assert features.shape == (0, 512) and features.dtype == np.float16
-    assert seg.shape == (4, H, W) and (seg == -1).all()
+    assert_one_line_error(proc, "SAM found no mask in any of the 2 images", "--sam-checkpoint")
+    warned = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning: ") and "SAM found no mask" in ln]
+    assert [w.split()[1] for w in warned] == ["frame_000.png:", "frame_001.png:"], proc.stderr
+    assert not list((scene / "language_features").glob("*.npz"))
 
 
 # ---------------------------------------------------------------------------- resume and shards

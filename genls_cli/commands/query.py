@@ -169,7 +169,9 @@ def _check_flags(texts, stdin: bool, threshold: float, levels, scene, views, out
     if all_texts:
         clean_queries(all_texts)  # an empty argument is an error before anything loads
     if stdin:
-        all_texts += [line for line in sys.stdin.read().splitlines() if line.strip()]
+        # bytes, so a line that is not UTF-8 reaches clean_queries' one-line error, not a traceback
+        lines = sys.stdin.buffer.read().decode("utf-8", "surrogateescape").splitlines()
+        all_texts += [line for line in lines if line.strip()]
     if not all_texts:
         raise GenlsError("no query text given: pass TEXT arguments" + ("" if queries_given else " or --stdin"))
     return clean_queries(all_texts), lv

@@ -103,6 +103,7 @@ def render(
 
     Example: genls render demo.ply --scene scenes/demo --views test --compare -o renders/ --json
     """
+    from genls_cli.lang_options import clean_queries
     from genls_cli.viz.views import RenderSettings, run_render
 
     settings = RenderSettings(
@@ -116,7 +117,7 @@ def render(
         frames=frames,
         fps=fps,
         pca=pca,
-        query=" ".join(query.split()) if query is not None else None,
+        query=clean_queries([query])[0] if query is not None else None,
         ae=ae,
         level=level.value if level is not None else None,
         space=space,

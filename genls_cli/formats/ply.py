@@ -435,6 +435,9 @@ _FLOAT_TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<
 _CHUNK_BYTES = 1 << 22  # rows read at a time: a few MB stay in cache while their columns are copied out
 
 
+NONFINITE_OPACITY = "_nonfinite_opacity"  # QueryArrays.meta key (not a header entry): how many opacities are not finite
+
+
 class QueryArrays(NamedTuple):
     """What a 3D query reads of a language PLY (:func:`read_query_arrays`)."""
 
@@ -552,7 +555,7 @@ def read_query_arrays(path: str | Path) -> QueryArrays:
     _, lang_names = gaussian_layout(p, names, head.count)
     meta = genls_meta(p, head.comments, next((len(v) for v in lang_names.values()), 0))
     groups = [["x", "y", "z"], *lang_names.values()]
-    means, *latents = _read_columns(p, head, groups)
+    means, opacity, *latents = _read_columns(p, head, [groups[0], ["opacity"], *groups[1:]])
     arrays = [means, *latents]
     if not all(np.isfinite(a).all() for a in arrays):
         check_columns(
@@ -560,4 +563,7 @@ def read_query_arrays(path: str | Path) -> QueryArrays:
             {name: a[:, j] for g, a in zip(groups, arrays) for j, name in enumerate(g)},
             [name for g in groups for name in g],
         )
+    bad = int((~np.isfinite(opacity)).sum())
+    if bad:  # a 3D query does not need opacities, but the file is damaged: open_language_field says so
+        meta = {**meta, NONFINITE_OPACITY: str(bad)}
     return QueryArrays(head.count, means, dict(zip(lang_names, latents)), meta)

@@ -181,6 +181,8 @@ def run_preprocess(
                 summary.add(event)
                 if event.error:
                     log(f"failed: {event.error}")
+                elif not sum(summary.done[-1]["masks"].values()):
+                    log(f"warning: {event.camera.name}: SAM found no mask; its feature file is empty")
                 if progress:
                     elapsed = max(1e-9, sum(sum(d["seconds"].values()) for d in summary.done))
                     progress(n + 1, len(todo), f"{summary.masks_done / elapsed:.1f} masks/s")
@@ -192,7 +194,23 @@ def run_preprocess(
                 f"{signals.stopped_by()} after {len(summary.done)} of {len(todo)} images: their "
                 f"features are in {root / FEATURE_DIR}; run the same command again to do the rest"
             ) from None
+        _refuse_if_maskless(root, summary)
     return summary.to_json(**info)
+
+
+def _refuse_if_maskless(root: Path, summary: Summary) -> None:
+    """No mask in any image: the SAM weights are wrong or damaged (or the thresholds refuse every
+    mask). The empty files this run wrote are removed, so a rerun with good weights redoes them
+    instead of skipping them as finished, and the run ends with one error."""
+    if not summary.done or summary.skipped or summary.masks_done:
+        return
+    for d in summary.done:
+        feature_path(root, Path(d["image"]).stem).unlink(missing_ok=True)
+    raise GenlsError(
+        f"SAM found no mask in any of the {len(summary.done)} images (first: {summary.done[0]['image']}); "
+        "check --sam-checkpoint and --sam-model (a wrong or damaged checkpoint finds none) and the "
+        "generator thresholds; their empty feature files were removed"
+    )
 
 
 def _plan(s: PreprocessSettings, root: Path, shard: tuple[int, int] | None, log) -> tuple[list, Summary]:

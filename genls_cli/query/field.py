@@ -12,7 +12,7 @@ import numpy as np
 
 from genls_cli.choices import LEVELS
 from genls_cli.errors import GenlsError
-from genls_cli.formats.ply import GaussianCloud, read_ply
+from genls_cli.formats.ply import NONFINITE_OPACITY, GaussianCloud, read_ply
 
 if TYPE_CHECKING:
     from genls_cli.models.numpy_decoder import NumpyDecoder
@@ -189,6 +189,12 @@ def open_language_field(
     for lv in src.levels:
         if lv not in LEVELS:
             raise GenlsError(f"{ply}: unknown level {lv}")
+    bad = src.meta.get(NONFINITE_OPACITY)
+    if bad:
+        (warn or (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=2)))(
+            f"{ply}: {bad} of {src.num} opacities are NaN or inf: the file is damaged; the 3D query does "
+            "not read opacities, but rendering, the viewer and query -o refuse the file"
+        )
     if ae is not None and matches is not False:
         note = low_fidelity_note(ply, src.meta)
         if note:

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from genls_cli.choices import Maps
-from genls_cli.lang_options import clean_queries
+from genls_cli.lang_options import clean_queries, utf8_text
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
 RELEVANCY_TEMPERATURE = 10.0
@@ -154,7 +154,7 @@ def embed_texts(clip, texts: Sequence[str], text_dtype: str = "float32") -> np.n
 
 def query_texts(texts: Sequence[str], negatives: Sequence[str] = ()) -> tuple[list[str], list[str]]:
     """(the cleaned queries, the negatives: canonical phrases, then the extra ones)."""
-    extra = [" ".join(str(n).split()) for n in negatives]
+    extra = [" ".join(utf8_text(str(n), f"--negative {i + 1}").split()) for i, n in enumerate(negatives)]
     return clean_queries(texts), list(CANONICAL_PHRASES) + [n for n in extra if n and n not in CANONICAL_PHRASES]
 
 
