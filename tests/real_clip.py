@@ -70,14 +70,15 @@ def labels_kept(x: np.ndarray, y: np.ndarray, bank: np.ndarray) -> float:
     return float((np.argmax(x @ bank.T, 1) == np.argmax(y @ bank.T, 1)).mean())
 
 
-def image_like(x: np.ndarray, seed: int = 0, gap: float = 1.0) -> np.ndarray:
+def image_like(x: np.ndarray, seed: int = 0, gap: float = 1.0, center: np.ndarray | None = None) -> np.ndarray:
     """A model of CLIP image features of the same concepts: the text rows moved across a modality
-    gap (a fixed random direction orthogonal to the text mean, ``gap`` times the mean's length)
-    and their spread about the mean rotated into random directions, re-normalised. Real image
-    features lie in another cone of the space than text ones (README of clip_text); this puts
-    them there without image weights."""
+    gap (a fixed random direction orthogonal to ``center``, ``gap`` times its length; default
+    center: the rows' mean) and their spread about the center rotated into random directions,
+    re-normalised. Real image features lie in another cone of the space than text ones (README
+    of clip_text); this puts them there without image weights. One seed and center give one map,
+    so a class bank moved with it stays the bank of the moved features."""
     rng = np.random.default_rng(seed)
-    mu = x.mean(0)
+    mu = x.mean(0) if center is None else np.asarray(center, np.float64)
     d = x.shape[1]
     q, _ = np.linalg.qr(rng.standard_normal((d, d)))
     g = rng.standard_normal(d)

@@ -147,6 +147,7 @@ def test_init_continues_from_a_pretrained_autoencoder_and_records_its_lineage(wo
         "--latent-dim", "32", "--val-scenes", d["image_val"], "-o", out, "--json", env=ENV,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["latent_dim"] == 16
     model, meta = load_autoencoder(out)
     parent, pmeta = load_autoencoder(world["mlp"])
     assert meta["lineage"]["parent_sha256"] == autoencoder_sha256(world["mlp"]) == pmeta["weights_sha256"]

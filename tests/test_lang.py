@@ -514,3 +514,43 @@ def test_query_bad_inputs_fail_in_one_line(lang_world, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "warning" in proc.stderr and "sha256" in proc.stderr and "--force" in proc.stderr
     assert json.loads(proc.stdout)["gaussians"][0]["query"] == "white teapot"
+
+
+def test_fit_lang_records_a_low_fidelity_and_the_field_says_so_once(lang_world, tmp_path):
+    """An autoencoder fitted on features unlike the scene's (a PCA of another cone of the space):
+    fit-lang warns in one line and records it; query, and every command that opens the field
+    (open_language_field), says so once."""
+    from genls_cli.ae.pca import pca_autoencoder
+    from genls_cli.models.autoencoder import save_autoencoder
+    from genls_cli.models.feature_stats import FeatureStats, Moments
+    from genls_cli.query.field import open_language_field
+
+    w = lang_world
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.standard_normal((512, 24)))[0]
+    x = 3 * basis[:, 0] + rng.standard_normal((2000, 24)) @ basis.T
+    mom = Moments(512)
+    mom.add(x / np.linalg.norm(x, axis=1, keepdims=True))
+    ae = tmp_path / "other.safetensors"
+    save_autoencoder(ae, pca_autoencoder(mom, 16)[0], {}, FeatureStats.from_moments(mom))
+    out = tmp_path / "low.ply"
+    proc = run_genls("fit-lang", w.scene_dir, w.rgb_ply, "--ae", ae, "-o", out, "--json", env=ENV)
+    assert proc.returncode == 0, proc.stderr
+    fid = json.loads(proc.stdout)["fidelity"]
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("warning:")]
+    assert not fid["ok"] and len(warnings) == 1 and fid["message"] in warnings[0]
+    assert set(fid["levels"]) == {"s", "m", "l"} and fid["outside_excess"] > 0.5
+    meta = read_ply(out).meta
+    assert meta["ae_fidelity_ok"] == "0"
+    assert float(meta["ae_fidelity_cosine"]) == pytest.approx(fid["cosine"], abs=1e-4)
+    assert float(meta["ae_fidelity_neighbours"]) == pytest.approx(fid["neighbours_kept"], abs=1e-4)
+    notes = []
+    open_language_field(out, ae, warn=notes.append)
+    assert len(notes) == 1 and "loses this scene's language" in notes[0]
+    notes.clear()
+    open_language_field(w.lang_ply, w.ae_path, warn=notes.append)  # a field with no low record: quiet
+    assert not [n for n in notes if "language" in n and "loses" in n]
+    env = {**ENV, "GENLS_QUERY_CACHE": str(tmp_path / "cache")}
+    proc = run_genls("query", out, "white teapot", "--ae", ae, *CLIP, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.count("loses this scene's language") == 1

@@ -122,4 +122,5 @@ def fit_pca(
         samples_per_s=mom.n / seconds if seconds else 0.0,
         world_size=dist.world,
         meta=meta,
+        latent_dim=model.latent_dim,
     )

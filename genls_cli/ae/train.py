@@ -134,6 +134,7 @@ class TrainResult:
     world_size: int = 1
     resumed_from_epoch: int = 0
     meta: dict[str, Any] = field(default_factory=dict)
+    latent_dim: int = 0
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -594,6 +595,7 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
         world_size=dist.world,
         resumed_from_epoch=run.resumed_from,
         meta=meta,
+        latent_dim=run.model.latent_dim,
     )
 
 

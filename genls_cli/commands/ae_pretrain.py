@@ -129,7 +129,6 @@ def ae_pretrain(
                 if json_out:
                     emit_json(
                         {
-                            "latent_dim": res.meta.get("architecture", {}).get("latent_dim", latent_dim),
                             **res.to_json(),
                             "training_scenes": [s.summary() for s in train],
                             "heldout_scenes": [s.summary() for s in val],

@@ -16,7 +16,9 @@ state dict and are saved with the weights. ``norm="none"`` leaves plain Linear +
 Checkpoint (docs/design.md, "Files"): a safetensors file whose tensors are the state dict (float32;
 BatchNorm's counters int64) and whose header metadata holds ``format = genls-autoencoder``,
 ``format_version`` and ``genls`` = a JSON document (architecture, normalisation, loss, training
-data, held-out metrics, genls version, weights sha256). Nothing is ever unpickled. Loading reads
+data, held-out metrics, genls version, weights sha256). Optional ``stats.*`` tensors beside the
+weights hold the training features' statistics (:mod:`genls_cli.models.feature_stats`; not part
+of the weights digest; files without them load). Nothing is ever unpickled. Loading reads
 the header alone first, checked against the file's size; the architecture it records is built
 on the meta device (no memory) and its state-dict shapes compared with the header's before a
 weight is read or a real module built, so a header cannot make genls allocate more than the
