@@ -248,7 +248,9 @@ def world(tmp_path_factory):
         "langsplatv2": ["import", *runs, "--ae", root / "v2_ae.safetensors", "-o", out / "v2.ply"],
         "occam": ["import", root / "occam", "--ae", root / "occam_ae.safetensors", "-o", out / "occam.ply"],
     }
-    w["imports"] = _entry_point({k: [*v, "--json"] for k, v in cases.items()}, root)
+    w["bad_cases"] = _bad_cases(root, n, geometry)
+    cases = {k: [*v, "--json"] for k, v in cases.items()} | {k: v[0] for k, v in w["bad_cases"].items()}
+    w["imports"] = _entry_point(cases, root)
     w["out"] = out
     return w
 
@@ -277,16 +279,16 @@ def _imported(world, name: str) -> dict:
     return json.loads(res["stdout"])
 
 
-def _select(world, ply, ae, text) -> np.ndarray:
-    """The centres of the Gaussians a 3D query of ``text`` selects (relevancy above 0.8)."""
+def _select(world, ply, ae, text, threshold: float = 0.8, centres: bool = True) -> np.ndarray:
+    """The centres (or indices) of the Gaussians a 3D query of ``text`` selects, decoded exactly."""
     from genls_cli.query import load_field
     from genls_cli.query.relevancy import Queries
     from genls_cli.query.selection import gaussian_relevancy, select
 
     field = load_field(ply, ae)
     queries = Queries.encode(world["clip"], [text])
-    (sel,) = select(gaussian_relevancy(field, queries, field.levels, exact=True), [text], 0.8)
-    return field.means[sel.index]
+    (sel,) = select(gaussian_relevancy(field, queries, field.levels, exact=True), [text], threshold)
+    return field.means[sel.index] if centres else sel.index
 
 
 def _assert_geometry(cloud, geometry, rows=None):
@@ -396,14 +398,16 @@ class Arbitrary:
     """A class a checkpoint must not be able to make genls construct."""
 
 
-def test_refusals_and_plain_scenes_through_the_entry_point(world, tmp_path):
-    from genls_cli.formats.ply import GaussianCloud, read_ply, write_ply
+def _bad_cases(root, n: int, g) -> dict[str, tuple]:
+    """Bad inputs beside the valid ones (argv, words the one error line must hold) and two plain
+    scenes (argv alone): an RGB-only checkpoint and a 3DGS PLY."""
+    from genls_cli.formats.ply import GaussianCloud, write_ply
 
-    root, n, g = world["root"], world["n"], world["geometry"]
+    tmp_path = root / "cases"
     run = [root / "output" / f"scene_{lv}" / "chkpnt30000.pth" for lv in (1, 2, 3)]
     ae = root / "autoencoder" / "ckpt" / "scene" / "best_ckpt.pth"
     bad = tmp_path / "bad"
-    bad.mkdir()
+    bad.mkdir(parents=True)
     data = run[1].read_bytes()
     (bad / "truncated.pth").write_bytes(data[: len(data) // 2])
     torch.save((_capture(g, [torch.zeros(n, 3)], n)[:11], 30000), bad / "eleven.pth")
@@ -467,7 +471,13 @@ def test_refusals_and_plain_scenes_through_the_entry_point(world, tmp_path):
         "rgb": (["import", bad / "rgb.pth", "-o", tmp_path / "ok" / "rgb.ply"],),
         "3dgs": (["import", bad / "3dgs.ply", "-o", tmp_path / "ok" / "3dgs.ply"],),
     }
-    results = _entry_point({k: v[0] for k, v in cases.items()}, tmp_path)
+    return cases
+
+
+def test_refusals_and_plain_scenes_through_the_entry_point(world):
+    from genls_cli.formats.ply import read_ply
+
+    cases, results, tmp_path, g = world["bad_cases"], world["imports"], world["root"] / "cases", world["geometry"]
     for cid, (_argv, *needles) in cases.items():
         res = results[cid]
         if not needles:
@@ -483,3 +493,94 @@ def test_refusals_and_plain_scenes_through_the_entry_point(world, tmp_path):
         cloud = read_ply(tmp_path / "ok" / f"{cid}.ply")
         _assert_geometry(cloud, g)
         assert not cloud.lang and b"comment" not in (tmp_path / "ok" / f"{cid}.ply").read_bytes()[:4000]
+
+
+# ------------------------------------------------------------------ an imported field in use
+
+
+VIEW = "frame_00001.png"
+
+
+@pytest.fixture(scope="module")
+def planted(world, tmp_path_factory):
+    """The oracle field of tests/eval_scaffold.py exported as Occam's LGS would write it (each
+    Gaussian's 512-d planted feature per level), then imported, evaluated, queried and coloured
+    through the entry point in one process."""
+    import shutil
+
+    from eval_scaffold import dual_features, planted_cloud, vocabulary
+
+    from genls_cli.formats.ply import write_ply
+    from genls_cli.models.autoencoder import encode, load_autoencoder
+    from genls_cli.synth import generate
+
+    root = tmp_path_factory.mktemp("planted")
+    scene = root / "demo"
+    generate(scene, "demo", 0)
+    labels = root / "label"
+    labels.mkdir()
+    shutil.copy(scene / "label" / "frame_00001.json", labels)
+    # the oracle field, with a linear autoencoder onto the planted features' span (no training)
+    names = vocabulary(scene)
+    features = dual_features(world["clip"], names)
+    ae = root / "ae.safetensors"
+    _linear_ae(ae, features)
+    model, meta = load_autoencoder(ae)
+    named = encode(model, features)
+    src = planted_cloud(scene, [VIEW], names, named, meta["weights_sha256"])
+    write_ply(root / "planted.ply", src)
+    n = src.num
+    geometry = [
+        torch.from_numpy(a)
+        for a in (src.means, src.sh[:, :1], src.sh[:, 1:], src.log_scales, src.quats, src.opacity_logits[:, None])
+    ]
+    (root / "occam").mkdir()
+    for level, lv in zip((1, 2, 3), "sml"):
+        who = np.argmin(((src.lang[lv][:, None, :] - named[None]) ** 2).sum(2), 1)
+        feats = torch.from_numpy(features[who])
+        torch.save((_capture(geometry, [feats], n), 0), root / "occam" / f"chkpnt30000_langfeat_{level}.pth")
+    ply, pca = root / "imported.ply", root / "pca"
+    eval_args = ["--labels", labels, "--mean-filter", "5", "--smooth-filter", "3"]
+    cases = {
+        "import": ["import", root / "occam", "--ae", ae, "-o", ply, "--json"],
+        "eval": ["eval", ply, "--scene", scene, "--ae", ae, *TINY_CLIP, *eval_args, "--json"],
+        "query": ["query", ply, "red teapot", "--ae", ae, *TINY_CLIP, "--json"],
+        "pca-viz": ["pca-viz", ply, "--ae", ae, "--scene", scene, "--views", VIEW, "-o", pca, "--json"],
+    }
+    os.environ.setdefault("GENLS_QUERY_CACHE", str(root / "cache"))
+    results = _entry_point(cases, root)
+    for cid, res in results.items():
+        assert res["code"] == 0, (cid, res["stderr"][-3000:])
+    docs = {k: json.loads(v["stdout"]) for k, v in results.items()}
+    return {"src": src, "src_ply": root / "planted.ply", "ply": ply, "ae": ae, "pca": pca, **docs}
+
+
+@pytest.mark.slow  # eval, query and pca-viz end to end: about 20 s on two idle cores
+def test_the_imported_field_evaluates_queries_and_colours_as_the_original(planted, world):
+    from genls_cli.formats.ply import read_ply
+
+    src, got = planted["src"], read_ply(planted["ply"])
+    assert planted["import"]["gaussians"] == src.num and got.means.tobytes() == src.means.tobytes()
+    assert got.sh.tobytes() == src.sh.tobytes() and got.quats.tobytes() == src.quats.tobytes()
+    for lv in "sml":  # the planted feature re-encoded by the same autoencoder: the same latent
+        assert np.abs(got.lang[lv] - src.lang[lv]).max() < 1e-5
+    s = planted["eval"]["summary"]
+    assert s["localization"] == 1.0 and s["iou"] >= 0.8, s  # the oracle field's acceptance (test_eval_cli)
+    (q,) = planted["query"]["gaussians"]
+    ref = _select(world, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
+    assert q["count"] == len(ref) > 100
+    assert planted["pca-viz"]["levels"] and (planted["pca"] / "pca_m.ply").is_file()
+
+
+@pytest.mark.slow
+def test_the_viewer_opens_the_imported_field_and_selects_as_on_the_original(planted, world):
+    from genls_cli.ops.sh import SH_C0
+    from genls_cli.viewer.session import open_session
+
+    pytest.importorskip("viser")
+    session = open_session(planted["ply"], planted["ae"], "genls-tiny", None, max_splats=2000)
+    (sel,) = session.query("red teapot", "auto", 0.5).selections
+    ref = _select(world, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
+    assert np.array_equal(sel.index, ref) and len(ref) > 100
+    want = np.clip(SH_C0 * planted["src"].sh[session.splats.index, 0] + 0.5, 0, 1).astype(np.float32)
+    assert np.array_equal(session.colors("rgb"), want)
