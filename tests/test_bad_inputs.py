@@ -189,6 +189,13 @@ def _cases(w, p: dict[str, Path], out: Path) -> list[dict]:
         output=o("d"),
     )
     case("demo-bad-flag", ["demo", o("d2"), "--quick=maybe"], "--quick", output=o("d2"))
+    # import
+    case("import-missing", ["import", p["missing"], "-o", o("i1.ply")], p["missing"], output=o("i1.ply"))
+    case("import-empty", ["import", p["empty"], "-o", o("i2.ply")], p["empty"], "empty", output=o("i2.ply"))
+    case("import-garbage", ["import", p["garbage_ae"], "-o", o("i3.ply")], p["garbage_ae"], output=o("i3.ply"))
+    case("import-corrupt-ply", ["import", p["corrupt_ply"], "-o", o("i4.ply")], p["corrupt_ply"], output=o("i4.ply"))
+    case("import-no-checkpoints", ["import", p["dir"], "-o", o("i5.ply")], "no level checkpoints", output=o("i5.ply"))
+    case("import-bad-from", ["import", p["empty"], "--from", "nerf", "-o", o("i6.ply")], "--from", output=o("i6.ply"))
     # the root
     case("root-unknown-command", ["fit-everything"], "fit-everything")
     case("root-unknown-flag", ["--no-such-flag"], "--no-such-flag")

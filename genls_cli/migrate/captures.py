@@ -86,6 +86,7 @@ class LevelCheckpoint:
     kind: str
     iteration: int | None
     cloud: GaussianCloud
+    active_sh: int | None = None  # the SH degree the project rendered with (item 0)
     latents: np.ndarray | None = None  # (N, k) LangSplat latents, as stored
     features: Features | None = None  # 512-d sources
 
@@ -105,8 +106,9 @@ def read_capture(p: Path, obj, source: str = "auto", topk: int = 4) -> LevelChec
         raise GenlsError(f"{p}: a {n_items}-item capture tuple, not a {source} language checkpoint (--from {source})")
     cloud = _geometry(p, cap)
     n = cloud.num
+    active = cap[0] if isinstance(cap[0], int) and not isinstance(cap[0], bool) else None
     if n_items == 12:
-        return LevelCheckpoint(p, "rgb", iteration, cloud)
+        return LevelCheckpoint(p, "rgb", iteration, cloud, active)
     if n_items == 14:
         logits, books = _tensor(p, cap, 7, "language logits"), _tensor(p, cap, 8, "codebooks")
         if logits.ndim != 2 or logits.shape[0] != n or books.ndim != 3:
@@ -122,7 +124,7 @@ def read_capture(p: Path, obj, source: str = "auto", topk: int = 4) -> LevelChec
         if not 1 <= topk <= size:
             raise GenlsError(f"--topk {topk}: must be between 1 and the codebook size {size} of {p}")
         feats = Features(p, n, int(dim), logits=logits, codebooks=books, topk=topk)
-        return LevelCheckpoint(p, "langsplatv2", iteration, cloud, features=feats)
+        return LevelCheckpoint(p, "langsplatv2", iteration, cloud, active, features=feats)
     lang = _tensor(p, cap, 7, "language feature")
     if lang.ndim != 2 or lang.shape[0] != n or lang.shape[1] < 1:
         raise GenlsError(f"{p}: language feature of shape {tuple(lang.shape)}; expected ({n}, width)")
@@ -133,8 +135,8 @@ def read_capture(p: Path, obj, source: str = "auto", topk: int = 4) -> LevelChec
         if not np.isfinite(z).all():
             row = int(np.flatnonzero(~np.isfinite(z).all(1))[0])
             raise GenlsError(f"{p}: Gaussian {row}: its language latent is not finite")
-        return LevelCheckpoint(p, "langsplat", iteration, cloud, latents=z)
-    return LevelCheckpoint(p, "occam", iteration, cloud, features=Features(p, n, width, stored=lang))
+        return LevelCheckpoint(p, "langsplat", iteration, cloud, active, latents=z)
+    return LevelCheckpoint(p, "occam", iteration, cloud, active, features=Features(p, n, width, stored=lang))
 
 
 def _unwrap(p: Path, obj) -> tuple[tuple, int | None]:

@@ -82,6 +82,7 @@ def run_import(req: ImportRequest, log: Callable[[str], None] = lambda m: None) 
         )
     for lc, level in zip(levels, LEVELS):
         log(f"level {level}: {lc.path} ({lc.kind}, {lc.cloud.num} Gaussians, iteration {lc.iteration})")
+    _say_active_sh(levels[0], log)
     if levels[0].kind == "langsplat":
         return _import_langsplat(req, levels, scene, log)
     return _import_features(req, levels, log)
@@ -161,6 +162,7 @@ def _plain_scene(req: ImportRequest, p: Path, log) -> dict:
                 "or their folder"
             )
         src, source, iteration = lc.cloud, "rgb-checkpoint", lc.iteration
+        _say_active_sh(lc, log)
     _refuse_language_flags(req, "a plain scene")
     check_outputs(files=[req.output], reads=[p])
     cloud = GaussianCloud(src.means, src.sh, src.opacity_logits, src.log_scales, src.quats)
@@ -250,6 +252,14 @@ def _import_features(req: ImportRequest, levels: list[LevelCheckpoint], log) -> 
     write_ply(req.output, cloud)
     log(f"wrote {req.output}: {cloud.num} Gaussians, {model.latent_dim}-d latents of {req.ae}")
     return _report(kind, req, cloud, levels, Path(req.ae), sha, fidelity)
+
+
+def _say_active_sh(lc: LevelCheckpoint, log) -> None:
+    if lc.active_sh is not None and lc.active_sh < lc.cloud.sh_degree:
+        log(
+            f"warning: {lc.path}: rendered with SH degree {lc.active_sh} of the {lc.cloud.sh_degree} stored; genls "
+            "renders every stored coefficient (a checkpoint from before 3DGS raised the degree to its maximum)"
+        )
 
 
 def _refuse_language_flags(req: ImportRequest, what: str, ae_ok: bool = False) -> None:
