@@ -153,7 +153,7 @@ complete -c genls -n '__fish_seen_subcommand_from import' -l from -r -f -a 'auto
 complete -c genls -n '__fish_seen_subcommand_from import' -l autoencoder -r -d 'LangSplat: its autoencoder best_ckpt.pth, or a folder holding it (ckpt/<scene>/ or <scene>/ae_ckpt/).'
 complete -c genls -n '__fish_seen_subcommand_from import' -l ae -r -d 'LangSplatV2, Occam: the genls autoencoder (genls ae-pretrain) that compresses the 512-d features.'
 complete -c genls -n '__fish_seen_subcommand_from import' -l ae-out -r -d 'LangSplat: where its converted autoencoder is written (default: OUTPUT with .ae.safetensors).'
-complete -c genls -n '__fish_seen_subcommand_from import' -l topk -r -d 'LangSplatV2: codebook entries kept per layer (its train.sh\'s TOPK).'
+complete -c genls -n '__fish_seen_subcommand_from import' -l topk -r -d 'LangSplatV2: codebook entries kept per layer (TOPK of its train.sh).'
 complete -c genls -n '__fish_seen_subcommand_from import' -l device -r -f -a 'auto cpu cuda' -d 'Where to compute: auto is cuda when a GPU is usable, else cpu.'
 complete -c genls -n '__fish_seen_subcommand_from import' -l json -d 'Print one JSON document with the results on stdout.'
 complete -c genls -n '__fish_seen_subcommand_from import' -l help -s h -d 'Show help and exit.'

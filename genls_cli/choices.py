@@ -96,7 +96,7 @@ class Maps(Choice):
 
 
 class Source(Choice):
-    """``import --from``: what the checkpoints are (genls_cli.migrate.captures.SOURCES)."""
+    """``import --from``: what the checkpoints are (genls_cli.migrate.import_request.SOURCES)."""
 
     auto = "auto"
     langsplat = "langsplat"

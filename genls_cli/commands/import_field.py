@@ -8,7 +8,8 @@ from typing import Annotated
 import typer
 
 from genls_cli.choices import Source
-from genls_cli.commands._common import DeviceOpt, JsonOpt, emit_json, log
+from genls_cli.commands._common import DeviceOpt, JsonOpt, emit_json, log, setting_option
+from genls_cli.migrate.import_request import ImportRequest
 
 _AE = "Autoencoders"
 
@@ -26,15 +27,9 @@ def import_field(
     output: Annotated[
         Path, typer.Option("--output", "-o", show_default=False, help="Output PLY: the genls field (or scene).")
     ],
-    source: Annotated[
-        Source,
-        typer.Option(
-            "--from",
-            case_sensitive=False,
-            help="What the checkpoints are; auto: 14 items are LangSplatV2, 13 are LangSplat when the language "
-            "tensor is at most 64 wide, else Occam's LGS.",
-        ),
-    ] = "auto",
+    source: Annotated[Source, setting_option(ImportRequest, "source", "--from", case_sensitive=False)] = (
+        ImportRequest.source
+    ),
     autoencoder: Annotated[
         Path | None,
         typer.Option(
@@ -63,9 +58,7 @@ def import_field(
             help="LangSplat: where its converted autoencoder is written (default: OUTPUT with .ae.safetensors).",
         ),
     ] = None,
-    topk: Annotated[
-        int, typer.Option("--topk", help="LangSplatV2: codebook entries kept per layer (its train.sh's TOPK).")
-    ] = 4,
+    topk: Annotated[int, setting_option(ImportRequest, "topk", "--topk", min=1)] = ImportRequest.topk,
     device: DeviceOpt = "cpu",
     json_out: JsonOpt = False,
 ) -> None:
@@ -85,7 +78,7 @@ def import_field(
     Example (3DGS): genls import point_cloud.ply -o scene.ply
     """
     from genls_cli.device import resolve_device
-    from genls_cli.migrate.importer import ImportRequest, run_import
+    from genls_cli.migrate.importer import run_import
 
     req = ImportRequest(
         checkpoints=list(checkpoints),

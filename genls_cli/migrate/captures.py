@@ -17,10 +17,9 @@ import numpy as np
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.ply import GaussianCloud, check_cloud_values
+from genls_cli.migrate.import_request import LATENT_MAX
 
 LENGTHS = {12: "rgb", 13: "one language tensor", 14: "langsplatv2"}
-LATENT_MAX = 64  # a 13-item checkpoint whose language tensor is at most this wide holds LangSplat latents
-SOURCES = ("auto", "langsplat", "langsplatv2", "occam")
 _SH_COEFFS = (1, 4, 9, 16)
 
 
@@ -93,7 +92,7 @@ class LevelCheckpoint:
 
 def read_capture(p: Path, obj, source: str = "auto", topk: int = 4) -> LevelCheckpoint:
     """The checkpoint object ``obj`` loaded from ``p`` (:func:`~genls_cli.migrate.torch_ckpt.
-    load_torch_file`) as a :class:`LevelCheckpoint`; ``source`` (one of SOURCES) says what the
+    load_torch_file`) as a :class:`LevelCheckpoint`; ``source`` (one of import_request.SOURCES) says what the
     13- and 14-item tuples are, ``auto`` tells LangSplat from Occam by the language width."""
     cap, iteration = _unwrap(p, obj)
     n_items = len(cap)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,8 @@ import numpy as np
 from genls_cli.choices import LEVELS
 from genls_cli.errors import GenlsError, require_dir, require_file
 from genls_cli.formats.ply import GaussianCloud, read_ply, vertex_table, write_ply
-from genls_cli.migrate.captures import SOURCES, LevelCheckpoint, read_capture
+from genls_cli.migrate.captures import LevelCheckpoint, read_capture
+from genls_cli.migrate.import_request import ImportRequest
 from genls_cli.migrate.torch_ckpt import load_torch_file
 
 BATCH = 65536  # feature rows encoded at a time
@@ -39,29 +39,6 @@ _THEIR_NAMES = {
     "log_scales": "scaling",
     "quats": "rotation",
 }
-
-
-@dataclass
-class ImportRequest:
-    """What ``genls import`` was asked (see the command's help)."""
-
-    checkpoints: list[Path]
-    output: Path
-    source: str = "auto"
-    autoencoder: Path | None = None  # LangSplat's best_ckpt.pth, or a folder holding it
-    ae: Path | None = None  # a genls autoencoder for 512-d features
-    ae_out: Path | None = None  # where LangSplat's converted autoencoder goes
-    topk: int = 4
-    device: str = "cpu"
-
-    def check(self) -> None:
-        if str(self.source) not in SOURCES:
-            raise GenlsError(f"--from {self.source}: expected one of {', '.join(SOURCES)}")
-        if self.topk < 1:
-            raise GenlsError(f"--topk {self.topk}: must be at least 1")
-
-    def default_ae_out(self) -> Path:
-        return self.ae_out or self.output.with_name(self.output.stem + ".ae.safetensors")
 
 
 def run_import(req: ImportRequest, log: Callable[[str], None] = lambda m: None) -> dict:
