@@ -546,13 +546,25 @@ def planted(world, tmp_path_factory):
         "eval": ["eval", ply, "--scene", scene, "--ae", ae, *TINY_CLIP, *eval_args, "--json"],
         "query": ["query", ply, "red teapot", "--ae", ae, *TINY_CLIP, "--json"],
         "pca-viz": ["pca-viz", ply, "--ae", ae, "--scene", scene, "--views", VIEW, "-o", pca, "--json"],
+        "render": ["render", ply, "--scene", scene, "--views", VIEW, "-o", root / "render", "--json"],
+        "render-original": [
+            "render",
+            root / "planted.ply",
+            "--scene",
+            scene,
+            "--views",
+            VIEW,
+            "-o",
+            root / "r0",
+            "--json",
+        ],
     }
     os.environ.setdefault("GENLS_QUERY_CACHE", str(root / "cache"))
     results = _entry_point(cases, root)
     for cid, res in results.items():
         assert res["code"] == 0, (cid, res["stderr"][-3000:])
     docs = {k: json.loads(v["stdout"]) for k, v in results.items()}
-    return {"src": src, "src_ply": root / "planted.ply", "ply": ply, "ae": ae, "pca": pca, **docs}
+    return {"src": src, "src_ply": root / "planted.ply", "ply": ply, "ae": ae, "pca": pca, "root": root, **docs}
 
 
 @pytest.mark.slow  # eval, query and pca-viz end to end: about 20 s on two idle cores
@@ -570,6 +582,9 @@ def test_the_imported_field_evaluates_queries_and_colours_as_the_original(plante
     ref = _select(world, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
     assert q["count"] == len(ref) > 100
     assert planted["pca-viz"]["levels"] and (planted["pca"] / "pca_m.ply").is_file()
+    # genls render (RGB): the same geometry renders the same pixels as the original field
+    png = (planted["root"] / "render" / VIEW).read_bytes()
+    assert png == (planted["root"] / "r0" / VIEW).read_bytes() and planted["render"]
 
 
 @pytest.mark.slow
