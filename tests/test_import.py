@@ -599,3 +599,41 @@ def test_the_viewer_opens_the_imported_field_and_selects_as_on_the_original(plan
     assert np.array_equal(sel.index, ref) and len(ref) > 100
     want = np.clip(SH_C0 * planted["src"].sh[session.splats.index, 0] + 0.5, 0, 1).astype(np.float32)
     assert np.array_equal(session.colors("rgb"), want)
+
+
+def test_the_folder_layouts_users_keep_are_found(tmp_path):
+    """LangSplat's autoencoder in ckpt/<scene>/ or <dir>/<scene>/ae_ckpt/; the runs of LangSplat
+    (<scene>_1/2/3) and LangSplatV2 (<scene>_<index>_1/2/3), each its latest checkpoint; Occam's
+    chkpnt<it>_langfeat_<level>.pth, the latest iteration all three levels have."""
+    from genls_cli.errors import GenlsError
+    from genls_cli.migrate.importer import find_level_checkpoints
+    from genls_cli.migrate.langsplat_ae import find_langsplat_autoencoder
+
+    def touch(*parts):
+        p = tmp_path.joinpath(*parts)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"")
+        return p
+
+    a = touch("ckpt", "teatime", "best_ckpt.pth")
+    b = touch("runs", "ramen", "ae_ckpt", "best_ckpt.pth")
+    assert find_langsplat_autoencoder(tmp_path / "ckpt", "teatime") == a
+    assert find_langsplat_autoencoder(tmp_path / "runs", "ramen") == b
+    assert find_langsplat_autoencoder(tmp_path / "runs", None) == b  # the only one there
+    with pytest.raises(GenlsError, match="no LangSplat autoencoder"):
+        find_langsplat_autoencoder(tmp_path / "ckpt", "ramen")
+    for lv in (1, 2, 3):
+        touch("v2", f"teatime_0_{lv}", "chkpnt2000.pth")
+        touch("v2", f"teatime_0_{lv}", "chkpnt10000.pth")
+        touch("occam", f"chkpnt30000_langfeat_{lv}.pth")
+    touch("occam", "chkpnt40000_langfeat_1.pth")  # an unfinished later run: one level only
+    files, scene = find_level_checkpoints(tmp_path / "v2")
+    assert scene == "teatime_0" and [f.relative_to(tmp_path / "v2").as_posix() for f in files] == [
+        f"teatime_0_{lv}/chkpnt10000.pth" for lv in (1, 2, 3)
+    ]
+    files, _ = find_level_checkpoints(tmp_path / "occam")
+    assert [f.name for f in files] == [f"chkpnt30000_langfeat_{lv}.pth" for lv in (1, 2, 3)]
+    for lv in (1, 2, 3):
+        touch("v2", f"ramen_0_{lv}", "chkpnt10000.pth")
+    with pytest.raises(GenlsError, match="several scenes"):
+        find_level_checkpoints(tmp_path / "v2")

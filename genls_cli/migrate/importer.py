@@ -215,7 +215,8 @@ def _import_features(req: ImportRequest, levels: list[LevelCheckpoint], log) -> 
         read_feature_stats(req.ae),
     )
     for level, f in fidelity["levels"].items():
-        log(f"level {level}: reconstruction cosine {f['cosine']:.3f}, {f['neighbours_kept']:.0%} of neighbours kept")
+        kept = "" if f["neighbours_kept"] is None else f", {f['neighbours_kept']:.0%} of nearest neighbours kept"
+        log(f"level {level}: the autoencoder's reconstruction cosine {f['cosine']:.3f}{kept}")
     if fidelity["message"]:
         log(f"warning: {fidelity['message']}")
     lang = {}
