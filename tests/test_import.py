@@ -19,7 +19,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import MEMORY_LIMIT, ROOT
 from torch import nn
 
 TINY_CLIP = ["--clip-model", "genls-tiny", "--clip-pretrained", "none"]
@@ -250,14 +250,17 @@ def world(tmp_path_factory):
     }
     w["bad_cases"] = _bad_cases(root, n, geometry)
     cases = {k: [*v, "--json"] for k, v in cases.items()} | {k: v[0] for k, v in w["bad_cases"].items()}
-    w["imports"] = _entry_point(cases, root)
+    w["imports"] = _entry_point(cases, root, MEMORY_LIMIT)  # every import and refusal within 2 GB
     w["out"] = out
     return w
 
 
-def _entry_point(cases: dict[str, list], folder) -> dict[str, dict]:
+def _entry_point(cases: dict[str, list], folder, memory_limit: int | None = None) -> dict[str, dict]:
     """Run genls command lines through the real entry point, all in one process (one torch
-    import: tests/bad_input_driver.py); {id: {"code", "stdout", "stderr"}}."""
+    import: tests/bad_input_driver.py), allocating at most ``memory_limit`` bytes (conftest's
+    MEMORY_LIMIT); {id: {"code", "stdout", "stderr"}}."""
+    import resource
+
     spec = [{"id": k, "argv": [str(a) for a in v]} for k, v in cases.items()]
     (folder / "cases.json").write_text(json.dumps(spec))
     env = dict(os.environ, PYTHONPATH=str(ROOT), COLUMNS="200")
@@ -268,6 +271,9 @@ def _entry_point(cases: dict[str, list], folder) -> dict[str, dict]:
         text=True,
         env=env,
         timeout=600,
+        preexec_fn=(lambda: resource.setrlimit(resource.RLIMIT_DATA, (memory_limit, memory_limit)))
+        if memory_limit
+        else None,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads((folder / "results.json").read_text())
@@ -394,6 +400,20 @@ def test_occam_levels_merge_into_one_field_by_exact_geometry(world, tmp_path):
 # ------------------------------------------------------------------------------------- refusals
 
 
+def _forged(path) -> None:
+    """A checkpoint whose pickle claims a 4 GiB tensor over a 48 KiB storage record."""
+    import struct
+    import zipfile
+
+    torch.save(((0, torch.zeros(12345)), 1), path.with_suffix(".src"))
+    with zipfile.ZipFile(path.with_suffix(".src")) as src, zipfile.ZipFile(path, "w") as out:
+        for info in src.infolist():
+            data = src.read(info.filename)
+            if info.filename.endswith("data.pkl"):
+                data = data.replace(b"M" + struct.pack("<H", 12345), b"J" + struct.pack("<i", 1 << 30))
+            out.writestr(info.filename, data)
+
+
 class Arbitrary:
     """A class a checkpoint must not be able to make genls construct."""
 
@@ -416,6 +436,7 @@ def _bad_cases(root, n: int, g) -> dict[str, tuple]:
     torch.save((_capture(moved, [torch.zeros(n, 3)], n), 30000), bad / "moved.pth")
     torch.save((Arbitrary(), 30000), bad / "class.pth")
     torch.save({"a": torch.zeros(2)}, bad / "legacy.pth", _use_new_zipfile_serialization=False)
+    _forged(bad / "forged.pth")
     sd = dict(torch.load(ae, weights_only=True))
     sd["decoder.4.weight"] = torch.zeros(33, 32)
     torch.save(sd, bad / "ae_shape.pth")
@@ -454,6 +475,7 @@ def _bad_cases(root, n: int, g) -> dict[str, tuple]:
         ),
         "class": (["import", bad / "class.pth", "-o", o("c.ply")], "class.pth", "Arbitrary", "never unpickles"),
         "legacy": (["import", bad / "legacy.pth", "-o", o("g.ply")], "legacy.pth", "legacy"),
+        "forged": (["import", bad / "forged.pth", "-o", o("f.ply")], "forged.pth", "more data than the file holds"),
         "ae-shape": (
             ["import", root / "output", "--autoencoder", bad / "ae_shape.pth", "-o", o("a.ply")],
             "ae_shape.pth",

@@ -63,4 +63,6 @@ def load_torch_file(path: str | Path, what: str = "checkpoint") -> Any:
         first = text.strip().splitlines()[0] if text.strip() else type(e).__name__
         if "central directory" in first or "zip archive" in first:
             first = "truncated or corrupt zip archive"
+        elif "not resizable" in first or "out of bounds for storage" in first:
+            first = "a tensor claims more data than the file holds: truncated or forged"
         raise GenlsError(f"{p}: unreadable {what} ({first[:200]})") from None
