@@ -61,6 +61,32 @@ def test_densification_schedule_scales_with_the_run(tiny_scene):
     assert n0 == len(scene.points[::60]) and sum(grown) > 0 and trainer.gaussians.num > n0, (n0, grown)
 
 
+def test_gaussians_inside_a_training_cameras_near_plane_are_pruned(tiny_scene):
+    """Gaussians planted at the training cameras (a floater covering a camera, as a sparse start
+    grows them) are culled at that camera's near plane, so its view never trains them: the fit
+    prunes them, and only them."""
+    from genls_cli.scenes.points import Start
+
+    scene = load_scene(tiny_scene)
+    centers = np.stack([c.center for c in scene.cameras]).astype(np.float32)
+    pts = np.concatenate([scene.points, centers]).astype(np.float32)
+    cols = np.concatenate([scene.colors, np.full((len(centers), 3), 0.9, np.float32)])
+    trainer = RGBTrainer(scene, RGBConfig(iterations=20, sh_degree=0), start=Start(pts, cols, "scene points"))
+    train(trainer, 20)
+    viewmats = torch.stack([c.tensors()[0] for c in trainer.train_cams])
+    inside = D.inside_near_plane(trainer.gaussians, viewmats)
+    assert int(inside.sum()) >= len(centers) - 1, int(inside.sum())  # the planted ones survived training
+    # by hand: depth <= the near plane and the camera inside 3 sigma
+    g, cam = trainer.gaussians, trainer.train_cams[0]
+    z = (g.means @ viewmats[0][2, :3] + viewmats[0][2, 3]) <= 0.01
+    d = (g.means - torch.as_tensor(cam.center, dtype=torch.float32)).norm(dim=1) < 3 * g.scales().max(1).values
+    assert bool((inside >= (z & d)).all())
+    n = trainer.gaussians.num
+    assert trainer.prune_inside_near_plane() == int(inside.sum())
+    assert trainer.gaussians.num == n - int(inside.sum()) and not D.inside_near_plane(trainer.gaussians, viewmats).any()
+    assert trainer.opt.state_tensors()["adam.m.means"].shape[0] == trainer.gaussians.num
+
+
 def test_initialisation_follows_3dgs():
     pts = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3], [5, 5, 5]], np.float32)
     cols = np.array([[0.5, 0.5, 0.5], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.2, 0.4, 0.6]], np.float32)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import ROOT, run_genls
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 ARTIFACTS = ROOT / "tests" / "artifacts"
@@ -209,3 +209,94 @@ def test_view_in_chromium_query_recolours_the_object_and_exports(lang_world, tmp
             if (tmp_path / name).exists():
                 shutil.copy(tmp_path / name, ARTIFACTS / name)
     assert server.returncode == 0
+
+
+def _planted_fit(scene_dir: Path, out: Path, prune: bool) -> Path:
+    """fit-rgb's loop on a start with a Gaussian at every camera centre (floaters that cover a
+    camera, as a sparse start grows them), then its final near-plane prune (or not), as a PLY."""
+    from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, train
+    from genls_cli.formats.ply import write_ply
+    from genls_cli.scenes import load_scene
+    from genls_cli.scenes.points import Start
+
+    scene = load_scene(scene_dir)
+    centers = np.stack([c.center for c in scene.cameras]).astype(np.float32)
+    pts = np.concatenate([scene.points, centers]).astype(np.float32)
+    cols = np.concatenate([scene.colors, np.full((len(centers), 3), 0.9, np.float32)])
+    trainer = RGBTrainer(scene, RGBConfig(iterations=60, sh_degree=0), start=Start(pts, cols, "scene points"))
+    train(trainer, 60)
+    with __import__("torch").no_grad():  # the planted floaters opaque, as the issue's capture had them
+        far = trainer.gaussians.opacity_logits[-len(centers) :]
+        far.clamp_(min=0.0)
+    if prune:
+        assert trainer.prune_inside_near_plane() >= len(centers) - 1
+    write_ply(out, trainer.cloud())
+    return out
+
+
+def _viewer_shot(ply: Path, scene_dir: Path, view: str, tmp_path: Path, name: str) -> np.ndarray:
+    """A screenshot of genls view of ``ply`` started at camera ``view``."""
+    driver = _browser(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [sys.executable, "-m", "genls_cli", "view", str(ply), "--scene", str(scene_dir), "--view", view]
+    server = subprocess.Popen([*cmd, "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        url = server.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), server.stderr.read() if server.poll() is not None else url
+        from selenium.webdriver.common.by import By
+
+        driver.get(url)
+        _wait(lambda: driver.find_elements(By.TAG_NAME, "canvas"), 90, "the canvas")
+        time.sleep(3)
+        for b in driver.find_elements(By.CSS_SELECTOR, ".mantine-Notification-root button"):
+            b.click()
+        time.sleep(2)
+        _wait(lambda: (lambda im: im if im[:, :600].std() > 5 else None)(_shot(driver, tmp_path / name)), 60, "splats")
+        time.sleep(2)
+        return _shot(driver, tmp_path / name)
+    finally:
+        driver.quit()
+        if server.poll() is None:
+            server.send_signal(signal.SIGINT)
+            try:
+                server.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                server.kill()
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        if (tmp_path / name).exists():
+            shutil.copy(tmp_path / name, ARTIFACTS / name)
+
+
+def _camera_crop(shot: np.ndarray, cam) -> np.ndarray:
+    """The canvas region the camera's image covers (the viewer keeps its vertical fov), at the
+    camera's size; NaN where viser's GUI panel floats (top right)."""
+    import cv2
+
+    h_c, w_c = shot.shape[:2]
+    s = h_c / cam.height
+    u0, v0 = w_c / 2 - cam.K[0, 2] * s, h_c / 2 - cam.K[1, 2] * s
+    img = shot.copy()
+    img[:380, 600:] = np.nan
+    crop = img[int(round(v0)) : int(round(v0 + cam.height * s)), int(round(u0)) : int(round(u0 + cam.width * s))]
+    return cv2.resize(crop, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+
+
+@pytest.mark.slow
+def test_viewer_at_a_training_camera_matches_genls_render(tiny_scene, tmp_path):
+    """What fit-rgb writes looks the same in viser as in genls render at a training camera: the
+    floaters that cover a camera (culled at genls's near plane, drawn by viser) are pruned."""
+    import cv2
+
+    from genls_cli.scenes import load_scene
+
+    cam = load_scene(tiny_scene).cameras[1]
+    diffs = {}
+    for prune in (True, False):
+        ply = _planted_fit(tiny_scene, tmp_path / f"fit_{prune}.ply", prune)
+        out = tmp_path / f"render_{prune}"
+        proc = run_genls("render", ply, "--scene", tiny_scene, "--views", cam.name, "--background", "1,1,1", "-o", out)
+        assert proc.returncode == 0, proc.stderr
+        ours = cv2.imread(str(out / f"{cam.stem}.png"))[:, :, ::-1].astype(np.float64)
+        theirs = _camera_crop(_viewer_shot(ply, tiny_scene, cam.stem, tmp_path, f"view_near_{prune}.png"), cam)
+        diffs[prune] = float(np.nanmean(np.abs(theirs - ours)))
+    assert diffs[True] < 20 and diffs[False] > diffs[True] + 10, diffs

@@ -151,6 +151,29 @@ def densify_and_prune(
 
 
 @torch.no_grad()
+def inside_near_plane(g: Gaussians, viewmats: torch.Tensor) -> torch.Tensor:
+    """True for the Gaussians that some camera of ``viewmats`` (T, 4, 4) culls at its near plane
+    (centre depth <= NEAR_PLANE) while their 3σ sphere holds that camera: genls never draws them
+    from there, so that view never supervises them, yet a renderer with a closer near plane (or
+    one that clips per pixel) draws them over the whole picture (docs/design.md, "Densification
+    schedule")."""
+    from genls_cli.ops.constants import NEAR_PLANE
+
+    hit = torch.zeros(g.num, dtype=torch.bool, device=g.device)
+    reach = 3.0 * g.scales().max(dim=1).values
+    for vm in viewmats.to(g.device, torch.float32):
+        depth = g.means @ vm[2, :3] + vm[2, 3]
+        center = -vm[:3, :3].T @ vm[:3, 3]
+        hit |= (depth <= NEAR_PLANE) & ((g.means - center).norm(dim=1) < reach)
+    return hit
+
+
+@torch.no_grad()
+def prune_inside_near_plane(g: Gaussians, opt: Adam, stats: DensifyStats, viewmats: torch.Tensor) -> int:
+    return prune_mask(g, opt, stats, ~inside_near_plane(g, viewmats))
+
+
+@torch.no_grad()
 def reset_opacity(g: Gaussians, opt: Adam, value: float = 0.01) -> None:
     """Clamp every opacity to at most ``value`` (3DGS's periodic reset) and restart its moments."""
     g.opacity_logits = torch.minimum(

@@ -162,11 +162,19 @@ class RGBTrainer:
                             self.gaussians, self.opt, self.stats, c.densify, self.extent, screen, self.generator
                         )
                     )
+                    info["near_plane"] = self.prune_inside_near_plane()
                     self._enable_grads()
                 if it % c.opacity_reset_interval == 0:
                     D.reset_opacity(self.gaussians, self.opt)
                     self._enable_grads()
         return info
+
+    def prune_inside_near_plane(self) -> int:
+        """Remove the Gaussians a training camera culls at its near plane while they cover it
+        (densify.inside_near_plane): at every densification and once at the end of the fit, so
+        the PLY looks in every viewer as it does in genls's training views."""
+        viewmats = torch.stack([c.tensors()[0] for c in self.train_cams])
+        return D.prune_inside_near_plane(self.gaussians, self.opt, self.stats, viewmats)
 
     @torch.no_grad()
     def evaluate(self, cameras: list[Camera] | None = None) -> dict:

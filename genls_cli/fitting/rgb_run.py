@@ -106,6 +106,9 @@ def _fit(
     if progress:
         progress(trainer.iteration, iterations, "")
     seconds = train(trainer, iterations, on_step, run.test_every, on_eval, run.save_every, run.checkpoint)
+    hidden = trainer.prune_inside_near_plane()
+    if hidden:
+        say(f"pruned {hidden} Gaussians that a training camera culls at its near plane while they cover it")
     result = {
         "output": str(run.output),
         "iterations": trainer.iteration,
