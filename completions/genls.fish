@@ -134,7 +134,7 @@ complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l densify-from -r -d
 complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l densify-until -r -d 'Last densification (and opacity reset) iteration (default: 4/5 of the run, at most 15000).'
 complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l densify-interval -r -d 'Densify every N iterations (default: 100).'
 complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l densify-grad-threshold -r -d 'Mean view-space gradient (NDC units) that triggers clone/split.'
-complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l opacity-reset-interval -r -d 'Clamp every opacity to at most 0.01 every N iterations (until --densify-until).'
+complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l opacity-reset-interval -r -d 'Clamp every opacity to at most 0.01 every N iterations (until --densify-until); oversized Gaussians are pruned after the first (default: 3000, or a fifth of --densify-until if that is 200 to 3000).'
 complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l eval -d 'Hold out every 8th image as a test view and report PSNR/SSIM.'
 complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l test-every -r -d 'Evaluate the test views every N iterations (0: at the end only).'
 complete -c genls -n '__fish_seen_subcommand_from fit-rgb' -l save-every -r -d 'Write a checkpoint every N iterations (0: only on Ctrl-C).'

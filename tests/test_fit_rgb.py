@@ -47,6 +47,8 @@ def test_densification_schedule_scales_with_the_run(tiny_scene):
     assert RGBConfig(iterations=2000).densify_schedule() == (100, 1600, 100)
     assert RGBConfig(iterations=1000).densify_schedule() == (100, 800, 100)
     assert RGBConfig(iterations=200).densify_schedule() == (100, 160, 100)  # too short: no densification
+    assert [RGBConfig(iterations=n).reset_interval() for n in (30_000, 10_000, 2000, 1000)] == [3000, 1600, 320, 3000]
+    assert RGBConfig(iterations=2000, opacity_reset_interval=700).reset_interval() == 700
     assert RGBConfig(iterations=1000, densify_from=7, densify_until=9, densify_interval=3).densify_schedule() == (
         7,
         9,

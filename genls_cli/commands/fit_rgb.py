@@ -71,8 +71,15 @@ def fit_rgb(
         float, setting_option(DensifyConfig, "grad_threshold", "--densify-grad-threshold", rich_help_panel=_DENSE)
     ] = DensifyConfig.grad_threshold,
     opacity_reset_interval: Annotated[
-        int,
-        setting_option(RGBConfig, "opacity_reset_interval", "--opacity-reset-interval", min=1, rich_help_panel=_DENSE),
+        int | None,
+        setting_option(
+            RGBConfig,
+            "opacity_reset_interval",
+            "--opacity-reset-interval",
+            min=1,
+            rich_help_panel=_DENSE,
+            show_default=False,
+        ),
     ] = RGBConfig.opacity_reset_interval,
     eval: Annotated[
         bool,

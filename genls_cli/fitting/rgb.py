@@ -128,6 +128,7 @@ class RGBTrainer:
         densification and the opacity reset, where 3DGS reports its test metrics."""
         c = self.cfg
         start, until, every = c.densify_schedule()
+        reset = c.reset_interval()
         self.iteration += 1
         it = self.iteration
         self.opt.lrs = self._lrs(it)
@@ -156,7 +157,7 @@ class RGBTrainer:
         with torch.no_grad():
             if it < until:
                 if it > start and it % every == 0:
-                    screen = c.densify.max_screen_size if it > c.opacity_reset_interval else None
+                    screen = c.densify.max_screen_size if it > reset else None
                     info.update(
                         D.densify_and_prune(
                             self.gaussians, self.opt, self.stats, c.densify, self.extent, screen, self.generator
@@ -164,7 +165,7 @@ class RGBTrainer:
                     )
                     info["near_plane"] = self.prune_inside_near_plane()
                     self._enable_grads()
-                if it % c.opacity_reset_interval == 0:
+                if it % reset == 0:
                     D.reset_opacity(self.gaussians, self.opt)
                     self._enable_grads()
         return info

@@ -46,8 +46,10 @@ class RGBConfig:
         None, "Last densification (and opacity reset) iteration (default: 4/5 of the run, at most 15000)."
     )
     densify_interval: int | None = setting(None, "Densify every N iterations (default: 100).")
-    opacity_reset_interval: int = setting(
-        3000, "Clamp every opacity to at most 0.01 every N iterations (until --densify-until)."
+    opacity_reset_interval: int | None = setting(
+        None,
+        "Clamp every opacity to at most 0.01 every N iterations (until --densify-until); oversized "
+        "Gaussians are pruned after the first (default: 3000, or a fifth of --densify-until if that is 200 to 3000).",
     )
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     random_background: bool = setting(False, "Render on a random colour each iteration.")
@@ -76,3 +78,13 @@ class RGBConfig:
         until = self.densify_until if self.densify_until is not None else min(15_000, 4 * n // 5)
         every = self.densify_interval if self.densify_interval is not None else 100
         return start, until, every
+
+    def reset_interval(self) -> int:
+        """Iterations between opacity resets: 3DGS's 3000 (a fifth of its 15000 densifying ones),
+        and a fifth of the densifying iterations of shorter runs, so they reset (and prune
+        oversized Gaussians) too; but never under 200, the least a reset needs to recover from
+        (runs that short keep 3000: no reset)."""
+        if self.opacity_reset_interval is not None:
+            return self.opacity_reset_interval
+        scaled = self.densify_schedule()[1] // 5
+        return scaled if 200 <= scaled < 3000 else 3000
