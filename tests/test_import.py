@@ -195,7 +195,7 @@ def world(tmp_path_factory):
         latents.append(z)
         run = root / "output" / f"scene_{level}"
         run.mkdir(parents=True)
-        torch.save((_capture(geometry, [torch.from_numpy(z)], n), 30000), run / "chkpnt30000.pth")
+        _save_as_on_cuda((_capture(geometry, [torch.from_numpy(z)], n), 30000), run / "chkpnt30000.pth")
     torch.save((_capture(geometry, [torch.zeros(n, 3)], n), 7000), root / "output" / "scene_1" / "chkpnt7000.pth")
     ae = _langsplat_ae(dual)
     (root / "autoencoder" / "ckpt" / "scene").mkdir(parents=True)
@@ -398,6 +398,23 @@ def test_occam_levels_merge_into_one_field_by_exact_geometry(world, tmp_path):
 
 
 # ------------------------------------------------------------------------------------- refusals
+
+
+def _save_as_on_cuda(obj, path) -> None:
+    """torch.save as on a GPU: every storage tagged cuda:0 (what LangSplat's checkpoints hold)."""
+    import struct
+    import zipfile
+
+    torch.save(obj, path.with_suffix(".src"))
+    cpu, cuda = b"X" + struct.pack("<I", 3) + b"cpu", b"X" + struct.pack("<I", 6) + b"cuda:0"
+    with zipfile.ZipFile(path.with_suffix(".src")) as src, zipfile.ZipFile(path, "w") as out:
+        for info in src.infolist():
+            data = src.read(info.filename)
+            if info.filename.endswith("data.pkl"):
+                assert cpu in data
+                data = data.replace(cpu, cuda)
+            out.writestr(info.filename, data)
+    path.with_suffix(".src").unlink()
 
 
 def _forged(path) -> None:
