@@ -120,6 +120,10 @@ def progress(transient: bool = False):
             super().advance(task_id, advance)
             self._line(task_id)
 
+        def remove_task(self, task_id) -> None:  # ae-ablate: one task per latent size
+            self.marks.pop(task_id, None)
+            super().remove_task(task_id)
+
         def stop(self) -> None:
             for task_id in list(self.marks):
                 self._line(task_id, final=True)
