@@ -244,7 +244,10 @@ def world(tmp_path_factory):
     out = root / "imported"
     runs = [root / "v2" / f"scene_0_{lv}" / "chkpnt10000.pth" for lv in (1, 2, 3)]
     cases = {
-        "langsplat": ["import", root / "output", "--autoencoder", root / "autoencoder" / "ckpt", "-o", out / "ls.ply"],
+        "langsplat": [
+            *("import", root / "output" / "scene", "--autoencoder", root / "autoencoder" / "ckpt"),
+            *("-o", out / "ls.ply"),
+        ],
         "langsplatv2": ["import", *runs, "--ae", root / "v2_ae.safetensors", "-o", out / "v2.ply"],
         "occam": ["import", root / "occam", "--ae", root / "occam_ae.safetensors", "-o", out / "occam.ply"],
     }
@@ -645,7 +648,7 @@ def test_the_folder_layouts_users_keep_are_found(tmp_path):
     (<scene>_1/2/3) and LangSplatV2 (<scene>_<index>_1/2/3), each its latest checkpoint; Occam's
     chkpnt<it>_langfeat_<level>.pth, the latest iteration all three levels have."""
     from genls_cli.errors import GenlsError
-    from genls_cli.migrate.importer import find_level_checkpoints
+    from genls_cli.migrate.importer import find_level_checkpoints, resolve_checkpoints
     from genls_cli.migrate.langsplat_ae import find_langsplat_autoencoder
 
     def touch(*parts):
@@ -676,3 +679,5 @@ def test_the_folder_layouts_users_keep_are_found(tmp_path):
         touch("v2", f"ramen_0_{lv}", "chkpnt10000.pth")
     with pytest.raises(GenlsError, match="several scenes"):
         find_level_checkpoints(tmp_path / "v2")
+    files, scene = resolve_checkpoints([tmp_path / "v2" / "ramen_0"])  # the runs' common prefix
+    assert scene == "ramen_0" and [f.parent.name for f in files] == ["ramen_0_1", "ramen_0_2", "ramen_0_3"]

@@ -18,9 +18,9 @@ def import_field(
     checkpoints: Annotated[
         list[Path],
         typer.Argument(
-            help="The level checkpoints in order s, m, l (LangSplat's runs 1, 2, 3), or one folder holding the "
-            "runs <scene>_1/2/3 or Occam's chkpnt<it>_langfeat_1/2/3.pth; or one RGB-only checkpoint or "
-            "3DGS PLY (a plain scene).",
+            help="The level checkpoints in order s, m, l (LangSplat's runs 1, 2, 3); or output/<scene> for the "
+            "runs output/<scene>_1/2/3; or a folder holding those runs or Occam's chkpnt<it>_langfeat_1/2/3.pth; "
+            "or one RGB-only checkpoint or 3DGS PLY (a plain scene).",
             show_default=False,
         ),
     ],

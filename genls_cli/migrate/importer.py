@@ -70,9 +70,14 @@ def run_import(req: ImportRequest, log: Callable[[str], None] = lambda m: None) 
 
 def resolve_checkpoints(paths: list[Path]) -> tuple[list[Path], str | None]:
     """(the level checkpoints s, m, l, or the one file of a plain scene; the scene name where the
-    paths tell it): three files in level order, one file, or one folder holding the three runs."""
+    paths tell it): three files in level order, one file, one folder holding the three runs, or
+    the runs' common prefix ``output/<scene>`` for ``output/<scene>_1/2/3``."""
     if len(paths) == 1 and Path(paths[0]).is_dir():
         return find_level_checkpoints(Path(paths[0]))
+    prefix = Path(paths[0])
+    runs = [prefix.with_name(f"{prefix.name}_{i}") for i in (1, 2, 3)]
+    if len(paths) == 1 and not prefix.exists() and all(r.is_dir() for r in runs):
+        return [_latest(r) for r in runs], prefix.name  # output/<scene>: the runs <scene>_1/2/3
     if len(paths) not in (1, 3):
         raise GenlsError(
             f"{len(paths)} checkpoints given: expected the three levels s, m, l (LangSplat's runs 1, 2, 3) "
@@ -104,7 +109,10 @@ def find_level_checkpoints(root: Path) -> tuple[list[Path], str | None]:
     if complete:
         return [occam[complete[-1]][i] for i in (1, 2, 3)], root.name
     if len(scenes) > 1:
-        raise GenlsError(f"{root}: holds the runs of several scenes ({', '.join(scenes[:4])}): pass one scene's files")
+        raise GenlsError(
+            f"{root}: holds the runs of several scenes ({', '.join(scenes[:4])}): pass one, "
+            f"e.g. {root / scenes[0]} for {scenes[0]}_1/2/3"
+        )
     if not scenes:
         raise GenlsError(
             f"{root}: no level checkpoints: neither run folders <scene>_1, _2, _3 (LangSplat, LangSplatV2) "
