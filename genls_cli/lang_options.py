@@ -39,15 +39,23 @@ def utf8_text(text: str, what: str) -> str:
     return text
 
 
-def clean_queries(texts: Sequence[str]) -> list[str]:
-    """Collapse white space in each query; an empty one, or one that is not valid UTF-8, is an
-    error naming its position."""
-    out = []
+def clean_text(text: str) -> str:
+    """A query or negative phrase as genls encodes it: each run of white space one space, no
+    white space at either end."""
+    return " ".join(str(text).split())
+
+
+def check_queries(texts: Sequence[str]) -> None:
+    """An empty (or all white space) query, or one that is not valid UTF-8, is an error naming its
+    position; so is none at all."""
     for i, t in enumerate(texts):
-        s = " ".join(utf8_text(str(t), f"query {i + 1}").split())
-        if not s:
+        if not utf8_text(str(t), f"query {i + 1}").split():
             raise GenlsError(f'query {i + 1} is empty: give a non-empty text, e.g. "red teapot"')
-        out.append(s)
-    if not out:
+    if not texts:
         raise GenlsError("no query text given (pass TEXT arguments or --stdin)")
-    return out
+
+
+def clean_queries(texts: Sequence[str]) -> list[str]:
+    """The queries cleaned (:func:`clean_text`), after :func:`check_queries`."""
+    check_queries(texts)
+    return [clean_text(t) for t in texts]

@@ -34,7 +34,7 @@ from genls_cli.formats.ply import GaussianCloud, write_ply
 from genls_cli.models.autoencoder import LanguageAutoencoder, encode, save_autoencoder
 from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.scenes import load_scene
-from genls_cli.synth.writer import read_manifest
+from genls_cli.synth.manifest import read_manifest
 
 EXTRA = ("table", "wall")
 

@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from genls_cli.errors import GenlsError
-from genls_cli.evaluation.filters import majority_filter, mean_filter
 from genls_cli.evaluation.frames import match_frames
 from genls_cli.evaluation.lerf import lerf_iou, localize
 from genls_cli.evaluation.ovs import dynamic_threshold, gradient, last_stable_run, median5, ovs_iou, thresholds
 from genls_cli.evaluation.paper import aggregate, load_results, render_markdown
 from genls_cli.formats.labels import LabelFrame, LabelObject
+from genls_cli.query.map_filters import majority_filter, mean_filter
 from genls_cli.scenes import Camera
 
 T = torch.from_numpy

@@ -440,6 +440,44 @@ def test_query_cli_3d_writes_the_selection_and_a_summary(lang_world, tmp_path):
     assert "cached feature cache" in again.stderr and list((tmp_path / "cache").glob("*.npz"))
 
 
+def test_a_2d_query_reads_the_autoencoder_once_and_cleans_its_texts_once(lang_world, tmp_path, monkeypatch):
+    """A 2D query decodes with the torch module only: the autoencoder file is read, and its weights
+    digest computed, once (the numpy decoder used to read and hash it first). Its texts reach the
+    text encoder cleaned, and the cleaning runs once per text."""
+    from pathlib import Path
+
+    from genls_cli import lang_options
+    from genls_cli.models import ae_file
+    from genls_cli.query import relevancy
+    from genls_cli.query.request import QueryRequest, run_query
+
+    w = lang_world
+    reads, digests, cleaned = [], [], []
+    load, digest, clean = ae_file.load_tensors, ae_file.weights_sha256, lang_options.clean_text
+    monkeypatch.setattr(ae_file, "load_tensors", lambda p, **kw: reads.append(Path(p)) or load(p, **kw))
+    monkeypatch.setattr(ae_file, "weights_sha256", lambda state: digests.append(1) or digest(state))
+    monkeypatch.setattr(lang_options, "clean_text", lambda t: cleaned.append(t) or clean(t))
+    monkeypatch.setattr(relevancy, "clean_text", lang_options.clean_text)
+    monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
+    texts = [f"  {w.names[0]}\t", w.names[1]]
+    req = QueryRequest(
+        Path(w.lang_ply),
+        Path(w.ae_path),
+        texts,
+        negatives=(" chair  ",),
+        scene=Path(w.scene_dir),
+        views=w.test_cams[1].stem,
+        out_dir=tmp_path / "q",
+        clip_model="genls-tiny",
+        clip_pretrained="none",
+    )
+    doc = run_query(req)
+    assert reads == [Path(w.ae_path)] and len(digests) == 1
+    assert [q["query"] for q in doc["views"][0]["queries"]] == [w.names[0], w.names[1]]
+    assert doc["negatives"][-1] == "chair"
+    assert sorted(cleaned) == sorted([*texts, " chair  "])  # each text once, negatives too
+
+
 def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):
     import cv2
 

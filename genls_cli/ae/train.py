@@ -190,25 +190,6 @@ def train_autoencoder(
     return _finish(run, stopped_early)
 
 
-def pretrain(
-    train_scenes: Sequence[Scene],
-    val_scenes: Sequence[Scene],
-    cfg: TrainConfig,
-    output: str | Path,
-    dist: Dist | None = None,
-    resume: bool = False,
-    on_event: Event | None = None,
-) -> TrainResult:
-    """``genls ae-pretrain``: the MLP trained (:func:`train_autoencoder`) or, for
-    ``cfg.method == "pca"``, the closed-form linear autoencoder (:func:`genls_cli.ae.pca.fit_pca`)."""
-    if cfg.method == "pca":
-        from genls_cli.ae.pca import fit_pca
-
-        cfg.check((dist or Dist()).world)
-        return fit_pca(train_scenes, val_scenes, cfg, output, dist, on_event)
-    return train_autoencoder(train_scenes, val_scenes, cfg, output, dist, resume, on_event)
-
-
 @dataclass
 class _Data:
     """The features of one run, sharded by file over the processes and validated."""

@@ -108,7 +108,8 @@ def ae_pretrain(
             for line in describe_split(train, val):
                 console().print(line, markup=False, highlight=False)
         from genls_cli.ae.distributed import init_distributed
-        from genls_cli.ae.train import pretrain, resume_path
+        from genls_cli.ae.pretrain import pretrain
+        from genls_cli.ae.train import resume_path
 
         check_ae_outputs([output, resume_path(output)], [], [*train, *val])
 

@@ -151,12 +151,12 @@ def query(
 
 
 def _check_flags(texts, stdin: bool, threshold: float, levels, scene, views, out_dir, resolution, backend: str):
-    """(the query texts: arguments, then --stdin lines, cleaned; the levels or None); a
-    GenlsError for a bad flag."""
+    """(the query texts: arguments, then non-blank --stdin lines, as given: run_query cleans them;
+    the levels or None); a GenlsError for a bad flag."""
     import sys
 
     from genls_cli.errors import GenlsError
-    from genls_cli.lang_options import clean_queries, parse_levels
+    from genls_cli.lang_options import check_queries, parse_levels
 
     if not 0.0 <= threshold <= 1.0:
         raise GenlsError(f"--threshold {threshold}: expected a number in [0, 1]")
@@ -167,11 +167,11 @@ def _check_flags(texts, stdin: bool, threshold: float, levels, scene, views, out
     all_texts = list(texts or [])
     queries_given = bool(all_texts)
     if all_texts:
-        clean_queries(all_texts)  # an empty argument is an error before anything loads
+        check_queries(all_texts)  # an empty argument is an error before stdin is read
     if stdin:
-        # bytes, so a line that is not UTF-8 reaches clean_queries' one-line error, not a traceback
+        # bytes, so a line that is not UTF-8 reaches run_query's one cleaning: one error, not a traceback
         lines = sys.stdin.buffer.read().decode("utf-8", "surrogateescape").splitlines()
         all_texts += [line for line in lines if line.strip()]
     if not all_texts:
         raise GenlsError("no query text given: pass TEXT arguments" + ("" if queries_given else " or --stdin"))
-    return clean_queries(all_texts), lv
+    return all_texts, lv

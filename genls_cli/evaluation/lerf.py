@@ -2,7 +2,7 @@
 
 Both functions take ``relevancy`` as an (L, H, W) tensor: one map per language level, in level
 order (s, m, l; ties between levels go to the first). They follow LangSplat's
-``eval/evaluate_iou_loc.py`` (see :mod:`genls_cli.evaluation.filters` for the filters).
+``eval/evaluate_iou_loc.py`` (see :mod:`genls_cli.query.map_filters` for the filters).
 
 Localization (:func:`localize`)
     per level, the ``mean_size`` x ``mean_size`` mean of the relevancy; the level with the highest
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from genls_cli.evaluation.filters import majority_filter, mean_filter, minmax_normalize
+from genls_cli.query.map_filters import best_smoothed_level, majority_filter, mean_filter, minmax_normalize
 
 MEAN_SIZE = 30
 SMOOTH_SIZE = 7
@@ -73,14 +73,11 @@ def points_in_boxes(points: torch.Tensor, boxes: Sequence[Box]) -> bool:
 
 def localize(relevancy: torch.Tensor, boxes: Sequence[Box], mean_size: int = MEAN_SIZE) -> Localization:
     """LERF-OVS localization of one label (see the module docstring)."""
-    rel = _check(relevancy)
-    filtered = mean_filter(rel, mean_size)
-    maxima = filtered.amax(dim=(-2, -1))
-    level = int(torch.argmax(maxima))  # first maximum on ties
+    filtered, level, score = best_smoothed_level(_check(relevancy), mean_size)
     best = filtered[level]
-    rows, cols = torch.nonzero(best == maxima[level], as_tuple=True)
+    rows, cols = torch.nonzero(best == score, as_tuple=True)
     points = torch.stack([cols, rows], dim=1)
-    return Localization(points_in_boxes(points, boxes), level, float(maxima[level]), points, best)
+    return Localization(points_in_boxes(points, boxes), level, score, points, best)
 
 
 def iou(pred: torch.Tensor, gt: torch.Tensor, eps: float = 0.0) -> float:

@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from genls_cli.evaluation.filters import majority_filter, minmax_normalize
 from genls_cli.evaluation.lerf import SMOOTH_SIZE, iou
+from genls_cli.query.map_filters import majority_filter, minmax_normalize
 
 STABILITY = 0.4
 MIN_AREA = 0.005

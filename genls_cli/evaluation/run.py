@@ -381,7 +381,7 @@ def run_eval(
     labels = read_labels(s.protocol, s.label_dir)  # labels before any model
     lerf = s.protocol == "lerf"
     dev = resolve_device(s.device)
-    lang = load_field(s.ply, s.ae, device=dev, force=s.force, warn=lambda m: log(f"warning: {m}"))
+    lang = load_field(s.ply, s.ae, device=dev, force=s.force, warn=lambda m: log(f"warning: {m}"), torch_module=True)
     chosen = lang.check_levels(levels)
     cameras = load_scene(s.scene, s.resolution).cameras
     names = [f.name for f in labels] if lerf else list(labels.views)

@@ -12,7 +12,7 @@ from genls_cli.fitting.adam import Adam
 from genls_cli.fitting.lang_targets import EPS, FrozenGeometry, ViewTargets
 
 if TYPE_CHECKING:
-    from genls_cli.fitting.lang import LangConfig
+    from genls_cli.fitting.lang_config import LangConfig
 
 
 def normalize_levels(z: torch.Tensor, num_levels: int) -> torch.Tensor:

@@ -157,9 +157,14 @@ def open_language_field(
     force: bool = False,
     warn: Callable[[str], None] | None = None,
     sidecar: str | Path | None = None,
+    torch_module: bool = False,
 ) -> LangField:
     """Open a language PLY and, with ``ae``, its autoencoder: the one place query, eval, pca-viz
     and the viewer check that they belong together.
+
+    The autoencoder file is read, and its weights checked against their sha256, once: as the
+    numpy decoder (3D queries, no torch), or with ``torch_module`` as the torch module (what
+    renders 2D maps: a 2D query, eval, pca-viz), whose numpy decoder is then derived from it.
 
     Errors (one line): a PLY without latents, an unknown level, a latent size that differs from
     the autoencoder's. When the autoencoder's weights sha256 differs from the ``ae_sha256`` the
@@ -179,13 +184,21 @@ def open_language_field(
         src, cloud = load_sidecar(ply, sidecar), None
     else:
         src = cloud = read_ply(ply)
-    decoder = meta = None
-    if ae is not None:
+    decoder = module = meta = None
+    if ae is not None and torch_module:
+        from genls_cli.device import resolve_device
+        from genls_cli.models.autoencoder import load_autoencoder
+
+        ae, device = Path(ae), resolve_device(device)
+        module, meta = load_autoencoder(ae, device=device)  # verifies the weights against the sha256
+    elif ae is not None:
         from genls_cli.models.numpy_decoder import load_numpy_decoder
 
         ae = Path(ae)
         decoder, meta = load_numpy_decoder(ae)  # verifies the weights against the sha256; no torch
-    sha, matches = check_autoencoder(ply, src, ae, decoder, force, warn, sha=meta["weights_sha256"] if meta else None)
+    sha, matches = check_autoencoder(
+        ply, src, ae, module or decoder, force, warn, sha=meta["weights_sha256"] if meta else None
+    )
     for lv in src.levels:
         if lv not in LEVELS:
             raise GenlsError(f"{ply}: unknown level {lv}")
@@ -203,7 +216,7 @@ def open_language_field(
         from genls_cli.device import resolve_device
 
         device = resolve_device(device)
-    return LangField(ply, cloud, ae, sha, matches, device, None if cloud is not None else src, decoder)
+    return LangField(ply, cloud, ae, sha, matches, device, None if cloud is not None else src, decoder, module)
 
 
 def low_fidelity_note(ply: Path, meta) -> str | None:
@@ -273,6 +286,7 @@ def load_field(
     force: bool = False,
     warn: Callable[[str], None] | None = None,
     sidecar: str | Path | None = None,
+    torch_module: bool = False,
 ) -> LangField:
     """:func:`open_language_field` with the autoencoder required (everything that decodes)."""
-    return open_language_field(ply, ae, device, force, warn, sidecar)
+    return open_language_field(ply, ae, device, force, warn, sidecar, torch_module)

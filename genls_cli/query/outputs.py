@@ -11,24 +11,23 @@ LOCALIZATION_FILTER = 30  # LERF: a 30x30 mean filter before the argmax
 
 
 def localization_point(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZATION_FILTER) -> dict:
-    """LERF's localization over levels, computed by the evaluation's implementation
-    (:func:`genls_cli.evaluation.lerf.localize` on :func:`genls_cli.evaluation.filters.mean_filter`,
-    LangSplat's 30x30 mean with reflected borders): the level whose smoothed relevancy has the
-    highest maximum (the first on ties). For display, the pixels within 1e-6 (relative) of that
+    """LERF's localization over levels, by the rule the evaluation scores with
+    (:func:`genls_cli.query.map_filters.best_smoothed_level`: LangSplat's 30x30 mean with reflected
+    borders, as :func:`genls_cli.evaluation.lerf.localize`): the level whose smoothed relevancy has
+    the highest maximum (the first on ties). For display, the pixels within 1e-6 (relative) of that
     maximum are its ``ties`` (the smoothed map has plateaus wherever the window covers a whole
     small region), and one point is reported: among the tied pixels the one with the highest raw
     relevancy, the first in row-major order. Returns {"level", "point": [x, y] (pixel centre),
     "ties", "ties_bbox": [x0, y0, x1, y1], "smoothed_max", "per_level"}."""
     import torch
 
-    from genls_cli.evaluation.filters import mean_filter
-    from genls_cli.evaluation.lerf import localize as lerf_localize
+    from genls_cli.query.map_filters import best_smoothed_level
 
     names = list(rel_by_level)
-    filtered = mean_filter(torch.from_numpy(np.stack([np.asarray(rel_by_level[lv], np.float32) for lv in names])), size)
-    loc = lerf_localize(filtered, (), mean_size=1)  # already filtered
-    best, best_val = names[loc.level], loc.score
-    tied = (loc.filtered >= best_val - 1e-6 * max(abs(best_val), 1e-12)).numpy()
+    stack = torch.from_numpy(np.stack([np.asarray(rel_by_level[lv], np.float32) for lv in names]))
+    filtered, level, best_val = best_smoothed_level(stack, size)
+    best = names[level]
+    tied = (filtered[level] >= best_val - 1e-6 * max(abs(best_val), 1e-12)).numpy()
     raw = np.where(tied, rel_by_level[best], -np.inf)
     y, x = np.unravel_index(int(np.argmax(raw)), raw.shape)
     ys, xs = np.nonzero(tied)

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from genls_cli.choices import Maps
-from genls_cli.lang_options import clean_queries, utf8_text
+from genls_cli.lang_options import clean_queries, clean_text, utf8_text
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
 RELEVANCY_TEMPERATURE = 10.0
@@ -92,7 +92,14 @@ class Queries:
     ) -> Queries:
         """Encode the queries and negatives with ``clip`` (a :class:`genls_cli.models.clip.ClipEncoder`,
         or the store of :func:`text_encoder`) in one text-tower call."""
-        texts, neg_texts = query_texts(texts, negatives)
+        return cls.encode_cleaned(clip, *query_texts(texts, negatives), compete, text_dtype)
+
+    @classmethod
+    def encode_cleaned(
+        cls, clip, texts: list[str], neg_texts: list[str], compete: bool = False, text_dtype: str = "float32"
+    ) -> Queries:
+        """:meth:`encode` of texts already through :func:`query_texts` (a caller that needs the
+        cleaned texts before encoding cleans them once)."""
         emb = embed_texts(clip, texts + neg_texts, text_dtype)
         return cls(texts, emb[: len(texts)], emb[len(texts) :], neg_texts, compete)
 
@@ -153,8 +160,9 @@ def embed_texts(clip, texts: Sequence[str], text_dtype: str = "float32") -> np.n
 
 
 def query_texts(texts: Sequence[str], negatives: Sequence[str] = ()) -> tuple[list[str], list[str]]:
-    """(the cleaned queries, the negatives: canonical phrases, then the extra ones)."""
-    extra = [" ".join(utf8_text(str(n), f"--negative {i + 1}").split()) for i, n in enumerate(negatives)]
+    """(the cleaned queries, the negatives: canonical phrases, then the extra ones cleaned the same
+    way, empty and repeated ones dropped): the one cleaning of a query's texts."""
+    extra = [clean_text(utf8_text(str(n), f"--negative {i + 1}")) for i, n in enumerate(negatives)]
     return clean_queries(texts), list(CANONICAL_PHRASES) + [n for n in extra if n and n not in CANONICAL_PHRASES]
 
 

@@ -30,7 +30,7 @@ class QueryRequest:
 
     ply: Path
     ae: Path
-    texts: list[str]  # cleaned queries
+    texts: list[str]  # the queries as given: run_query cleans them (and the negatives) once
     threshold: float = 0.5
     levels: tuple[str, ...] | None = None  # None: every level of the field
     negatives: Sequence[str] = ()
@@ -62,23 +62,24 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     from genls_cli.cache_root import cache_dir
     from genls_cli.output_guard import check_outputs
     from genls_cli.query.outputs import selection_paths
+    from genls_cli.query.relevancy import MapRules, Queries, query_texts, text_encoder
 
+    texts, neg_texts = query_texts(req.texts, req.negatives)
     check_outputs(
-        files=selection_paths(req.output, req.texts) if req.output is not None else [],
+        files=selection_paths(req.output, texts) if req.output is not None else [],
         dirs=[req.folder],
         reads=[req.ply, req.ae],
     )
-    if req.compete and len(req.texts) < 2:
+    if req.compete and len(texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
     store = cache_dir("query", "GENLS_QUERY_CACHE")
     from genls_cli.query.field import open_language_field
-    from genls_cli.query.relevancy import MapRules, Queries, query_texts, text_encoder
     from genls_cli.query.selection import plan_levels
 
     rules = MapRules.of(req.maps)
     in_3d = req.scene is None or req.output is not None  # the Gaussians are selected (2D: views only)
     encoder = text_encoder(req.clip_model, req.clip_pretrained, req.device, rules, store / "text")
-    with encoder.prefetch([t for part in query_texts(req.texts, req.negatives) for t in part], rules.text_dtype):
+    with encoder.prefetch(texts + neg_texts, rules.text_dtype):
         # while CLIP encodes new texts elsewhere: the field (3D: from its memory-mapped sidecar)
         # and everything of the 3D query that does not depend on the texts
         field = open_language_field(
@@ -88,10 +89,11 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
             req.force,
             warn=lambda m: log(f"warning: {m}"),
             sidecar=store / "ply" if req.scene is None else None,
+            torch_module=req.scene is not None,  # 2D maps decode with the torch module
         )
         levels = field.check_levels(req.levels)
         plan = plan_levels(field, levels) if in_3d and not req.exact else None
-    queries = Queries.encode(encoder, req.texts, req.negatives or (), req.compete, rules.text_dtype)
+    queries = Queries.encode_cleaned(encoder, texts, neg_texts, req.compete, rules.text_dtype)
     found = {}
     if in_3d:
         found["gaussians"] = _query_3d(field, queries, levels, plan, req, log)

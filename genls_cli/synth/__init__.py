@@ -50,6 +50,6 @@ def generate(
 
 def read_manifest(scene_dir: str | Path) -> dict:
     """The scene.json of a scene written by :func:`generate`."""
-    from genls_cli.synth.writer import read_manifest as _read
+    from genls_cli.synth.manifest import read_manifest as _read
 
     return _read(scene_dir)

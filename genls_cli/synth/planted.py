@@ -24,7 +24,7 @@ import numpy as np
 
 from genls_cli.errors import GenlsError, require_file
 from genls_cli.formats.features import FEATURE_LEVELS, feature_path, make_features, write_features
-from genls_cli.synth.writer import read_manifest
+from genls_cli.synth.manifest import read_manifest
 
 # feature level -> the gt level whose entities it holds
 SOURCE_LEVEL = {"default": "m", "s": "s", "m": "m", "l": "l"}

@@ -39,11 +39,11 @@ from genls_cli.errors import GenlsError
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 from genls_cli.synth.cameras import orbit_views, rotation_to_quaternion
 from genls_cli.synth.catalog import build_scene
+from genls_cli.synth.manifest import MANIFEST
 from genls_cli.synth.presets import PRESETS, Preset
 from genls_cli.synth.raycast import SynthScene, View
 
 TEST_EVERY = 8
-MANIFEST = "scene.json"
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -360,13 +360,3 @@ def build_manifest(
         "groups": [{"name": g.name, "members": list(g.members)} for g in scene.groups],
         "num_points": num_points,
     }
-
-
-def read_manifest(scene_dir: str | Path) -> dict:
-    path = Path(scene_dir) / MANIFEST
-    if not path.is_file():
-        raise GenlsError(f"{scene_dir}: no {MANIFEST} (not a scene written by genls synth)")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise GenlsError(f"{path}: unreadable manifest ({e})") from None

@@ -19,6 +19,7 @@ import numpy as np
 
 from genls_cli.errors import GenlsError
 from genls_cli.formats.ply import GaussianCloud
+from genls_cli.lang_options import clean_text
 from genls_cli.models.clip import DEFAULT_CLIP_MODEL, DEFAULT_CLIP_PRETRAINED
 from genls_cli.viewer import colors as col
 from genls_cli.viewer.display import DEFAULT_MAX_SPLATS, Splats, splats
@@ -29,7 +30,7 @@ AUTO = "auto"
 def parse_texts(text: str) -> list[str]:
     """'red teapot, brown cup' -> ['red teapot', 'brown cup'] (white space collapsed, empty
     items dropped)."""
-    return [" ".join(t.split()) for t in str(text).split(",") if t.strip()]
+    return [clean_text(t) for t in str(text).split(",") if t.strip()]
 
 
 @dataclass

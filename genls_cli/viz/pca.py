@@ -214,7 +214,7 @@ def run_pca_viz(
     s, start, out = settings, time.perf_counter(), Path(settings.output)
     s.check()
     dev = resolve_device(s.device)
-    field = open_language_field(s.ply, s.ae, dev, s.force, warn=lambda m: log(f"warning: {m}"))
+    field = open_language_field(s.ply, s.ae, dev, s.force, warn=lambda m: log(f"warning: {m}"), torch_module=True)
     cloud, model = field.cloud, field.ae
     levels = _levels(s, cloud)
     check_outputs(

@@ -1,4 +1,8 @@
-"""The two image filters of LangSplat's LERF-OVS evaluation, vectorised and exactly specified.
+"""The rules of 2D relevancy maps that a 2D query and the evaluation share: the two image filters
+of LangSplat's LERF-OVS evaluation, vectorised and exactly specified, and the choice of the level
+whose smoothed map peaks highest (:func:`best_smoothed_level`: a 2D query's localization point,
+:func:`genls_cli.evaluation.lerf.localize`). The query package owns them because the evaluation
+builds on the query (its maps are a query's), never the reverse.
 
 Both work on torch tensors of shape (..., H, W) on any device, with box sums from an integral
 image (no per-pixel loop, no FFT).
@@ -108,3 +112,13 @@ def minmax_normalize(x: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
     lo = x.amin(dim=(-2, -1), keepdim=True)
     y = x - lo
     return y / (y.amax(dim=(-2, -1), keepdim=True) + eps)
+
+
+def best_smoothed_level(relevancy: torch.Tensor, size: int) -> tuple[torch.Tensor, int, float]:
+    """LERF's choice of level: each (L, H, W) level's ``size`` x ``size`` :func:`mean_filter`, and
+    the level whose filtered map has the highest maximum (the first on ties). Returns (the filtered
+    maps, that level's index, its maximum)."""
+    filtered = mean_filter(relevancy, size)
+    maxima = filtered.amax(dim=(-2, -1))
+    level = int(torch.argmax(maxima))  # first maximum on ties
+    return filtered, level, float(maxima[level])
