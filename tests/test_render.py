@@ -141,7 +141,8 @@ def test_render_bad_flags_are_one_line(tiny_scene, fitted, tmp_path):
 
 @pytest.mark.slow
 def test_render_works_on_every_synth_dialect(fitted, tmp_path):
-    """synth's dialects keep COLMAP's world: the tiny scene's PLY renders in each with the same PSNR."""
+    """synth's dialects keep COLMAP's world: the tiny scene's PLY renders the same in each."""
+    from genls_cli.scenes import load_scene
     from genls_cli.synth import generate
     from genls_cli.viz.views import RenderSettings, run_render
 
@@ -149,12 +150,14 @@ def test_render_works_on_every_synth_dialect(fitted, tmp_path):
     for fmt in ("colmap", "colmap-text", "nerfstudio", "instant-ngp", "blender"):
         generate(tmp_path / fmt, preset="tiny", seed=1, format=fmt)
         doc = run_render(RenderSettings(fitted[0], tmp_path / fmt, tmp_path / f"out_{fmt}", views="all"))
-        seen[fmt] = {Path(v["view"]).stem[-2:]: round(v["psnr"], 2) for v in doc["views"]}
-        assert len(doc["views"]) == 10, (fmt, doc["views"])
-    ref = seen["colmap"]
-    for fmt, got in seen.items():
-        common = set(ref) & set(got)
-        assert len(common) >= 2 and all(abs(ref[k] - got[k]) < 0.5 for k in common), (fmt, ref, got)
+        assert len(doc["views"]) == len(doc["pngs"]) == 10, (fmt, doc["views"])
+        cams = {c.name: c for c in load_scene(tmp_path / fmt).cameras}
+        # keyed by camera centre: Blender renames the views (train/r_0, ...)
+        seen[fmt] = {tuple(np.round(cams[v["view"]].center, 4)): read_png(p) for v, p in zip(doc["views"], doc["pngs"])}
+    for fmt, got in seen.items():  # the same world, the same cameras: the same pictures
+        assert got.keys() == seen["colmap"].keys(), fmt
+        for k, img in got.items():
+            assert np.abs(img.astype(int) - seen["colmap"][k]).max() <= 1, (fmt, k)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """``genls render``: a fitted PLY seen from a scene's cameras or along a camera path.
 
-Views (``--views test|train|all|NAMES``, default test): one PNG per view, and with the photos the
+Views (``--views test|train|all|NAMES``, default test): one PNG per view (named as its image,
+sub-folders kept), and with the photos the
 metrics fit-rgb --eval reports, from the same code (``fitting.metrics.view_metrics`` against the
 photo as fitting sees it, ``fitting.rgb.ImageCache``): PSNR, SSIM and LPIPS (VGG) when the lpips
 package and its weights are there, otherwise said to be skipped. ``--compare`` adds photo |
@@ -200,6 +201,11 @@ def metrics_csv(rows: list[dict], mean: dict, keys: list[str]) -> str:
     return buf.getvalue()
 
 
+def _png(cam) -> Path:
+    """A view's PNG, by its image name (Blender's train/r_0 and test/r_0 stay apart)."""
+    return Path(cam.name).with_suffix(".png")
+
+
 def _views(s: RenderSettings, cams, paint: Painter, staged, progress, log) -> dict:
     """One PNG per view (and its comparison) and the metrics against the photos."""
     from genls_cli.fitting.metrics import lpips_fn, view_metrics
@@ -213,7 +219,7 @@ def _views(s: RenderSettings, cams, paint: Painter, staged, progress, log) -> di
     rows, files = [], []
     for i, cam in enumerate(cams):
         img = paint(cam)
-        files.append(str(out / f"{cam.stem}.png"))
+        files.append(str(out / _png(cam)))
         staged.path(files[-1]).write_bytes(encode_png(img, name=files[-1]))
         if s.mode == "rgb":
             photo = ImageCache([cam], paint.device).get(cam)
@@ -221,7 +227,7 @@ def _views(s: RenderSettings, cams, paint: Painter, staged, progress, log) -> di
             if s.compare:
                 p = photo.cpu().numpy()
                 side = np.concatenate([p, img, error_rgb(img, p)], axis=1)
-                staged.path(out / "compare" / f"{cam.stem}.png").write_bytes(encode_png(side, name=cam.name))
+                staged.path(out / "compare" / _png(cam)).write_bytes(encode_png(side, name=cam.name))
         progress(i + 1, len(cams), f"{cam.name}" + (f" PSNR {rows[-1]['psnr']:.2f}" if rows else ""))
     doc: dict = {"views": rows or [{"view": c.name} for c in cams], "pngs": files}
     if rows:
