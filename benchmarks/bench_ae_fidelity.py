@@ -12,6 +12,7 @@ Every number comes from the genls CLI (ae-ablate, ae-pretrain, ae-eval) run here
 are computed from the checkpoints it wrote. Usage::
 
     python benchmarks/bench_ae_fidelity.py [--dims 4,8,16,32,64] [--out DIR] [-- TRAINING FLAGS]
+    python benchmarks/bench_ae_fidelity.py --calibrate AE.safetensors ...   # the thresholds' data
 
 Prints a JSON document (and writes it to DIR/result.json); README, "Autoencoder fidelity".
 """
@@ -65,14 +66,51 @@ def kept_and_cosine(ckpt: Path, x: np.ndarray, bank: np.ndarray) -> dict:
     }
 
 
+def calibrate(checkpoints) -> None:
+    """The fidelity measures of each autoencoder (trained on the LVIS training names) on its own
+    domain (held-out LVIS names, ImageNet and COCO class embeddings) and outside it (image-like
+    features, planted features of genls's synthetic manifold, random unit vectors)."""
+    from genls_cli.ae.fidelity import measure_fidelity
+    from genls_cli.ae.synthetic import make_manifold, scene_codes
+    from genls_cli.models.ae_file import read_feature_stats
+    from genls_cli.models.autoencoder import load_autoencoder
+
+    train, held = rc.lvis_split()
+    inet = rc.load("imagenet")
+    rng = np.random.default_rng(5)
+    sets = {
+        "held-out LVIS names": held,
+        "ImageNet classes": inet,
+        "COCO names": rc.load("coco"),
+        "image-like": rc.image_like(inet, center=train.mean(0)),
+        "image-like, half gap": rc.image_like(inet, gap=0.5, center=train.mean(0)),
+        "planted": rc.unit(make_manifold(8, seed=0).features(scene_codes(1000, 8, rng))),
+        "random": rc.unit(rng.standard_normal((1000, 512))),
+    }
+    doc = {}
+    for p in checkpoints:
+        model, _ = load_autoencoder(p)
+        stats = read_feature_stats(p)
+        for name, x in sets.items():
+            f = measure_fidelity(model, {"s": x}, stats)
+            lv = f["levels"]["s"]
+            doc.setdefault(str(p), {})[name] = {
+                k: round(lv[k], 3) for k in ("cosine", "neighbours_kept", "outside_excess") if lv[k] is not None
+            } | {"ok": f["ok"]}
+    print(json.dumps(doc, indent=1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dims", default="4,8,16,32,64")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--calibrate", nargs="+", type=Path, help="LVIS-trained autoencoders: their fidelity per set")
     ap.add_argument("train_flags", nargs="*", help="after --: flags for every MLP training (ae-ablate, ae-pretrain)")
     a = ap.parse_args()
     if not rc.available():
         raise SystemExit(rc.missing_reason())
+    if a.calibrate:
+        return calibrate(a.calibrate)
     from genls_cli.ae.synthetic import write_feature_scene
 
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_ae_fidelity_"))

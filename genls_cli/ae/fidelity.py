@@ -30,11 +30,11 @@ import numpy as np
 
 NEIGHBOURS = 10
 MAX_ROWS = 2000
-# Thresholds, from real CLIP ViT-B/32 text embeddings (benchmarks/bench_ae_fidelity.py; README,
-# "Autoencoder fidelity"): autoencoders trained on LVIS names measured on held-out LVIS, ImageNet
+# Thresholds, from real CLIP ViT-B/32 text embeddings (docs/design.md and README, "Autoencoder
+# fidelity"): autoencoders trained on LVIS names measured on held-out LVIS, ImageNet
 # and COCO names (their own domain) give cosine >= 0.78, neighbours kept >= 0.20 and an excess
 # outside share <= 0.30; on image-like features of the same concepts and on planted features
-# cosine <= 0.73 and neighbours kept <= 0.06 (MLP) or an excess outside share >= 0.65 (both).
+# cosine <= 0.73 and neighbours kept <= 0.06 (MLP) or an excess outside share >= 0.63 (both).
 COSINE_MIN = 0.75
 NEIGHBOURS_MIN = 0.15
 OUTSIDE_EXCESS_MAX = 0.5  # (outside share - training's) / (1 - training's)
