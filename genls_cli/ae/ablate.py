@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING, Any
 from genls_cli.ae.config import TrainConfig
 from genls_cli.ae.data import Scene
 from genls_cli.errors import GenlsError
-from genls_cli.formats.atomic import atomic_path, write_text_atomic
+from genls_cli.formats.atomic import write_text_atomic
+from genls_cli.formats.images import figure_pixels, write_png
 
 if TYPE_CHECKING:
     from genls_cli.ae.distributed import Dist
@@ -217,6 +218,5 @@ def plot_ablation(rows: Sequence[dict[str, Any]], k_knee: int, path: str | Path,
     a_mse.plot([k_knee], [kr["heldout_mse"]], "*", ms=14, color="black")
     a_cos.legend(loc="lower right")
     fig.suptitle("Autoencoder latent-dimension ablation (held-out scenes)")
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
+    write_png(path, figure_pixels(fig, 120))
     plt.close(fig)

@@ -159,19 +159,13 @@ def _write(trainer: RGBTrainer, run: RGBRun, render_cams: list[Camera], result: 
 
 def _save_renders(trainer: RGBTrainer, cams: list[Camera], folder: Path, staged) -> list[str]:
     """Render ``cams`` to ``folder/<stem>.png`` through ``staged`` (committed by the caller)."""
-    import cv2
-    import numpy as np
-
-    from genls_cli.errors import GenlsError
+    from genls_cli.formats.images import encode_png
 
     paths = []
     with torch.no_grad():
         for cam in cams:
             img = trainer.render(cam).image.clamp(0, 1).cpu().numpy()
-            ok, buf = cv2.imencode(".png", cv2.cvtColor(np.round(img * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise GenlsError(f"could not encode the render of {cam.name}")
             path = folder / f"{cam.stem}.png"
-            staged.path(path).write_bytes(buf.tobytes())
+            staged.path(path).write_bytes(encode_png(img, name=f"the render of {cam.name}"))
             paths.append(str(path))
     return paths

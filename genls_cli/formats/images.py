@@ -1,5 +1,5 @@
 """PNG output: the one writer of every image genls makes (renders, heatmaps, masks, label masks,
-synthetic views, the demo's overview).
+synthetic views, the demo's overview, the ablation plot, the views handed to COLMAP).
 
 An image is ``(H, W)`` grey, ``(H, W, 3)`` colour or ``(H, W, 4)`` colour with alpha, in RGB(A)
 channel order unless ``bgr`` (OpenCV's order, for pictures drawn with cv2). ``uint8`` is written
@@ -43,6 +43,14 @@ def encode_png(image: np.ndarray, bgr: bool = False, name: str | Path = "image")
     if not ok:
         raise GenlsError(f"{name}: could not encode the PNG image")
     return buf.tobytes()
+
+
+def figure_pixels(fig, dpi: float) -> np.ndarray:
+    """A matplotlib figure drawn by its Agg canvas at ``dpi``: ``(H, W, 4)`` uint8 RGBA, for
+    :func:`write_png` (a plot is then encoded, checked and written like every other image)."""
+    fig.set_dpi(dpi)
+    fig.canvas.draw()
+    return np.array(fig.canvas.buffer_rgba())
 
 
 def write_png(path: str | Path, image: np.ndarray, bgr: bool = False) -> Path:

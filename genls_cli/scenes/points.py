@@ -34,6 +34,7 @@ import numpy as np
 
 from genls_cli import choices
 from genls_cli.errors import GenlsError
+from genls_cli.formats.images import write_png
 from genls_cli.scenes.camera import Camera
 
 STARTS = tuple(s.value for s in choices.Start)
@@ -329,7 +330,7 @@ def _view_pairs(cameras: list[Camera], k: int) -> list[tuple[int, int]]:
 
 def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) -> tuple[np.ndarray, np.ndarray]:
     try:
-        import cv2
+        import cv2  # noqa: F401  (write_png encodes with it: without it there is no triangulation)
         import pycolmap
     except ImportError as e:
         raise TriangulationError(f"pycolmap is not usable ({e})") from None
@@ -348,7 +349,7 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
             )
         for name, cam in zip(names, cameras):
             rgb8 = np.round(cam.load_image() * 255).astype(np.uint8)
-            cv2.imwrite(str(images / name), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
+            write_png(images / name, rgb8)
         db_path = work / "database.db"
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = nthreads
