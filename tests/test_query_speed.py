@@ -40,6 +40,34 @@ def exact_margins(dec, z, q):
     return q.margins_from_dots(f @ q.positives.T, f @ q.negatives.T)
 
 
+def exact_relevancy(dec, z, q, threshold):
+    """What --exact reports: every latent decoded, every decision and maximum settled."""
+    from genls_cli.query.exactness import finish
+
+    n, Q = len(z), q.num
+    inf = np.full((n, Q), np.inf)
+    rel, _, span = finish(dec, z, q, -inf, inf, np.zeros((n, Q), np.float32), np.zeros(n, bool), threshold, True)
+    return rel
+
+
+def real_margins(dec, z, q, qi):
+    """Each latent's margin for query qi in 60-digit decimal arithmetic from the decoder's exact
+    integers (an independent evaluation of the real-arithmetic decoder)."""
+    from decimal import Decimal, localcontext
+
+    from genls_cli.query.groups import negative_mask
+
+    mask = negative_mask(q)[qi]
+    out = []
+    with localcontext() as ctx:
+        ctx.prec = 60
+        for row in z:
+            N, S, e = dec.exact_ints(row, q.texts_matrix())
+            s = [Decimal(v) / (Decimal(2) ** e) / Decimal(S).sqrt() for v in N]
+            out.append(s[qi] - max(x for x, on in zip(s, mask) if on))
+    return out
+
+
 def queries(seed: int, compete: bool = False):
     rng = np.random.default_rng(seed)
     return queries_from_embeddings(
@@ -119,49 +147,56 @@ def test_remainder_bound_holds_against_the_decoder():
             assert (fn <= np.sqrt(sq_hi) + lin["norm_err"] + 1e-5).all()
 
 
+@pytest.mark.numeric
 @pytest.mark.parametrize("compete", [False, True])
 def test_grouped_selection_equals_exact_and_scores_within_tolerance(compete):
+    """Selections equal --exact's for thresholds far from, between, and equal to (a reported
+    score) the scores; maxima are the same float32 numbers; other scores within the tolerance."""
     dec = tiny_decoder(1)
     z = np.concatenate([clustered_latents(30, 40, 3e-5, 1), clustered_latents(200, 1, 0.0, 2)])  # grouped + alone
     q = queries(4, compete)
-    exact = q.relevancy(exact_margins(dec, z, q))
-    for thr in (0.5, 0.3, 0.7):
-        srt = np.sort(exact.ravel())
-        mid = len(srt) // 2  # a threshold right inside the scores too, between two of them (float32
-        thr_cut = float(srt[mid] + srt[mid + 1]) / 2  # decoding differs in the last bits by batch)
-        for t in (thr, thr_cut):
-            rel, info, (mlo, mhi) = grouped_scores(dec, z, q, t)
-            assert info["grouped"] >= 1000 and 0 < info["decoded_exactly"] < len(z)
-            assert np.array_equal(rel > t, exact > t)
-            assert float(np.abs(rel - exact).max()) <= TOLERANCE + 1e-6
-            mx = exact.max(0)
-            assert (mlo <= mx + 1e-6).all() and (mx <= mhi + 1e-6).all()
-            rel, info, (mlo, mhi) = grouped_scores(dec, z, q, t, exact_max=True)
-            np.testing.assert_allclose(rel.max(0), mx, atol=1e-6, rtol=0)
+    base = exact_relevancy(dec, z, q, None)
+    srt = np.sort(base.ravel())
+    mid = len(srt) // 2
+    for t in (0.5, 0.3, 0.7, float(srt[mid] + srt[mid + 1]) / 2, float(srt[mid]), float(base[5, 0])):
+        exact = exact_relevancy(dec, z, q, t)
+        rel, info, (mlo, mhi) = grouped_scores(dec, z, q, t)
+        assert info["grouped"] >= 1000 and 0 < info["decoded_exactly"] < len(z)
+        assert np.array_equal(rel > t, exact > t)
+        assert float(np.abs(rel - exact).max()) <= TOLERANCE + 1e-6
+        mx = exact.max(0)
+        assert (mlo <= mx).all() and (mx <= mhi).all()
+        rel, info, (mlo, mhi) = grouped_scores(dec, z, q, t, exact_max=True)
+        assert np.array_equal(rel.max(0), mx) and np.array_equal(mlo, mx)
+        assert np.array_equal(rel > t, exact > t)
 
 
-def test_careless_shortcut_flips_a_selection_that_the_bound_keeps():
-    """A group whose centre scores above the threshold while some members score below it: the
-    centre's decision (the shortcut) selects them all; the bound decodes the straddling ones."""
-    dec = tiny_decoder(2)
-    q = queries(5)
-    rng = np.random.default_rng(7)
-    # find a centre near the decision boundary of query 0, then a tight group around it
-    cands = unit_rows(rng.standard_normal((4000, 8)))
-    m = exact_margins(dec, cands, q)[:, 0]
-    v = cands[int(np.argmin(np.abs(m)))]
-    z = unit_rows(v + 1e-4 * rng.standard_normal((64, 8)))
-    exact = q.relevancy(exact_margins(dec, z, q))
-    thr = float(np.median(exact[:, 0]))  # a threshold through the group
-    assert (exact[:, 0] > thr).any() and (exact[:, 0] <= thr).any()  # the group straddles
-    # one group of all members (any grouping is valid: the bound uses the measured radius)
-    centre = z.mean(0, keepdims=True)
-    grouping = (z, np.zeros(len(z), np.int64), centre, np.linalg.norm(z - centre, axis=1).max(keepdims=True))
-    careless, _, _ = grouped_scores(dec, z, q, thr, grouping=grouping, careless=True)
-    honest, info, _ = grouped_scores(dec, z, q, thr, grouping=grouping)
-    assert not np.array_equal(careless[:, 0] > thr, exact[:, 0] > thr)  # the shortcut flips some
-    assert np.array_equal(honest > thr, exact > thr)
-    assert 0 < info["decoded_exactly"] <= len(z)
+@pytest.mark.numeric
+def test_decisions_are_the_real_arithmetic_ones_even_on_a_constructed_tie():
+    """The float64 decode's bound holds against 60-digit arithmetic; a threshold whose cut lies
+    inside a latent's decode interval (a constructed tie) is decided exactly, the same way alone
+    and in any batch, and as the 60-digit margin says."""
+    from decimal import Decimal
+
+    from genls_cli.query.exactness import cut_of, decode
+
+    dec = tiny_decoder(3)
+    z = clustered_latents(40, 1, 0.0, 5)
+    q = queries(6)
+    m, err = decode(dec, z, q)
+    real = real_margins(dec, z, q, 0)
+    assert all(abs(Decimal(float(a)) - b) <= Decimal(float(e)) for a, b, e in zip(m[:, 0], real, err[:, 0]))
+    i = 7
+    t = float(0.5 * np.tanh(0.5 * q.temperature * m[i, 0]) + 0.5)  # the threshold whose cut is row i's margin
+    c = cut_of(t, q)
+    assert abs(c - m[i, 0]) <= err[i, 0]  # the float64 interval cannot decide: exact arithmetic must
+    want = real[i] > Decimal(c)
+    for rows in (np.arange(len(z)), np.array([i]), np.array([3, i, 1])):
+        rel = exact_relevancy(dec, z[rows], q, t)
+        k = int(np.flatnonzero(rows == i)[0])
+        assert bool(rel[k, 0] > t) == want
+    rel, _, _ = grouped_scores(dec, z, q, t)
+    assert bool(rel[i, 0] > t) == want
 
 
 def test_grouping_measures_its_radii():
@@ -322,12 +357,8 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
             ["a", "b", "c"], rng.standard_normal((3, 32)), rng.standard_normal((4, 32)), compete=compete
         )
         exact = gaussian_relevancy(field, q, exact=True)
-        for thr in (0.5, 0.35):
-            # float32 decoding itself differs in the last bits with the batch it runs in: keep the
-            # threshold 1e-5 away from every exact score (see groups.py's SLACK)
-            while min(float(np.abs(r - thr).min()) for r in exact.values()) < 1e-5:
-                thr += 1e-4
-            ex = select(exact, q.texts, thr)
+        for thr in (0.5, 0.35, float(exact["s"][7, 0]), float(exact["l"][11, 1])):  # the last two: a score
+            ex = select(gaussian_relevancy(field, q, exact=True, threshold=thr), q.texts, thr)
             info: dict = {}
             fast = select(gaussian_relevancy(field, q, threshold=thr, info=info), q.texts, thr)
             assert info["s"]["method"] == "groups" and info["l"]["method"] == "cache"

@@ -71,6 +71,79 @@ class NumpyDecoder:
             out[s : s + BATCH] = self.span_features(z[s : s + BATCH]) @ tt
         return out
 
+    def exact_dots(self, z: np.ndarray, texts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((n, T) float64 dot products of the unit features of the latents z with the rows of
+        ``texts``, (n,) a proven bound on their distance from the real-arithmetic values): what
+        every 3D decision is made on (docs/design.md, "Exactness under rounding"). The latent is
+        rescaled to unit length in float32 (:func:`unit`, a function of the row alone: that
+        rounding is part of the definition); the decoder then runs in float64 in span
+        coordinates, and :func:`forward_constants` bounds the error: about 1e-10 for the
+        default decoder, where float32 rounding differs between batches and CPUs by 1e-7."""
+        T = np.asarray(texts, np.float32).astype(np.float64)
+        phi, err = self.exact_span_features(z)
+        tmax = float(np.sqrt((T * T).sum(-1)).max(initial=0.0))
+        return phi @ (T @ self._span64[0]).T, err * tmax * (1 + 1e-9)
+
+    def exact_span_features(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((n, k) float64 unit features of the latents z in the coordinates of the float64 span
+        (:attr:`_span64`), (n,) a bound on |φ̂·Uᵀt − φ·t| for every unit text t): the float64
+        decode of :meth:`exact_dots` (the dot products with the texts add γ_{D+k} of |t|, in the
+        bound)."""
+        z = np.asarray(z, np.float32)
+        A = self._span64[1]
+        out = np.empty((len(z), A.shape[1]))
+        gn = np.empty(len(z))
+        layers = self._layers64
+        for s in range(0, len(z), BATCH):
+            h = unit(z[s : s + BATCH]).astype(np.float64)
+            for W, b in layers[:-1]:
+                h = h @ W.T
+                h += b
+                np.maximum(h, 0.0, out=h)
+            g = h @ A[:-1]
+            g += A[-1]
+            gn[s : s + BATCH] = np.sqrt(np.einsum("ij,ij->i", g, g))
+            out[s : s + BATCH] = g / gn[s : s + BATCH, None]
+        return out, norm_error(self.rounding64, gn, 1.0)
+
+    @cached_property
+    def _layers64(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(W.astype(np.float64), b.astype(np.float64)) for W, b in self.layers]
+
+    @cached_property
+    def _span64(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`span` in float64 (U, A = Rᵀ of the QR of [W, b], not rounded to float32)."""
+        W, b = self._layers64[-1]
+        D, H = W.shape
+        if H + 1 >= D:
+            return np.eye(D), np.concatenate([W.T, b[None]])
+        U, R = np.linalg.qr(np.concatenate([W, b[:, None]], 1))
+        return U, np.ascontiguousarray(R.T)
+
+    @cached_property
+    def rounding64(self) -> dict:
+        """The constants of :func:`norm_error` for :meth:`exact_dots`."""
+        return forward_constants(self._layers64, U64, self._span64)
+
+    def exact_ints(self, z: np.ndarray, texts: np.ndarray) -> tuple[list[int], int, int]:
+        """One latent's dot products in exact arithmetic, for the rare decision that
+        :meth:`exact_dots`'s bound cannot settle: (N_t for every text, S, e) with φ·t = N_t /
+        √S · 2^e... precisely φ·t = N_t / √S, N_t and S integers scaled by a common power of two
+        that cancels: every float32 or float64 input is an integer times a power of two, so the
+        ReLU decoder on the float32 unit latent (:func:`unit`) is computed without any rounding
+        (Python integers; about 0.1 s a latent for the default decoder)."""
+        u = unit(np.asarray(z, np.float32)[None])[0]
+        h, e = _ints(u.astype(np.float64), 0)  # value = h · 2^-e
+        for i, (W, b) in enumerate(self._layers64):
+            Wi, ew = _ints(W, 0)
+            acc = Wi.dot(h)  # scale 2^-(e + ew)
+            bi, _ = _ints(b, e + ew)
+            h, e = acc + bi, e + ew
+            if i < len(self.layers) - 1:
+                h = np.array([max(v, 0) for v in h], dtype=object)
+        Ti, et = _ints(np.asarray(texts, np.float32).astype(np.float64), 0)
+        return [int(v) for v in Ti.dot(h)], int(h.dot(h)), et
+
     @cached_property
     def span(self) -> tuple[np.ndarray, np.ndarray]:
         """(U (D, k), A (H + 1, k)): the last layer's outputs f = W h + b all lie in the span of U's
@@ -108,6 +181,71 @@ class NumpyDecoder:
             h += b
             np.maximum(h, 0.0, out=h)
         return h
+
+
+U64 = 2.0**-53  # float64's unit roundoff
+
+
+def gamma(n: int, u: float = U64) -> float:
+    """γ_n = n·u/(1 − n·u): a sum of n products computed in floating point, in any order (any
+    BLAS blocking, FMA or not), is within γ_n·Σ|a_i||b_i| of the real one (Higham, Accuracy and
+    Stability of Numerical Algorithms, 3.1)."""
+    return n * u / (1.0 - n * u)
+
+
+def _spec(x: np.ndarray) -> float:
+    """Spectral norm, rounded up past the SVD's own float64 rounding (relative 1e-12)."""
+    return float(np.linalg.norm(x, 2)) * (1 + 1e-12) if x.size else 0.0
+
+
+def forward_constants(layers, u: float, span) -> dict:
+    """Norm-wise bounds on the decoder's forward error from an exactly given unit input, in
+    arithmetic of unit roundoff ``u``. With ‖·‖ spectral norms: a layer computed as fl(W x̂ + b)
+    is within γ_{K+1}(|W||x̂| + |b|) of W x̂ + b (K inputs) and ReLU is 1-Lipschitz, so
+    e_l = ‖W_l‖ e_{l−1} + γ_{K+1}(‖|W_l|‖ ĥ_{l−1} + ‖b_l‖) bounds the hidden state's error and
+    ĥ_l = (‖|W_l|‖ ĥ_{l−1} + ‖b_l‖)(1 + γ_{K+1}) its computed norm, from e_0 = 0, ĥ_0 = 1 + k·u.
+    The last layer in span coordinates (``span`` = (U, A)): ĝ = fl([ĥ, 1] A), and U ĝ is within
+    E = σ_max γ_{H+2} ‖|A|‖ ĥ' + Δ ĥ' + ‖W_L‖ e of the real f = W_L h + b_L (ĥ' = |[ĥ, 1]|,
+    Δ = ‖U Aᵀ − [W_L, b_L]‖, σ the singular values of U, ω ≥ |σ − 1|)."""
+    k = layers[0][0].shape[1]
+    e, hb = 0.0, 1.0 + k * u
+    for W, b in layers[:-1]:
+        g = gamma(W.shape[1] + 1, u)
+        sa, nb = _spec(np.abs(W)), float(np.linalg.norm(b))
+        e = _spec(W) * e + g * (sa * hb + nb)
+        hb = (sa * hb + nb) * (1 + g)
+    WL, bL = layers[-1]
+    hh = float(np.hypot(hb, 1.0)) * (1 + u)
+    U, A = span
+    sv = np.linalg.svd(U, compute_uv=False)
+    smin, smax = float(sv.min()) * (1 - 1e-12), float(sv.max()) * (1 + 1e-12)
+    delta = _spec(U @ A.T - np.concatenate([WL, bL[:, None]], 1))
+    E = smax * gamma(A.shape[0] + 1, u) * _spec(np.abs(A)) * hh + delta * hh + _spec(WL) * e
+    omega = max(abs(smax - 1.0), abs(1.0 - smin))
+    return {"u": u, "E": E, "omega": omega, "smin": smin, "smax": smax, "k": U.shape[1], "D": U.shape[0]}
+
+
+def norm_error(c: dict, norms: np.ndarray, tmax: float) -> np.ndarray:
+    """(n,) bound on |d − φ·t| for :meth:`NumpyDecoder.exact_dots`' d, from each row's computed
+    |ĝ| (``norms``), the constants ``c`` of :func:`forward_constants` and |t| ≤ ``tmax``: the
+    direction of U ĝ is within 2E/|f| of f's, |f| ≥ σ_min |ĝ|(1 − γ) − E; dividing by |ĝ|
+    instead of |U ĝ| costs 2ω; Uᵀt, the norm, the division and the dot product add γ_{D+k+4}.
+    Infinite where |f| is not bounded away from 0."""
+    g = gamma(c["D"] + c["k"] + 4, c["u"])
+    f_lo = c["smin"] * np.asarray(norms, np.float64) * (1 - g) - c["E"]
+    with np.errstate(divide="ignore"):
+        direction = np.where(f_lo > 0, 2.0 * c["E"] / np.maximum(f_lo, 1e-300), np.inf)
+    return tmax * (direction + 2 * c["omega"] / (1 - c["omega"]) + 4 * g * (c["smax"] + 1)) * (1 + 1e-6)
+
+
+def _ints(x: np.ndarray, scale: int) -> tuple[np.ndarray, int]:
+    """(object array of Python ints I, e) with x = I · 2^-e exactly, e ≥ ``scale`` (float64 x)."""
+    flat = np.asarray(x, np.float64).ravel()
+    m, ex = np.frexp(flat)  # x = m · 2^ex, m a 53-bit fraction
+    mi = (m * 2.0**53).astype(np.int64)
+    e = max(scale, int(53 - ex.min()) if flat.size else scale)
+    out = np.array([int(a) << int(e - 53 + b) for a, b in zip(mi, ex)], dtype=object)
+    return out.reshape(np.shape(x)), e
 
 
 def row_norms(x: np.ndarray) -> np.ndarray:

@@ -35,22 +35,20 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from genls_cli.models.numpy_decoder import row_norms, unit
+from genls_cli.models.numpy_decoder import unit
 from genls_cli.query.field import LangField
 from genls_cli.query.relevancy import Queries
 
 RANK = 128
 SAMPLE = 65_536
 BATCH = 4096  # rows at once: temporaries of a few MB (fresh 100 MB ones fault their pages in, slowly)
-CACHE_VERSION = 7
-_SLACK = 1e-4  # float32 arithmetic in the bound itself
+CACHE_VERSION = 8
 
 
 @dataclass
@@ -66,25 +64,44 @@ class FeatureCache:
     stats: dict = field(default_factory=dict)
 
     def margins(self, queries: Queries, level: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rows with a latent (n,), approximate margins (n, Q), their error bound (n,)).
+        """(rows with a latent (n,), approximate margins (n, Q), a bound on their distance from the
+        real margins (n,)).
 
-        For a text t, r·t = r·t_⊥ (the residual lies outside the basis: what rank r leaves out),
-        so |r·t| ≤ |r| |t_⊥|; the margin is off by at most twice the
-        largest of these over the texts."""
-        T = queries.texts_matrix() @ self.span  # (Q+M, k): φ·t = φ_g·(Uᵀt), φ = U φ_g
-        proj, off = T @ self.basis.T, T @ self.mean  # (Q+M, r), (Q+M,)
-        # |t_⊥|² = |Uᵀt|² − |B Uᵀt|² (the part of t outside the span never meets a feature)
-        t_out = np.sqrt(np.maximum((T * T).sum(1) - (proj * proj).sum(1), 0.0))
+        The stored feature x (float64, within ``decode_error`` of the real one for every unit
+        text) is μ + Bᵀc + r exactly, r = x − Bᵀc for the stored float32 c. For a text t (t_g =
+        Uᵀt): r·t_g = r·t_⊥ + (B r)·(B t_g) with t_⊥ = t_g − Bᵀ B t_g, and |B r| ≤ |Bx − c| +
+        ‖I − BBᵀ‖ |c| (c is Bx rounded to float32); the query's float32 c·p + o (p = B t_g and o
+        = μ·t_g rounded to float32) adds γ_{r+1}(|c||p| + |o|) + u(|c||p| + |o|). A margin is off
+        by twice the largest of these over the texts, plus float32's subtraction."""
+        from genls_cli.models.numpy_decoder import U64, gamma
+
+        u32 = 2.0**-24
+        B = self.basis.astype(np.float64)
+        T = queries.texts_matrix().astype(np.float64) @ self.span.astype(np.float64)  # (Q+M, k)
+        P = T @ B.T
+        proj, off = P.astype(np.float32), (T @ self.mean.astype(np.float64)).astype(np.float32)
+        t_out = float(np.linalg.norm(T - P @ B, axis=1).max(initial=0.0)) * (1 + 1e-12)
+        r = B.shape[0]
+        c_max = (1 + float(np.linalg.norm(self.mean))) * float(np.linalg.norm(B, 2)) * (1 + 4 * u32)
+        p_max = float(np.linalg.norm(P, axis=1).max(initial=0.0)) * (1 + u32)
+        o_max = float(np.abs(off).max(initial=0.0))
+        orth = float(np.linalg.norm(np.eye(r) - B @ B.T, 2))
+        br = (u32 + gamma(B.shape[1] + 2, U64)) * c_max + orth * c_max
+        fixed = (
+            br * p_max
+            + (gamma(r + 1, u32) + u32) * (c_max * p_max + o_max)
+            + float(self.stats.get("decode_error", np.inf)) * float(np.linalg.norm(T, axis=1).max(initial=0.0))
+        )
         idx, o = self.index[level], self.offset[level]
         n = len(idx)
         m = np.empty((n, queries.num), np.float32)
-        bound = np.empty(n, np.float32)
+        bound = np.empty(n)
         pt = np.ascontiguousarray(proj.T)
         for s in range(0, n, BATCH):
             e = min(s + BATCH, n)
             dots = self.coeffs[o + s : o + e] @ pt + off
             m[s:e] = queries.margins_from_dots(dots[:, : queries.num], dots[:, queries.num :])
-            bound[s:e] = 2.0 * float(t_out.max()) * np.asarray(self.resid[o + s : o + e]) + _SLACK
+            bound[s:e] = 2.0 * (t_out * np.asarray(self.resid[o + s : o + e], np.float64) + fixed) + 8 * u32
         return idx, m, bound
 
 
@@ -100,35 +117,24 @@ def scores(
     ``threshold``, the latents whose side of it the bound cannot decide are decoded exactly;
     with ``exact_max`` also those that may hold a query's maximum. The stats' "max_span" is
     each query's maximum relevancy as an interval ((Q,), (Q,)), a point where exact."""
-    tau = queries.temperature
+    from genls_cli.query.exactness import finish, sigmoid64
+
     idx, m, bound = cache.margins(queries, level)
-    exact = np.zeros(len(idx), bool)
-    q = queries
-
-    T = q.texts_matrix()
-
-    def redo(rows: np.ndarray) -> None:
-        for s in range(0, len(rows), BATCH):
-            part = rows[s : s + BATCH]
-            d = field.decoder.dots(field.latents(level)[idx[part]], T)
-            m[part] = q.margins_from_dots(d[:, : q.num], d[:, q.num :])
-        exact[rows] = True
-
-    if threshold is not None and 0.0 < threshold < 1.0 and len(idx):
-        cut = math.log(threshold / (1.0 - threshold)) / tau  # the margin where relevancy = threshold
-        redo(np.flatnonzero((np.abs(m - cut) <= bound[:, None]).any(1)))
-    b = np.where(exact, 0.0, bound)[:, None]
-    if exact_max and len(idx):
-        best = (m - b).max(0)
-        redo(np.flatnonzero(((m + b) >= best[None]).any(1) & ~exact))
-        b = np.where(exact, 0.0, bound)[:, None]
-    out = np.zeros((field.num, queries.num), np.float32)
-    out[idx] = q.relevancy(m)
-    span = (
-        (q.relevancy(m - b).max(0), q.relevancy(m + b).max(0))
-        if len(idx)
-        else (np.zeros(queries.num, np.float32), np.zeros(queries.num, np.float32))
+    z = field.latents(level)[idx]
+    lo, hi = m - bound[:, None], m + bound[:, None]
+    rel, exact, span = finish(
+        field.decoder,
+        z,
+        queries,
+        lo,
+        hi,
+        sigmoid64(queries, m).astype(np.float32),
+        np.zeros(len(idx), bool),
+        threshold,
+        exact_max,
     )
+    out = np.zeros((field.num, queries.num), np.float32)
+    out[idx] = rel
     return out, {"latents": int(len(idx)), "decoded_exactly": int(exact.sum()), "max_span": span}
 
 
@@ -275,7 +281,7 @@ def build_cache(
         blocks.append((lv, nz))
         start += len(nz)
     total = start
-    span = dec.span[0]
+    span = dec._span64[0]
     k = span.shape[1]  # features are decoded in the k coordinates of the decoder's output span
     # the PCA basis from a sample of decoded features
     rng = np.random.default_rng(seed)
@@ -294,24 +300,28 @@ def build_cache(
         coeffs, resid = folder.empty("coeffs", (total, rank), np.float32), folder.empty("resid", (total,), np.float32)
     else:
         coeffs, resid = np.empty((total, rank), np.float32), np.empty(total, np.float32)
-    bt = np.ascontiguousarray(basis.T)
-    rec = np.empty((BATCH, k), np.float32)  # written in place: fresh temporaries cost a third more
-    s = 0
+    s, decode_error = 0, 0.0
+    b64 = basis.astype(np.float64)
     for lv, nz in blocks:
         z = field.latents(lv)
         for b in range(0, len(nz), BATCH):
             part = nz[b : b + BATCH]
             n = len(part)
-            x = dec.span_features(z[part])
+            x, err = dec.exact_span_features(z[part])  # float64, within err of the real feature
+            decode_error = max(decode_error, float(err.max(initial=0.0)))
             x -= mean
-            c = np.matmul(x, bt, out=coeffs[s : s + n])
-            x -= np.matmul(c, basis, out=rec[:n])  # r = x − Bᵀ(Bx)
-            resid[s : s + n] = row_norms(x)
+            c = coeffs[s : s + n]
+            c[...] = x @ b64.T
+            x -= c.astype(np.float64) @ b64  # r = x − Bᵀc, c as stored
+            # |r| rounded up past float64's rounding of r and float32's of |r|
+            rn = np.sqrt(np.einsum("ij,ij->i", x, x)) * (1 + 1e-12) + 1e-15
+            resid[s : s + n] = np.nextafter(rn.astype(np.float32), np.float32(np.inf))
             s += n
     stats = {
         "latents": int(total),
         "rank": rank,
         "max_residual": float(resid.max()) if total else 0.0,
+        "decode_error": decode_error,
         "mean_residual": float(resid.mean()) if total else 0.0,
         "basis_seconds": round(t1 - t0, 3),
         "decode_seconds": round(time.perf_counter() - t1, 3),
@@ -322,7 +332,7 @@ def build_cache(
 def _decode(dec, z: np.ndarray, k: int) -> np.ndarray:
     out = np.empty((len(z), k), np.float32)
     for s in range(0, len(z), BATCH):
-        out[s : s + BATCH] = dec.span_features(z[s : s + BATCH])
+        out[s : s + BATCH] = dec.exact_span_features(z[s : s + BATCH])[0]
     return out
 
 

@@ -40,11 +40,10 @@ tests/test_query_speed.py builds a group that straddles the threshold and checks
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from genls_cli.models.numpy_decoder import NumpyDecoder, unit
+from genls_cli.query.exactness import decode, finish, sigmoid64
 from genls_cli.query.relevancy import Queries
 
 GRID = 1e-3  # cell size of the grouping grid on the unit latent sphere
@@ -52,7 +51,6 @@ MAX_RADIUS = 4e-3  # a group wider than this is decoded member by member
 MIN_GROUP = 8  # smaller groups are cheaper decoded member by member
 CHUNK = 1024  # groups linearised at once
 ROWS = 65536  # latents evaluated (or decoded) at once
-SLACK = 1e-5  # on every dot product and norm: float32 rounding
 TOLERANCE = 0.01  # default bound on |reported relevancy − exact relevancy|
 
 
@@ -81,14 +79,15 @@ def group_latents(
         return np.full(n, -1, np.int64), np.zeros((0, k), np.float32), np.zeros(0, np.float32)
     x = u.astype(np.float64)
     sums = np.stack([np.bincount(inv, weights=x[:, j], minlength=len(counts)) for j in range(k)], 1)
-    centres = sums.reshape(len(counts), k) / counts[:, None]
-    dist = np.linalg.norm(x - centres[inv], axis=1)
+    centres = (sums.reshape(len(counts), k) / counts[:, None]).astype(np.float32).astype(np.float64)
+    dist = np.linalg.norm(x - centres[inv], axis=1)  # to the float32 centres the bound is made at
     radii = np.zeros(len(counts))
     np.maximum.at(radii, inv, dist)
     keep = (counts >= min_size) & (radii <= max_radius)
     remap = np.full(len(counts), -1, np.int64)
     remap[keep] = np.arange(int(keep.sum()))
-    return remap[inv], centres[keep].astype(np.float32), radii[keep].astype(np.float32)
+    radii32 = np.nextafter(radii[keep].astype(np.float32), np.float32(1))  # rounded up, not to nearest
+    return remap[inv], centres[keep].astype(np.float32), radii32
 
 
 def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray) -> dict[str, np.ndarray]:
@@ -99,30 +98,34 @@ def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray)
     [(W, b)] (:class:`~genls_cli.models.numpy_decoder.NumpyDecoder`)."""
     K, k = centres.shape
     T = len(texts)
+    layers = [(W.astype(np.float64), b.astype(np.float64)) for W, b in layers]
+    texts = np.asarray(texts, np.float64)
     WL, bL = layers[-1]
-    spec = [float(np.linalg.norm(W.astype(np.float64), 2)) for W, _ in layers]
+    spec = [float(np.linalg.norm(W, 2)) * (1 + 1e-12) for W, _ in layers]
+    fwd = _centre_error(layers)
     out = {
-        "base": np.empty((K, T), np.float32),
-        "grad": np.empty((K, k, T), np.float32),
-        "err": np.empty((K, T), np.float32),
-        "norm_err": np.empty(K, np.float32),
-        "sq": np.empty(K, np.float32),
-        "lin": np.empty((K, k), np.float32),
-        "quad": np.empty(K, np.float32),
+        "base": np.empty((K, T)),
+        "grad": np.empty((K, k, T)),
+        "err": np.empty((K, T)),
+        "norm_err": np.empty(K),
+        "sq": np.empty(K),
+        "lin": np.empty((K, k)),
+        "quad": np.empty(K),
     }
     for s in range(0, K, CHUNK):
-        v, rho = centres[s : s + CHUNK], radii[s : s + CHUNK].astype(np.float64) * (1 + 1e-6) + 1e-9  # float32 radii
+        v, rho = centres[s : s + CHUNK].astype(np.float64), radii[s : s + CHUNK].astype(np.float64)
         c = len(v)
-        h, J = v, np.broadcast_to(np.eye(k, dtype=np.float32), (c, k, k))
+        h, J = v, np.broadcast_to(np.eye(k), (c, k, k))
         ebox = np.zeros((c, k))
         eta = np.zeros(c)
         rbars, pats = [], []
         for li, (W, b) in enumerate(layers[:-1]):
             p = h @ W.T + b
             P = np.matmul(W, J)  # (c, w, k)
-            Wabs = np.abs(W.astype(np.float64))
-            dev = rho[:, None] * np.linalg.norm(P.astype(np.float64), axis=2)
-            moved = np.minimum(ebox @ Wabs.T, np.linalg.norm(W.astype(np.float64), axis=1)[None] * eta[:, None])
+            Wabs = np.abs(W)
+            dev = rho[:, None] * np.linalg.norm(P, axis=2)
+            moved = np.minimum(ebox @ Wabs.T, np.linalg.norm(W, axis=1)[None] * eta[:, None])
+            moved += fwd[li]  # p itself is computed in float64: a neuron within its error of 0 may switch
             rbar = np.maximum(dev + moved - np.abs(p.astype(np.float64)), 0.0)
             on = p > 0
             ebox = np.where(on, moved, 0.0) + rbar
@@ -132,21 +135,53 @@ def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray)
             J = P * on[:, :, None]
             h = p * on
         A = h @ WL.T + bL
-        y = np.broadcast_to((texts @ WL).astype(np.float64)[None], (c, T, WL.shape[1]))  # (c, T, w)
+        y = np.broadcast_to((texts @ WL)[None], (c, T, WL.shape[1]))  # (c, T, w)
         err = np.zeros((c, T))
         for li in range(len(layers) - 2, -1, -1):
             err += (np.abs(y) * rbars[li][:, None, :]).sum(-1)
-            y = (y * pats[li][:, None, :]) @ layers[li][0].astype(np.float64)
+            y = (y * pats[li][:, None, :]) @ layers[li][0]
         sl = slice(s, s + c)
         out["base"][sl] = A @ texts.T
         out["grad"][sl] = y.transpose(0, 2, 1)
         out["err"][sl] = err
-        out["norm_err"][sl] = np.minimum(spec[-1] * eta, np.linalg.norm(ebox @ np.abs(WL.astype(np.float64)).T, axis=1))
+        out["norm_err"][sl] = np.minimum(spec[-1] * eta, np.linalg.norm(ebox @ np.abs(WL).T, axis=1))
         out["sq"][sl] = (A * A).sum(1)
         out["lin"][sl] = np.matmul((A @ WL)[:, None, :], J)[:, 0, :]
         # |W_L J δ|² ≤ ‖W_L‖² ‖J‖² |δ|²: a bound on the quadratic term instead of the 16×16 form
         out["quad"][sl] = spec[-1] ** 2 * np.maximum(np.linalg.eigvalsh(np.matmul(J.transpose(0, 2, 1), J))[:, -1], 0)
     return out
+
+
+def _centre_error(layers) -> list[float]:
+    """Per hidden layer, a bound on the float64 error of a pre-activation at a centre (unit
+    input): :func:`~genls_cli.models.numpy_decoder.forward_constants`' norm-wise e_l before the
+    ReLU (γ_{K+1} of the layer's |W| times the computed input's norm, plus the carried error)."""
+    from genls_cli.models.numpy_decoder import U64, _spec, gamma
+
+    out, e, hb = [], 0.0, 1.0 + 4 * U64
+    for W, b in layers[:-1]:
+        g = gamma(W.shape[1] + 1)
+        sa, nb = _spec(np.abs(W)), float(np.linalg.norm(b))
+        e = _spec(W) * e + g * (sa * hb + nb)
+        hb = (sa * hb + nb) * (1 + g)
+        out.append(e)
+    return out
+
+
+def slack(layers, texts: np.ndarray) -> float:
+    """A bound on the float64 rounding of one latent's interval: the linearisation's values
+    (t·f(v), |f(v)|², the pulled-back texts) are each within γ_n·Π‖|W_l|‖·(1 + |b|'s) of their
+    real values, n the operations along the longest path, and the per-latent sums add γ_{k+2}
+    of the same size (docs/design.md, "Exactness under rounding")."""
+    from genls_cli.models.numpy_decoder import _spec, gamma
+
+    size, n = 1.0, 0
+    for W, b in layers:
+        W64 = W.astype(np.float64)
+        size = size * _spec(np.abs(W64)) + float(np.linalg.norm(b.astype(np.float64)))
+        n += W.shape[1] + 2
+    tmax = float(np.linalg.norm(np.asarray(texts, np.float64), axis=1).max(initial=1.0))
+    return 8 * gamma(2 * n + layers[0][0].shape[1] + 8) * (size + 1) ** 2 * max(tmax, 1.0)
 
 
 def negative_mask(queries: Queries) -> np.ndarray:
@@ -207,58 +242,50 @@ def grouped_scores(
     ``careless`` decides by the group centre alone, ignoring the bound (only for the test
     that shows why the bound is needed)."""
     q = queries
-    tau, Q, n = q.temperature, q.num, len(z)
+    Q, n = q.num, len(z)
     if n == 0:
         u, assign, centres, radii = z, np.full(n, -1), np.zeros((0, z.shape[1]), np.float32), np.zeros(0, np.float32)
     else:
         u, assign, centres, radii = grouping if grouping is not None else plan(z)
-    lo_m = np.full((n, Q), -np.inf, np.float32)
-    hi_m = np.full((n, Q), np.inf, np.float32)
+    lo_m = np.full((n, Q), -np.inf)
+    hi_m = np.full((n, Q), np.inf)
     if len(centres):
         g = linearise(decoder.layers, centres, radii, q.texts_matrix())
         mask = negative_mask(q)
+        sl = 0.0 if careless else slack(decoder.layers, q.texts_matrix())
         inside = np.flatnonzero(assign >= 0)
         for s in range(0, len(inside), ROWS):
             rows = inside[s : s + ROWS]
             c = assign[rows]
-            d = np.zeros_like(u[rows]) if careless else u[rows] - centres[c]
+            d = np.zeros((len(rows), u.shape[1])) if careless else u[rows].astype(np.float64) - centres[c]
             dots = g["base"][c] + np.matmul(d[:, None, :], g["grad"][c])[:, 0, :]
             sq = g["sq"][c] + 2 * (g["lin"][c] * d).sum(1)
             sq_hi = sq + g["quad"][c] * (d * d).sum(1)
-            e = 0.0 if careless else g["err"][c] + SLACK
-            en = 0.0 if careless else g["norm_err"][c] + SLACK
-            n_lo, n_hi = np.sqrt(np.maximum(sq, 0.0)) - en, np.sqrt(np.maximum(sq_hi, 0.0)) + en
+            e = 0.0 if careless else g["err"][c] * (1 + 1e-9) + sl
+            en = 0.0 if careless else g["norm_err"][c] * (1 + 1e-9) + sl
+            n_lo, n_hi = np.sqrt(np.maximum(sq - sl, 0.0)) - en, np.sqrt(np.maximum(sq_hi + sl, 0.0)) + en
             ok = n_lo > 1e-6
             a, b = margin_interval((dots - e)[ok], (dots + e)[ok], n_lo[ok], n_hi[ok], mask)
-            lo_m[rows[ok]], hi_m[rows[ok]] = a, b
-    exact = np.zeros(n, bool)
+            lo_m[rows[ok]], hi_m[rows[ok]] = a - sl, b + sl
     need = ~np.isfinite(lo_m).all(1)  # alone, or |f| not bounded away from 0
     if not careless:
-        if threshold is not None and 0.0 < threshold < 1.0:
-            cut = math.log(threshold / (1.0 - threshold)) / tau
-            need |= ((lo_m <= cut) & (hi_m > cut)).any(1)
-        need |= ((q.relevancy(hi_m) - q.relevancy(lo_m)) / 2 > tolerance).any(1)
+        need |= ((sigmoid64(q, hi_m) - sigmoid64(q, lo_m)) / 2 > tolerance).any(1)
+    rel = ((sigmoid64(q, lo_m) + sigmoid64(q, hi_m)) / 2).astype(np.float32)
+    exact = np.zeros(n, bool)
     todo = np.flatnonzero(need)
-    for _ in range(2):  # then (exact_max) the possible maxima, once the first round's exact values are in
-        for s in range(0, len(todo), ROWS):
-            part = todo[s : s + ROWS]
-            d = decoder.dots(z[part], q.texts_matrix())
-            lo_m[part] = hi_m[part] = q.margins_from_dots(d[:, :Q], d[:, Q:])
+    if len(todo):
+        m, err = decode(decoder, z[todo], q)
+        lo_m[todo], hi_m[todo], rel[todo], exact[todo] = m - err, m + err, sigmoid64(q, m), True
+    if careless:  # the centre's value taken as the latent's, as exact
+        exact[:] = True
+    rel, exact, span = finish(decoder, z, q, lo_m, hi_m, rel, exact, threshold, exact_max)
+    if careless:
+        exact[:] = False
         exact[todo] = True
-        if careless or not exact_max:
-            break
-        best = lo_m.max(0)  # (Q,): the largest proven lower bound per query
-        todo = np.flatnonzero((hi_m >= best[None]).any(1) & ~exact)
-        if not len(todo):
-            break
-    r_lo, r_hi = q.relevancy(lo_m), q.relevancy(hi_m)
-    rel = (r_lo + r_hi) / 2  # exact where lo = hi
     info = {
         "latents": int(n),
         "groups": int(len(centres)),
         "grouped": int((assign >= 0).sum()),
         "decoded_exactly": int(exact.sum()),
     }
-    if n == 0:
-        return rel, info, (np.zeros(Q, np.float32), np.zeros(Q, np.float32))
-    return rel, info, (r_lo.max(0), r_hi.max(0))
+    return rel, info, span

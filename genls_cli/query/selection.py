@@ -11,8 +11,6 @@ from genls_cli.query.field import LangField
 from genls_cli.query.groups import TOLERANCE
 from genls_cli.query.relevancy import Queries
 
-BATCH = 65536  # latents decoded at once by --exact
-
 
 @dataclass
 class Plan:
@@ -78,7 +76,7 @@ def gaussian_relevancy(
     receives per level the counts of latents decoded at query time, the method ("groups" or
     "cache") and whether its stored data was reused ("cached")."""
     if exact:
-        return _exact(field, queries, field.check_levels(levels), info)
+        return _exact(field, queries, field.check_levels(levels), info, threshold)
     from genls_cli.query.cache import scores
 
     plan = plan if plan is not None else plan_levels(field, levels, cache)
@@ -106,20 +104,27 @@ def gaussian_relevancy(
     return out
 
 
-def _exact(field: LangField, queries: Queries, levels: tuple[str, ...], info: dict | None) -> dict[str, np.ndarray]:
+def _exact(
+    field: LangField, queries: Queries, levels: tuple[str, ...], info: dict | None, threshold: float | None
+) -> dict[str, np.ndarray]:
+    """Every latent decoded (:func:`genls_cli.query.exactness.decode`, batched), every decision
+    and maximum settled as :func:`genls_cli.query.exactness.finish` settles them."""
+    from genls_cli.query.exactness import finish
+
     out = {}
     for lv in levels:
-        z = field.latents(lv)
         idx = np.flatnonzero(field.has_language(lv))
-        rel = np.zeros((field.num, queries.num), np.float32)
-        T, Q = queries.texts_matrix(), queries.num
-        for s in range(0, len(idx), BATCH):
-            part = idx[s : s + BATCH]
-            d = field.decoder.dots(z[part], T)
-            rel[part] = queries.scores_from_dots(d[:, :Q], d[:, Q:])
+        z = field.latents(lv)[idx]
+        n, Q = len(idx), queries.num
+        inf = np.full((n, Q), np.inf)
+        r, _, _ = finish(
+            field.decoder, z, queries, -inf, inf, np.zeros((n, Q), np.float32), np.zeros(n, bool), threshold, True
+        )
+        rel = np.zeros((field.num, Q), np.float32)
+        rel[idx] = r
         out[lv] = rel
         if info is not None:
-            info[lv] = {"latents": int(len(idx)), "decoded_exactly": int(len(idx))}
+            info[lv] = {"latents": int(n), "decoded_exactly": int(n)}
     return out
 
 
