@@ -93,14 +93,24 @@ def test_a_wrong_autoencoder_is_refused_and_with_force_scores_low(planted):
     assert "warning" in proc.stderr and "--force" in proc.stderr
 
 
+@pytest.mark.numeric
 def test_3dovs_miou_with_reported_skips(planted):
+    """What holds on every CPU. The planted field's autoencoder is trained here, so its maps move
+    with the CPU's rounding, and a class with no clear stable run (yellow block, orange block,
+    green apple) lands on whichever level the protocol's rules pick: its IoU is an accident. The
+    objects the field separates (IoU 0.99) and the rules themselves are not."""
     proc = run_genls(
         *eval_args(planted, "--protocol", "3dovs", "--labels", planted["seg"], "--smooth-filter", "3", "--json")
     )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     s = doc["summary"]
-    assert s["pairs"] == 6 and s["miou"] >= 0.75, s
+    assert s["pairs"] == 6 and s["per_class"]["red teapot"] >= 0.9 and s["per_class"]["brown cup"] >= 0.9, s
+    for p in doc["pairs"]:
+        if not p["stable_run"]:  # no stable run on any level: slope 999 everywhere, the first level, t = 0.5
+            assert p["level"] == "s" and p["threshold"] == 0.5, p
+        assert 0.0 <= p["iou"] <= 1.0 and 0.0 < p["threshold"] < 1.0
+    assert s["no_stable_run"] == sum(not p["stable_run"] for p in doc["pairs"])
     reasons = {(k["label"], k["reason"]) for k in doc["skipped"]}
     assert reasons == {
         ("purple vase", "no mask PNG for this class in this view"),

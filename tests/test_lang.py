@@ -19,7 +19,8 @@ from genls_cli.fitting.lift import lift_sums
 from genls_cli.formats.ply import read_ply
 from genls_cli.query import encode_queries, queries_from_embeddings, relevancy_maps
 from genls_cli.query.cache import build_cache, scores
-from genls_cli.query.outputs import localization_point
+from genls_cli.query.map_filters import mean_filter, tie_tolerance
+from genls_cli.query.outputs import LOCALIZATION_FILTER, localization_point
 from genls_cli.query.relevancy import CANONICAL_PHRASES
 from genls_cli.query.selection import gaussian_relevancy
 from genls_cli.scenes import make_camera
@@ -285,6 +286,7 @@ def test_cached_features_give_exact_selections_and_bounded_scores(lang_world):
     field = w.field()
     q = encode_queries(w.clip, w.names, compete=True)
     exact = gaussian_relevancy(field, q, exact=True)
+    exact_t = gaussian_relevancy(field, q, exact=True, threshold=0.5)
     cache = build_cache(field, field.levels, rank=6)  # a low rank, so that the bound matters here
     assert cache.stats["max_residual"] > 0.01
     redone = total = 0
@@ -297,11 +299,11 @@ def test_cached_features_give_exact_selections_and_bounded_scores(lang_world):
         approx, info = scores(cache, field, q, lv)
         assert float(np.abs(approx - exact[lv]).max()) <= 10 / 4 * float(bound.max()) + 1e-4
         checked, info = scores(cache, field, q, lv, threshold=0.5)
-        assert np.array_equal(checked > 0.5, exact[lv] > 0.5)
+        assert np.array_equal(checked > 0.5, exact_t[lv] > 0.5)
         redone, total = redone + info["decoded_exactly"], total + info["latents"]
     assert 0 < redone < total  # some latents had to be decoded again, not all
     via_api = gaussian_relevancy(field, q, cache=cache, threshold=0.5)
-    assert all(np.array_equal(via_api[lv] > 0.5, exact[lv] > 0.5) for lv in field.levels)
+    assert all(np.array_equal(via_api[lv] > 0.5, exact_t[lv] > 0.5) for lv in field.levels)
 
 
 # ---------------------------------------------------------------------------- fit-lang CLI
@@ -478,6 +480,7 @@ def test_a_2d_query_reads_the_autoencoder_once_and_cleans_its_texts_once(lang_wo
     assert sorted(cleaned) == sorted([*texts, " chair  "])  # each text once, negatives too
 
 
+@pytest.mark.numeric
 def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):
     import cv2
 
@@ -514,8 +517,17 @@ def test_query_cli_2d_heatmaps_masks_and_points(lang_world, tmp_path):
         assert heat.shape == (cam.height, cam.width, 3) and mask.shape == (cam.height, cam.width)
         expect = maps[q["level"]][..., qi].numpy() > 0.5
         assert ((mask > 127) != expect).sum() <= 2  # same map, up to float noise at the threshold
-        loc = localization_point({lv: maps[lv][..., qi].numpy() for lv in maps})
-        assert q["level"] == loc["level"] and q["point"] == loc["point"]
+        # the rule, not the accident: the CLI renders in another process, so its maps differ from
+        # these in the last bits; its point must be one the tie rule allows on these maps
+        by_level = {lv: maps[lv][..., qi].numpy() for lv in maps}
+        loc = localization_point(by_level)
+        assert q["level"] == loc["level"]
+        tol = 2 * tie_tolerance(LOCALIZATION_FILTER)  # each side's tolerance
+        sm = mean_filter(torch.from_numpy(np.asarray(by_level[q["level"]], np.float32))[None], LOCALIZATION_FILTER)[0]
+        x, y = (int(c) for c in q["point"])
+        assert float(sm[y, x]) >= float(sm.max()) - tol
+        tied = (sm >= sm.max() - tol).numpy()
+        assert by_level[q["level"]][y, x] >= by_level[q["level"]][tied].max() - tol
     # the localization point of an object name lands on that object when it is visible
     for q in view["queries"]:
         if q["query"] in w.levels["m"]:

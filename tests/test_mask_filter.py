@@ -136,10 +136,15 @@ def test_counts_are_exact_on_both_paths():
     rng = np.random.default_rng(0)
     flat = torch.from_numpy(rng.random((37, 4099)) < 0.6)
     ref = flat.double() @ flat.double().T
-    for method in ("int8", "float"):
+    for method in ("auto", "float"):
         got = pair_intersections(flat, method=method)
         assert got.dtype == torch.int64
         assert torch.equal(got.double(), ref)
+    # tiles of an image, edge tiles partial, masks that touch few tiles
+    img = torch.from_numpy(rng.random((23, 150, 201)) < 0.02)
+    img[:, :70] = False
+    ref = img.reshape(23, -1).double() @ img.reshape(23, -1).double().T
+    assert torch.equal(pair_intersections(img).double(), ref)
 
 
 def test_blob_masks_like_sam_output():
@@ -203,7 +208,7 @@ def mask_sets(draw):
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(mask_sets(), st.sampled_from([None, (0.5, 0.5, 0.3), (0.95, 0.2, 0.8)]), st.sampled_from(["int8", "float"]))
+@given(mask_sets(), st.sampled_from([None, (0.5, 0.5, 0.3), (0.95, 0.2, 0.8)]), st.sampled_from(["auto", "float"]))
 def test_matches_reference_rule(case, thresholds, method):
     masks, scores = case
     kw = {} if thresholds is None else dict(zip(("iou_thr", "score_thr", "inner_thr"), thresholds))

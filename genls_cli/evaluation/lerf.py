@@ -8,7 +8,10 @@ Localization (:func:`localize`)
     per level, the ``mean_size`` x ``mean_size`` mean of the relevancy; the level with the highest
     maximum; *all* pixels equal to that maximum; a hit when any of them lies inside any of the
     label's boxes, inclusive on all four sides, a pixel (row i, column j) being the point
-    x = j, y = i (LangSplat compares integer pixel indices with the box corners).
+    x = j, y = i (LangSplat compares integer pixel indices with the box corners). "Equal" and
+    "highest" follow :mod:`genls_cli.ties`: values within
+    :func:`~genls_cli.query.map_filters.tie_tolerance` of the maximum are tied (LangSplat's exact
+    float equality depends on the CPU's rounding), levels in level order.
 
 IoU (:func:`lerf_iou`)
     per level s = 0.5 (mean + raw); the level with the highest max(s); on that level
@@ -22,9 +25,18 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from genls_cli.query.map_filters import best_smoothed_level, majority_filter, mean_filter, minmax_normalize
+from genls_cli.query.map_filters import (
+    best_smoothed_level,
+    majority_filter,
+    mean_filter,
+    minmax_normalize,
+    tie_tolerance,
+    tied_pixels,
+)
+from genls_cli.ties import first_best
 
 MEAN_SIZE = 30
 SMOOTH_SIZE = 7
@@ -75,8 +87,8 @@ def localize(relevancy: torch.Tensor, boxes: Sequence[Box], mean_size: int = MEA
     """LERF-OVS localization of one label (see the module docstring)."""
     filtered, level, score = best_smoothed_level(_check(relevancy), mean_size)
     best = filtered[level]
-    rows, cols = torch.nonzero(best == score, as_tuple=True)
-    points = torch.stack([cols, rows], dim=1)
+    rows, cols = np.nonzero(tied_pixels(best, mean_size))  # row-major
+    points = torch.stack([torch.from_numpy(cols), torch.from_numpy(rows)], dim=1).to(best.device)
     return Localization(points_in_boxes(points, boxes), level, score, points, best)
 
 
@@ -106,7 +118,7 @@ def lerf_iou(
     rel = _check(relevancy)
     heat = 0.5 * (mean_filter(rel, mean_size) + rel)
     scores = heat.amax(dim=(-2, -1))
-    level = int(torch.argmax(scores))
+    level = first_best(scores.cpu().numpy(), tie_tolerance(mean_size))
     mask = lerf_mask(heat[level], threshold, smooth_size)
     gt = torch.as_tensor(gt_mask).bool().to(mask.device)
     if gt.shape != mask.shape:

@@ -21,7 +21,8 @@ Dynamic threshold (:func:`dynamic_threshold`), per level of the raw relevancy (n
    reaches t = 0.99; its start is s;
 6. the level's threshold is (t[s] + t[e]) / 2 and its slope (score[e] - score[s]) /
    (t[e] - t[s] + 1e-9); a level without such a run gets slope 999 and threshold 0.5;
-7. the level with the lowest slope wins (the first on ties).
+7. the level with the lowest slope wins; slopes within :func:`slope_tolerance` of the lowest are
+   tied and the first of them wins (:mod:`genls_cli.ties`).
 
 Where Occam's code asserts (no threshold at all gives an area in range) genls treats the level
 as having no stable run (slope 999, threshold 0.5) instead of stopping the evaluation.
@@ -42,6 +43,7 @@ import torch
 
 from genls_cli.evaluation.lerf import SMOOTH_SIZE, iou
 from genls_cli.query.map_filters import majority_filter, minmax_normalize
+from genls_cli.ties import first_best, sum_tolerance
 
 STABILITY = 0.4
 MIN_AREA = 0.005
@@ -49,6 +51,14 @@ MAX_AREA = 0.9
 MIN_RUN = 5
 NO_RUN_SLOPE = 999.0
 NO_RUN_THRESHOLD = 0.5
+
+
+def slope_tolerance() -> float:
+    """Slopes closer than this are tied: a normalised value x = (r − min)/(max − min) is three
+    float32 operations from the map (error ≤ γ_3 each), a score is a mean of such values, and a
+    slope divides the difference of two scores by at least the width of a shortest run."""
+    ts = thresholds()
+    return 2 * sum_tolerance(3, 1.0) / float(ts[MIN_RUN - 1] - ts[0])
 
 
 def thresholds() -> np.ndarray:
@@ -154,7 +164,7 @@ def dynamic_threshold(
     """(chosen level, its threshold, every level's curve) for (L, H, W) raw relevancy."""
     norm = minmax_normalize(relevancy)
     curves = [level_curve(norm[i], stability, min_area, max_area) for i in range(norm.shape[0])]
-    level = int(np.argmin([c.slope for c in curves]))
+    level = first_best([c.slope for c in curves], slope_tolerance(), lowest=True)
     return level, curves[level].threshold, curves
 
 
@@ -175,7 +185,8 @@ def ovs_iou(
     if threshold is None:
         level, thr, curves = dynamic_threshold(rel, stability, min_area, max_area)
     else:
-        level, thr, curves = int(torch.argmax(rel.amax(dim=(-2, -1)))), float(threshold), []
+        maxima = rel.amax(dim=(-2, -1)).cpu().numpy()
+        level, thr, curves = first_best(maxima, sum_tolerance(1, 1.0)), float(threshold), []
     mask = majority_filter(norm[level] > thr, smooth_size)
     gt = torch.as_tensor(gt_mask).bool().to(mask.device)
     if gt.shape != mask.shape:

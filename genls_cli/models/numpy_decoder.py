@@ -93,14 +93,8 @@ class NumpyDecoder:
         A = self._span64[1]
         out = np.empty((len(z), A.shape[1]))
         gn = np.empty(len(z))
-        layers = self._layers64
         for s in range(0, len(z), BATCH):
-            h = unit(z[s : s + BATCH]).astype(np.float64)
-            for W, b in layers[:-1]:
-                h = h @ W.T
-                h += b
-                np.maximum(h, 0.0, out=h)
-            g = h @ A[:-1]
+            g = self.hidden(unit(z[s : s + BATCH]), float64=True) @ A[:-1]
             g += A[-1]
             gn[s : s + BATCH] = np.sqrt(np.einsum("ij,ij->i", g, g))
             out[s : s + BATCH] = g / gn[s : s + BATCH, None]
@@ -109,6 +103,10 @@ class NumpyDecoder:
     @cached_property
     def _layers64(self) -> list[tuple[np.ndarray, np.ndarray]]:
         return [(W.astype(np.float64), b.astype(np.float64)) for W, b in self.layers]
+
+    @cached_property
+    def _wt64(self) -> list[np.ndarray]:
+        return [np.ascontiguousarray(W.T) for W, _ in self._layers64]
 
     @cached_property
     def _span64(self) -> tuple[np.ndarray, np.ndarray]:
@@ -173,10 +171,13 @@ class NumpyDecoder:
         h += self.layers[-1][1]
         return h
 
-    def hidden(self, z: np.ndarray) -> np.ndarray:
-        """The input of the last layer: the last ReLU's output (z itself for a one-layer decoder)."""
-        h = z
-        for (_, b), wt in zip(self.layers[:-1], self._wt[:-1]):
+    def hidden(self, z: np.ndarray, float64: bool = False) -> np.ndarray:
+        """The input of the last layer: the last ReLU's output (z itself for a one-layer decoder);
+        with ``float64`` in float64 throughout (z cast first)."""
+        h = z.astype(np.float64) if float64 else z
+        layers = self._layers64 if float64 else self.layers
+        wts = self._wt64 if float64 else self._wt
+        for (_, b), wt in zip(layers[:-1], wts[:-1]):
             h = h @ wt
             h += b
             np.maximum(h, 0.0, out=h)

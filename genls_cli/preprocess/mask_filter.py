@@ -10,9 +10,13 @@ With inter = |a AND b| and the ratios r_a = inter/area_a, r_b = inter/area_b, a 
   1 - r_a r_b > 1 - ``inner_thr``: a lies mostly inside a much larger mask. (With LangSplat's
   inner_thr 0.5 the last condition always holds under the first two.)
 
-All pair counts come from one product of the flattened masks (int8 on the CPU, where oneDNN has
-an exact int32 kernel; float32 in chunks of < 2^24 pixels elsewhere and as the fallback, exact
-too), so the result is identical to LangSplat's double loop over full-resolution masks.
+All pair counts are float32 matrix products, which are exact for counts below 2^24 (every partial
+sum is an integer below 2^24): the image is cut into 64x64 tiles and, per tile, only the masks
+that touch it are multiplied (SAM's masks are compact blobs, so a tile meets few of them: for 300
+masks of 738x994 that is about 1/50 of the dense product). The result is identical to
+LangSplat's double loop over full-resolution masks, and the speed depends on no instruction set:
+float32 GEMM is fast on every CPU and GPU (an int8 product, torch._int_mm, was 15x slower than
+float32 on an AVX2 CPU without VNNI).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ def mask_filter(
     """Indices (int64, ascending: SAM's original order) of the masks LangSplat's rule keeps.
 
     ``masks``: (N, H, W) bool tensor (any device; the work happens there); ``scores``: (N,).
-    ``method``: 'auto', 'int8' or 'float' for the pair counts (all exact; for tests).
+    ``method``: 'auto' (tiles) or 'float' (one dense product) for the pair counts (both exact).
     """
     import torch
 
@@ -40,7 +44,7 @@ def mask_filter(
     if scores.shape[0] != n:
         raise ValueError(f"{n} masks but {scores.shape[0]} scores")
 
-    inter = pair_intersections(masks.reshape(n, -1), method=method)  # (n, n) int64
+    inter = pair_intersections(masks, method=method)  # (n, n) int64
     order = torch.sort(scores, descending=True, stable=True).indices
     inter = inter[order][:, order].to(torch.float64)
     area = inter.diagonal()
@@ -67,49 +71,60 @@ def mask_filter(
     return torch.sort(order[keep_ranked]).values
 
 
-def pair_intersections(flat, method: str = "auto"):
-    """(N, P) bool -> (N, N) int64 with entry [i, j] = number of pixels set in both i and j."""
+TILE = 64  # pixels per tile side: 4096 per tile, counts far below 2^24
+
+
+def pair_intersections(masks, method: str = "auto"):
+    """(N, P) or (N, H, W) bool -> (N, N) int64 with entry [i, j] = number of pixels set in both
+    i and j. 'auto': per tile, the product of the masks that touch it; 'float': one dense
+    product in chunks of < 2^24 pixels."""
     import torch
 
-    if flat.dtype != torch.bool:
-        flat = flat != 0
-    flat = flat.contiguous()
-    if method not in ("auto", "int8", "float"):
-        raise ValueError(f"method {method}: expected auto, int8 or float")
-    if method in ("auto", "int8") and flat.device.type == "cpu":
-        counts = _int8_intersections(flat)
-        if counts is not None:
-            return counts
-        if method == "int8":
-            raise RuntimeError("the int8 matrix product is not usable here")
-    return _float_intersections(flat)
+    if masks.dtype != torch.bool:
+        masks = masks != 0
+    if method not in ("auto", "float"):
+        raise ValueError(f"method {method}: expected auto or float")
+    n = int(masks.shape[0])
+    if method == "float":
+        return _float_intersections(masks.reshape(n, -1).contiguous())
+    if masks.ndim == 2:  # flat: tiles of TILE² consecutive pixels
+        masks = masks.reshape(n, 1, -1)
+        th, tw = 1, TILE * TILE
+    else:
+        masks = masks.reshape(n, masks.shape[-2], masks.shape[-1])
+        th = tw = TILE
+    return _tiled_intersections(masks, th, tw)
 
 
-def _int8_intersections(flat):
-    """oneDNN's exact int8 x int8 -> int32 product (AMX/VNNI), or None when unusable.
-
-    ``torch._int_mm`` is private and returns garbage on this torch for an inner size of 1, so
-    narrow inputs are padded with zero pixels and the result is checked against two facts that
-    cost O(N*P): the diagonal equals the mask areas, and the matrix is symmetric.
-    """
+def _tiled_intersections(masks, th: int, tw: int):
+    """Per th x tw tile, the float32 product of the masks whose bounding box meets it."""
     import torch
 
-    n, p = flat.shape
-    if p >= 2**31:
-        return None
-    if p < 64:
-        flat = torch.cat([flat, flat.new_zeros(n, 64 - p)], dim=1)
-    as_int8 = flat.view(torch.int8)
-    try:
-        counts = torch._int_mm(as_int8, as_int8.T).to(torch.int64)
-    except (RuntimeError, AttributeError):
-        return None
-    import numpy as np
+    n, h, w = masks.shape
+    out = torch.zeros(n, n, dtype=torch.int64, device=masks.device)
+    if n == 0 or h * w == 0:
+        return out
+    ny, nx = -(-h // th), -(-w // tw)
 
-    areas = torch.from_numpy(np.count_nonzero(flat.numpy(), axis=1).astype(np.int64))  # 10x torch's bool sum
-    if not (torch.equal(counts.diagonal(), areas) and torch.equal(counts, counts.T)):
-        return None
-    return counts
+    def bands(any_along, size, count):  # (n, count): the mask has a pixel in band i
+        pad = any_along.new_zeros(n, count * size - any_along.shape[1])
+        return torch.cat([any_along, pad], 1).reshape(n, count, size).any(dim=2)
+
+    if masks.device.type == "cpu":  # numpy's any over a strided axis is ~20x torch's
+        a = masks.numpy()
+        rows, cols = torch.from_numpy(a.any(axis=2)), torch.from_numpy(a.any(axis=1))
+    else:
+        rows, cols = masks.any(dim=2), masks.any(dim=1)
+    in_row, in_col = bands(rows, th, ny), bands(cols, tw, nx)
+    for ty in range(ny):
+        for tx in range(nx):
+            idx = torch.nonzero(in_row[:, ty] & in_col[:, tx]).reshape(-1)
+            if not len(idx):
+                continue
+            tile = masks[:, ty * th : (ty + 1) * th, tx * tw : (tx + 1) * tw].index_select(0, idx)
+            block = tile.reshape(len(idx), -1).to(torch.float32)
+            out[idx[:, None], idx[None, :]] += (block @ block.T).round_().to(torch.int64)
+    return out
 
 
 def _float_intersections(flat):
@@ -117,7 +132,7 @@ def _float_intersections(flat):
 
     n, p = flat.shape
     out = torch.zeros(n, n, dtype=torch.int64, device=flat.device)
-    chunk = min(_EXACT_F32 - 1, max(1, (1 << 26) // n))  # also bounds the float copy to 256 MB
+    chunk = min(_EXACT_F32 - 1, max(1, (1 << 26) // max(n, 1)))  # also bounds the float copy to 256 MB
     for start in range(0, p, chunk):
         x = flat[:, start : start + chunk].to(torch.float32)
         out += (x @ x.T).round_().to(torch.int64)

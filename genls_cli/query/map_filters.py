@@ -116,9 +116,29 @@ def minmax_normalize(x: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
 
 def best_smoothed_level(relevancy: torch.Tensor, size: int) -> tuple[torch.Tensor, int, float]:
     """LERF's choice of level: each (L, H, W) level's ``size`` x ``size`` :func:`mean_filter`, and
-    the level whose filtered map has the highest maximum (the first on ties). Returns (the filtered
+    the level whose filtered map has the highest maximum (levels within :func:`tie_tolerance` of
+    it are tied: the first of them). Returns (the filtered
     maps, that level's index, its maximum)."""
+    from genls_cli.ties import first_best
+
     filtered = mean_filter(relevancy, size)
     maxima = filtered.amax(dim=(-2, -1))
-    level = int(torch.argmax(maxima))  # first maximum on ties
+    level = first_best(maxima.cpu().numpy(), tie_tolerance(size))  # the first of the tied levels
     return filtered, level, float(maxima[level])
+
+
+def tie_tolerance(size: int) -> float:
+    """How close two mean-filtered relevancies (in [0, 1]) must be to count as equal
+    (:mod:`genls_cli.ties`): the float32 error bound γ_n of the window's n = ``size``² terms
+    (relevancy maps are float32; the same map from another CPU's kernels differs by ~1e-7, far
+    inside it)."""
+    from genls_cli.ties import sum_tolerance
+
+    return sum_tolerance(max(size, 1) ** 2 + 1, 1.0)
+
+
+def tied_pixels(level_map: torch.Tensor, size: int):
+    """(H, W) numpy bool: the pixels of one level's filtered map tied with its maximum."""
+    from genls_cli.ties import tied
+
+    return tied(level_map.detach().cpu().numpy(), tie_tolerance(size))

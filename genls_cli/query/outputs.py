@@ -14,22 +14,24 @@ def localization_point(rel_by_level: dict[str, np.ndarray], size: int = LOCALIZA
     """LERF's localization over levels, by the rule the evaluation scores with
     (:func:`genls_cli.query.map_filters.best_smoothed_level`: LangSplat's 30x30 mean with reflected
     borders, as :func:`genls_cli.evaluation.lerf.localize`): the level whose smoothed relevancy has
-    the highest maximum (the first on ties). For display, the pixels within 1e-6 (relative) of that
-    maximum are its ``ties`` (the smoothed map has plateaus wherever the window covers a whole
-    small region), and one point is reported: among the tied pixels the one with the highest raw
-    relevancy, the first in row-major order. Returns {"level", "point": [x, y] (pixel centre),
+    the highest maximum (ties as :mod:`genls_cli.ties` breaks them, within
+    :func:`~genls_cli.query.map_filters.tie_tolerance`). The pixels tied with that maximum are its
+    ``ties`` (the smoothed map has plateaus wherever the window covers a whole small region), and
+    one point is reported: among the tied pixels those whose raw relevancy is within the same
+    tolerance of the highest, the first in row-major order. Returns {"level", "point": [x, y] (pixel centre),
     "ties", "ties_bbox": [x0, y0, x1, y1], "smoothed_max", "per_level"}."""
     import torch
 
-    from genls_cli.query.map_filters import best_smoothed_level
+    from genls_cli.query.map_filters import best_smoothed_level, tie_tolerance, tied_pixels
+    from genls_cli.ties import first_best
 
     names = list(rel_by_level)
     stack = torch.from_numpy(np.stack([np.asarray(rel_by_level[lv], np.float32) for lv in names]))
     filtered, level, best_val = best_smoothed_level(stack, size)
     best = names[level]
-    tied = (filtered[level] >= best_val - 1e-6 * max(abs(best_val), 1e-12)).numpy()
+    tied = tied_pixels(filtered[level], size)
     raw = np.where(tied, rel_by_level[best], -np.inf)
-    y, x = np.unravel_index(int(np.argmax(raw)), raw.shape)
+    y, x = np.unravel_index(first_best(raw, tie_tolerance(size)), raw.shape)
     ys, xs = np.nonzero(tied)
     maxima = filtered.amax(dim=(-2, -1)).tolist()
     return {
