@@ -143,6 +143,10 @@ def _choose_backend(backend: str, device: torch.device, dtype: torch.dtype):
         if mod is None:
             _warn_once("cuda", "genls: the CUDA kernel is unavailable; using the slower torch backend")
             return "torch", None
+        from genls_cli.ops.first_use import kernel_ok
+
+        if not kernel_ok("cuda", mod, device):  # checked against torch on its first use here (one line if not)
+            return "torch", None
         return "cuda", mod
     # cpu, or auto on CPU tensors
     if device.type != "cpu":
