@@ -101,6 +101,7 @@ class Viewer:
         self.url = f"http://{host if ':' not in host else f'[{host}]'}:{self.server.get_port()}"
         self._wake = threading.Condition()
         self._todo: set[str] = set()
+        self._working = False  # the worker is on an item it has taken off _todo
         self._stop = False
         self._notes: list = []  # "preparing" notifications shown while the cache builds
         self._notes_lock = threading.Lock()
@@ -204,6 +205,7 @@ class Viewer:
                 if self._stop:
                     return
                 todo, self._todo = self._todo, set()
+                self._working = True
             try:
                 if "cache" in todo:
                     self._build_cache()
@@ -220,6 +222,9 @@ class Viewer:
                 self.last_error = f"{type(e).__name__}: {e}"
                 self._say(f"internal error: {self.last_error}")
                 self.log(f"genls view: internal error: {self.last_error}")
+            finally:
+                with self._wake:
+                    self._working = False
 
     def _build_cache(self) -> None:
         self._say(_BUILDING)
@@ -281,8 +286,9 @@ class Viewer:
     # ------------------------------------------------------------------------- lifetime
 
     def idle(self) -> bool:
+        """Nothing queued and nothing being done (a query taken off the queue is not done yet)."""
         with self._wake:
-            return not self._todo
+            return not self._todo and not self._working
 
     def close(self) -> None:
         with self._wake:
