@@ -8,7 +8,8 @@ in the feature. The features are decoded in the coordinates of the decoder's out
 layer is U g for k = H + 1 orthonormal columns U, 257 of 512 dimensions for the default decoder),
 which is exact and spares half of the last layer and of the projection below: 0.24 MMAC a
 latent instead of 0.37 (the default decoder is 0.24 MMAC in all, 0.43 TMAC for 1.8M latents).
-The cache stores, for every latent, the unit feature φ_g (coordinates in U) projected onto an
+The cache stores, for every latent, the unit feature φ_g (coordinates in U, decoded in float64
+by :meth:`~genls_cli.models.numpy_decoder.NumpyDecoder.exact_span_features`) projected onto an
 r-dimensional PCA basis (r = 128, the basis from a sample of decoded features), as float32
 coefficients c, plus the norm of the residual r = φ_g − (μ + Bᵀc), which lies outside the basis.
 (float32, not float16: numpy converts float16 at about 3 ns a value, which was two thirds of a
@@ -17,11 +18,11 @@ warm query of 1.8M latents; the cache is twice as large on disk.)
 A query computes φ̂·t = μ·t_g + c·(B t_g) with t_g = Uᵀt for the Q queries and M negatives:
 N·r·(Q+M) MACs (φ·t = φ_g·t_g: the part of t outside the span never meets a feature). For a
 unit text t, |φ·t − φ̂·t| = |r·t_⊥| ≤ ε(t) = |r|·|t_⊥| with t_⊥ the part of t_g outside the basis
-(float32 rounding of c itself is covered by a slack of 1e-4), so a relevancy margin (φ·q − max
-over negatives) is off by at most 2·max_t ε(t); with a threshold, every latent whose margin lies
-within that bound of the threshold's is decoded again exactly, so **the selection equals exact
-decoding's**; only the reported scores of the other latents are approximate, by at most the
-bound (the benchmark measures the real error).
+(plus the decode's own bound and the float32 rounding of c and of the projections, all derived
+in :meth:`FeatureCache.margins`), so a relevancy margin (φ·q − max over negatives) is off by at
+most twice that; the latents whose interval the threshold's cut or a maximum needs go to
+:func:`genls_cli.query.exactness.finish`, so **the selection equals exact decoding's**; only the
+reported scores of the other latents are approximate, by at most the bound (the benchmark measures the real error).
 
 The cache lives in ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``;
 ``$GENLS_QUERY_CACHE`` overrides the folder), one folder of ``.npy`` arrays (memory-mapped when

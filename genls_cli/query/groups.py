@@ -31,8 +31,10 @@ settled for the threshold θ when logit(θ)/τ lies outside [m_lo, m_hi]; it can
 maximum when m_hi is below the largest m_lo; its reported relevancy is the middle of
 [σ(τ m_lo), σ(τ m_hi)], off by at most half the width. A latent not settled by all three (the
 width bounded by ``tolerance``) is decoded exactly, so selections, counts and maxima equal exact
-decoding's and every other score is within ``tolerance`` (float32 rounding of both sides is
-covered by a slack of 1e-5 on every dot product).
+decoding's and every other score is within ``tolerance``. The linearisation and every interval
+are computed in float64, widened by :func:`slack` (a float64 forward error bound), and the rows
+the intervals do not settle go to :func:`genls_cli.query.exactness.finish` (docs/design.md,
+"Exactness under rounding").
 
 Deciding a group by its centre alone (the careless shortcut) ignores y_0·δ and the remainder;
 tests/test_query_speed.py builds a group that straddles the threshold and checks both.
