@@ -99,23 +99,31 @@ def rounded(decoder, z: np.ndarray, queries: Queries, qi: int, m: np.ndarray, er
     tau = queries.temperature
     out = sigmoid64(queries, m).astype(np.float32)
 
-    def c_of(a, b) -> float:
-        x = (float(a) + float(b)) / 2
-        return math.log(x / (1 - x)) / tau if 0 < x < 1 else (-math.inf if x <= 0 else math.inf)
+    def c_of(a, b):  # the cut of the midpoint of float32 neighbours a < b (float64 arrays)
+        x = (np.asarray(a, np.float64) + np.asarray(b, np.float64)) / 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = np.log(x) / tau - np.log1p(-x) / tau
+        return np.where(x >= 1, np.inf, np.where(x <= 0, -np.inf, c))
+
+    lo_c = c_of(np.nextafter(out, np.float32(-1)), out)
+    hi_c = c_of(out, np.nextafter(out, np.float32(2)))
+    settled = (m - err > lo_c) & (m + err < hi_c)  # the usual case, decided at once
 
     def gt(i, c) -> bool:  # real margin > c
+        if not math.isfinite(c):
+            return c < 0
         if m[i] - err[i] > c:
             return True
         if m[i] + err[i] < c:
             return False
         return exact_above(decoder, z[i], queries, qi, c)
 
-    for i in range(len(out)):
+    for i in np.flatnonzero(~settled):
         v = out[i]
         for _ in range(64):
-            if not gt(i, c_of(np.nextafter(v, np.float32(-1)), v)):
+            if not gt(i, float(c_of(np.nextafter(v, np.float32(-1)), v))):
                 v = np.nextafter(v, np.float32(-1))
-            elif gt(i, c_of(v, np.nextafter(v, np.float32(2)))):
+            elif gt(i, float(c_of(v, np.nextafter(v, np.float32(2))))):
                 v = np.nextafter(v, np.float32(2))
             else:
                 break
