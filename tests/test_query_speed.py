@@ -474,3 +474,17 @@ def test_a_cache_folder_left_by_a_killed_process_is_removed_by_the_next_one(tmp_
         folder.commit({"ok": True})
     assert not stale.exists() and live.exists()
     assert (tmp_path / "entry" / "a.npy").is_file() and (tmp_path / "entry" / "manifest.json").is_file()
+
+
+@pytest.mark.numeric
+def test_the_maximum_rounding_rule_is_monotone_and_within_a_float32_step():
+    from genls_cli.query.exactness import rounded, sigmoid64
+
+    dec, q = tiny_decoder(1), queries(4)
+    m = np.sort(np.concatenate([np.linspace(-6, 6, 401), [-40.0, 40.0, 0.0]]))
+    z = np.zeros((len(m), 8), np.float32)  # never read: every interval is decided by its ends
+    r = rounded(dec, z, q, 0, m, np.full(len(m), 1e-13))
+    exact = sigmoid64(q, m)
+    assert (np.diff(r.astype(np.float64)) >= 0).all()
+    assert (np.abs(r - exact) <= np.spacing(r.astype(np.float32)).astype(np.float64)).all()
+    assert r[-1] == 1.0 and 0 <= r[0] < 1e-30 and r[m == 0.0][0] == 0.5

@@ -88,7 +88,12 @@ def directed(rel: np.ndarray, chosen: np.ndarray, threshold: float) -> np.ndarra
 
 
 def sigmoid64(queries: Queries, m: np.ndarray) -> np.ndarray:
-    return 0.5 * np.tanh(0.5 * queries.temperature * np.asarray(m, np.float64)) + 0.5
+    """Relevancy σ(τ m) in float64, accurate to a few ulps for every margin (no cancellation
+    below 0.5: exp(x)/(1 + exp(x)) there)."""
+    x = queries.temperature * np.asarray(m, np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        e = np.exp(-np.abs(x))
+        return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
 
 
 def rounded(decoder, z: np.ndarray, queries: Queries, qi: int, m: np.ndarray, err: np.ndarray) -> np.ndarray:
