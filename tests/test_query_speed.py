@@ -55,7 +55,7 @@ def real_margins(dec, z, q, qi):
     integers (an independent evaluation of the real-arithmetic decoder)."""
     from decimal import Decimal, localcontext
 
-    from genls_cli.query.groups import negative_mask
+    from genls_cli.query.relevancy import negative_mask
 
     mask = negative_mask(q)[qi]
     out = []

@@ -28,7 +28,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from genls_cli.query.relevancy import Queries
+from genls_cli.query.relevancy import Queries, negative_mask
 
 ULP = 2.0**-23  # the largest float32 spacing in (0, 1]: how far a reported score is from its real value
 
@@ -52,8 +52,6 @@ def exact_above(decoder, z_row: np.ndarray, queries: Queries, qi: int, c: float)
     """Whether the real margin of query ``qi`` at one latent exceeds c, in exact arithmetic:
     φ·t = N_t / (√S·2^e) with integers N_t, S, so m > c ⇔ A > c·2^e·√S with A = N_q − max_n N_n,
     decided by comparing squares with the signs."""
-    from genls_cli.query.groups import negative_mask
-
     N, S, e = decoder.exact_ints(z_row, queries.texts_matrix())
     mask = negative_mask(queries)[qi]
     A = N[qi] - max(n for n, on in zip(N, mask) if on)

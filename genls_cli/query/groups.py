@@ -46,7 +46,7 @@ import numpy as np
 
 from genls_cli.models.numpy_decoder import NumpyDecoder, unit
 from genls_cli.query.exactness import decode, finish, sigmoid64
-from genls_cli.query.relevancy import Queries
+from genls_cli.query.relevancy import Queries, negative_mask
 
 GRID = 1e-3  # cell size of the grouping grid on the unit latent sphere
 MAX_RADIUS = 4e-3  # a group wider than this is decoded member by member
@@ -184,22 +184,6 @@ def slack(layers, texts: np.ndarray) -> float:
         n += W.shape[1] + 2
     tmax = float(np.linalg.norm(np.asarray(texts, np.float64), axis=1).max(initial=1.0))
     return 8 * gamma(2 * n + layers[0][0].shape[1] + 8) * (size + 1) ** 2 * max(tmax, 1.0)
-
-
-def negative_mask(queries: Queries) -> np.ndarray:
-    """(Q, Q+M) bool: which texts (the queries, then the negatives) are query i's negatives, the
-    set :meth:`Queries.margins_from_dots` takes its max over."""
-    Q, M = queries.num, queries.negatives.shape[0]
-    mask = np.zeros((Q, Q + M), bool)
-    mask[:, Q:] = True
-    if queries.compete:
-        first_of = {t: i for i, t in reversed(list(enumerate(queries.texts)))}
-        heads = set(first_of.values())
-        for i, t in enumerate(queries.texts):
-            for j in heads:
-                if j != first_of[t]:
-                    mask[i, j] = True
-    return mask
 
 
 def margin_interval(
