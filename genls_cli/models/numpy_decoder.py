@@ -101,6 +101,11 @@ class NumpyDecoder:
         return out, norm_error(self.rounding64, gn, 1.0)
 
     @cached_property
+    def spectral_norms(self) -> list[float]:
+        """‖W_l‖₂ of every layer (float64 SVD, rounded up): what the grouped bound needs."""
+        return [_spec(W) for W, _ in self._layers64]
+
+    @cached_property
     def _layers64(self) -> list[tuple[np.ndarray, np.ndarray]]:
         return [(W.astype(np.float64), b.astype(np.float64)) for W, b in self.layers]
 
@@ -195,8 +200,23 @@ def gamma(n: int, u: float = U64) -> float:
 
 
 def _spec(x: np.ndarray) -> float:
-    """Spectral norm, rounded up past the SVD's own float64 rounding (relative 1e-12)."""
-    return float(np.linalg.norm(x, 2)) * (1 + 1e-12) if x.size else 0.0
+    """Spectral norm, √λ_max of the smaller Gram matrix (an SVD of the same matrix took 0.5 s in a
+    query process whose BLAS threads wait on busy cores), rounded up past float64's rounding of
+    the Gram matrix and the eigenvalue (relative 1e-12, plus 1e-300)."""
+    if not x.size:
+        return 0.0
+    x = np.asarray(x, np.float64)
+    g = x.T @ x if x.shape[1] <= x.shape[0] else x @ x.T
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(g)[-1]), 0.0))) * (1 + 1e-12) + 1e-300
+
+
+def _spec_bound(x: np.ndarray) -> float:
+    """A cheap upper bound on the spectral norm of x and of |x|: √(‖x‖₁‖x‖∞) (no SVD; for the
+    float64 error terms, where a looser bound costs nothing)."""
+    if not x.size:
+        return 0.0
+    a = np.abs(x)
+    return float(np.sqrt(a.sum(0).max() * a.sum(1).max())) * (1 + 1e-12)
 
 
 def forward_constants(layers, u: float, span) -> dict:
@@ -212,16 +232,16 @@ def forward_constants(layers, u: float, span) -> dict:
     e, hb = 0.0, 1.0 + k * u
     for W, b in layers[:-1]:
         g = gamma(W.shape[1] + 1, u)
-        sa, nb = _spec(np.abs(W)), float(np.linalg.norm(b))
-        e = _spec(W) * e + g * (sa * hb + nb)
+        sa, nb = _spec_bound(W), float(np.linalg.norm(b))
+        e = sa * e + g * (sa * hb + nb)
         hb = (sa * hb + nb) * (1 + g)
     WL, bL = layers[-1]
     hh = float(np.hypot(hb, 1.0)) * (1 + u)
     U, A = span
-    sv = np.linalg.svd(U, compute_uv=False)
-    smin, smax = float(sv.min()) * (1 - 1e-12), float(sv.max()) * (1 + 1e-12)
+    ev = np.linalg.eigvalsh(U.T @ U)  # σ(U)² (U is D x k, D ≥ k)
+    smin, smax = float(np.sqrt(max(ev[0], 0.0))) * (1 - 1e-12), float(np.sqrt(ev[-1])) * (1 + 1e-12)
     delta = _spec(U @ A.T - np.concatenate([WL, bL[:, None]], 1))
-    E = smax * gamma(A.shape[0] + 1, u) * _spec(np.abs(A)) * hh + delta * hh + _spec(WL) * e
+    E = smax * gamma(A.shape[0] + 1, u) * _spec_bound(A) * hh + delta * hh + _spec_bound(WL) * e
     omega = max(abs(smax - 1.0), abs(1.0 - smin))
     return {"u": u, "E": E, "omega": omega, "smin": smin, "smax": smax, "k": U.shape[1], "D": U.shape[0]}
 

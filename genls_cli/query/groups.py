@@ -92,7 +92,9 @@ def group_latents(
     return remap[inv], centres[keep].astype(np.float32), radii32
 
 
-def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray) -> dict[str, np.ndarray]:
+def linearise(
+    layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray, spec: list[float] | None = None
+) -> dict[str, np.ndarray]:
     """Per group: t·f(v) ("base", (K, T)), the pulled-back texts y_0 ("grad", (K, k, T)), the
     remainder bounds E_t ("err", (K, T)) and E_f ("norm_err", (K,)), |f(v)|² ("sq", (K,)),
     Jᵀ W_Lᵀ f(v) ("lin", (K, k)) and a bound λ on |W_L J δ|²/|δ|² ("quad", (K,)), so that
@@ -103,7 +105,8 @@ def linearise(layers, centres: np.ndarray, radii: np.ndarray, texts: np.ndarray)
     layers = [(W.astype(np.float64), b.astype(np.float64)) for W, b in layers]
     texts = np.asarray(texts, np.float64)
     WL, bL = layers[-1]
-    spec = [float(np.linalg.norm(W, 2)) * (1 + 1e-12) for W, _ in layers]
+    if spec is None:  # ‖W_l‖₂ (NumpyDecoder.spectral_norms keeps them)
+        spec = [float(np.linalg.norm(W, 2)) * (1 + 1e-12) for W, _ in layers]
     fwd = _centre_error(layers)
     out = {
         "base": np.empty((K, T)),
@@ -158,13 +161,13 @@ def _centre_error(layers) -> list[float]:
     """Per hidden layer, a bound on the float64 error of a pre-activation at a centre (unit
     input): :func:`~genls_cli.models.numpy_decoder.forward_constants`' norm-wise e_l before the
     ReLU (γ_{K+1} of the layer's |W| times the computed input's norm, plus the carried error)."""
-    from genls_cli.models.numpy_decoder import U64, _spec, gamma
+    from genls_cli.models.numpy_decoder import U64, _spec_bound, gamma
 
     out, e, hb = [], 0.0, 1.0 + 4 * U64
     for W, b in layers[:-1]:
         g = gamma(W.shape[1] + 1)
-        sa, nb = _spec(np.abs(W)), float(np.linalg.norm(b))
-        e = _spec(W) * e + g * (sa * hb + nb)
+        sa, nb = _spec_bound(W), float(np.linalg.norm(b))
+        e = sa * e + g * (sa * hb + nb)
         hb = (sa * hb + nb) * (1 + g)
         out.append(e)
     return out
@@ -175,12 +178,11 @@ def slack(layers, texts: np.ndarray) -> float:
     (t·f(v), |f(v)|², the pulled-back texts) are each within γ_n·Π‖|W_l|‖·(1 + |b|'s) of their
     real values, n the operations along the longest path, and the per-latent sums add γ_{k+2}
     of the same size (docs/design.md, "Exactness under rounding")."""
-    from genls_cli.models.numpy_decoder import _spec, gamma
+    from genls_cli.models.numpy_decoder import _spec_bound, gamma
 
     size, n = 1.0, 0
     for W, b in layers:
-        W64 = W.astype(np.float64)
-        size = size * _spec(np.abs(W64)) + float(np.linalg.norm(b.astype(np.float64)))
+        size = size * _spec_bound(W.astype(np.float64)) + float(np.linalg.norm(b.astype(np.float64)))
         n += W.shape[1] + 2
     tmax = float(np.linalg.norm(np.asarray(texts, np.float64), axis=1).max(initial=1.0))
     return 8 * gamma(2 * n + layers[0][0].shape[1] + 8) * (size + 1) ** 2 * max(tmax, 1.0)
@@ -236,7 +238,7 @@ def grouped_scores(
     lo_m = np.full((n, Q), -np.inf)
     hi_m = np.full((n, Q), np.inf)
     if len(centres):
-        g = linearise(decoder.layers, centres, radii, q.texts_matrix())
+        g = linearise(decoder.layers, centres, radii, q.texts_matrix(), decoder.spectral_norms)
         mask = negative_mask(q)
         sl = 0.0 if careless else slack(decoder.layers, q.texts_matrix())
         inside = np.flatnonzero(assign >= 0)
