@@ -31,3 +31,11 @@ def help_of(cls: type, name: str) -> str:
 def default_of(cls: type, name: str) -> Any:
     f = setting_field(cls, name)
     return f.default_factory() if f.default is MISSING else f.default
+
+
+def from_flags(cls: type, flags: dict[str, Any], **given: Any) -> Any:
+    """``cls`` built from a command's flags: every entry of ``flags`` (the command's parameters,
+    ``locals()``) named like one of the dataclass's fields, then ``given`` (flags converted or
+    renamed on the way) over them."""
+    names = {f.name for f in fields(cls) if f.init}
+    return cls(**{**{k: v for k, v in flags.items() if k in names}, **given})

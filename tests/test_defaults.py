@@ -101,3 +101,13 @@ def test_library_clip_defaults_are_the_clip_module_constants():
     sig = inspect.signature(open_session)
     assert sig.parameters["clip_model"].default == DEFAULT_CLIP_MODEL
     assert sig.parameters["clip_pretrained"].default == DEFAULT_CLIP_PRETRAINED
+
+
+def test_from_flags_takes_the_flags_named_like_fields_and_the_given_over_them():
+    from genls_cli.fitting.rgb_config import RGBConfig
+    from genls_cli.settings import from_flags
+
+    flags = {"iterations": 7, "seed": 3, "background": "1,1,1", "output": "x.ply", "json_out": True}
+    cfg = from_flags(RGBConfig, flags, background=(1.0, 1.0, 1.0))
+    assert (cfg.iterations, cfg.seed, cfg.background) == (7, 3, (1.0, 1.0, 1.0))
+    assert cfg.sh_degree == RGBConfig.sh_degree  # not a flag here: the field's default

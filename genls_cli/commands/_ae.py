@@ -79,6 +79,15 @@ def quiet_on_other_ranks() -> Iterator[None]:
         raise
 
 
+def print_split(train, val) -> None:
+    """The training and held-out scenes, one line each, on rank 0."""
+    from genls_cli.ae.data import describe_split
+
+    if rank() == 0:
+        for line in describe_split(train, val):
+            console().print(line, markup=False, highlight=False)
+
+
 def check_ae_outputs(files: list[Path], dirs: list[Path], scenes) -> None:
     """The outputs of a training command must not be, or lie in, the feature folders it reads."""
     from genls_cli.output_guard import check_outputs

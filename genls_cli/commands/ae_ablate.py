@@ -27,8 +27,8 @@ from genls_cli.commands._ae import (
     TrainProgress,
     ValOpt,
     check_ae_outputs,
+    print_split,
     quiet_on_other_ranks,
-    rank,
     world_size,
 )
 from genls_cli.commands._common import DeviceOpt, JsonOpt, QuietOpt, SeedOpt, console, emit_json
@@ -79,24 +79,17 @@ def ae_ablate(
       genls ae-ablate train/*/ --dims 1,2,4,8,16,32,64 --val-scenes 'val/*' -o ablation/
     """
     from genls_cli.ae.config import parse_dims
-    from genls_cli.ae.data import describe_split, split_scenes
+    from genls_cli.ae.data import split_scenes
     from genls_cli.errors import GenlsError
+    from genls_cli.settings import from_flags
 
     with quiet_on_other_ranks():
         ks = parse_dims(dims)
-        cfg = TrainConfig(
+        cfg = from_flags(
+            TrainConfig,
+            locals(),
             encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
             decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")),
-            norm=norm,
-            loss=loss,
-            cos_weight=cos_weight,
-            epochs=epochs,
-            batch_size=batch_size,
-            lr=lr,
-            patience=patience,
-            seed=seed,
-            buffer_rows=buffer_rows,
-            feature_dim=feature_dim,
         )
         for k in ks:
             TrainConfig(**{**cfg.__dict__, "latent_dim": k}).check(world_size())
@@ -105,17 +98,8 @@ def ae_ablate(
         if output.exists() and not output.is_dir():
             raise GenlsError(f"{output}: exists and is not a directory")
         train, val = split_scenes(feature_dirs, val_scenes, feature_dim, allow_shared_parent)
-        if rank() == 0:
-            for line in describe_split(train, val):
-                console().print(line, markup=False, highlight=False)
-        check_ae_outputs(
-            [output / f"ae_k{k}.safetensors" for k in ks]
-            + [output / f"ae_k{k}.safetensors.resume" for k in ks]
-            + [output / f"pca_k{k}.safetensors" for k in ks]
-            + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")],
-            [output],
-            [*train, *val],
-        )
+        print_split(train, val)
+        check_ae_outputs(_outputs(output, ks), [output], [*train, *val])
         from genls_cli.ae.ablate import run_ablation
         from genls_cli.ae.distributed import init_distributed
 
@@ -129,6 +113,16 @@ def ae_ablate(
                     emit_json(doc)
         finally:
             dist.close()
+
+
+def _outputs(output: Path, ks: list[int]) -> list[Path]:
+    """Every file an ablation over ``ks`` writes into ``output``."""
+    return (
+        [output / f"ae_k{k}.safetensors" for k in ks]
+        + [output / f"ae_k{k}.safetensors.resume" for k in ks]
+        + [output / f"pca_k{k}.safetensors" for k in ks]
+        + [output / f"ablation.{ext}" for ext in ("csv", "json", "png")]
+    )
 
 
 def _table(doc) -> None:

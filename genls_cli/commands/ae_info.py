@@ -59,15 +59,8 @@ def ae_eval(
             model, meta = load_autoencoder(checkpoint, dist.device)
             scenes = scan_scenes(feature_dirs, model.in_dim, "evaluation")
             loss = meta.get("loss", {})
-            res = evaluate_scenes(
-                model,
-                scenes,
-                loss.get("reconstruction", "l1"),
-                float(loss.get("cos_weight", 0.0)),
-                batch_size,
-                dist,
-                model.in_dim,
-            )
+            rec, cos_weight = loss.get("reconstruction", "l1"), float(loss.get("cos_weight", 0.0))
+            res = evaluate_scenes(model, scenes, rec, cos_weight, batch_size, dist, model.in_dim)
             if dist.is_main:
                 fid = scenes_fidelity(model, scenes, read_feature_stats(checkpoint))
                 _eval_table(checkpoint, model.latent_dim, res, fid)

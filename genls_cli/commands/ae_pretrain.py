@@ -28,8 +28,8 @@ from genls_cli.commands._ae import (
     ValOpt,
     check_ae_outputs,
     fmt,
+    print_split,
     quiet_on_other_ranks,
-    rank,
     world_size,
 )
 from genls_cli.commands._common import DeviceOpt, JsonOpt, QuietOpt, SeedOpt, console, emit_json, setting_option
@@ -82,31 +82,20 @@ def ae_pretrain(
       torchrun --nproc_per_node 4 -m genls_cli ae-pretrain train/*/ -o ae.safetensors
     """
     from genls_cli.ae.config import parse_dims
-    from genls_cli.ae.data import describe_split, split_scenes
+    from genls_cli.ae.data import split_scenes
+    from genls_cli.settings import from_flags
 
     with quiet_on_other_ranks():
-        cfg = TrainConfig(
-            latent_dim=latent_dim,
+        cfg = from_flags(
+            TrainConfig,
+            locals(),
             encoder_dims=tuple(parse_dims(encoder_dims, "--encoder-dims")),
             decoder_dims=tuple(parse_dims(decoder_dims, "--decoder-dims")),
-            norm=norm,
-            loss=loss,
-            cos_weight=cos_weight,
-            epochs=epochs,
-            batch_size=batch_size,
-            lr=lr,
-            patience=patience,
-            seed=seed,
-            buffer_rows=buffer_rows,
-            feature_dim=feature_dim,
-            method=method,
             init=None if init is None else str(init),
         )
         cfg.check(world_size())
         train, val = split_scenes(feature_dirs, val_scenes or [], feature_dim, allow_shared_parent)
-        if rank() == 0:
-            for line in describe_split(train, val):
-                console().print(line, markup=False, highlight=False)
+        print_split(train, val)
         from genls_cli.ae.distributed import init_distributed
         from genls_cli.ae.pretrain import pretrain
         from genls_cli.ae.train import resume_path
@@ -115,14 +104,8 @@ def ae_pretrain(
 
         dist = init_distributed(device)
         try:
-            if resume and dist.is_main and not resume_path(output).exists():
-                console().print(f"no {resume_path(output)}: nothing to resume, starting from scratch", markup=False)
-            if not val and dist.is_main and method != "pca":
-                console().print(
-                    "warning: no --val-scenes: no held-out metrics and no early stopping; "
-                    "the checkpoint is rewritten after every epoch",
-                    markup=False,
-                )
+            if dist.is_main:
+                _notices(resume and not resume_path(output).exists(), resume_path(output), not val and method != "pca")
             with TrainProgress(dist.is_main) as bar:
                 res = pretrain(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
             if dist.is_main:
@@ -137,6 +120,18 @@ def ae_pretrain(
                     )
         finally:
             dist.close()
+
+
+def _notices(nothing_to_resume: bool, resume_file: Path, unvalidated: bool) -> None:
+    """What rank 0 says before training: a --resume without a resume file, a run without held-out scenes."""
+    if nothing_to_resume:
+        console().print(f"no {resume_file}: nothing to resume, starting from scratch", markup=False)
+    if unvalidated:
+        console().print(
+            "warning: no --val-scenes: no held-out metrics and no early stopping; "
+            "the checkpoint is rewritten after every epoch",
+            markup=False,
+        )
 
 
 def _report(res) -> None:

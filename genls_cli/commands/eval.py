@@ -190,6 +190,7 @@ def evaluate(
     from genls_cli.evaluation.report import skipped_lines, summary_table, write_csv
     from genls_cli.evaluation.run import EvalSettings, run_eval
     from genls_cli.evaluation.run import Protocol as Constants
+    from genls_cli.settings import from_flags
 
     constants = Constants(
         mean_filter=mean_filter,
@@ -200,27 +201,8 @@ def evaluate(
         min_area=min_area,
         max_area=max_area,
     )
-    settings = EvalSettings(
-        ply=scene_ply,
-        scene=scene,
-        ae=ae,
-        protocol=benchmark.value,
-        labels=labels,
-        levels=levels,
-        resolution=resolution,
-        name=name,
-        skip_missing=skip_missing,
-        force=force,
-        compete=compete,
-        maps=maps,
-        clip_model=clip_model,
-        clip_pretrained=clip_pretrained,
-        constants=constants,
-        csv=csv_path,
-        save_vis=save_vis,
-        batch_size=batch_size,
-        backend=backend,
-        device=device,
+    settings = from_flags(
+        EvalSettings, locals(), ply=scene_ply, protocol=benchmark.value, constants=constants, csv=csv_path
     )
     with progress(transient=True) as bar:
         task = bar.add_task(f"eval {benchmark.value}", total=None, status="loading")

@@ -114,18 +114,9 @@ def fit_lang(
     require_dir(scene_dir, "scene directory")
     lv = parse_levels(levels or "s,m,l")
     from genls_cli.fitting.lang import LangConfig
+    from genls_cli.settings import from_flags
 
-    cfg = LangConfig(
-        method=method.value,
-        iterations=iterations,
-        levels=lv,
-        lr=lr,
-        cos_weight=cos_weight,
-        min_coverage=min_coverage,
-        prune_unseen=prune_unseen,
-        seed=seed,
-        backend=backend,
-    )
+    cfg = from_flags(LangConfig, locals(), method=method.value, levels=lv)
     cfg.check()
     from genls_cli.output_guard import check_outputs
 
@@ -139,13 +130,6 @@ def fit_lang(
     dev = resolve_device(device)
     torch.manual_seed(seed)
     with progress() as bar:
-        tasks: dict[str, int] = {}
-
-        def on_progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total, status="")
-            bar.update(tasks[stage], completed=done)
-
         doc = fit_lang_files(
             scene_dir,
             scene_ply,
@@ -155,8 +139,20 @@ def fit_lang(
             eval=eval,
             resolution=resolution,
             device=dev,
-            progress=on_progress,
+            progress=_stage_bars(bar),
             log=log,
         )
     if json_out:
         emit_json(doc)
+
+
+def _stage_bars(bar):
+    """The progress callback of fit_lang_files: one bar per stage, added when the stage starts."""
+    tasks: dict[str, int] = {}
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(stage, total=total, status="")
+        bar.update(tasks[stage], completed=done)
+
+    return on_progress

@@ -154,35 +154,11 @@ def fit_rgb(
 
     from genls_cli.device import resolve_device
     from genls_cli.fitting.rgb_run import RGBRun, run_fit_rgb
+    from genls_cli.settings import from_flags
 
-    cfg = RGBConfig(
-        iterations=iterations,
-        sh_degree=sh_degree,
-        lambda_dssim=lambda_dssim,
-        densify_from=densify_from,
-        densify_until=densify_until,
-        densify_interval=densify_interval,
-        opacity_reset_interval=opacity_reset_interval,
-        densify=DensifyConfig(grad_threshold=densify_grad_threshold),
-        random_background=random_background,
-        background=bg,
-        seed=seed,
-        backend=backend,
-        start=start.value,
-    )
-    run = RGBRun(
-        root,
-        out,
-        ckpt,
-        cfg,
-        resolution=resolution,
-        eval=eval,
-        test_every=test_every,
-        save_every=save_every,
-        resume=resume,
-        save_renders=save_renders,
-        device=resolve_device(device),
-    )
+    densify = DensifyConfig(grad_threshold=densify_grad_threshold)
+    cfg = from_flags(RGBConfig, locals(), densify=densify, background=bg, start=start.value)
+    run = from_flags(RGBRun, locals(), root=root, output=out, checkpoint=ckpt, device=resolve_device(device))
     with _IterationBar() as bar:
         result = run_fit_rgb(run, bar, log)
     if json_out:

@@ -159,38 +159,11 @@ def preprocess(
     pipeline with tiny random-weight models, no downloads.
     """
     from genls_cli.preprocess.batch import raise_if_failed, run_preprocess, summary_line
+    from genls_cli.settings import from_flags
 
-    gen = GeneratorSettings(
-        points_per_side,
-        points_per_batch,
-        pred_iou_thresh,
-        stability_score_thresh,
-        stability_score_offset,
-        box_nms_thresh,
-        crop_n_layers,
-        crop_nms_thresh,
-        crop_overlap_ratio,
-        crop_n_points_downscale_factor,
-        min_mask_region_area,
-    )
-    settings = PreprocessSettings(
-        scene=scene_dir,
-        sam_checkpoint=sam_checkpoint,
-        sam_model=sam_model,
-        clip_model=clip_model,
-        clip_pretrained=clip_pretrained,
-        clip_precision=clip_precision,
-        clip_batch_size=clip_batch_size,
-        generator=gen,
-        filter=FilterSettings(nms_iou_thr, nms_score_thr, nms_inner_thr),
-        resolution=resolution,
-        images=images,
-        shard=shard,
-        overwrite=overwrite,
-        from_langsplat=from_langsplat,
-        to_langsplat=to_langsplat,
-        device=device,
-    )
+    gen = from_flags(GeneratorSettings, locals())  # every field is a flag of the same name
+    mask_filter = FilterSettings(nms_iou_thr, nms_score_thr, nms_inner_thr)
+    settings = from_flags(PreprocessSettings, locals(), scene=scene_dir, generator=gen, filter=mask_filter)
     with progress() as bar:
         task = []  # the bar shows only once an image is computed
 

@@ -122,17 +122,30 @@ def view(
         force,
         warn=lambda m: log(f"warning: {m}"),
     )
-    sc = None
-    if scene is not None:
-        from genls_cli.scenes import load_scene
-
-        sc = load_scene(scene)
-        if view_name is not None:
-            sc.camera(view_name)  # an unknown name is an error now, not in the server
+    sc = _cameras(scene, view_name)
     log(
         f"{scene_ply}: {session.cloud.num:,} Gaussians, {session.splats.num:,} sent to the browser"
         + ("" if session.can_query else " (RGB only: no --ae)" if session.cloud.lang else " (RGB only)")
     )
+    announce = _announcer(session, scene_ply, json_out)
+    serve(session, host, port, sc, view_name, threshold, output, open_browser, on_url=announce, log=log)
+
+
+def _cameras(scene: Path | None, view_name: str | None):
+    """The scene whose cameras the viewer offers (None without --scene); an unknown --view is an
+    error now, not in the server."""
+    if scene is None:
+        return None
+    from genls_cli.scenes import load_scene
+
+    sc = load_scene(scene)
+    if view_name is not None:
+        sc.camera(view_name)
+    return sc
+
+
+def _announcer(session, scene_ply: Path, json_out: bool):
+    """What the server calls with its URL once it listens: the URL (or --json's document) on stdout."""
 
     def announce(url: str) -> None:
         if json_out:
@@ -149,4 +162,4 @@ def view(
             print(url, flush=True)  # the result, on stdout; what to do with it, on stderr
         log(f"genls view: serving on {url} (Ctrl-C to stop)")
 
-    serve(session, host, port, sc, view_name, threshold, output, open_browser, on_url=announce, log=log)
+    return announce
