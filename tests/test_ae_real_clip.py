@@ -73,7 +73,7 @@ def roundtrip(model, x):
 
 
 def test_autoencoders_trained_on_lvis_keep_the_coco_labels_of_heldout_names(world):
-    from genls_cli.ae.pca import pca_autoencoder
+    from genls_cli.ae.linear import pca_autoencoder
     from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder
     from genls_cli.models.feature_stats import Moments
 

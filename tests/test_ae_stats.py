@@ -13,7 +13,7 @@ from conftest import run_genls
 
 from genls_cli.ae.config import TrainConfig
 from genls_cli.ae.data import scan_scenes
-from genls_cli.ae.pca import fit_pca
+from genls_cli.ae.linear import fit_pca
 from genls_cli.ae.synthetic import write_feature_scene
 from genls_cli.errors import GenlsError
 from genls_cli.models.ae_file import read_feature_stats

@@ -570,7 +570,7 @@ def test_fit_lang_records_a_low_fidelity_and_the_field_says_so_once(lang_world, 
     """An autoencoder fitted on features unlike the scene's (a PCA of another cone of the space):
     fit-lang warns in one line and records it; query, and every command that opens the field
     (open_language_field), says so once."""
-    from genls_cli.ae.pca import pca_autoencoder
+    from genls_cli.ae.linear import pca_autoencoder
     from genls_cli.models.autoencoder import save_autoencoder
     from genls_cli.models.feature_stats import FeatureStats, Moments
     from genls_cli.query.field import open_language_field

@@ -1,6 +1,6 @@
 """Latent-dimension ablation (``genls ae-ablate``): one autoencoder per k, held-out MSE/cosine vs k.
 
-Beside every MLP the closed-form PCA autoencoder of the same k (:mod:`genls_cli.ae.pca`, from the
+Beside every MLP the closed-form PCA autoencoder of the same k (:mod:`genls_cli.ae.linear`, from the
 training moments computed once) is measured the same way: the linear baseline the MLP has to
 beat. Both also get the label-free neighbours kept of :mod:`genls_cli.ae.fidelity` on a sample of
 the held-out features.
@@ -84,7 +84,7 @@ def run_ablation(
     if len(set(dims)) != len(dims):
         raise GenlsError(f"--dims {','.join(map(str, dims))}: a latent dim is listed twice")
     from genls_cli.ae.distributed import Dist
-    from genls_cli.ae.pca import fit_pca, scene_moments
+    from genls_cli.ae.linear import fit_pca, scene_moments
     from genls_cli.ae.train import train_autoencoder
 
     dist = dist or Dist()

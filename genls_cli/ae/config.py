@@ -48,7 +48,7 @@ class TrainConfig:
     )
     feature_dim: int = setting(512, "Expected feature width (512 for CLIP ViT-B/16).")
     eval_batch: int = 65536
-    # or "pca": the closed-form linear autoencoder (genls_cli.ae.pca)
+    # or "pca": the closed-form linear autoencoder (genls_cli.ae.linear)
     method: str = setting(
         "mlp",
         "mlp: train the MLP autoencoder; pca: write the closed-form linear one (the principal subspace "

@@ -1,5 +1,5 @@
 """``genls ae-pretrain``'s one library entry: the MLP autoencoder trained (genls_cli/ae/train.py)
-or the closed-form PCA one written (genls_cli/ae/pca.py), whichever ``cfg.method`` names. It
+or the closed-form PCA one written (genls_cli/ae/linear.py), whichever ``cfg.method`` names. It
 lives apart from both so that neither imports the other's caller (pca.py builds on train.py)."""
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ def pretrain(
     on_event: Event | None = None,
 ) -> TrainResult:
     """``genls ae-pretrain``: the MLP trained (:func:`genls_cli.ae.train.train_autoencoder`) or, for
-    ``cfg.method == "pca"``, the closed-form linear autoencoder (:func:`genls_cli.ae.pca.fit_pca`)."""
+    ``cfg.method == "pca"``, the closed-form linear autoencoder (:func:`genls_cli.ae.linear.fit_pca`)."""
     if cfg.method == "pca":
-        from genls_cli.ae.pca import fit_pca
+        from genls_cli.ae.linear import fit_pca
 
         cfg.check((dist or Dist()).world)
         return fit_pca(train_scenes, val_scenes, cfg, output, dist, on_event)

@@ -101,7 +101,7 @@ def fmt(m: dict | None, key: str, spec: str) -> str:
     return "-" if not m else format(m[key], spec)
 
 
-NOTES = {  # one stderr line per event of genls_cli.ae.train and genls_cli.ae.pca
+NOTES = {  # one stderr line per event of genls_cli.ae.train and genls_cli.ae.linear
     "batch_shrunk": "batch {requested} is more than the training features allow; "
     "using {batch} ({steps} steps per epoch)",
     "pca": "principal subspace of {features} features in {seconds:.2f} s ({explained:.1%} of their energy)",
