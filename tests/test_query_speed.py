@@ -55,9 +55,7 @@ def real_margins(dec, z, q, qi):
     integers (an independent evaluation of the real-arithmetic decoder)."""
     from decimal import Decimal, localcontext
 
-    from genls_cli.query.relevancy import negative_mask
-
-    mask = negative_mask(q)[qi]
+    mask = q.negative_mask()[qi]
     out = []
     with localcontext() as ctx:
         ctx.prec = 60

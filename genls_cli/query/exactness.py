@@ -28,7 +28,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from genls_cli.query.relevancy import Queries, negative_mask
+from genls_cli.query.relevancy import Queries
 
 ULP = 2.0**-23  # the largest float32 spacing in (0, 1]: how far a reported score is from its real value
 
@@ -53,7 +53,7 @@ def exact_above(decoder, z_row: np.ndarray, queries: Queries, qi: int, c: float)
     φ·t = N_t / (√S·2^e) with integers N_t, S, so m > c ⇔ A > c·2^e·√S with A = N_q − max_n N_n,
     decided by comparing squares with the signs."""
     N, S, e = decoder.exact_ints(z_row, queries.texts_matrix())
-    mask = negative_mask(queries)[qi]
+    mask = queries.negative_mask()[qi]
     A = N[qi] - max(n for n, on in zip(N, mask) if on)
     fc = Fraction(c) * 2**e
     L, R = A * fc.denominator, fc.numerator  # m > c ⇔ L > R·√S

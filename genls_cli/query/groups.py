@@ -46,7 +46,7 @@ import numpy as np
 
 from genls_cli.models.numpy_decoder import NumpyDecoder, unit
 from genls_cli.query.exactness import decode, finish, sigmoid64
-from genls_cli.query.relevancy import Queries, negative_mask
+from genls_cli.query.relevancy import Queries
 
 GRID = 1e-3  # cell size of the grouping grid on the unit latent sphere
 MAX_RADIUS = 4e-3  # a group wider than this is decoded member by member
@@ -239,7 +239,7 @@ def grouped_scores(
     hi_m = np.full((n, Q), np.inf)
     if len(centres):
         g = linearise(decoder.layers, centres, radii, q.texts_matrix(), decoder.spectral_norms)
-        mask = negative_mask(q)
+        mask = q.negative_mask()
         sl = 0.0 if careless else slack(decoder.layers, q.texts_matrix())
         inside = np.flatnonzero(assign >= 0)
         for s in range(0, len(inside), ROWS):

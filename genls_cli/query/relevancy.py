@@ -135,6 +135,21 @@ class Queries:
     def scores_from_dots(self, pos: np.ndarray, neg: np.ndarray) -> np.ndarray:
         return self.relevancy(self.margins_from_dots(pos, neg))
 
+    def negative_mask(self) -> np.ndarray:
+        """(Q, Q+M) bool: which texts (the queries, then the negatives) are query i's negatives, the
+        set :meth:`Queries.margins_from_dots` takes its max over."""
+        Q, M = self.num, self.negatives.shape[0]
+        mask = np.zeros((Q, Q + M), bool)
+        mask[:, Q:] = True
+        if self.compete:
+            first_of = {t: i for i, t in reversed(list(enumerate(self.texts)))}
+            heads = set(first_of.values())
+            for i, t in enumerate(self.texts):
+                for j in heads:
+                    if j != first_of[t]:
+                        mask[i, j] = True
+        return mask
+
     def texts_matrix(self) -> np.ndarray:
         """(Q + M, D): the queries, then the negatives."""
         return np.concatenate([self.positives, self.negatives])
@@ -198,19 +213,3 @@ def queries_from_embeddings(texts: Sequence[str], positives, negatives, compete:
     p = p / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-12)
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     return Queries(list(texts), p, n, [], compete)
-
-
-def negative_mask(queries: Queries) -> np.ndarray:
-    """(Q, Q+M) bool: which texts (the queries, then the negatives) are query i's negatives, the
-    set :meth:`Queries.margins_from_dots` takes its max over."""
-    Q, M = queries.num, queries.negatives.shape[0]
-    mask = np.zeros((Q, Q + M), bool)
-    mask[:, Q:] = True
-    if queries.compete:
-        first_of = {t: i for i, t in reversed(list(enumerate(queries.texts)))}
-        heads = set(first_of.values())
-        for i, t in enumerate(queries.texts):
-            for j in heads:
-                if j != first_of[t]:
-                    mask[i, j] = True
-    return mask
