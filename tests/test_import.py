@@ -289,14 +289,18 @@ def _imported(world, name: str) -> dict:
 
 
 def _select(world, ply, ae, text, threshold: float = 0.8, centres: bool = True) -> np.ndarray:
-    """The centres (or indices) of the Gaussians a 3D query of ``text`` selects, decoded exactly."""
+    """The centres (or indices) of the Gaussians a 3D query of ``text`` selects, decoded exactly
+    and decided as genls query decides them (the threshold given, so margins at the cut are the
+    real arithmetic's: docs/design.md, "Exactness under rounding")."""
     from genls_cli.query import load_field
     from genls_cli.query.relevancy import Queries
     from genls_cli.query.selection import gaussian_relevancy, select
 
     field = load_field(ply, ae)
     queries = Queries.encode(world["clip"], [text])
-    (sel,) = select(gaussian_relevancy(field, queries, field.levels, exact=True), [text], threshold)
+    (sel,) = select(
+        gaussian_relevancy(field, queries, field.levels, exact=True, threshold=threshold), [text], threshold
+    )
     return field.means[sel.index] if centres else sel.index
 
 
