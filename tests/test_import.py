@@ -605,8 +605,13 @@ def planted(world, tmp_path_factory):
             "--json",
         ],
     }
+    saved = os.environ.get("GENLS_QUERY_CACHE")
     os.environ.setdefault("GENLS_QUERY_CACHE", str(root / "cache"))
-    results = _entry_point(cases, root)
+    try:
+        results = _entry_point(cases, root)
+    finally:  # the module's cache folder is not left to the tests that run after it
+        if saved is None:
+            del os.environ["GENLS_QUERY_CACHE"]
     for cid, res in results.items():
         assert res["code"] == 0, (cid, res["stderr"][-3000:])
     docs = {k: json.loads(v["stdout"]) for k, v in results.items()}

@@ -246,9 +246,15 @@ def test_export_writes_what_genls_query_writes(session, lang_world, tmp_path):
     assert proc.returncode == 0, proc.stderr
     ref = json.loads(proc.stdout)
     mine = json.loads(Path(out["json"]).read_text())
+    # Selections, counts, best levels and maxima equal on every path (docs/design.md, "Exactness
+    # under rounding"); the mean of the selected scores is a mean of reported scores, which the
+    # viewer and the CLI may take from different paths (exact, grouped, the feature cache), each
+    # within its proven bound of the exact score (0.01 at most).
     for doc in (ref, mine):
         for g in doc["gaussians"]:
             g["output"] = Path(g["output"]).name
+    for a, b in zip(mine["gaussians"], ref["gaussians"], strict=True):
+        assert abs(a.pop("mean_score") - b.pop("mean_score")) <= 0.01
     assert mine == ref
     for g in ref["gaussians"]:
         a, b = read_ply(tmp_path / "view" / g["output"]), read_ply(ref_ply.parent / g["output"])
