@@ -4,7 +4,9 @@ On a terminal, progress is a live rich bar. When stderr is a file or a pipe (a c
 log, ``2> log``), a bar cannot redraw, so each progress bar writes plain lines instead: one when
 its task has advanced another 5% since the last line or 30 s have passed, and one at the end,
 each ``<what>: <done>/<total> (<p>%) <figures> elapsed <h:mm:ss> remaining <h:mm:ss>``
-(:data:`PROGRESS_LINE` matches them). No message is wrapped (rich wraps at 80 columns when it
+(:data:`PROGRESS_LINE` matches them). A task that does not advance (one long step: SIFT features
+of a triangulation, one large image) still gets its line every 30 s, from a heartbeat thread, so
+a log never falls silent for longer. No message is wrapped (rich wraps at 80 columns when it
 cannot ask a terminal its width, which split one warning over two lines and broke ``grep``).
 ``--quiet`` keeps only warnings and errors. Torch-free: the library (the demo's runner) reads
 :data:`PROGRESS_LINE` too.
@@ -14,10 +16,12 @@ from __future__ import annotations
 
 import re
 import sys
+import threading
 import time
 
 LINE_STEP = 0.05  # a progress line at least every 5% of a task ...
 LINE_SECONDS = 30.0  # ... or every 30 s, whichever comes first
+HEARTBEAT_SECONDS = 1.0  # how often the heartbeat thread looks for a task silent for LINE_SECONDS
 PROGRESS_LINE = re.compile(r"^\S[^:]*: \d+/\d+ \(\d+%\)")
 
 _CONSOLE = None
@@ -104,6 +108,22 @@ def progress(transient: bool = False):
                 disable=not con.is_terminal or _QUIET,
             )
             self.marks: dict = {}  # task id -> (start time, start count, last line time, last line count)
+            self.line_lock = threading.Lock()  # the heartbeat and the caller write lines
+            self.halt = threading.Event()
+            self.heart: threading.Thread | None = None
+
+        def start(self) -> None:
+            super().start()
+            if self.lines and self.heart is None:
+                self.halt.clear()
+                self.heart = threading.Thread(target=self._beat, name="genls-progress-heartbeat", daemon=True)
+                self.heart.start()
+
+        def _beat(self) -> None:
+            """Every HEARTBEAT_SECONDS: a line for each unfinished task silent for LINE_SECONDS."""
+            while not self.halt.wait(HEARTBEAT_SECONDS):
+                for task_id in list(self.marks):
+                    self._line(task_id, beat=True)
 
         def add_task(self, description, start=True, total=100.0, completed=0, visible=True, **fields):
             fields.setdefault("status", "")
@@ -121,18 +141,29 @@ def progress(transient: bool = False):
             self._line(task_id)
 
         def remove_task(self, task_id) -> None:  # ae-ablate: one task per latent size
-            self.marks.pop(task_id, None)
-            super().remove_task(task_id)
+            with self.line_lock:
+                self.marks.pop(task_id, None)
+                super().remove_task(task_id)
 
         def stop(self) -> None:
+            self.halt.set()
+            if self.heart is not None:
+                self.heart.join()
+                self.heart = None
             for task_id in list(self.marks):
                 self._line(task_id, final=True)
             super().stop()
 
-        def _line(self, task_id, final: bool = False) -> None:
+        def _line(self, task_id, final: bool = False, beat: bool = False) -> None:
+            with self.line_lock:
+                self._line_locked(task_id, final, beat)
+
+        def _line_locked(self, task_id, final: bool, beat: bool) -> None:
             if not self.lines or task_id not in self.marks:
                 return
-            task = self._tasks[task_id]
+            task = self._tasks.get(task_id)
+            if task is None or (beat and task.total is not None and task.completed >= task.total):
+                return  # a finished task has nothing more to say until the end
             t0, c0, t_last, c_last = self.marks[task_id]
             now, done, total = time.monotonic(), task.completed, task.total
             if final and done == c_last and t_last > t0:

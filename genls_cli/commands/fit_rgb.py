@@ -166,11 +166,12 @@ def fit_rgb(
 
 
 class _IterationBar:
-    """The progress callback of run_fit_rgb: a bar that appears at the first update (when training
-    starts, after the start and resume messages) and goes with the context."""
+    """The progress callback of run_fit_rgb: one bar per task (the start's stages when it
+    triangulates, the iterations), appearing at its first update, all going with the context."""
 
     def __init__(self) -> None:
-        self.bar = self.task = None
+        self.bar = None
+        self.tasks: dict[str, object] = {}
 
     def __enter__(self) -> _IterationBar:
         return self
@@ -179,9 +180,10 @@ class _IterationBar:
         if self.bar is not None:
             self.bar.stop()
 
-    def __call__(self, done: int, total: int, status: str) -> None:
+    def __call__(self, what: str, done: int, total: int, status: str) -> None:
         if self.bar is None:
             self.bar = progress()
             self.bar.start()
-            self.task = self.bar.add_task("fit-rgb", total=total, completed=done, status=status)
-        self.bar.update(self.task, completed=done, status=status)
+        if what not in self.tasks:
+            self.tasks[what] = self.bar.add_task(what, total=total, completed=done, status=status)
+        self.bar.update(self.tasks[what], completed=done, status=status)

@@ -63,8 +63,10 @@ class RGBTrainer:
         eval: bool = False,
         log: Callable[[str], None] | None = None,
         start: Start | None = None,
+        start_progress: Callable[[int, int, str], None] | None = None,
     ):
-        """``start``: initial points to use instead of ``cfg.start``'s (benchmarks compare starts)."""
+        """``start``: initial points to use instead of ``cfg.start``'s (benchmarks compare starts);
+        ``start_progress`` hears the stages of a start that triangulates (scenes.points)."""
         self.scene, self.cfg, self.device = scene, cfg, torch.device(device)
         self.train_cams, self.test_cams = scene.split(eval=eval)
         if not self.train_cams:
@@ -72,7 +74,14 @@ class RGBTrainer:
         self.extent = scene.extent
         # the start sees the training views only: held-out views must not shape the fit
         self.start = start or initial_points(
-            scene, self.train_cams, cfg.start, cfg.max_points, seed=cfg.seed, threads=torch.get_num_threads(), log=log
+            scene,
+            self.train_cams,
+            cfg.start,
+            cfg.max_points,
+            seed=cfg.seed,
+            threads=torch.get_num_threads(),
+            log=log,
+            progress=start_progress,
         )
         if len(self.start.points) == 0:
             raise GenlsError(f"{scene.root}: no points to initialise the Gaussians from")

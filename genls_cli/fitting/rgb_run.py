@@ -13,7 +13,8 @@ import torch
 from genls_cli.fitting.rgb import RGBConfig, RGBTrainer, train
 from genls_cli.scenes import Camera
 
-StepProgress = Callable[[int, int, str], None]  # (iterations done, total, status)
+StepProgress = Callable[[str, int, int, str], None]  # (task, done, total, status)
+START_TASK, FIT_TASK = "fit-rgb start", "fit-rgb"  # the start's stages (a triangulation), the iterations
 Log = Callable[[str], None]
 
 
@@ -50,7 +51,8 @@ def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | No
 
     # a resumed run's Gaussians come from the checkpoint: its start (a triangulation) is not computed
     start = Start.resumed() if run.resume else None
-    trainer = RGBTrainer(scene, run.cfg, device=run.device, eval=run.eval, log=say, start=start)
+    stages = (lambda done, total, status: progress(START_TASK, done, total, status)) if progress else None
+    trainer = RGBTrainer(scene, run.cfg, device=run.device, eval=run.eval, log=say, start=start, start_progress=stages)
     say(f"start: {trainer.start.describe()} in {trainer.start.seconds:.1f} s")
     render_cams = trainer.test_cams or trainer.train_cams
     if run.save_renders is not None:  # every render's file, before any work
@@ -98,13 +100,14 @@ def _fit(
         del recent[:-100]
         if progress and (it % 10 == 0 or it == iterations):
             progress(
+                FIT_TASK,
                 it,
                 iterations,
                 f"loss {info['loss']:.4f}  PSNR {sum(recent) / len(recent):.2f}  {trainer.gaussians.num} Gaussians",
             )
 
     if progress:
-        progress(trainer.iteration, iterations, "")
+        progress(FIT_TASK, trainer.iteration, iterations, "")
     seconds = train(trainer, iterations, on_step, run.test_every, on_eval, run.save_every, run.checkpoint)
     hidden = trainer.prune_inside_near_plane()
     if hidden:

@@ -46,6 +46,8 @@ NEAR, FAR = 0.05, 2.0  # the region's depth range, in camera spreads (see :func:
 CACHE_VERSION = 1
 
 Log = Callable[[str], None]
+StageProgress = Callable[[int, int, str], None]  # (stages done, stages, what runs now)
+TRIANGULATION_STAGES = ("images", "SIFT features", "matching", "triangulation")
 
 
 RESUMED = "the checkpoint's Gaussians"
@@ -81,11 +83,13 @@ def initial_points(
     seed: int = 0,
     threads: int | None = None,
     log: Log | None = None,
+    progress: StageProgress | None = None,
 ) -> Start:
     """The start of ``scene`` for ``cameras`` (default: all of the scene's cameras).
 
     ``n`` is the number of random points (``random``, or ``auto`` falling back to it).
-    ``threads`` caps the threads of feature extraction, matching and triangulation.
+    ``threads`` caps the threads of feature extraction, matching and triangulation;
+    ``progress`` hears a triangulation's stages (:func:`triangulate`).
     """
     if start not in STARTS:
         raise GenlsError(f"--start {start}: must be one of {', '.join(STARTS)}")
@@ -103,7 +107,7 @@ def initial_points(
     note = ""
     if start in ("auto", "triangulate"):
         try:
-            pts, cols, cached = triangulate(cams, threads=threads, log=log)
+            pts, cols, cached = triangulate(cams, threads=threads, log=log, progress=progress)
         except TriangulationError as e:
             if start == "triangulate":
                 raise GenlsError(f"--start triangulate: {scene.root}: {e}") from None
@@ -281,11 +285,19 @@ def cache_key(cameras: list[Camera]) -> str:
 
 
 def triangulate(
-    cameras: list[Camera], threads: int | None = None, log: Log | None = None, cache: bool = True
+    cameras: list[Camera],
+    threads: int | None = None,
+    log: Log | None = None,
+    cache: bool = True,
+    progress: StageProgress | None = None,
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """Points triangulated from ``cameras`` with their poses fixed: (xyz, rgb in [0, 1], cached).
 
-    Raises :class:`TriangulationError` when it cannot run; an empty result is not an error.
+    ``progress(done, total, status)`` is called as each of the :data:`TRIANGULATION_STAGES`
+    begins and once at the end (not for a cached result). A stage is one COLMAP call that can
+    run for minutes on a large capture; the caller's progress bar keeps the log alive meanwhile
+    (genls_cli.terminal's heartbeat). Raises :class:`TriangulationError` when it cannot run;
+    an empty result is not an error.
     """
     if len(cameras) < 2:
         raise TriangulationError(f"{len(cameras)} view, at least 2 needed")
@@ -300,7 +312,7 @@ def triangulate(
                 return f["xyz"].astype(np.float32), f["rgb"].astype(np.float32), True
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache file is recomputed and replaced
-    xyz, rgb = _triangulate(cameras, threads, log)
+    xyz, rgb = _triangulate(cameras, threads, log, progress or (lambda done, total, status: None))
     if cache:
         try:
             from genls_cli.formats.atomic import atomic_path
@@ -328,10 +340,15 @@ def _view_pairs(cameras: list[Camera], k: int) -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
-def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) -> tuple[np.ndarray, np.ndarray]:
+def _triangulate(
+    cameras: list[Camera], threads: int | None, log: Log | None, stage: StageProgress
+) -> tuple[np.ndarray, np.ndarray]:
+    from genls_cli.signals import import_pycolmap
+
     try:
         import cv2  # noqa: F401  (write_png encodes with it: without it there is no triangulation)
-        import pycolmap
+
+        pycolmap = import_pycolmap()
     except ImportError as e:
         raise TriangulationError(f"pycolmap is not usable ({e})") from None
     nthreads = threads if threads and threads > 0 else -1
@@ -347,6 +364,8 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
                 f"start: triangulating points from {len(cameras)} views (SIFT, "
                 f"{'all pairs' if len(cameras) <= EXHAUSTIVE_MAX_VIEWS else f'{POSE_NEIGHBOURS} neighbours each'})"
             )
+        total = len(TRIANGULATION_STAGES)
+        stage(0, total, f"images: {len(cameras)} views")
         for name, cam in zip(names, cameras):
             rgb8 = np.round(cam.load_image() * 255).astype(np.uint8)
             write_png(images / name, rgb8)
@@ -359,6 +378,7 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = nthreads
         try:
+            stage(1, total, f"SIFT features of {len(cameras)} views")
             pycolmap.extract_features(
                 db_path,
                 images,
@@ -367,6 +387,7 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
                 reader_options=reader,
                 extraction_options=extraction,
             )
+            stage(2, total, "matching")
             if len(cameras) <= EXHAUSTIVE_MAX_VIEWS:
                 pycolmap.match_exhaustive(db_path, matching_options=matching)
             else:
@@ -383,6 +404,7 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
             options.triangulation.ignore_two_view_tracks = False  # sparse views: keep 2-view points
             out = work / "triangulated"
             out.mkdir()
+            stage(3, total, "triangulation")
             rec = pycolmap.triangulate_points(rec, db_path, images, out, options=options)
         except (RuntimeError, ValueError) as e:
             msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
@@ -394,6 +416,7 @@ def _triangulate(cameras: list[Camera], threads: int | None, log: Log | None) ->
         pts = list(rec.points3D.values())
         xyz = np.array([p.xyz for p in pts], np.float32).reshape(-1, 3)
         rgb = (np.array([p.color for p in pts], np.float32).reshape(-1, 3) / 255.0).astype(np.float32)
+        stage(total, total, f"{len(xyz):,} points")
         return xyz, rgb
     finally:
         shutil.rmtree(work, ignore_errors=True)
