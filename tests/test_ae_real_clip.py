@@ -152,7 +152,8 @@ def test_init_continues_from_a_pretrained_autoencoder_and_records_its_lineage(wo
     parent, pmeta = load_autoencoder(world["mlp"])
     assert meta["lineage"]["parent_sha256"] == autoencoder_sha256(world["mlp"]) == pmeta["weights_sha256"]
     assert meta["architecture"] == pmeta["architecture"] and model.latent_dim == 16  # the file's, not the flag's
-    assert read_feature_stats(out).rows == 800  # the statistics of the data it was trained on now
+    # the statistics of all the data it has seen: the parent's 1000 LVIS names and the 800 new rows
+    assert read_feature_stats(out).rows == 1800 == meta["training"]["features_seen"]
     image_val = world["image"][800:]
     before = measure_fidelity(parent, {"s": image_val}, read_feature_stats(world["mlp"]))
     after = measure_fidelity(model, {"s": image_val}, read_feature_stats(out))

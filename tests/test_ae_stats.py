@@ -134,3 +134,52 @@ def test_pca_autoencoder_is_the_principal_subspace(tmp_path):
     assert st.rows == 900 and abs(st.outside_share(h) - st.train_outside) < 0.05  # its own domain
     assert st.outside_share(cone_rows(200, seed=3)) > 0.5  # another cone: mostly outside the training subspace
     torch.testing.assert_close(model.decoder[0].bias, torch.zeros(512))
+
+
+def _direct(x):
+    mom = Moments(512)
+    mom.add(x)
+    return FeatureStats.from_moments(mom)
+
+
+def test_pooled_stats_are_those_of_the_concatenated_rows():
+    a, b = cone_rows(400, seed=4), cone_rows(300, seed=5)  # two cones: each of rank <= 24 about its mean
+    mb = Moments(512)
+    mb.add(b)
+    pooled, direct = FeatureStats.pooled(_direct(a), mb), _direct(np.concatenate([a, b]))
+    assert pooled.rows == direct.rows == 700
+    assert np.abs(pooled.mean - direct.mean).max() < 1e-6
+    assert pooled.total_variance == pytest.approx(direct.total_variance, rel=1e-9)
+    # the parent's 64 directions hold its whole covariance here: the pooled covariance is exact
+    assert np.abs(pooled.covariance() - direct.covariance()).max() < 1e-6
+    assert np.allclose(pooled.variances[:40], direct.variances[:40], rtol=1e-5, atol=1e-9)
+    # not the new rows' statistics alone (the parent is not dropped)
+    assert np.abs(FeatureStats.from_moments(mb).mean - direct.mean).max() > 0.05
+    # a full-rank parent: n, the mean and the total variance stay exact
+    r = unit(np.random.default_rng(6).standard_normal((300, 512))).astype(np.float32)
+    p2, d2 = FeatureStats.pooled(_direct(r), mb), _direct(np.concatenate([r, b]))
+    assert p2.rows == 600 and np.abs(p2.mean - d2.mean).max() < 1e-6
+    assert p2.total_variance == pytest.approx(d2.total_variance, rel=1e-9)
+
+
+def test_init_records_the_statistics_of_everything_it_has_seen(tmp_path):
+    from genls_cli.ae.data import read_rows
+    from genls_cli.ae.train import train_autoencoder
+
+    a, b = cone_rows(320, seed=7), cone_rows(320, seed=8)
+    sa = scan_scenes([write_feature_scene(tmp_path / "a" / "a", a, 2)])
+    sb = scan_scenes([write_feature_scene(tmp_path / "b" / "b", b, 2)])
+    parent, child = tmp_path / "parent.safetensors", tmp_path / "child.safetensors"
+    fit_pca(sa, [], TrainConfig(latent_dim=4), parent)
+    train_autoencoder(sb, [], TrainConfig(init=str(parent), epochs=1, batch_size=16), child)
+    rows = np.concatenate([read_rows(f).astype(np.float32) for s in (sa, sb) for f in s[0].files])  # as stored
+    direct, got = _direct(rows), read_feature_stats(child)
+    _, meta = load_autoencoder(child)
+    assert got.rows == 640 == meta["training"]["features_seen"] and meta["training"]["features"] == 320
+    assert meta["lineage"]["parent_features"] == 320 and meta["lineage"]["parent_sha256"] == autoencoder_sha256(parent)
+    assert np.abs(got.mean - direct.mean).max() < 1e-5
+    assert got.total_variance == pytest.approx(direct.total_variance, rel=1e-4)
+    # float16 directions on disk (the parent's and the child's): the covariance to that rounding
+    assert np.abs(got.covariance() - direct.covariance()).max() < 2e-3 * direct.variances[0]
+    assert got.outside_share(a) == pytest.approx(direct.outside_share(a), abs=5e-3)
+    assert got.outside_share(b) == pytest.approx(direct.outside_share(b), abs=5e-3)

@@ -204,7 +204,8 @@ class _Data:
     steps: int  # per epoch, the same on every process
     local_batch: int
     train_rows: int
-    stats: FeatureStats  # of the training features (all processes)
+    stats: FeatureStats  # of the training features (all processes), pooled with the init parent's
+    moments: Moments  # of the training features (all processes)
 
 
 def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: TrainConfig, dist: Dist) -> _Data:
@@ -237,6 +238,7 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
     problems = [p for ps in dist.gather_objects(problems) for p in ps]
     if problems:
         raise GenlsError(problems[0])
+    moments = reduce_moments(moments, dist)
     return _Data(
         train_scenes,
         val_scenes,
@@ -248,8 +250,19 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
         steps,
         local_batch,
         sum(shard_rows),
-        FeatureStats.from_moments(reduce_moments(moments, dist)),
+        seen_stats(moments, cfg.init),
+        moments,
     )
+
+
+def seen_stats(moments: Moments, init: str | None) -> FeatureStats:
+    """The statistics of every feature the model will have seen: the training features', pooled
+    with those its ``init`` parent records (:meth:`FeatureStats.pooled`; a parent that records
+    none adds nothing)."""
+    from genls_cli.models.ae_file import read_feature_stats
+
+    parent = read_feature_stats(init) if init is not None else None
+    return FeatureStats.pooled(parent, moments) if parent is not None else FeatureStats.from_moments(moments)
 
 
 MIN_STEPS_PER_EPOCH = 16  # the batch shrinks below the requested one to give an epoch this many steps
@@ -336,7 +349,12 @@ def with_init(cfg: TrainConfig) -> tuple[TrainConfig, dict[str, Any] | None]:
         norm=a["norm"],
         feature_dim=a["in_dim"],
     )
-    lineage = {"init": str(p), "parent_sha256": meta.get("weights_sha256"), "parent_lineage": meta.get("lineage")}
+    lineage = {
+        "init": str(p),
+        "parent_sha256": meta.get("weights_sha256"),
+        "parent_features": (meta.get("feature_stats") or {}).get("rows"),
+        "parent_lineage": meta.get("lineage"),
+    }
     return cfg, lineage
 
 
@@ -415,6 +433,7 @@ def _base_meta(
         "training": {
             "scenes": [s.summary() for s in tr],
             "features": sum(s.rows for s in tr),
+            "features_seen": data.stats.rows,  # with those of the --init parent(s)
             "heldout_scenes": [s.summary() for s in va],
             "heldout_features": sum(s.rows for s in va),
             "optimizer": "adam",

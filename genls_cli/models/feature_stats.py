@@ -11,6 +11,15 @@ against the same share of the training features themselves (``train_outside``).
 Moments are accumulated in float64 (:class:`Moments`): n, the sum of the rows and the sum of
 their outer products, over any number of files, in blocks; the same sums also give the
 closed-form principal subspace of ``ae-pretrain --method pca``.
+
+An autoencoder continued from another (``ae-pretrain --init``) has seen the parent's data and the
+new corpus: :meth:`FeatureStats.pooled` merges the parent's recorded statistics with the new
+corpus's moments by the pooled-moments formula (n = n₁ + n₂, mean = (n₁μ₁ + n₂μ₂)/n,
+C = (n₁C₁ + n₂C₂)/n + n₁n₂/n² (μ₁ − μ₂)(μ₁ − μ₂)ᵀ). The parent's covariance is known through its
+m directions and variances plus its total variance: the rest of the total is spread evenly over
+the complement of the directions, so n, the mean and the total variance are exact, and the
+directions are exact wherever the parent's covariance has rank <= m (otherwise they are the best
+the record allows).
 """
 
 from __future__ import annotations
@@ -72,6 +81,32 @@ class FeatureStats:
         m = min(m, len(mean))
         w, v = top_eigen(cov, m)
         return cls(mean.astype(np.float32), v.T.astype(np.float32), w.astype(np.float32), mom.n, float(np.trace(cov)))
+
+    def covariance(self) -> np.ndarray:
+        """The (D, D) covariance this record describes: Σ variances·dᵢdᵢᵀ, plus what the total
+        variance holds beyond them spread evenly over the complement of the directions."""
+        v = self.directions.astype(np.float64)
+        w = self.variances.astype(np.float64)
+        d, m = v.shape[1], v.shape[0]
+        rest = max(0.0, self.total_variance - float(w.sum())) / (d - m) if d > m else 0.0
+        return (v.T * w) @ v + rest * (np.eye(d) - v.T @ v)
+
+    @classmethod
+    def pooled(cls, parent: FeatureStats, mom: Moments) -> FeatureStats:
+        """The statistics of the parent's rows and the rows of ``mom`` together (module
+        docstring), with as many directions as the parent records."""
+        n1, n2 = int(parent.rows), int(mom.n)
+        if n1 <= 0:
+            return cls.from_moments(mom, len(parent.variances))
+        mu2, c2 = mom.covariance()
+        mu1 = parent.mean.astype(np.float64)
+        n = n1 + n2
+        gap = mu1 - mu2
+        cov = (n1 * parent.covariance() + n2 * c2) / n + (n1 * n2 / n**2) * np.outer(gap, gap)
+        total = (n1 * parent.total_variance + n2 * float(np.trace(c2))) / n + (n1 * n2 / n**2) * float(gap @ gap)
+        w, v = top_eigen(cov, len(parent.variances))
+        mean = (n1 * mu1 + n2 * mu2) / n
+        return cls(mean.astype(np.float32), v.T.astype(np.float32), w.astype(np.float32), n, total)
 
     @property
     def train_outside(self) -> float:
