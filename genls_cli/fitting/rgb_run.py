@@ -57,7 +57,8 @@ def run_fit_rgb(run: RGBRun, progress: StepProgress | None = None, log: Log | No
     render_cams = trainer.test_cams or trainer.train_cams
     if run.save_renders is not None:  # every render's file, before any work
         check_outputs(
-            files=[run.save_renders / f"{c.stem}.png" for c in render_cams], reads=[c.image_path for c in scene.cameras]
+            files=[run.save_renders / c.output_name(".png") for c in render_cams],
+            reads=[c.image_path for c in scene.cameras],
         )
     resumed_from = None
     if run.resume:
@@ -161,14 +162,15 @@ def _write(trainer: RGBTrainer, run: RGBRun, render_cams: list[Camera], result: 
 
 
 def _save_renders(trainer: RGBTrainer, cams: list[Camera], folder: Path, staged) -> list[str]:
-    """Render ``cams`` to ``folder/<stem>.png`` through ``staged`` (committed by the caller)."""
+    """Render ``cams`` to ``folder/<image name>.png`` (``Camera.output_name``) through ``staged``
+    (committed by the caller)."""
     from genls_cli.formats.images import encode_png
 
     paths = []
     with torch.no_grad():
         for cam in cams:
             img = trainer.render(cam).image.clamp(0, 1).cpu().numpy()
-            path = folder / f"{cam.stem}.png"
+            path = folder / cam.output_name(".png")
             staged.path(path).write_bytes(encode_png(img, name=f"the render of {cam.name}"))
             paths.append(str(path))
     return paths

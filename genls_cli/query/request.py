@@ -167,7 +167,11 @@ def _query_2d(field, queries, levels, req: QueryRequest, rules, log) -> list[dic
             "height": cam.height,
             "queries": [
                 _view_query(
-                    folder / cam.stem, slugs[qi], text, {lv: m[..., qi] for lv, m in maps.items()}, req.threshold
+                    folder / cam.output_name(""),
+                    slugs[qi],
+                    text,
+                    {lv: m[..., qi] for lv, m in maps.items()},
+                    req.threshold,
                 )
                 for qi, text in enumerate(queries.texts)
             ],

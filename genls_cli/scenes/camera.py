@@ -117,6 +117,17 @@ class Camera:
     def stem(self) -> str:
         return Path(self.name).stem
 
+    def output_name(self, suffix: str = ".png") -> Path:
+        """The relative path of this view's file in an output folder (genls render, pca-viz,
+        query --scene, fit-rgb --save-renders): the image's name in the scene with ``suffix``,
+        sub-folders kept, so a Blender capture's train/r_0 and test/r_0 stay apart; ``.``,
+        ``..``, empty and root parts are dropped, so no name leaves the output folder."""
+        from pathlib import PurePosixPath
+
+        parts = [p for p in PurePosixPath(self.name.replace("\\", "/")).parts if p not in ("", ".", "..", "/")]
+        rel = Path(*parts) if parts else Path(self.stem or "view")
+        return rel.with_suffix(suffix)
+
     def tensors(self, device="cpu"):
         """(viewmat, K) as float32 torch tensors on ``device``, as the rasterizer takes them."""
         import torch

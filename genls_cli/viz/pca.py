@@ -239,7 +239,7 @@ def run_pca_viz(
             write_ply(staged.path(ply_out), colored_cloud(cloud, colors.cpu().numpy()))
             pngs = []
             for cam in cams:
-                png = out / lv / f"{cam.stem}.png"
+                png = out / lv / cam.output_name(".png")
                 staged.path(png).write_bytes(
                     encode_png(render_colors(g, colors, cam, s.background, s.backend), name=png)
                 )

@@ -202,8 +202,8 @@ def metrics_csv(rows: list[dict], mean: dict, keys: list[str]) -> str:
 
 
 def _png(cam) -> Path:
-    """A view's PNG, by its image name (Blender's train/r_0 and test/r_0 stay apart)."""
-    return Path(cam.name).with_suffix(".png")
+    """A view's PNG, by its image name (``Camera.output_name``: train/r_0 and test/r_0 stay apart)."""
+    return cam.output_name(".png")
 
 
 def _views(s: RenderSettings, cams, paint: Painter, staged, progress, log) -> dict:
