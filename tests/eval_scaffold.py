@@ -44,12 +44,18 @@ def vocabulary(scene_dir: Path) -> list[str]:
     return list(dict.fromkeys(n for lv in ("s", "m", "l") for n in m["levels"][lv])) + list(EXTRA)
 
 
-def dual_features(clip, names: Sequence[str]) -> np.ndarray:
-    """(len(names), D) unit dual vectors of ``names`` over names + canonical phrases."""
+def dual_features(clip, names: Sequence[str], canonical: float = 0.0) -> np.ndarray:
+    """(len(names), D) unit dual vectors of ``names`` over names + canonical phrases: before the
+    normalisation f_e·t_e = 1, f_e·t_j = 0 for every other name j and f_e·c = ``canonical`` for
+    each canonical phrase c. At 0 every other name's relevancy is exactly 0.5 in real arithmetic
+    (the module docstring), so a 3D selection at threshold 0.5 is decided there by the text
+    embeddings' last bits; 0 < ``canonical`` < 1 puts every other name strictly below 0.5 and
+    its own name above it."""
     t = np.asarray(clip.encode_text(list(names)), np.float64)
     c = np.asarray(clip.encode_text(list(CANONICAL_PHRASES)), np.float64)
     V = np.concatenate([t, c])
-    dual = np.linalg.solve(V @ V.T, V)[: len(names)]
+    w = np.linalg.solve(V @ V.T, V)  # row k: the vector whose dot products with V are e_k
+    dual = w[: len(names)] + canonical * w[len(names) :].sum(0)
     return (dual / np.linalg.norm(dual, axis=1, keepdims=True)).astype(np.float32)
 
 

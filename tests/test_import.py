@@ -170,10 +170,15 @@ def _bits(a) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """LangSplat, LangSplatV2 and Occam's LGS results of one small scene, in their folder layouts."""
+def tiny_clip():
     from genls_cli.models.clip import load_clip
 
+    return load_clip("genls-tiny", None)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory, tiny_clip):
+    """LangSplat, LangSplatV2 and Occam's LGS results of one small scene, in their folder layouts."""
     root = tmp_path_factory.mktemp("import")
     rng = np.random.default_rng(0)
     n = 3 * CLUSTER + BACKGROUND
@@ -182,7 +187,7 @@ def world(tmp_path_factory):
     for t in geometry[1:]:
         t.data[2] = t.data[1]
     cluster = np.repeat([0, 1, 2, -1], [CLUSTER, CLUSTER, CLUSTER, BACKGROUND])
-    dual = _dual(load_clip("genls-tiny", None), NAMES)
+    dual = _dual(tiny_clip, NAMES)
     w = {"root": root, "geometry": geometry, "cluster": cluster, "dual": dual, "n": n}
 
     # LangSplat: output/<scene>_<level>/chkpnt30000.pth and autoencoder/ckpt/<scene>/best_ckpt.pth
@@ -239,7 +244,7 @@ def world(tmp_path_factory):
             (_capture(pruned, [torch.from_numpy(f)], len(idx)), 0), root / "occam" / f"chkpnt30000_langfeat_{level}.pth"
         )
     w.update(occam_keep=keep, occam_feats=feats, occam_ae_basis=_linear_ae(root / "occam_ae.safetensors", basis))
-    w["clip"] = load_clip("genls-tiny", None)
+    w["clip"] = tiny_clip
 
     out = root / "imported"
     runs = [root / "v2" / f"scene_0_{lv}" / "chkpnt10000.pth" for lv in (1, 2, 3)]
@@ -288,7 +293,7 @@ def _imported(world, name: str) -> dict:
     return json.loads(res["stdout"])
 
 
-def _select(world, ply, ae, text, threshold: float = 0.8, centres: bool = True) -> np.ndarray:
+def _select(clip, ply, ae, text, threshold: float = 0.8, centres: bool = True) -> np.ndarray:
     """The centres (or indices) of the Gaussians a 3D query of ``text`` selects, decoded exactly
     and decided as genls query decides them (the threshold given, so margins at the cut are the
     real arithmetic's: docs/design.md, "Exactness under rounding")."""
@@ -297,7 +302,7 @@ def _select(world, ply, ae, text, threshold: float = 0.8, centres: bool = True) 
     from genls_cli.query.selection import gaussian_relevancy, select
 
     field = load_field(ply, ae)
-    queries = Queries.encode(world["clip"], [text])
+    queries = Queries.encode(clip, [text])
     (sel,) = select(
         gaussian_relevancy(field, queries, field.levels, exact=True, threshold=threshold), [text], threshold
     )
@@ -343,7 +348,7 @@ def test_langsplat_import_decodes_as_langsplat_and_answers_a_query(world, tmp_pa
         assert (model.encode(x) - ref.encode(x)).abs().max() < 1e-6
         assert (model.decode(ref.encode(x)) - ref.decode(ref.encode(x))).abs().max() < 1e-6
 
-    got = _cluster_of(_select(world, out, ae_out, "green apple"))
+    got = _cluster_of(_select(world["clip"], out, ae_out, "green apple"))
     assert (got == 0).all() and len(got) >= CLUSTER // 2, np.bincount(got + 1)
 
 
@@ -365,7 +370,7 @@ def test_langsplatv2_import_is_the_top_k_softmax_codebook_feature(world, tmp_pat
     other = _unit(_v2_features(world["v2_logits"][0], world["books"], 1))
     assert np.abs(decoder(cloud.lang["s"]) - other).max() > 1e-3
 
-    got = _cluster_of(_select(world, out, root / "v2_ae.safetensors", "yellow banana"))
+    got = _cluster_of(_select(world["clip"], out, root / "v2_ae.safetensors", "yellow banana"))
     assert (got == 1).all() and len(got) >= CLUSTER // 2, np.bincount(got + 1)
 
 
@@ -400,7 +405,7 @@ def test_occam_levels_merge_into_one_field_by_exact_geometry(world, tmp_path):
         cos = np.linalg.norm(proj, axis=1)
         assert doc["fidelity"]["levels"][lv]["cosine"] == pytest.approx(cos.mean(), abs=1e-5)
         assert doc["fidelity"]["levels"][lv]["measured"] == len(f) - 1  # the zero feature has no language
-    got = _cluster_of(_select(world, out, root / "occam_ae.safetensors", "wooden chair"))
+    got = _cluster_of(_select(world["clip"], out, root / "occam_ae.safetensors", "wooden chair"))
     assert (got == 2).all() and len(got) >= CLUSTER // 2, np.bincount(got + 1)
 
 
@@ -548,10 +553,13 @@ VIEW = "frame_00001.png"
 
 
 @pytest.fixture(scope="module")
-def planted(world, tmp_path_factory):
+def planted(tiny_clip, tmp_path_factory):
     """The oracle field of tests/eval_scaffold.py exported as Occam's LGS would write it (each
     Gaussian's 512-d planted feature per level), then imported, evaluated, queried and coloured
-    through the entry point in one process."""
+    through the entry point in one process. Its features' dot product with each canonical phrase
+    is 0.2 of their own name's, so every other name's relevancy is below 0.5 by a margin (0.418
+    at most, 0.789 at least for their own) that no text tower's rounding moves: the planted
+    entity is what a query at 0.5 selects, on every CPU and text path."""
     import shutil
 
     from eval_scaffold import dual_features, planted_cloud, vocabulary
@@ -568,7 +576,7 @@ def planted(world, tmp_path_factory):
     shutil.copy(scene / "label" / "frame_00001.json", labels)
     # the oracle field, with a linear autoencoder onto the planted features' span (no training)
     names = vocabulary(scene)
-    features = dual_features(world["clip"], names)
+    features = dual_features(tiny_clip, names, canonical=0.2)
     ae = root / "ae.safetensors"
     _linear_ae(ae, features)
     model, meta = load_autoencoder(ae)
@@ -615,11 +623,17 @@ def planted(world, tmp_path_factory):
     for cid, res in results.items():
         assert res["code"] == 0, (cid, res["stderr"][-3000:])
     docs = {k: json.loads(v["stdout"]) for k, v in results.items()}
-    return {"src": src, "src_ply": root / "planted.ply", "ply": ply, "ae": ae, "pca": pca, "root": root, **docs}
+    teapot = named[names.index("red teapot")]  # the Gaussians planted with it, per level
+    truth = {lv: np.flatnonzero((src.lang[lv] == teapot).all(1)) for lv in "sml"}
+    return {"src": src, "src_ply": root / "planted.ply", "ply": ply, "ae": ae, "pca": pca, "root": root} | {
+        "truth": truth,
+        **docs,
+    }
 
 
 @pytest.mark.slow  # eval, query and pca-viz end to end: about 20 s on two idle cores
-def test_the_imported_field_evaluates_queries_and_colours_as_the_original(planted, world):
+@pytest.mark.numeric
+def test_the_imported_field_evaluates_queries_and_colours_as_the_original(planted, tiny_clip):
     from genls_cli.formats.ply import read_ply
 
     src, got = planted["src"], read_ply(planted["ply"])
@@ -630,8 +644,9 @@ def test_the_imported_field_evaluates_queries_and_colours_as_the_original(plante
     s = planted["eval"]["summary"]
     assert s["localization"] == 1.0 and s["iou"] >= 0.8, s  # the oracle field's acceptance (test_eval_cli)
     (q,) = planted["query"]["gaussians"]
-    ref = _select(world, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
-    assert q["count"] == len(ref) > 100
+    ref = _select(tiny_clip, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
+    assert np.array_equal(ref, planted["truth"][q["best_level"]]) and len(ref) > 100  # the planted teapot
+    assert q["count"] == len(ref)
     assert planted["pca-viz"]["levels"] and (planted["pca"] / "pca_m.ply").is_file()
     # genls render (RGB): the same geometry renders the same pixels as the original field
     png = (planted["root"] / "render" / VIEW).read_bytes()
@@ -639,15 +654,17 @@ def test_the_imported_field_evaluates_queries_and_colours_as_the_original(plante
 
 
 @pytest.mark.slow
-def test_the_viewer_opens_the_imported_field_and_selects_as_on_the_original(planted, world):
+@pytest.mark.numeric
+def test_the_viewer_opens_the_imported_field_and_selects_as_on_the_original(planted, tiny_clip):
     from genls_cli.ops.sh import SH_C0
     from genls_cli.viewer.session import open_session
 
     pytest.importorskip("viser")
     session = open_session(planted["ply"], planted["ae"], "genls-tiny", None, max_splats=2000)
     (sel,) = session.query("red teapot", "auto", 0.5).selections
-    ref = _select(world, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
-    assert np.array_equal(sel.index, ref) and len(ref) > 100
+    ref = _select(tiny_clip, planted["src_ply"], planted["ae"], "red teapot", 0.5, centres=False)
+    assert np.array_equal(ref, planted["truth"][sel.level]) and len(ref) > 100  # the planted teapot
+    assert np.array_equal(sel.index, ref)
     want = np.clip(SH_C0 * planted["src"].sh[session.splats.index, 0] + 0.5, 0, 1).astype(np.float32)
     assert np.array_equal(session.colors("rgb"), want)
 

@@ -151,10 +151,14 @@ def test_frustum_pose_is_the_camera_to_world_transform(lang_world):
 
 
 @pytest.fixture(scope="module")
-def session(lang_world):
+def session(lang_world, tmp_path_factory):
+    """A viewer session with a query cache (text store, feature caches) of this module's own, for
+    its tests and the genls query they run beside it."""
     from genls_cli.viewer.session import open_session
 
-    return open_session(lang_world.lang_ply, lang_world.ae_path, "genls-tiny", None, max_splats=4000, compete=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("GENLS_QUERY_CACHE", str(tmp_path_factory.mktemp("query_cache")))
+        yield open_session(lang_world.lang_ply, lang_world.ae_path, "genls-tiny", None, max_splats=4000, compete=True)
 
 
 def _exact(field, queries, levels, threshold):
@@ -217,10 +221,16 @@ def test_colours_of_each_mode_for_the_displayed_subsample(session):
     assert np.percentile(np.abs(got - ref), 99) < 0.02
 
 
+@pytest.mark.numeric
 def test_export_writes_what_genls_query_writes(session, lang_world, tmp_path):
+    """The viewer encodes its texts through genls query's text-embedding store, so both decide
+    with the same embeddings: the open_clip and numpy text towers, and one text encoded alone or
+    in a batch, agree only to float32 rounding, which moves Gaussians near the threshold."""
     from genls_cli.formats.ply import read_ply
+    from genls_cli.query.relevancy import CANONICAL_PHRASES
 
     session.query("white teapot, toy blocks", "auto", 0.4)
+    assert session.clip.missing(["white teapot", "toy blocks", *CANONICAL_PHRASES]) == []  # stored for genls query
     out = session.export(tmp_path / "view")
     assert [Path(p).name for p in out["plys"]] == [
         "white_teapot_toy_blocks_white_teapot.ply",
@@ -246,10 +256,10 @@ def test_export_writes_what_genls_query_writes(session, lang_world, tmp_path):
     assert proc.returncode == 0, proc.stderr
     ref = json.loads(proc.stdout)
     mine = json.loads(Path(out["json"]).read_text())
-    # Selections, counts, best levels and maxima equal on every path (docs/design.md, "Exactness
-    # under rounding"); the mean of the selected scores is a mean of reported scores, which the
-    # viewer and the CLI may take from different paths (exact, grouped, the feature cache), each
-    # within its proven bound of the exact score (0.01 at most).
+    # Given the embeddings, selections, counts, best levels and maxima equal on every path
+    # (docs/design.md, "Exactness under rounding"); the mean of the selected scores is a mean of
+    # reported scores, which the viewer and the CLI may take from different paths (exact, grouped,
+    # the feature cache), each within its proven bound of the exact score (0.01 at most).
     for doc in (ref, mine):
         for g in doc["gaussians"]:
             g["output"] = Path(g["output"]).name

@@ -188,9 +188,10 @@ def encode_queries(
     return Queries.encode(clip, texts, negatives, compete, text_dtype)
 
 
-def text_encoder(clip_model: str, clip_pretrained: str | None, device: str, rules: MapRules, folder):
+def text_encoder(clip_model: str, clip_pretrained: str | None, device: str, rules: MapRules, folder, clip=None):
     """The text-embedding store ``folder`` (:mod:`genls_cli.query.textcache`) in front of CLIP on
-    ``device`` ("auto" resolved): texts seen before do not load CLIP at all."""
+    ``device`` ("auto" resolved): texts seen before do not load CLIP at all. ``clip``: that CLIP
+    already loaded (the viewer's), used on a miss instead of loading it."""
     from genls_cli.device import resolve_device
     from genls_cli.models.clip import load_clip
     from genls_cli.query.textcache import CachedTextEncoder
@@ -198,7 +199,9 @@ def text_encoder(clip_model: str, clip_pretrained: str | None, device: str, rule
     device = resolve_device(device)
 
     return CachedTextEncoder(
-        lambda: load_clip(clip_model, clip_pretrained, device=device, precision=rules.clip_precision),
+        (lambda: clip)
+        if clip is not None
+        else (lambda: load_clip(clip_model, clip_pretrained, device=device, precision=rules.clip_precision)),
         clip_model,
         clip_pretrained,
         device,

@@ -52,7 +52,7 @@ class ViewSession:
     ply: Path
     cloud: GaussianCloud
     field: object | None = None  # LangField, when --ae was given
-    clip: object | None = None  # ClipEncoder, with the field
+    clip: object | None = None  # the text-embedding store in front of CLIP, with the field
     max_splats: int = DEFAULT_MAX_SPLATS
     seed: int = 0
     compete: bool = False
@@ -194,8 +194,19 @@ def open_session(
         return ViewSession(Path(ply), read_ply(ply), max_splats=max_splats, seed=seed)
     require_file(ae, "autoencoder")
     from genls_cli.models.clip import load_clip
+    from genls_cli.query.cache import cache_dir
     from genls_cli.query.field import open_language_field
+    from genls_cli.query.relevancy import MapRules, text_encoder
 
     field = open_language_field(ply, ae, device=device, force=force, warn=warn)
-    clip = load_clip(clip_model, clip_pretrained, device=device)
+    # the texts through genls query's text-embedding store: the same embedding of a text, so an
+    # export is what genls query writes, bit for bit (docs/design.md, "Viewer")
+    clip = text_encoder(
+        clip_model,
+        clip_pretrained,
+        device,
+        MapRules.of("genls"),
+        cache_dir() / "text",
+        load_clip(clip_model, clip_pretrained, device=device),
+    )
     return ViewSession(Path(ply), field.cloud, field, clip, max_splats, seed, compete, tuple(negatives or ()))
