@@ -1,16 +1,25 @@
 """The first-use check of a compiled kernel (genls_cli/ops/first_use.py), run on the CPU: the C++
 kernel against the torch backend is a real agreement; kernels broken on purpose (forward or
-backward) disagree, are named in one stderr line, cached, and not used."""
+backward) disagree, are named in one stderr line, cached, and not used; a CUDA build that fails
+(an architecture nvcc does not know) leaves the chosen cuda backend to torch, in one line."""
 
 from __future__ import annotations
 
 import json
 
 import pytest
+import torch
 
 from genls_cli.ops import first_use
 from genls_cli.ops.build import load_cpu_kernels
-from genls_cli.ops.first_use import disagreement, kernel_ok, kernel_renderer, torch_renderer, verdict_path
+from genls_cli.ops.first_use import (
+    disagreement,
+    kernel_ok,
+    kernel_renderer,
+    torch_renderer,
+    usable_kernel,
+    verdict_path,
+)
 
 CPU = load_cpu_kernels()
 needs_cpu_kernel = pytest.mark.skipif(CPU is None, reason="the C++ CPU kernel could not be built")
@@ -79,3 +88,31 @@ def test_first_use_verdict_is_cached_said_in_one_line_and_falls_back(tmp_path, m
     verdict_path(key).write_text("{not json")
     monkeypatch.setattr(first_use, "_session", {})
     assert not kernel_ok("cuda", broken, "cpu")
+
+
+def test_the_chosen_cuda_backend_whose_build_fails_runs_on_torch(tmp_path, monkeypatch, capsys):
+    """--backend cuda as a user chooses it, with a build that really fails (torch refuses the
+    target architecture before nvcc runs; without a toolkit or a CUDA torch it fails earlier):
+    one line, the torch backend for the run, no second try, no second line."""
+    from genls_cli.ops import _choose_backend
+
+    monkeypatch.setenv("GENLS_CACHE", str(tmp_path))
+    monkeypatch.setenv("TORCH_CUDA_ARCH_LIST", "0.1")
+    monkeypatch.setattr(first_use, "_build_failures", set())
+    for backend in ("cuda", "auto", "cuda"):
+        assert _choose_backend(backend, torch.device("cuda"), torch.float32) == ("torch", None)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("genls: building the CUDA kernel failed"), err
+    assert err[0].endswith("using the torch backend for this run (docs/design.md, 'Rasterizer numerics')")
+    with pytest.raises(ValueError, match="CUDA tensors"):  # what was chosen still has to make sense
+        _choose_backend("cuda", torch.device("cpu"), torch.float32)
+
+
+@needs_cpu_kernel
+def test_a_kernel_that_builds_serves_only_when_it_agrees(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("GENLS_CACHE", str(tmp_path))
+    monkeypatch.setattr(first_use, "_session", {})
+    assert usable_kernel("cuda", lambda: CPU, "cpu") is CPU and capsys.readouterr().err == ""
+    assert usable_kernel("cuda", lambda: Broken("forward"), "cpu") is None
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "disagrees" in err[0] and "image differs" in err[0]

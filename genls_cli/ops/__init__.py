@@ -8,7 +8,9 @@ backend="auto")`` renders (N, C) features, any C >= 1, in one pass:
 * ``cuda``: CUDA kernels with the same constants header.
 
 ``auto`` picks cuda for CUDA tensors, the CPU kernel for CPU float32 tensors, and the torch
-backend otherwise (with one warning when a kernel was wanted but could not be built).
+backend otherwise (with one warning when a kernel was wanted but could not be built). The CUDA
+kernel, chosen or automatic, serves a run only when it builds and passes its first-use check on
+the device (``ops/first_use.py``); otherwise one stderr line says why and the run uses torch.
 
 ``rasterize`` checks shapes, devices and dtypes on every call; ``check_inputs`` (same arguments)
 also checks the values (NaN/inf, focal lengths, zero quaternions) and is meant for the boundary
@@ -17,7 +19,6 @@ where inputs enter, once, because it reads every element.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import torch
@@ -40,15 +41,6 @@ class RasterOutput:
     conics: torch.Tensor  # (N, 3)
     opacities: torch.Tensor  # (N,) as composited (antialiasing applied)
     backend: str = "torch"
-
-
-_warned: set[str] = set()
-
-
-def _warn_once(key: str, message: str) -> None:
-    if key not in _warned:
-        _warned.add(key)
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
 def _check_shapes(means, quats, scales, opacities, features, viewmat, K, width, height, background) -> None:
@@ -139,15 +131,12 @@ def _choose_backend(backend: str, device: torch.device, dtype: torch.dtype):
             if backend == "cuda":
                 raise ValueError(f"backend 'cuda' supports float32 only, got {dtype}")
             return "torch", None
-        mod = load_cuda_kernels(required=backend == "cuda")
-        if mod is None:
-            _warn_once("cuda", "genls: the CUDA kernel is unavailable; using the slower torch backend")
-            return "torch", None
-        from genls_cli.ops.first_use import kernel_ok
+        from genls_cli.ops.first_use import usable_kernel
 
-        if not kernel_ok("cuda", mod, device):  # checked against torch on its first use here (one line if not)
-            return "torch", None
-        return "cuda", mod
+        # chosen or automatic alike: a kernel that fails to build, or disagrees with the torch
+        # backend on its first use on this device, is said in one line and the run uses torch
+        mod = usable_kernel("cuda", lambda: load_cuda_kernels(required=True), device)
+        return ("cuda", mod) if mod is not None else ("torch", None)
     # cpu, or auto on CPU tensors
     if device.type != "cpu":
         raise ValueError(f"backend 'cpu' needs CPU tensors, got {device}")

@@ -153,6 +153,29 @@ def kernel_ok(name: str, mod, device, reference: Renderer = torch_renderer) -> b
     return _session[key] is None
 
 
+_build_failures: set[str] = set()
+
+
+def usable_kernel(name: str, build: Callable, device, reference: Renderer = torch_renderer):
+    """The kernel module ``build()`` returns, when it builds and :func:`kernel_ok` passes it for
+    ``device``; else None, and the caller renders with the torch backend. A build that fails is
+    said in one stderr line, as a disagreement is, and not tried again in this process (every
+    rasterize call asks): the run goes on."""
+    if name in _build_failures:
+        return None
+    try:
+        mod = build()
+    except Exception as e:  # KernelBuildError, or whatever the compiler's wrapper raised
+        _build_failures.add(name)
+        line = (str(e).strip().splitlines() or [type(e).__name__])[0]  # a compiler's log: its first line
+        print(
+            f"genls: {line}; using the torch backend for this run (docs/design.md, 'Rasterizer numerics')",
+            file=sys.stderr,
+        )
+        return None
+    return mod if kernel_ok(name, mod, device, reference) else None
+
+
 def _check(key: str, mod, device, reference: Renderer, path: Path) -> str | None:
     reason = disagreement(reference, kernel_renderer(mod), device)
     try:  # the op layer imports no formats: a temp file of this process, renamed into place
