@@ -304,18 +304,25 @@ def test_columns_a_3d_query_does_not_read_are_left_to_read_ply(tmp_path):
 
 
 def test_sidecar_and_query_field_serve_read_plys_arrays(tmp_path):
+    from plyfile import PlyData
+
     from genls_cli.query.field import open_language_field
 
     path = tmp_path / "g.ply"
     cloud = random_cloud(n=300, degree=2, levels=("s", "m", "l"), k=8, seed=7)
     write_ply(path, cloud)
     ref = read_ply(path)
-    for expect_cached in (False, True):
-        car = load_sidecar(path, tmp_path / "cache")
-        assert car.cached is expect_cached and car.num == 300 and car.meta == ref.meta
-        assert car.means.tobytes() == ref.means.tobytes()
-        assert car.levels == ref.levels and all(car.lang[lv].tobytes() == ref.lang[lv].tobytes() for lv in ref.levels)
-        assert not car.means.flags.writeable and not car.lang["s"].flags.writeable
+    ascii_ply = PlyData.read(str(path))  # read through read_ply, not into the sidecar's files in place
+    ascii_ply.text = True
+    ascii_ply.write(str(tmp_path / "ascii.ply"))
+    for ply in (path, tmp_path / "ascii.ply"):
+        for expect_cached in (False, True):
+            car = load_sidecar(ply, tmp_path / "cache")
+            assert car.cached is expect_cached and car.num == 300 and car.meta == ref.meta
+            assert car.means.tobytes() == ref.means.tobytes()
+            assert car.levels == ref.levels
+            assert all(car.lang[lv].tobytes() == ref.lang[lv].tobytes() for lv in ref.levels)
+            assert not car.means.flags.writeable and not car.lang["s"].flags.writeable
     field = open_language_field(path, sidecar=tmp_path / "other")
     plain = open_language_field(path)
     assert field.levels == plain.levels == ref.levels and field.num == plain.num == 300

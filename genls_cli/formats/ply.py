@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -495,13 +496,14 @@ def _plain_header(p: Path) -> _PlainHeader | None:
     return _PlainHeader(at + len(b"\nend_header\n"), count, props, comments)
 
 
-def _read_columns(p: Path, head: _PlainHeader, groups: list[list[str]]) -> list[np.ndarray]:
+def _read_columns(p: Path, head: _PlainHeader, groups: list[list[str]], outs: list | None = None) -> list[np.ndarray]:
     """Float32 (N, len(g)) arrays of the property columns of each group ``g``, read in chunks of
-    rows; a run of properties adjacent in the file and of one type is copied as one block."""
+    rows into ``outs`` (new arrays by default); a run of properties adjacent in the file and of
+    one type is copied as one block."""
     dtype = np.dtype([(name, t) for name, t in head.properties])
     where = {name: (i, dtype.fields[name][1], np.dtype(t)) for i, (name, t) in enumerate(head.properties)}
     n, row = head.count, dtype.itemsize
-    outs = [np.empty((n, len(g)), np.float32) for g in groups]
+    outs = [np.empty((n, len(g)), np.float32) for g in groups] if outs is None else outs
     runs = []  # (out, first column, columns, byte offset in a row, type)
     for out, g in zip(outs, groups):
         j = 0
@@ -530,7 +532,7 @@ def _read_columns(p: Path, head: _PlainHeader, groups: list[list[str]]) -> list[
     return outs
 
 
-def read_query_arrays(path: str | Path) -> QueryArrays:
+def read_query_arrays(path: str | Path, alloc: Callable | None = None) -> QueryArrays:
     """The means, the latents of each level and the genls metadata of a language PLY: what a 3D
     query reads (the PLY sidecar, :mod:`genls_cli.formats.sidecar`), ten times faster than
     :func:`read_ply` on a 1M-Gaussian file.
@@ -544,6 +546,10 @@ def read_query_arrays(path: str | Path) -> QueryArrays:
     never reads are not checked here, and read_ply checks them when the full cloud is needed
     (``LangField.cloud``, e.g. ``genls query -o``). Any other PLY (ASCII, big endian, integer
     or list properties, more elements ...) goes through read_ply, errors included.
+
+    ``alloc(name, shape)`` gives the float32 arrays the means ("means") and the latents
+    ("lang_<level>") are read into (the sidecar's memory-mapped files: filled in place, never
+    copied); by default new arrays.
     """
     p = require_file(path, "PLY file")
     head = _plain_header(p)
@@ -555,7 +561,11 @@ def read_query_arrays(path: str | Path) -> QueryArrays:
     _, lang_names = gaussian_layout(p, names, head.count)
     meta = genls_meta(p, head.comments, next((len(v) for v in lang_names.values()), 0))
     groups = [["x", "y", "z"], *lang_names.values()]
-    means, opacity, *latents = _read_columns(p, head, [groups[0], ["opacity"], *groups[1:]])
+    n = head.count
+    make = alloc or (lambda name, shape: np.empty(shape, np.float32))
+    outs = [make("means", (n, 3)), np.empty((n, 1), np.float32)]
+    outs += [make(f"lang_{lv}", (n, len(g))) for lv, g in lang_names.items()]
+    means, opacity, *latents = _read_columns(p, head, [groups[0], ["opacity"], *groups[1:]], outs)
     arrays = [means, *latents]
     if not all(np.isfinite(a).all() for a in arrays):
         check_columns(

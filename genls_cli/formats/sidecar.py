@@ -4,8 +4,9 @@ Parsing a 1M-Gaussian PLY (420 MB, 110 float properties a vertex) costs seconds 
 a 3D query needs only the means (N, 3), the latents of each level (N, k) and the header
 metadata. The first read of a PLY goes through :func:`genls_cli.formats.ply.read_query_arrays`
 (read_ply's checks of those columns and of the header, without plyfile: about 0.15 s for 1M
-Gaussians) and stores those arrays in ``FOLDER/<key>/`` as they are (contiguous float32, one
-write each); later reads ``np.load(mmap_mode="r")`` them (milliseconds).
+Gaussians) straight into ``FOLDER/<key>/``'s memory-mapped ``.npy`` files (contiguous float32;
+no second pass writes them: 0.32 CPU-s instead of 0.45-0.60 for the 1M-Gaussian tiled lift
+field, AMD EPYC Zen 3); later reads ``np.load(mmap_mode="r")`` them (milliseconds).
 
 Key, and why it is safe: sha256 of (resolved path, device, inode, size, mtime_ns, ctime_ns).
 Any write to the file's content changes its ctime, and ctime cannot be set back from user space
@@ -83,18 +84,39 @@ def load_sidecar(ply: str | Path, folder: str | Path | None) -> Sidecar:
             return _load(ply, where)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # absent, damaged or stale: rebuilt below
+    from genls_cli.formats.atomic import ArrayFolder
     from genls_cli.formats.ply import read_query_arrays
 
-    num, means, lang, meta = read_query_arrays(ply)
+    if folder is None:
+        return _built(ply, *read_query_arrays(ply))
+    out = ArrayFolder(Path(folder) / stat_key(ply))
+    try:
+        out.open()
+    except OSError:
+        return _built(ply, *read_query_arrays(ply))  # an unwritable cache only costs the parse next time
+    try:
+        # the arrays are a subset of the PLY's columns, in float32: its size bounds theirs
+        if not out.has_room(os.path.getsize(ply)):
+            return _built(ply, *read_query_arrays(ply))
+        # read straight into the sidecar's memory-mapped files (no second pass to write them)
+        car = _built(ply, *read_query_arrays(ply, lambda name, shape: out.empty(name, shape, np.float32)))
+        try:
+            arrays = {"means": car.means, **{f"lang_{lv}": v for lv, v in car.lang.items()}}
+            for name, a in arrays.items():
+                if name not in out.made:  # a PLY read_ply read (not in place): written now
+                    out.save(name, np.asarray(a, np.float32))
+            car.folder = out.commit(_manifest(car))
+        except OSError:
+            pass  # the arrays stay mapped (their files unlinked below): only not stored
+        return car
+    finally:
+        out.close()  # the temporary folder, unless committed
+
+
+def _built(ply: Path, num, means, lang, meta) -> Sidecar:
     for a in (means, *lang.values()):
         a.flags.writeable = False  # as a loaded sidecar's
-    car = Sidecar(ply, None, num, means, lang, meta, False)
-    if folder is not None:
-        try:
-            car.folder = _save(car, Path(folder) / stat_key(ply))
-        except OSError:
-            pass  # an unwritable cache only costs the parse next time
-    return car
+    return Sidecar(ply, None, num, means, lang, meta, False)
 
 
 def _load(ply: Path, where: Path) -> Sidecar:
@@ -112,24 +134,13 @@ def _load(ply: Path, where: Path) -> Sidecar:
     return Sidecar(ply, where, n, means, lang, {str(a): str(b) for a, b in doc["meta"].items()}, True)
 
 
-def _save(car: Sidecar, where: Path) -> Path:
-    from genls_cli.formats.atomic import write_array_folder
-
-    # contiguous float32 already (read_query_arrays'): np.save writes each in one call, no copy
-    arrays = {
-        "means": np.asarray(car.means, np.float32),
-        **{f"lang_{lv}": np.asarray(v, np.float32) for lv, v in car.lang.items()},
+def _manifest(car: Sidecar) -> dict:
+    return {
+        "version": VERSION,
+        "ply": str(car.path.resolve()),
+        "digest": partial_digest(car.path),
+        "num": car.num,
+        "lang_dim": car.lang_dim,
+        "levels": list(car.lang),
+        "meta": car.meta,
     }
-    return write_array_folder(
-        where,
-        arrays,
-        {
-            "version": VERSION,
-            "ply": str(car.path.resolve()),
-            "digest": partial_digest(car.path),
-            "num": car.num,
-            "lang_dim": car.lang_dim,
-            "levels": list(car.lang),
-            "meta": car.meta,
-        },
-    )
