@@ -8,6 +8,11 @@ the feature and its reconstruction. Image-like features: ``tests/real_clip.image
 ImageNet embeddings (a modality gap and a rotation, the LVIS training mean as centre; 800
 training, 200 held-out rows), labelled against the COCO names moved by the same map.
 
+Adapting (issue 21's out-of-domain goal): ``ae-pretrain --init`` from the generalized
+autoencoder on the 200 held-out image-like features themselves, against the per-scene autoencoder
+trained from scratch on them, both scored on those rows (labels kept, cosine, epochs to the best,
+wall seconds).
+
 Every number comes from the genls CLI (ae-ablate, ae-pretrain, ae-eval) run here; labels kept
 are computed from the checkpoints it wrote. Usage::
 
@@ -180,7 +185,21 @@ def main() -> None:
     doc["cases"] = cases
     doc["per_scene_seconds"] = {"text": round(t_text, 1), "image": round(t_img, 1)}
 
-    # 3. remedies on the image-like domain: --init from the generalized AE vs scratch, and PCA
+    # 3. adapting to the new scene: --init from the generalized AE on the 200 image-like features
+    # against the per-scene AE trained from scratch on them, both scored on those same rows
+    adapt = out / "adapt_image.safetensors"
+    cmd = ["ae-pretrain", d["image_val"], "--init", general, "-o", adapt, *flags]
+    _, t_adapt, _ = genls(*cmd)
+    doc["adapt"] = {
+        "per-scene AE from scratch": {
+            **kept_and_cosine(per_image, image[800:], image_coco),
+            "seconds": round(t_img, 1),
+        },
+        "--init generalized AE": {**kept_and_cosine(adapt, image[800:], image_coco), "seconds": round(t_adapt, 1)},
+        "command": "genls " + " ".join(map(str, cmd)),
+    }
+
+    # 4. remedies on the image-like domain: --init from the generalized AE vs scratch, and PCA
     remedies = {}
     for name, extra in (("--init generalized AE", ["--init", general]), ("from scratch", [])):
         ckpt = out / f"remedy_{'init' if extra else 'scratch'}.safetensors"

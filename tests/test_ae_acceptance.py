@@ -29,6 +29,9 @@ DIMS = [1, 2, 4, 8, 16, 32]
 ENV = {"OMP_NUM_THREADS": "1"}
 # small widths and few epochs so that six trainings fit the test budget on two shared cores
 TRAIN = ["--encoder-dims", "128", "--decoder-dims", "128", "--epochs", "12", "--batch-size", "256", "--lr", "2e-3"]
+# the paper's ablation is of its plain MLP: a residual one keeps gaining MSE beyond d* through its
+# linear map (at k >= the span of the features PCA alone is exact), as it should
+ABLATE = [*TRAIN, "--no-residual"]
 
 
 def scene_rows(scene_dir: Path) -> np.ndarray:
@@ -70,7 +73,7 @@ def ablation(data):
         ",".join(map(str, DIMS)),
         "-o",
         out,
-        *TRAIN,
+        *ABLATE,
         "--json",
         env=ENV,
     )

@@ -158,8 +158,10 @@ def test_init_continues_from_a_pretrained_autoencoder_and_records_its_lineage(wo
     before = measure_fidelity(parent, {"s": image_val}, read_feature_stats(world["mlp"]))
     after = measure_fidelity(model, {"s": image_val}, read_feature_stats(out))
     assert not before["ok"] and after["ok"]
-    with torch_threads(1):  # the same 3 epochs from scratch keep fewer neighbours
-        cfg = TrainConfig(**TINY, epochs=3, seed=0)
+    with torch_threads(1):  # the same 3 epochs from a random start keep fewer neighbours
+        # (a residual model from scratch starts at the new data's own PCA: the benchmark compares
+        # it with --init, README "Autoencoder fidelity")
+        cfg = TrainConfig(**TINY, epochs=3, seed=0, residual=False)
         train_autoencoder(scan_scenes([d["image"]]), scan_scenes([d["image_val"]]), cfg, tmp_path / "s.safetensors")
     scratch, _ = load_autoencoder(tmp_path / "s.safetensors")
     assert after["neighbours_kept"] > measure_fidelity(scratch, {"s": image_val})["neighbours_kept"] + 0.05
@@ -174,9 +176,12 @@ def test_ae_pretrain_trains_on_500_features_with_the_default_batch(world, tmp_pa
     out = tmp_path / "ae.safetensors"
     proc = run_genls("ae-pretrain", scene, "-o", out, "--epochs", "2", "--json", env=ENV)  # the default batch 4096
     assert proc.returncode == 0, proc.stderr
-    assert "batch 4096 is more than the training features allow; using 31 (16 steps per epoch)" in proc.stderr
     tr = json.loads(run_genls("ae-info", out, "--json", env=ENV).stdout)["training"]
-    assert tr["batch_size"] == 500 // MIN_STEPS_PER_EPOCH == 31 and tr["batch_size_requested"] == 4096
+    kept = 500 - tr["validation_features"]  # the default validation share holds out about 10%
+    assert 30 <= tr["validation_features"] <= 70 and tr["validation_share"] == 0.1
+    batch = kept // MIN_STEPS_PER_EPOCH
+    assert f"batch 4096 is more than the training features allow; using {batch} (16 steps per epoch)" in proc.stderr
+    assert tr["batch_size"] == batch and tr["batch_size_requested"] == 4096
     assert tr["steps_per_epoch"] == 16 and tr["epochs_run"] == 2
     # the default (auto) epochs: a step budget for a small corpus, the old 100 for a large one
     default = TrainConfig()

@@ -19,7 +19,7 @@ from genls_cli.formats.features import make_features, read_features, write_featu
 from genls_cli.models.autoencoder import decode, encode, load_autoencoder
 
 THREADS = {"OMP_NUM_THREADS": "1"}
-SMALL = ["--encoder-dims", "64", "--decoder-dims", "64", "--batch-size", "128", "--lr", "2e-3"]
+SMALL = ["--encoder-dims", "64", "--decoder-dims", "64", "--batch-size", "128", "--lr", "2e-3", "--no-residual"]
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -152,7 +152,10 @@ def test_shuffled_batches_stream_within_the_memory_bound():
 
 
 def _cfg(**kw):
-    base = dict(latent_dim=4, encoder_dims=(64,), decoder_dims=(64,), batch_size=128, lr=2e-3, epochs=4, seed=0)
+    """The plain MLP (the mechanics of training; the residual default's own are tests/test_ae_residual.py)."""
+    base = dict(
+        latent_dim=4, encoder_dims=(64,), decoder_dims=(64,), batch_size=128, lr=2e-3, epochs=4, seed=0, residual=False
+    )
     base.update(kw)
     return TrainConfig(**base)
 

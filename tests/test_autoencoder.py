@@ -209,6 +209,7 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path, norm):
         "decoder_dims": [32, 64, 128, 256, 256],
         "norm": norm,
         "activation": "relu",
+        "residual": False,
     }
     assert meta["normalisation"] == {"latent": "l2", "output": "l2"}
     assert meta["loss"] == meta_in["loss"] and meta["training"] == meta_in["training"]

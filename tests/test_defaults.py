@@ -74,8 +74,9 @@ def test_the_commands_with_library_settings_take_them_from_the_library():
 
     flagged = {f.name for f in dataclasses.fields(TrainConfig) if "help" in f.metadata}
     assert owned("ae-pretrain", TrainConfig) == flagged
-    # --dims gives the k of each run, every run trains both methods, and none starts from an --init
-    assert owned("ae-ablate", TrainConfig) == flagged - {"latent_dim", "method", "init"}
+    # --dims gives the k of each run, every run trains both methods, none starts from an --init, and
+    # every run is measured on the held-out scenes it requires (no validation share)
+    assert owned("ae-ablate", TrainConfig) == flagged - {"latent_dim", "method", "init", "val_share"}
     assert len(owned("fit-rgb", RGBConfig)) == 10
     assert owned("preprocess", GeneratorSettings) == {f for f in GeneratorSettings.__dataclass_fields__}
     assert owned("preprocess", FilterSettings) == {f for f in FilterSettings.__dataclass_fields__}

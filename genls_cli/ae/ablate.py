@@ -110,7 +110,7 @@ def run_ablation(
         from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder
 
         params = LanguageAutoencoder(
-            run_cfg.feature_dim, k, run_cfg.encoder_dims, run_cfg.decoder_dims, run_cfg.norm
+            run_cfg.feature_dim, k, run_cfg.encoder_dims, run_cfg.decoder_dims, run_cfg.norm, run_cfg.residual
         ).num_parameters()
         rows.append(
             {

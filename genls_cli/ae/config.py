@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from genls_cli.errors import GenlsError
-from genls_cli.models.autoencoder_spec import DEFAULT_DECODER_DIMS, DEFAULT_ENCODER_DIMS, DEFAULT_LATENT_DIM, NORMS
+from genls_cli.models.autoencoder_spec import DEFAULT_LATENT_DIM, NORMS, TRAIN_DECODER_DIMS, TRAIN_ENCODER_DIMS
 from genls_cli.settings import setting
 
 LOSSES = ("l1", "l2")
@@ -20,12 +20,17 @@ class TrainConfig:
 
     latent_dim: int = setting(DEFAULT_LATENT_DIM, "Latent width k.")
     encoder_dims: tuple[int, ...] = setting(
-        DEFAULT_ENCODER_DIMS,
-        "Hidden widths of the encoder, input and latent excluded (LangSplat: 512-256-128-64-32-k).",
+        TRAIN_ENCODER_DIMS,
+        "Hidden widths of the encoder, input and latent excluded (the paper's: 256,128,64,32).",
     )
     decoder_dims: tuple[int, ...] = setting(
-        DEFAULT_DECODER_DIMS,
-        "Hidden widths of the decoder, latent and output excluded (LangSplat: k-32-64-128-256-256-512).",
+        TRAIN_DECODER_DIMS,
+        "Hidden widths of the decoder, latent and output excluded (the paper's: 32,64,128,256,256).",
+    )
+    residual: bool = setting(
+        True,
+        "Residual autoencoder: the PCA map plus the MLPs, starting at PCA's solution and kept only "
+        "where it improves on it (--no-residual: the paper's plain MLP).",
     )
     norm: str = setting(
         "layer",
@@ -41,6 +46,11 @@ class TrainConfig:
     batch_size: int = setting(4096, "Global batch size (split evenly over torchrun processes).")
     lr: float = setting(1e-3, "Adam learning rate (constant).")
     patience: int = setting(10, "Stop after this many epochs without a held-out improvement (0: never stop early).")
+    val_share: float = setting(
+        0.1,
+        "Without --val-scenes: the share of the training features held out for early stopping and "
+        "the best checkpoint (0: none, the last epoch is kept).",
+    )
     seed: int = 0
     buffer_rows: int = setting(
         262144,
@@ -68,6 +78,8 @@ class TrainConfig:
             raise GenlsError(f"--loss {self.loss}: expected one of {', '.join(LOSSES)}")
         if not math.isfinite(self.cos_weight) or self.cos_weight < 0:
             raise GenlsError(f"--cos-weight {self.cos_weight}: expected a finite number >= 0")
+        if not math.isfinite(self.val_share) or not 0 <= self.val_share < 0.5:
+            raise GenlsError(f"--val-share {self.val_share}: expected a number in [0, 0.5)")
         if not math.isfinite(self.lr) or self.lr <= 0:
             raise GenlsError(f"--lr {self.lr}: expected a positive number")
         if self.method not in METHODS:

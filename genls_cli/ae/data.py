@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import glob
 import os
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -255,25 +256,71 @@ def partition(files: Sequence[FeatureFile], parts: int, seed: int) -> list[list[
     return [sorted(s) for s in shards]
 
 
-class RowSource:
-    """Rows of a list of files, read on demand; held in memory when they fit in ``cache_rows``."""
+@dataclass(frozen=True)
+class Share:
+    """A validation share of a file's rows (``ae-pretrain`` without held-out scenes): each file
+    holds out floor(rows * share + u) rows, u uniform in [0, 1) and the rows drawn at random, both
+    seeded by ``seed``, the file's path and its row count, so every process and every epoch
+    splits a file the same way and the held-out count is right on average (docs/design.md,
+    "The residual autoencoder")."""
 
-    def __init__(self, files: Sequence[FeatureFile], feature_dim: int, cache_rows: int) -> None:
+    share: float
+    seed: int
+
+    def mask(self, f: FeatureFile) -> np.ndarray:
+        """(rows,) bool: True for the rows of ``f`` held out."""
+        rng = np.random.default_rng([self.seed, 9191, f.rows, zlib.crc32(str(f.path).encode())])
+        n = min(f.rows, int(f.rows * self.share + rng.random()))
+        out = np.zeros(f.rows, bool)
+        out[rng.permutation(f.rows)[:n]] = True
+        return out
+
+
+class RowSource:
+    """Rows of a list of files, read on demand; held in memory when they fit in ``cache_rows``.
+    With ``share``, only the rows it holds out (``held=True``) or only the others."""
+
+    def __init__(
+        self,
+        files: Sequence[FeatureFile],
+        feature_dim: int,
+        cache_rows: int,
+        share: Share | None = None,
+        held: bool = False,
+    ) -> None:
         self.files = list(files)
         self.feature_dim = feature_dim
-        self.rows = sum(f.rows for f in self.files)
-        self.cached = self.rows <= cache_rows
+        self.cached = sum(f.rows for f in self.files) <= cache_rows
         self._cache: dict[int, np.ndarray] = {}
+        self.share, self.held = share, held
+        self._masks = [share.mask(f) == held for f in self.files] if share is not None else None
+        self.rows = sum(self.file_rows(i) for i in range(len(self.files)))
+
+    def other_part(self) -> RowSource:
+        """The rows of the same files this source leaves out (its share's complement), with the
+        same cache (the files are read once for both)."""
+        other = RowSource(self.files, self.feature_dim, 0, self.share, not self.held)
+        other.cached, other._cache = self.cached, self._cache
+        return other
+
+    def file_rows(self, i: int) -> int:
+        """How many rows :meth:`load` gives of file ``i``."""
+        return self.files[i].rows if self._masks is None else int(self._masks[i].sum())
 
     def validate(self, each: Callable[[np.ndarray], None] | None = None) -> None:
         """Read every file once (keeping it when cached): surfaces bad rows before training.
-        ``each`` is given every file's rows (e.g. to accumulate their moments in the same pass)."""
+        ``each`` is given every file's rows, all of them whatever the share (e.g. to accumulate
+        their moments in the same pass)."""
         for i in range(len(self.files)):
-            rows = self.load(i)
+            rows = self._read(i)
             if each is not None:
                 each(rows)
 
     def load(self, i: int) -> np.ndarray:
+        rows = self._read(i)
+        return rows if self._masks is None else rows[self._masks[i]]
+
+    def _read(self, i: int) -> np.ndarray:
         if i in self._cache:
             return self._cache[i]
         rows = read_rows(self.files[i], self.feature_dim)

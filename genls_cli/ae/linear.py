@@ -28,7 +28,7 @@ from genls_cli.ae.config import TrainConfig
 from genls_cli.ae.data import RowSource, Scene, partition
 from genls_cli.ae.distributed import Dist
 from genls_cli.models.autoencoder import LanguageAutoencoder, save_autoencoder
-from genls_cli.models.feature_stats import FeatureStats, Moments, top_eigen
+from genls_cli.models.feature_stats import FeatureStats, Moments, principal_basis
 
 
 def scene_moments(scenes: Sequence[Scene], feature_dim: int, dist: Dist) -> Moments:
@@ -48,15 +48,14 @@ def pca_autoencoder(mom: Moments, k: int) -> tuple[LanguageAutoencoder, float]:
     of E|f|² that subspace holds)."""
     d = len(mom.s1)
     k = min(k, d)
-    sm = mom.second_moment()
-    w, u = top_eigen(sm, k)
+    u, explained = principal_basis(mom, k)
     model = LanguageAutoencoder(d, k, (), (), "none")
     with torch.no_grad():
         model.encoder[0].weight.copy_(torch.from_numpy(u.T.astype(np.float32)))
         model.decoder[0].weight.copy_(torch.from_numpy(u.astype(np.float32)))
         model.encoder[0].bias.zero_()
         model.decoder[0].bias.zero_()
-    return model.eval(), float(w.sum() / max(np.trace(sm), 1e-12))
+    return model.eval(), explained
 
 
 def fit_pca(

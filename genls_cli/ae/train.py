@@ -38,11 +38,11 @@ import torch.nn.functional as F
 
 from genls_cli import __version__, signals
 from genls_cli.ae.config import TrainConfig
-from genls_cli.ae.data import RowSource, Scene, partition, shuffled_batches
+from genls_cli.ae.data import RowSource, Scene, Share, partition, shuffled_batches
 from genls_cli.ae.distributed import Dist
 from genls_cli.errors import GenlsError, Interrupted
 from genls_cli.models.autoencoder import LanguageAutoencoder, load_autoencoder, save_autoencoder
-from genls_cli.models.feature_stats import FeatureStats, Moments
+from genls_cli.models.feature_stats import FeatureStats, Moments, principal_basis
 
 RESUME_FORMAT = "genls-autoencoder-resume"
 RESUME_EVERY_S = 10.0  # the resume state is written after an epoch at most this often (and after the last)
@@ -128,13 +128,14 @@ class TrainResult:
     epochs_run: int
     stopped_early: bool
     train: dict[str, float] | None
-    heldout: dict[str, float] | None
+    heldout: dict[str, float] | None  # on the held-out scenes
     history: list[dict[str, Any]] = field(default_factory=list)
     samples_per_s: float = 0.0
     world_size: int = 1
     resumed_from_epoch: int = 0
     meta: dict[str, Any] = field(default_factory=dict)
     latent_dim: int = 0
+    validation: dict[str, float] | None = None  # on the validation share of the training features
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -172,16 +173,17 @@ def train_autoencoder(
         start_step=run.start_step,
         params=run.model.num_parameters(),
         train_rows=data.train_rows,
-        val_rows=sum(f.rows for f in data.val_files),
+        val_rows=data.val_rows,
         cached=data.train_src.cached,
         world=dist.world,
     )
     stopped_early = False
+    _start_point(run)
     with signals.deferred() as stop:
         for epoch in range(run.state["epoch"], run.epochs):
             sums, first, t0 = _train_epoch(run, epoch, stop)
-            record = _end_epoch(run, epoch, sums, first, t0)
-            if record["heldout"] is not None and run.patience > 0 and run.state["bad_epochs"] >= run.patience:
+            _end_epoch(run, epoch, sums, first, t0)
+            if data.val_rows and run.patience > 0 and run.state["bad_epochs"] >= run.patience:
                 stopped_early = True
                 break
             if run.state["epoch"] < run.epochs and _stop_requested(stop, dist):
@@ -205,17 +207,22 @@ class _Data:
     local_batch: int
     train_rows: int
     stats: FeatureStats  # of the training features (all processes), pooled with the init parent's
-    moments: Moments  # of the training features (all processes)
+    moments: Moments  # of the training features (all processes; the validation share's rows too)
+    val_rows: int  # held-out rows: of the held-out scenes or the validation share (0: none)
+    val_share: bool  # True: the held-out rows are a share of the training files
 
 
 def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: TrainConfig, dist: Dist) -> _Data:
     """Shard by file and validate every row before the first step (an error names the first problem
-    of any process)."""
+    of any process). Without held-out scenes, ``cfg.val_share`` of every training file's rows is
+    held out instead (:class:`genls_cli.ae.data.Share`)."""
     train_files = [f for s in train_scenes for f in s.files]
     val_files = [f for s in val_scenes for f in s.files]
+    share = Share(cfg.val_share, cfg.seed) if not val_files and cfg.val_share > 0 else None
     train_shards = partition(train_files, dist.world, cfg.seed)
     val_shards = partition(val_files, dist.world, cfg.seed)
-    shard_rows = [sum(train_files[i].rows for i in sh) for sh in train_shards]
+    kept = [f.rows - (int(share.mask(f).sum()) if share else 0) for f in train_files]
+    shard_rows = [sum(kept[i] for i in sh) for sh in train_shards]
     local_batch = fitted_batch(cfg.batch_size // dist.world, min(shard_rows))
     if local_batch < 1:
         raise GenlsError(
@@ -224,9 +231,13 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
         )
     steps = min(shard_rows) // local_batch
     mine = train_shards[dist.rank]
-    train_src = RowSource([train_files[i] for i in mine], cfg.feature_dim, cfg.buffer_rows)
-    val_src = RowSource(val_files, cfg.feature_dim, cfg.buffer_rows)
-    val_mine = val_shards[dist.rank]
+    train_src = RowSource([train_files[i] for i in mine], cfg.feature_dim, cfg.buffer_rows, share)
+    if share is not None:  # the held-out share of this process's own training files
+        val_src, val_mine = train_src.other_part(), list(range(len(mine)))
+        val_rows = sum(f.rows for f in train_files) - sum(shard_rows)
+    else:
+        val_src, val_mine = RowSource(val_files, cfg.feature_dim, cfg.buffer_rows), val_shards[dist.rank]
+        val_rows = sum(f.rows for f in val_files)
     problems = []
     moments = Moments(cfg.feature_dim)
     try:
@@ -252,6 +263,8 @@ def _load_data(train_scenes: Sequence[Scene], val_scenes: Sequence[Scene], cfg: 
         sum(shard_rows),
         seen_stats(moments, cfg.init),
         moments,
+        val_rows,
+        share is not None,
     )
 
 
@@ -347,6 +360,7 @@ def with_init(cfg: TrainConfig) -> tuple[TrainConfig, dict[str, Any] | None]:
         encoder_dims=tuple(a["encoder_dims"]),
         decoder_dims=tuple(a["decoder_dims"]),
         norm=a["norm"],
+        residual=a["residual"],
         feature_dim=a["in_dim"],
     )
     lineage = {
@@ -369,7 +383,11 @@ def _build_run(
         model, _ = load_autoencoder(cfg.init)
         model.train()
     else:
-        model = LanguageAutoencoder(cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm)
+        model = LanguageAutoencoder(
+            cfg.feature_dim, cfg.latent_dim, cfg.encoder_dims, cfg.decoder_dims, cfg.norm, cfg.residual
+        )
+        if cfg.residual:  # start at the PCA autoencoder of all the training features
+            model.start_at_linear(principal_basis(data.moments, cfg.latent_dim)[0])
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     fingerprint = {
@@ -436,6 +454,8 @@ def _base_meta(
             "features_seen": data.stats.rows,  # with those of the --init parent(s)
             "heldout_scenes": [s.summary() for s in va],
             "heldout_features": sum(s.rows for s in va),
+            "validation_share": cfg.val_share if data.val_share else None,
+            "validation_features": data.val_rows if data.val_share else None,
             "optimizer": "adam",
             "lr": cfg.lr,
             "batch_size": data.local_batch * dist.world,
@@ -489,39 +509,18 @@ def _train_epoch(run: _Run, epoch: int, stop: signals.Stop) -> tuple[torch.Tenso
 
 def _end_epoch(run: _Run, epoch: int, sums: torch.Tensor, first: int, t0: float) -> dict[str, Any]:
     """Held-out metrics, best-epoch bookkeeping and the writes after an epoch; its history record."""
-    cfg, data, dist, state = run.cfg, run.data, run.dist, run.state
+    data, dist, state = run.data, run.dist, run.state
     if dist.device.type == "cuda":
         torch.cuda.synchronize(dist.device)
     run.train_time += time.perf_counter() - t0
     run.samples += (data.steps - first) * data.local_batch * dist.world
     train_m = metrics_from_sums(dist.all_reduce_sum(sums).cpu())
-    held_m = None
-    if data.val_files:
-        held = eval_sums(
-            run.model,
-            data.val_src,
-            data.val_mine,
-            [0] * len(data.val_mine),
-            1,
-            cfg.loss,
-            cfg.cos_weight,
-            cfg.eval_batch,
-            dist.device,
-        )[0]
-        held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
-        held_m["scenes"] = [s.name for s in data.val_scenes]
-    score = held_m["loss"] if held_m else train_m["loss"]
-    improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
-    if improved:
-        state.update(
-            best_loss=score, best_epoch=epoch + 1, bad_epochs=0, best_metrics={"train": train_m, "heldout": held_m}
-        )
-    else:
-        state["bad_epochs"] += 1
+    held_m = _held_metrics(run)
+    improved = _consider(run, epoch + 1, train_m, held_m)
     record = {
         "epoch": epoch + 1,
         "train": train_m,
-        "heldout": held_m,
+        _held_key(data): held_m,
         "improved": improved,
         "seconds": round(time.perf_counter() - t0, 3),
     }
@@ -537,6 +536,64 @@ def _end_epoch(run: _Run, epoch: int, sums: torch.Tensor, first: int, t0: float)
     dist.barrier()
     run.emit("epoch", **record, best_epoch=state["best_epoch"])
     return record
+
+
+def _held_key(data: _Data) -> str:
+    """Where the held-out metrics go: "heldout" (held-out scenes) or "validation" (a share of the
+    training features: not held-out scenes, so not reported as such)."""
+    return "validation" if data.val_share else "heldout"
+
+
+def _held_metrics(run: _Run) -> dict[str, Any] | None:
+    """The model's metrics on the held-out rows (None without any)."""
+    data, cfg, dist = run.data, run.cfg, run.dist
+    if not data.val_rows:
+        return None
+    held = eval_sums(
+        run.model, data.val_src, data.val_mine, [0] * len(data.val_mine), 1, cfg.loss, cfg.cos_weight, cfg.eval_batch,
+        dist.device,
+    )[0]  # fmt: skip
+    held_m = metrics_from_sums(dist.all_reduce_sum(held).cpu())
+    held_m["scenes"] = [s.name for s in data.val_scenes]
+    return held_m
+
+
+def _consider(run: _Run, epoch: int, train_m: dict | None, held_m: dict | None) -> bool:
+    """Best-epoch bookkeeping after ``epoch`` (0: the starting point): whether it is the best
+    so far (by the held-out loss; every epoch is, without held-out rows)."""
+    state = run.state
+    score = held_m["loss"] if held_m else (train_m or {}).get("loss")
+    improved = held_m is None or state["best_loss"] is None or score < state["best_loss"]
+    if improved:
+        metrics = {"train": train_m, "heldout": None, "validation": None, _held_key(run.data): held_m}
+        state.update(best_loss=score, best_epoch=epoch, bad_epochs=0, best_metrics=metrics)
+    else:
+        state["bad_epochs"] += 1
+    return improved
+
+
+@torch.no_grad()
+def _start_point(run: _Run) -> None:
+    """A run that starts from a solution (a residual model at its PCA start, or an --init parent)
+    keeps it unless an epoch beats it on the held-out rows: it is measured and written as epoch 0,
+    so training can never end with a held-out loss above its start (docs/design.md, "The residual
+    autoencoder")."""
+    if run.state["epoch"] or run.start_step or not run.data.val_rows:
+        return
+    if not (run.model.residual or run.cfg.init is not None):
+        return
+    data, cfg, dist = run.data, run.cfg, run.dist
+    train = eval_sums(
+        run.model, data.train_src, range(len(data.mine)), [0] * len(data.mine), 1, cfg.loss, cfg.cos_weight,
+        cfg.eval_batch, dist.device,
+    )[0]  # fmt: skip
+    held = _held_metrics(run)
+    _consider(run, 0, metrics_from_sums(dist.all_reduce_sum(train).cpu()), held)
+    if dist.is_main:
+        save_autoencoder(run.output, run.model, _meta(run.base_meta, run.state, finished=False), data.stats)
+    dist.barrier()
+    start = "the --init autoencoder" if cfg.init is not None else "the PCA autoencoder"
+    run.emit("start_point", start=start, where=_held_key(data), cosine=held["cosine"], loss=held["loss"])
 
 
 def _interrupted(run: _Run, epoch: int, step: int, sums: torch.Tensor | None) -> Interrupted:
@@ -596,6 +653,7 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
         resumed_from_epoch=run.resumed_from,
         meta=meta,
         latent_dim=run.model.latent_dim,
+        validation=state["best_metrics"].get("validation"),
     )
 
 

@@ -44,6 +44,7 @@ SharedParentOpt = Annotated[
 EncOpt = Annotated[str, setting_option(TrainConfig, "encoder_dims", "--encoder-dims")]
 DecOpt = Annotated[str, setting_option(TrainConfig, "decoder_dims", "--decoder-dims")]
 NormOpt = Annotated[str, setting_option(TrainConfig, "norm", "--norm")]
+ResidualOpt = Annotated[bool, setting_option(TrainConfig, "residual", "--residual/--no-residual")]
 LossOpt = Annotated[str, setting_option(TrainConfig, "loss", "--loss")]
 CosOpt = Annotated[float, setting_option(TrainConfig, "cos_weight", "--cos-weight")]
 EpochsOpt = Annotated[int | None, setting_option(TrainConfig, "epochs", "--epochs", show_default="auto")]
@@ -105,6 +106,7 @@ NOTES = {  # one stderr line per event of genls_cli.ae.train and genls_cli.ae.li
     "batch_shrunk": "batch {requested} is more than the training features allow; "
     "using {batch} ({steps} steps per epoch)",
     "pca": "principal subspace of {features} features in {seconds:.2f} s ({explained:.1%} of their energy)",
+    "start_point": "starting from {start}: {where} loss {loss:.5f} cos {cosine:.4f} (kept unless an epoch beats it)",
 }
 
 
@@ -158,11 +160,11 @@ class TrainProgress:
                 self.bar.update(self.task, status=f"epoch {kw['epoch'] + 1} loss {float(kw['loss']):.5f}")
             self.bar.advance(self.task)
         elif event == "epoch":
-            tr, he = kw["train"], kw["heldout"]
+            tr, he = kw["train"], kw.get("heldout", kw.get("validation"))
             console().print(
                 f"  epoch {kw['epoch']:>3}  train mse {fmt(tr, 'mse', '.3e')} cos {fmt(tr, 'cosine', '.4f')}"
-                f"  held-out mse {fmt(he, 'mse', '.3e')} cos {fmt(he, 'cosine', '.4f')}"
-                + ("  saved" if kw["improved"] else ""),
+                f"  {'held-out' if 'heldout' in kw else 'validation'} mse {fmt(he, 'mse', '.3e')}"
+                f" cos {fmt(he, 'cosine', '.4f')}" + ("  saved" if kw["improved"] else ""),
                 markup=False,
                 highlight=False,
             )

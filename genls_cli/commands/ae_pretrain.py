@@ -23,6 +23,7 @@ from genls_cli.commands._ae import (
     LrOpt,
     NormOpt,
     PatienceOpt,
+    ResidualOpt,
     SharedParentOpt,
     TrainProgress,
     ValOpt,
@@ -51,6 +52,7 @@ def ae_pretrain(
     encoder_dims: EncOpt = ENCODER_DIMS,
     decoder_dims: DecOpt = DECODER_DIMS,
     norm: NormOpt = TrainConfig.norm,
+    residual: ResidualOpt = TrainConfig.residual,
     loss: LossOpt = TrainConfig.loss,
     cos_weight: CosOpt = TrainConfig.cos_weight,
     epochs: EpochsOpt = TrainConfig.epochs,
@@ -59,6 +61,7 @@ def ae_pretrain(
     val_scenes: ValOpt = None,
     allow_shared_parent: SharedParentOpt = False,
     patience: PatienceOpt = TrainConfig.patience,
+    val_share: Annotated[float, setting_option(TrainConfig, "val_share", "--val-share")] = TrainConfig.val_share,
     buffer_rows: BufferOpt = TrainConfig.buffer_rows,
     feature_dim: FeatDimOpt = TrainConfig.feature_dim,
     method: Annotated[str, setting_option(TrainConfig, "method", "--method")] = TrainConfig.method,
@@ -105,7 +108,8 @@ def ae_pretrain(
         dist = init_distributed(device)
         try:
             if dist.is_main:
-                _notices(resume and not resume_path(output).exists(), resume_path(output), not val and method != "pca")
+                unvalidated = not val and method != "pca" and val_share == 0
+                _notices(resume and not resume_path(output).exists(), resume_path(output), unvalidated)
             with TrainProgress(dist.is_main) as bar:
                 res = pretrain(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
             if dist.is_main:
@@ -128,7 +132,7 @@ def _notices(nothing_to_resume: bool, resume_file: Path, unvalidated: bool) -> N
         console().print(f"no {resume_file}: nothing to resume, starting from scratch", markup=False)
     if unvalidated:
         console().print(
-            "warning: no --val-scenes: no held-out metrics and no early stopping; "
+            "warning: no --val-scenes and --val-share 0: no held-out metrics and no early stopping; "
             "the checkpoint is rewritten after every epoch",
             markup=False,
         )
@@ -143,7 +147,8 @@ def _report(res) -> None:
     )
     for col in ("", "MSE", "cosine", "loss", "features"):
         t.add_column(col, justify="right")
-    for name, m in (("train (running)", res.train), ("held-out scenes", res.heldout)):
+    rows = [("train (running)", res.train), ("held-out scenes", res.heldout)]
+    for name, m in rows + ([("validation share", res.validation)] if res.validation else []):
         t.add_row(name, fmt(m, "mse", ".3e"), fmt(m, "cosine", ".4f"), fmt(m, "loss", ".5f"), fmt(m, "features", "d"))
     console().print(t)
     console().print(

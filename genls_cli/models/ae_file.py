@@ -24,7 +24,13 @@ from genls_cli.models.autoencoder_spec import MAX_WIDTH, NORMS
 from genls_cli.models.feature_stats import STATS_PREFIX, FeatureStats
 
 FORMAT = "genls-autoencoder"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the architecture may be residual (version 1 files, all plain, still read)
+
+
+def format_version(arch: Mapping[str, Any]) -> int:
+    """The file format version an architecture needs: 1 for a plain MLP (what every genls reads),
+    2 for a residual one (its two linear maps are tensors a version-1 reader does not know)."""
+    return 2 if arch.get("residual") else 1
 
 
 def checkpoint_header(path: str | Path) -> tuple[Path, dict[str, TensorInfo], dict[str, Any]]:
@@ -142,6 +148,7 @@ def architecture_args(config: Mapping[str, Any]) -> dict[str, Any]:
             encoder_dims=[int(d) for d in config["encoder_dims"]],
             decoder_dims=[int(d) for d in config["decoder_dims"]],
             norm=str(config.get("norm", "layer")),
+            residual=config.get("residual", False),
         )
     except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise GenlsError(f"autoencoder architecture is incomplete or malformed ({e!r})") from None
@@ -149,8 +156,10 @@ def architecture_args(config: Mapping[str, Any]) -> dict[str, Any]:
     return args
 
 
-def check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm) -> None:
-    """Every width a positive integer up to MAX_WIDTH and a known norm, else a GenlsError."""
+def check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm, residual=False) -> None:
+    """Every width a positive integer up to MAX_WIDTH and a known norm, and a residual
+    autoencoder with hidden layers on both sides (without, it is its linear map twice over),
+    else a GenlsError."""
     dims = [in_dim, latent_dim, *encoder_dims, *decoder_dims]
     if any(not isinstance(d, (int, np.integer)) or isinstance(d, bool) or not 1 <= d <= MAX_WIDTH for d in dims):
         raise GenlsError(
@@ -159,6 +168,13 @@ def check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm) -> None:
         )
     if norm not in NORMS:
         raise GenlsError(f"autoencoder norm {norm!r}: expected one of {', '.join(NORMS)}")
+    if not isinstance(residual, bool):
+        raise GenlsError(f"autoencoder residual {residual!r}: expected true or false")
+    if residual and (not encoder_dims or not decoder_dims):
+        raise GenlsError(
+            "a residual autoencoder needs hidden layers in the encoder and the decoder "
+            "(without them it is a linear one: --no-residual, or --method pca)"
+        )
 
 
 def expected_tensors(arch: Mapping[str, Any]) -> dict[str, TensorInfo]:
@@ -188,7 +204,53 @@ def expected_tensors(arch: Mapping[str, Any]) -> dict[str, TensorInfo]:
 
     mlp("encoder", [arch["in_dim"], *arch["encoder_dims"], arch["latent_dim"]], arch["norm"])
     mlp("decoder", [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]], "none")
+    if arch.get("residual"):
+        out["encoder_linear.weight"] = TensorInfo("F32", (arch["latent_dim"], arch["in_dim"]))
+        out["decoder_linear.weight"] = TensorInfo("F32", (arch["in_dim"], arch["latent_dim"]))
     return out
+
+
+def decoder_chain(arrays: Mapping[str, np.ndarray], arch: Mapping[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The decoder as a chain [(W, b)] of Linear layers with a ReLU between consecutive ones
+    (what :class:`genls_cli.models.numpy_decoder.NumpyDecoder` runs), from the weights
+    ``arrays`` of an autoencoder of architecture ``arch``.
+
+    A plain decoder is that chain already. A residual one, f(z) = B z + MLP(z), is folded into one
+    exactly: z = relu(z) − relu(−z), so the first layer also outputs [z; −z] (rows of the
+    identity, bias 0), every later hidden layer passes those 2k values on (an identity block: a
+    ReLU leaves them as they are, being >= 0), and the last layer adds [B, −B] times them. In real
+    arithmetic the chain is the residual decoder (every float dot product with one identity row
+    is exact too), so the exactness guarantees of the query path hold for it unchanged
+    (docs/design.md, "The residual autoencoder"); each hidden layer is 2k wider."""
+    widths = [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]]
+    layers = [
+        (
+            np.asarray(arrays[f"decoder.{2 * i}.weight"], np.float32),
+            np.asarray(arrays[f"decoder.{2 * i}.bias"], np.float32),
+        )
+        for i in range(len(widths) - 1)
+    ]
+    if not arch.get("residual"):
+        return layers
+    k = arch["latent_dim"]
+    B = np.asarray(arrays["decoder_linear.weight"], np.float32)
+    eye = np.eye(k, dtype=np.float32)
+    pass_on = np.concatenate([eye, -eye])  # (2k, k): z -> [z; -z]
+    folded = []
+    for j, (W, b) in enumerate(layers):
+        if j == 0:
+            W2, b2 = np.concatenate([W, pass_on]), np.concatenate([b, np.zeros(2 * k, np.float32)])
+        else:
+            W2 = np.zeros((W.shape[0] + (2 * k if j < len(layers) - 1 else 0), W.shape[1] + 2 * k), np.float32)
+            W2[: W.shape[0], : W.shape[1]] = W
+            if j < len(layers) - 1:
+                W2[W.shape[0] :, W.shape[1] :] = np.eye(2 * k, dtype=np.float32)
+                b2 = np.concatenate([b, np.zeros(2 * k, np.float32)])
+            else:
+                W2[:, W.shape[1] :] = np.concatenate([B, -B], 1)
+                b2 = b
+        folded.append((W2, b2))
+    return folded
 
 
 def check_architecture(p: Path, infos: Mapping[str, TensorInfo], meta: Mapping[str, Any]) -> dict[str, Any]:

@@ -5,7 +5,15 @@ Architecture (LangSplat's layer style, configurable widths)::
     encoder  in_dim -> 256 -> 128 -> 64 -> 32 -> k       Linear, then norm + ReLU between layers
     decoder  k -> 32 -> 64 -> 128 -> 256 -> 256 -> in_dim  Linear, then ReLU between layers
 
-The latent and the output are L2-normalised, as in LangSplat. ``norm`` is the layer put between
+The latent and the output are L2-normalised, as in LangSplat. A **residual** autoencoder
+(``residual=True``, what ``ae-pretrain`` trains by default) adds a linear map beside each MLP::
+
+    encode(x) = normalize(A x + encoder(x))        decode(z) = normalize(B z + decoder(z))
+
+and starts at the PCA autoencoder (A = Uᵀ, B = U of the training features' principal subspace,
+the last layer of both MLPs zero: :meth:`LanguageAutoencoder.start_at_linear`), so training
+begins at the linear baseline's solution and only keeps what improves on it (docs/design.md,
+"The residual autoencoder"). ``norm`` is the layer put between
 encoder layers: LangSplat uses BatchNorm; genls defaults to **LayerNorm** because one autoencoder
 is shared by every later scene and process: a LayerNorm model gives the same latent for a feature
 whatever batch it is encoded in, has no train/eval difference, and needs no statistics
@@ -48,12 +56,12 @@ from genls_cli.errors import GenlsError
 from genls_cli.jsonable import json_default
 from genls_cli.models.ae_file import (
     FORMAT,
-    FORMAT_VERSION,
     architecture_args,
     check_architecture,  # noqa: F401
     check_weights,
     check_widths,
     checkpoint_header,
+    format_version,
     read_weights,
     weights_sha256,
 )
@@ -77,9 +85,10 @@ class LanguageAutoencoder(nn.Module):
         encoder_dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
         decoder_dims: Sequence[int] = DEFAULT_DECODER_DIMS,
         norm: str = "layer",
+        residual: bool = False,
     ) -> None:
         super().__init__()
-        check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm)
+        check_widths(in_dim, latent_dim, encoder_dims, decoder_dims, norm, residual)
         self.in_dim = int(in_dim)
         self.latent_dim = int(latent_dim)
         self.encoder_dims = tuple(int(d) for d in encoder_dims)
@@ -87,6 +96,22 @@ class LanguageAutoencoder(nn.Module):
         self.norm = norm
         self.encoder = _mlp([self.in_dim, *self.encoder_dims, self.latent_dim], norm)
         self.decoder = _mlp([self.latent_dim, *self.decoder_dims, self.in_dim], "none")
+        self.residual = bool(residual)
+        if self.residual:
+            self.encoder_linear = nn.Linear(self.in_dim, self.latent_dim, bias=False)
+            self.decoder_linear = nn.Linear(self.latent_dim, self.in_dim, bias=False)
+
+    @torch.no_grad()
+    def start_at_linear(self, basis: np.ndarray) -> None:
+        """Make a residual autoencoder the linear one of ``basis`` (D, k) orthonormal columns:
+        A = basisᵀ, B = basis, the last layer of both MLPs zero (their gradients still flow:
+        the zero layer's own are not zero)."""
+        u = torch.as_tensor(np.asarray(basis, np.float32), device=self.encoder_linear.weight.device)
+        self.encoder_linear.weight.copy_(u.T)
+        self.decoder_linear.weight.copy_(u)
+        for last in (self.encoder[-1], self.decoder[-1]):
+            last.weight.zero_()
+            last.bias.zero_()
 
     def config(self) -> dict[str, Any]:
         """The architecture, enough to rebuild the module (stored in the checkpoint)."""
@@ -97,13 +122,16 @@ class LanguageAutoencoder(nn.Module):
             "decoder_dims": list(self.decoder_dims),
             "norm": self.norm,
             "activation": "relu",
+            "residual": self.residual,
         }
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.encoder(x), dim=-1, eps=_EPS)
+        e = self.encoder(x)
+        return F.normalize(e + self.encoder_linear(x) if self.residual else e, dim=-1, eps=_EPS)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.decoder(z), dim=-1, eps=_EPS)
+        d = self.decoder(z)
+        return F.normalize(d + self.decoder_linear(z) if self.residual else d, dim=-1, eps=_EPS)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (reconstruction, latent)."""
@@ -186,7 +214,7 @@ def save_autoencoder(
         text = json.dumps(doc, sort_keys=True, allow_nan=False, default=json_default)
     except ValueError as e:
         raise GenlsError(f"autoencoder metadata is not valid JSON ({e})") from None
-    header = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "genls": text}
+    header = {"format": FORMAT, "format_version": str(format_version(doc["architecture"])), "genls": text}
     with atomic_path(path, suffix=".safetensors") as tmp:
         save_file(tensors, str(tmp), metadata=header)
     return sha

@@ -67,6 +67,15 @@ def top_eigen(sym: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     return np.maximum(w, 0.0), v * np.where(signs == 0, 1.0, signs)
 
 
+def principal_basis(mom: Moments, k: int) -> tuple[np.ndarray, float]:
+    """(U (D, k): the orthonormal basis of the k-dim principal subspace of the moments' E[f fᵀ],
+    the share of E|f|² that subspace holds): the PCA autoencoder's map, and where a residual
+    autoencoder starts (:meth:`genls_cli.models.autoencoder.LanguageAutoencoder.start_at_linear`)."""
+    sm = mom.second_moment()
+    w, u = top_eigen(sm, min(k, len(mom.s1)))
+    return u, float(w.sum() / max(np.trace(sm), 1e-12))
+
+
 @dataclass
 class FeatureStats:
     mean: np.ndarray  # (D,) float32

@@ -2,7 +2,8 @@
 
 A 3D query only decodes latents: no rendering, no gradients, no GPU needed. The decoder is
 Linear, ReLU, ..., Linear, then L2 normalisation (:class:`genls_cli.models.autoencoder.
-LanguageAutoencoder` builds it so for every norm setting), which numpy's BLAS runs as fast as
+LanguageAutoencoder` builds it so for every norm setting; a residual decoder is folded into such
+a chain exactly: :func:`genls_cli.models.ae_file.decoder_chain`), which numpy's BLAS runs as fast as
 torch does on a CPU. Loading it from the checkpoint with numpy alone spares a query the torch
 import (1.5 s of a 2-core machine, more than a warm 3D query of a million Gaussians takes;
 docs/design.md, "Relevancy and queries"). It gives the torch module's features to float32
@@ -17,8 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from genls_cli.errors import GenlsError
-from genls_cli.models.ae_file import check_architecture, check_weights, checkpoint_header, read_weights
+from genls_cli.models.ae_file import check_architecture, check_weights, checkpoint_header, decoder_chain, read_weights
 
 BATCH = 4096  # rows per pass: the activations stay in cache (65536 rows run 1.8x slower)
 _EPS = 1e-6  # the torch module's F.normalize eps
@@ -37,18 +37,9 @@ class NumpyDecoder:
     def from_module(cls, ae) -> NumpyDecoder:
         """The decoder of a torch :class:`~genls_cli.models.autoencoder.LanguageAutoencoder`
         (tests and in-process callers that hold the module)."""
-        import torch
-
-        mods = list(getattr(getattr(ae, "module", ae), "decoder", ()))
-        lin, acts = mods[0::2], mods[1::2]
-        if (
-            not mods
-            or len(lin) != len(acts) + 1
-            or not all(isinstance(m, torch.nn.Linear) for m in lin)
-            or not all(isinstance(m, torch.nn.ReLU) for m in acts)
-        ):
-            raise GenlsError("the autoencoder's decoder is not a chain of Linear and ReLU layers")
-        return cls([(m.weight.detach().float().cpu().numpy(), m.bias.detach().float().cpu().numpy()) for m in lin])
+        ae = getattr(ae, "module", ae)
+        arrays = {k: v.detach().float().cpu().numpy() for k, v in ae.state_dict().items() if k.startswith("decoder")}
+        return cls(decoder_chain(arrays, ae.config()))
 
     def __call__(self, z: np.ndarray, normalize: bool = True) -> np.ndarray:
         """(n, k) latents -> (n, D) unit features, float32; with ``normalize`` each latent is
@@ -286,9 +277,6 @@ def load_numpy_decoder(path: str | Path) -> tuple[NumpyDecoder, dict[str, Any]]:
     weights, and weights whose sha256 is not the recorded one."""
     p, infos, meta = checkpoint_header(path)
     arch = check_architecture(p, infos, meta)  # before a weight is read
-    widths = [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]]
     arrays = read_weights(p, framework="np")
     check_weights(p, arrays, meta)
-    return NumpyDecoder(
-        [(arrays[f"decoder.{2 * i}.weight"], arrays[f"decoder.{2 * i}.bias"]) for i in range(len(widths) - 1)]
-    ), meta
+    return NumpyDecoder(decoder_chain(arrays, arch)), meta
