@@ -467,17 +467,18 @@ def test_cuda_matches_torch(channels, size, with_background):
 
 
 # Every channel path once: exact capacities 1 and 3, 19 in the 32-capacity path, 48, the generic
-# path (70); the partial edge tiles of 17x9 and 67x45; with and without background.
+# path (70); the partial edge tiles of 17x9 and 67x45; with and without background. The emulation
+# runs every CUDA thread of a block on the host, slowly, so the wide image is tested once.
 @needs_cpu
 @pytest.mark.parametrize(
     "channels,size,with_background",
     [
         (1, (17, 9), True),
-        (3, (67, 45), True),
+        (3, (67, 45), False),
         (16, (17, 9), False),
-        (19, (67, 45), False),
+        (19, (17, 9), False),
         (48, (17, 9), True),
-        (70, (40, 24), True),
+        (70, (17, 9), True),
     ],
 )
 def test_cuda_sources_emulated_on_host_match_torch(channels, size, with_background):
