@@ -170,7 +170,7 @@ def test_torchrun_two_processes_match_one_process(data, ablation):
             str(ddp),
             "--latent-dim",
             "16",
-            *TRAIN,
+            *ABLATE,  # the one-process run's flags
             "--device",
             "cpu",
             "--json",
