@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import real_clip as rc
 import torch
+from conftest import run_genls
 
 from genls_cli.ae.config import TrainConfig
 from genls_cli.ae.data import RowSource, Share, scan_scenes
@@ -119,6 +120,9 @@ def test_training_never_ends_worse_than_its_start(tmp_path):
     _, meta = load_autoencoder(tmp_path / "ae.safetensors")
     assert meta["training"]["best_epoch"] == res.best_epoch and meta["training"]["validation_features"] > 0
     assert json.loads(json.dumps(res.to_json()))["validation"]["features"] == meta["training"]["validation_features"]
+    info = run_genls("ae-info", tmp_path / "ae.safetensors")
+    assert info.returncode == 0 and "residual on a linear map" in info.stdout + info.stderr
+    assert "validation metrics" in info.stdout + info.stderr
 
 
 @pytest.mark.numeric

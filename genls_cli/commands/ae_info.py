@@ -110,7 +110,10 @@ def _print_info(path: Path, meta: dict) -> None:
     enc = "-".join(map(str, [arch["in_dim"], *arch["encoder_dims"], arch["latent_dim"]]))
     dec = "-".join(map(str, [arch["latent_dim"], *arch["decoder_dims"], arch["in_dim"]]))
     t.add_row("latent dim", str(arch["latent_dim"]))
-    t.add_row("encoder / decoder", f"{enc} / {dec}  ({arch['norm']} norm, {meta.get('parameters', '?')} parameters)")
+    kind = ", residual on a linear map" if arch.get("residual") else ""
+    t.add_row(
+        "encoder / decoder", f"{enc} / {dec}  ({arch['norm']} norm{kind}, {meta.get('parameters', '?')} parameters)"
+    )
     t.add_row("normalisation", ", ".join(f"{k} {v}" for k, v in meta.get("normalisation", {}).items()))
     if "loss" in meta:
         t.add_row("loss", str(meta["loss"].get("formula", meta["loss"])))
@@ -125,7 +128,7 @@ def _print_info(path: Path, meta: dict) -> None:
         )
         held = tr.get("heldout_scenes", [])
         t.add_row("held-out scenes", ", ".join(s["name"] for s in held) or "none")
-    for name in ("train", "heldout"):
+    for name in ("train", "heldout", "validation"):
         m = metrics.get(name)
         if m:
             t.add_row(f"{name} metrics", f"MSE {m['mse']:.3e}  cosine {m['cosine']:.4f}  ({m['features']} features)")
