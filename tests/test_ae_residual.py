@@ -148,3 +148,25 @@ def test_the_default_autoencoder_beats_pca_on_real_clip_text(tmp_path):
     cos, pca_cos = (held * y).sum(1).mean(), (held * p).sum(1).mean()
     assert cos > pca_cos + 0.002, (cos, pca_cos)
     assert rc.labels_kept(held, y, coco) > rc.labels_kept(held, p, coco) + 0.04
+
+
+@pytest.mark.skipif(not rc.available(), reason=rc.missing_reason())
+def test_patience_waits_for_the_first_epoch_that_beats_the_start(tmp_path):
+    """From its PCA start a residual model first beats it after 7-9 epochs of 16 steps on 1000
+    LVIS names (README, "Autoencoder fidelity"): an explicit patience of 3 must not end the run
+    as PCA before that (the patience counts from the start point's grace, start_patience)."""
+    train, _ = rc.lvis_split()
+    scene = write_feature_scene(tmp_path / "lvis", train, 4)
+    r = run_genls(
+        "ae-pretrain", scene, "-o", tmp_path / "ae.safetensors", "--epochs", "20", "--patience", "3", "--json"
+    )
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["best_epoch"] > 0 and not doc["start_kept"], doc["history"]
+    assert "no epoch beat" not in r.stderr
+    # too few epochs to beat it: the result is the PCA start, and stderr and the file say so
+    r = run_genls("ae-pretrain", scene, "-o", tmp_path / "short.safetensors", "--epochs", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["start_kept"] and json.loads(r.stdout)["best_epoch"] == 0
+    assert "no epoch beat the PCA autoencoder on the validation share in 2 epochs" in r.stderr
+    assert load_autoencoder(tmp_path / "short.safetensors")[1]["training"]["start_kept"] is True

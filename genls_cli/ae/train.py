@@ -136,6 +136,7 @@ class TrainResult:
     meta: dict[str, Any] = field(default_factory=dict)
     latent_dim: int = 0
     validation: dict[str, float] | None = None  # on the validation share of the training features
+    start_kept: bool = False  # no epoch beat the start point (PCA start, --init parent): it is the result
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -183,7 +184,7 @@ def train_autoencoder(
         for epoch in range(run.state["epoch"], run.epochs):
             sums, first, t0 = _train_epoch(run, epoch, stop)
             _end_epoch(run, epoch, sums, first, t0)
-            if data.val_rows and run.patience > 0 and run.state["bad_epochs"] >= run.patience:
+            if data.val_rows and run.patience > 0 and run.state["bad_epochs"] >= _patience_now(run):
                 stopped_early = True
                 break
             if run.state["epoch"] < run.epochs and _stop_requested(stop, dist):
@@ -303,6 +304,22 @@ def auto_epochs(cfg: TrainConfig, steps: int) -> tuple[int, int]:
     return epochs, max(cfg.patience, epochs // 10) if cfg.patience > 0 else 0
 
 
+START_GRACE_STEPS = 800  # a run from a start point waits this many steps for an epoch to beat it
+
+
+def start_patience(patience: int, steps: int) -> int:
+    """The early-stopping patience of a run from a start point (a residual model's PCA start, an
+    --init parent) until an epoch first beats it: ``patience`` epochs, but at least enough for
+    START_GRACE_STEPS steps, since Adam's first steps move such a model away from its start before
+    it improves on it (docs/design.md, "The residual autoencoder"); 0 (never stop) stays 0."""
+    return max(patience, -(-START_GRACE_STEPS // steps)) if patience > 0 else 0
+
+
+def _patience_now(run: _Run) -> int:
+    """The patience that applies after the epochs so far: the start point's until one beats it."""
+    return run.start_patience if run.state["best_epoch"] == 0 and run.state.get("start_point") else run.patience
+
+
 def reduce_moments(m: Moments, dist: Dist) -> Moments:
     """The moments summed over the processes (each holds those of its own shard)."""
     if not dist.active:
@@ -335,6 +352,7 @@ class _Run:
     start_step: int  # > 0: resumed inside an interrupted epoch
     epochs: int  # cfg.epochs, or auto_epochs' choice
     patience: int
+    start_patience: int  # the patience until an epoch beats the start point (start_patience())
     train_time: float = 0.0
     samples: int = 0
     last_resume_write: float = 0.0
@@ -431,6 +449,7 @@ def _build_run(
         start_step=int(state.get("step", 0)),
         epochs=epochs,
         patience=patience,
+        start_patience=start_patience(patience, data.steps),
     )
 
 
@@ -463,6 +482,7 @@ def _base_meta(
             "epochs": epochs,
             "epochs_requested": cfg.epochs,
             "patience": patience,
+            "start_patience": start_patience(patience, data.steps),
             "seed": cfg.seed,
             "buffer_rows": cfg.buffer_rows,
             "steps_per_epoch": data.steps,
@@ -589,11 +609,15 @@ def _start_point(run: _Run) -> None:
     )[0]  # fmt: skip
     held = _held_metrics(run)
     _consider(run, 0, metrics_from_sums(dist.all_reduce_sum(train).cpu()), held)
+    run.state["start_point"] = True
     if dist.is_main:
         save_autoencoder(run.output, run.model, _meta(run.base_meta, run.state, finished=False), data.stats)
     dist.barrier()
-    start = "the --init autoencoder" if cfg.init is not None else "the PCA autoencoder"
-    run.emit("start_point", start=start, where=_held_key(data), cosine=held["cosine"], loss=held["loss"])
+    run.emit("start_point", start=_start_name(run), where=_held_key(data), cosine=held["cosine"], loss=held["loss"])
+
+
+def _start_name(run: _Run) -> str:
+    return "the --init autoencoder" if run.cfg.init is not None else "the PCA autoencoder"
 
 
 def _interrupted(run: _Run, epoch: int, step: int, sums: torch.Tensor | None) -> Interrupted:
@@ -623,6 +647,10 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
     """Rewrite the best weights with the final summary, drop the resume file, report."""
     state, dist = run.state, run.dist
     epochs_run = state["epoch"]
+    start_kept = bool(state.get("start_point")) and state["best_epoch"] == 0 and epochs_run > 0
+    if start_kept:
+        where = "validation share" if run.data.val_share else "held-out scenes"
+        run.emit("start_kept", start=_start_name(run), where=where, epochs=epochs_run)
     meta: dict[str, Any] = {}
     sha = ""
     if dist.is_main:
@@ -631,6 +659,7 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
         meta["training"].update(
             epochs_run=epochs_run,
             stopped_early=stopped_early,
+            start_kept=start_kept,
             resumed_from_epoch=run.resumed_from,
             samples_per_s=round(run.samples / run.train_time, 1) if run.train_time else None,
         )
@@ -654,6 +683,7 @@ def _finish(run: _Run, stopped_early: bool) -> TrainResult:
         meta=meta,
         latent_dim=run.model.latent_dim,
         validation=state["best_metrics"].get("validation"),
+        start_kept=start_kept,
     )
 
 

@@ -107,6 +107,8 @@ NOTES = {  # one stderr line per event of genls_cli.ae.train and genls_cli.ae.li
     "using {batch} ({steps} steps per epoch)",
     "pca": "principal subspace of {features} features in {seconds:.2f} s ({explained:.1%} of their energy)",
     "start_point": "starting from {start}: {where} loss {loss:.5f} cos {cosine:.4f} (kept unless an epoch beats it)",
+    "start_kept": "no epoch beat {start} on the {where} in {epochs} epochs: the result is {start} itself "
+    "(the training features may be too few for more; more epochs or --patience may help)",
 }
 
 
