@@ -12,7 +12,7 @@ _genls() {
     local opts=""
     case "$cmd" in
         ae-ablate)
-            opts="--output -o --dims --val-scenes --val --allow-shared-parent --knee-eps --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --quiet -q --help -h"
+            opts="--output -o --dims --val-scenes --val --allow-shared-parent --knee-eps --encoder-dims --decoder-dims --norm --residual --no-residual --loss --cos-weight --epochs --batch-size --lr --patience --buffer-rows --feature-dim --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
@@ -27,7 +27,7 @@ _genls() {
             opts="--json --help -h"
             ;;
         ae-pretrain)
-            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --buffer-rows --feature-dim --method --init --resume --device --seed --json --quiet -q --help -h"
+            opts="--output -o --latent-dim -k --encoder-dims --decoder-dims --norm --residual --no-residual --loss --cos-weight --epochs --batch-size --lr --val-scenes --val --allow-shared-parent --patience --val-share --buffer-rows --feature-dim --method --init --resume --device --seed --json --quiet -q --help -h"
             case "$prev" in
                 --device) COMPREPLY=($(compgen -W "auto cpu cuda" -- "$cur")); return ;;
             esac
