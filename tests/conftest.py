@@ -44,7 +44,7 @@ def run_genls(
     makes genls allocate more fails with a MemoryError instead of swapping the machine."""
     full_env = dict(os.environ)
     full_env["PYTHONPATH"] = str(ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
-    full_env.setdefault("COLUMNS", "200")
+    full_env["COLUMNS"] = "200"  # not the caller's: pytest-xdist's workers export COLUMNS=80
     if env:
         full_env.update(env)
     return subprocess.run(

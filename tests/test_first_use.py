@@ -90,14 +90,19 @@ def test_first_use_verdict_is_cached_said_in_one_line_and_falls_back(tmp_path, m
     assert not kernel_ok("cuda", broken, "cpu")
 
 
-def test_the_chosen_cuda_backend_whose_build_fails_runs_on_torch(tmp_path, monkeypatch, capsys):
+def test_the_chosen_cuda_backend_whose_build_fails_runs_on_torch(tmp_path, monkeypatch, capsys, request):
     """--backend cuda as a user chooses it, with a build that really fails (torch refuses the
     target architecture before nvcc runs; without a toolkit or a CUDA torch it fails earlier):
     one line, the torch backend for the run, no second try, no second line."""
     from genls_cli.ops import _choose_backend
+    from genls_cli.ops.build import load_cuda_kernels
 
     monkeypatch.setenv("GENLS_CACHE", str(tmp_path))
     monkeypatch.setenv("TORCH_CUDA_ARCH_LIST", "0.1")
+    # a module built earlier in this process (test_ops builds the real one) would be served from
+    # the loader's in-process cache without a build; this test needs the build to be tried
+    load_cuda_kernels.cache_clear()
+    request.addfinalizer(load_cuda_kernels.cache_clear)
     monkeypatch.setattr(first_use, "_build_failures", set())
     for backend in ("cuda", "auto", "cuda"):
         assert _choose_backend(backend, torch.device("cuda"), torch.float32) == ("torch", None)

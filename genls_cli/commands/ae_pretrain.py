@@ -122,6 +122,7 @@ def ae_pretrain(
                             "heldout_scenes": [s.summary() for s in val],
                         }
                     )
+            dist.barrier()  # every rank tears the group down together, after rank 0 has reported
         finally:
             dist.close()
 
