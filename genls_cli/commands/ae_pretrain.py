@@ -112,19 +112,25 @@ def ae_pretrain(
                 _notices(resume and not resume_path(output).exists(), resume_path(output), unvalidated)
             with TrainProgress(dist.is_main) as bar:
                 res = pretrain(train, val, cfg, output, dist=dist, resume=resume, on_event=bar)
-            if dist.is_main:
-                _report(res)
-                if json_out:
-                    emit_json(
-                        {
-                            **res.to_json(),
-                            "training_scenes": [s.summary() for s in train],
-                            "heldout_scenes": [s.summary() for s in val],
-                        }
-                    )
-            dist.barrier()  # every rank tears the group down together, after rank 0 has reported
+            _finish(dist, res, train, val, json_out)
         finally:
             dist.close()
+
+
+def _finish(dist, res, train: list, val: list, json_out: bool) -> None:
+    """Rank 0 reports; then every rank meets the others, so the group is torn down together (a
+    rank that left while rank 0 was still reporting aborted in gloo)."""
+    if dist.is_main:
+        _report(res)
+        if json_out:
+            emit_json(
+                {
+                    **res.to_json(),
+                    "training_scenes": [s.summary() for s in train],
+                    "heldout_scenes": [s.summary() for s in val],
+                }
+            )
+    dist.barrier()
 
 
 def _notices(nothing_to_resume: bool, resume_file: Path, unvalidated: bool) -> None:
