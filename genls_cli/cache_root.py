@@ -23,3 +23,20 @@ def cache_dir(kind: str, override: str | None = None) -> Path:
     if override and os.environ.get(override):
         return Path(os.environ[override])
     return cache_root() / kind
+
+
+def query_cache() -> Path:
+    """genls query's folder: ``$GENLS_QUERY_CACHE``, else ``cache_root() / "query"``. It holds the
+    3D feature caches (:mod:`genls_cli.query.cache`), :func:`sidecar_store` and :func:`text_store`."""
+    return cache_dir("query", "GENLS_QUERY_CACHE")
+
+
+def text_store() -> Path:
+    """The text-embedding store (:mod:`genls_cli.query.textcache`) that genls query, pca-viz's
+    query views and the viewer share, so that a text has one embedding everywhere."""
+    return query_cache() / "text"
+
+
+def sidecar_store() -> Path:
+    """The memory-mapped PLY sidecars (:mod:`genls_cli.formats.sidecar`) of genls query's 3D path."""
+    return query_cache() / "ply"

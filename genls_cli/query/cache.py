@@ -144,9 +144,9 @@ def scores(
 
 def cache_dir() -> Path:
     """``$GENLS_QUERY_CACHE``, else ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``)."""
-    from genls_cli.cache_root import cache_dir as genls_cache_dir
+    from genls_cli.cache_root import query_cache
 
-    return genls_cache_dir("query", "GENLS_QUERY_CACHE")
+    return query_cache()
 
 
 def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:

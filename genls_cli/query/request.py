@@ -59,7 +59,7 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     """Answer ``req``: the document ``genls query`` prints ({"ply", "queries", "threshold",
     "levels", "negatives", "compete", "maps"} and "gaussians" (3D or -o) and/or "views" and
     "out_dir" (2D)). ``log`` gets progress and warnings, one line each."""
-    from genls_cli.cache_root import cache_dir
+    from genls_cli.cache_root import sidecar_store, text_store
     from genls_cli.output_guard import check_outputs
     from genls_cli.query.outputs import selection_paths
     from genls_cli.query.relevancy import MapRules, Queries, query_texts, text_encoder
@@ -72,13 +72,12 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
     )
     if req.compete and len(texts) < 2:
         log("warning: --compete with one query has nothing to compete with; give several queries or --negative")
-    store = cache_dir("query", "GENLS_QUERY_CACHE")
     from genls_cli.query.field import open_language_field
     from genls_cli.query.selection import plan_levels
 
     rules = MapRules.of(req.maps)
     in_3d = req.scene is None or req.output is not None  # the Gaussians are selected (2D: views only)
-    encoder = text_encoder(req.clip_model, req.clip_pretrained, req.device, rules, store / "text")
+    encoder = text_encoder(req.clip_model, req.clip_pretrained, req.device, rules, text_store())
     with encoder.prefetch(texts + neg_texts, rules.text_dtype):
         # while CLIP encodes new texts elsewhere: the field (3D: from its memory-mapped sidecar)
         # and everything of the 3D query that does not depend on the texts
@@ -88,7 +87,7 @@ def run_query(req: QueryRequest, log: Callable[[str], None] = lambda m: None) ->
             req.device,
             req.force,
             warn=lambda m: log(f"warning: {m}"),
-            sidecar=store / "ply" if req.scene is None else None,
+            sidecar=sidecar_store() if req.scene is None else None,
             torch_module=req.scene is not None,  # 2D maps decode with the torch module
         )
         levels = field.check_levels(req.levels)

@@ -4,7 +4,7 @@ before does not load CLIP at all.
 Loading the text tower is most of a warm 3D query: ``import open_clip`` pulls in torchvision,
 whose ops import ``torch._dynamo`` (about 1.5 s of a 2-core machine, more than the query), then
 the weights. A shell pipeline runs the same text against many fields, so the embedding of each
-text is stored as ``$GENLS_QUERY_CACHE/text/<key>.npy`` (see :func:`genls_cli.query.cache.cache_dir`),
+text is stored as ``$GENLS_QUERY_CACHE/text/<key>.npy`` (see :func:`genls_cli.cache_root.text_store`),
 keyed by sha256 of (text, CLIP model, weights identity, device type, precision, open_clip and
 torch versions). The weights' identity is the OpenCLIP tag (immutable), or a local file's
 resolved path, size, mtime and ctime, or "random" with the seed (random weights are seeded).

@@ -193,8 +193,8 @@ def open_session(
     if ae is None:
         return ViewSession(Path(ply), read_ply(ply), max_splats=max_splats, seed=seed)
     require_file(ae, "autoencoder")
+    from genls_cli.cache_root import text_store
     from genls_cli.models.clip import load_clip
-    from genls_cli.query.cache import cache_dir
     from genls_cli.query.field import open_language_field
     from genls_cli.query.relevancy import MapRules, text_encoder
 
@@ -206,7 +206,7 @@ def open_session(
         clip_pretrained,
         device,
         MapRules.of("genls"),
-        cache_dir() / "text",
+        text_store(),
         load_clip(clip_model, clip_pretrained, device=device),
     )
     return ViewSession(Path(ply), field.cloud, field, clip, max_splats, seed, compete, tuple(negatives or ()))

@@ -138,12 +138,11 @@ class Painter:
         self.info = {"level": level, "fitted_on": used, "explained_variance": [round(v, 6) for v in pca.explained]}
 
     def _queries(self, levels: tuple[str, ...]) -> None:
-        from genls_cli.cache_root import cache_dir
+        from genls_cli.cache_root import text_store
         from genls_cli.query.relevancy import MapRules, Queries, text_encoder
 
         rules = self.rules = MapRules.of("genls")
-        store = cache_dir("query", "GENLS_QUERY_CACHE")
-        encoder = text_encoder(self.s.clip_model, self.s.clip_pretrained, self.device, rules, store / "text")
+        encoder = text_encoder(self.s.clip_model, self.s.clip_pretrained, self.device, rules, text_store())
         self.queries = Queries.encode(encoder, [self.s.query], (), False, rules.text_dtype)
         self.levels = levels
 
