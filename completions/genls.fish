@@ -63,7 +63,7 @@ complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l val-share -r -
 complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l buffer-rows -r -d 'Shuffle pool size in feature rows (1 KiB each): the bound on training rows held in memory per process.'
 complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l feature-dim -r -d 'Expected feature width (512 for CLIP ViT-B/16).'
 complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l method -r -d 'mlp: train the MLP autoencoder; pca: write the closed-form linear one (the principal subspace of the features, streamed; seconds, no training), in the same file format.'
-complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l init -r -d 'Continue from this genls autoencoder (its architecture and weights; the widths flags are ignored): adapt a pretrained one to new scenes in a few epochs. The output records the lineage.'
+complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l init -r -d 'Continue from this genls autoencoder (its architecture and weights; the widths flags are ignored): adapt a pretrained one to new scenes; early stopping usually ends it in a few epochs. The output records the lineage.'
 complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l resume -d 'Continue from OUTPUT.resume (written after every epoch) if it exists.'
 complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l device -r -f -a 'auto cpu cuda' -d 'Where to compute: auto is cuda when a GPU is usable, else cpu.'
 complete -c genls -n '__fish_seen_subcommand_from ae-pretrain' -l seed -r -d 'Random seed: same seed, same output on the same backend.'

@@ -68,7 +68,8 @@ class TrainConfig:
     init: str | None = setting(
         None,
         "Continue from this genls autoencoder (its architecture and weights; the widths flags are "
-        "ignored): adapt a pretrained one to new scenes in a few epochs. The output records the lineage.",
+        "ignored): adapt a pretrained one to new scenes; early stopping usually ends it in a few "
+        "epochs. The output records the lineage.",
     )
 
     def check(self, world: int = 1) -> None:

@@ -430,9 +430,7 @@ def _build_run(
         from torch.nn.parallel import DistributedDataParallel
 
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    epochs, patience = (
-        auto_epochs(cfg, data.steps) if cfg.init is None else (cfg.epochs or AUTO_EPOCHS[0], cfg.patience)
-    )
+    epochs, patience = auto_epochs(cfg, data.steps)  # the same step budget from scratch and with --init
     return _Run(
         data,
         cfg,
