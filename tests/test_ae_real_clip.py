@@ -188,3 +188,7 @@ def test_ae_pretrain_trains_on_500_features_with_the_default_batch(world, tmp_pa
     assert auto_epochs(default, 16) == (500, 50)
     assert auto_epochs(default, 244) == (100, 10)  # a million features at batch 4096
     assert auto_epochs(replace(default, epochs=7), 16) == (7, 10)
+    # --init: the same epochs (its fixed 100 left the memorising regime 6.5 points short), the
+    # patience as given (the parent is a solution: start_patience covers beating it)
+    assert auto_epochs(replace(default, init="parent.safetensors"), 16) == (500, 10)
+    assert auto_epochs(replace(default, init="parent.safetensors"), 244) == (100, 10)

@@ -295,13 +295,17 @@ AUTO_EPOCHS = (100, 500)  # ... within these many epochs
 
 def auto_epochs(cfg: TrainConfig, steps: int) -> tuple[int, int]:
     """(epochs, patience) of a run with ``steps`` steps per epoch: as configured, or for
-    ``epochs=None`` (auto) enough epochs for AUTO_STEPS steps within AUTO_EPOCHS, the patience
-    raised to a tenth of them."""
+    ``epochs=None`` (auto) enough epochs for AUTO_STEPS steps within AUTO_EPOCHS, from scratch and
+    with ``--init`` alike, the patience raised to a tenth of them from scratch. An ``--init`` run
+    keeps the patience given: its parent is a solution already, and :func:`start_patience` covers
+    the steps it takes to beat it."""
     if cfg.epochs is not None:
         return cfg.epochs, cfg.patience
     lo, hi = AUTO_EPOCHS
     epochs = min(hi, max(lo, -(-AUTO_STEPS // steps)))
-    return epochs, max(cfg.patience, epochs // 10) if cfg.patience > 0 else 0
+    if cfg.init is not None or cfg.patience == 0:
+        return epochs, cfg.patience
+    return epochs, max(cfg.patience, epochs // 10)
 
 
 START_GRACE_STEPS = 800  # a run from a start point waits this many steps for an epoch to beat it
@@ -430,7 +434,7 @@ def _build_run(
         from torch.nn.parallel import DistributedDataParallel
 
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    epochs, patience = auto_epochs(cfg, data.steps)  # the same step budget from scratch and with --init
+    epochs, patience = auto_epochs(cfg, data.steps)
     return _Run(
         data,
         cfg,
