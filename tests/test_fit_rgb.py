@@ -329,3 +329,27 @@ def test_bad_input_fails_before_work(tiny_scene, tmp_path):
     assert_one_line_error(run_genls("fit-rgb", tmp_path / "missing", "-o", tmp_path / "o.ply"), "not found")
     assert_one_line_error(run_genls("fit-rgb", tiny_scene, "--background", "2,0,0"), "--background")
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_random_background_composites_the_photo_on_the_same_colour(tmp_path, tiny_scene):
+    """--random-background renders on a random colour: a photo with alpha must show that colour
+    where it is transparent (it was compared on the fixed background: 21.6 dB held-out against
+    36.3 without the flag on a Blender capture), and a photo without alpha stays as it is."""
+    from dataclasses import replace
+
+    from genls_cli.fitting.rgb import ImageCache
+    from genls_cli.synth import generate
+
+    generate(tmp_path / "bl", preset="tiny", seed=1, format="blender")
+    rgba = load_scene(tmp_path / "bl").cameras[:2]
+    opaque = load_scene(tiny_scene).cameras[:1]
+    cache = ImageCache(rgba + opaque, "cpu", clear=True)
+    colour = (0.2, 0.7, 0.4)
+    bg = torch.tensor(colour)
+    for cam in rgba:
+        want = replace(cam, background=colour).load_image()  # loaded on that colour: the reference
+        got = cache.get(cam, bg).numpy()
+        assert np.abs(got - want).max() <= 1.01 / 255  # two uint8 roundings
+        assert (np.abs(got - cache.get(cam).numpy()) > 0.1).mean() > 0.05  # the background did change
+    assert torch.equal(cache.get(opaque[0], bg), cache.get(opaque[0]))
+    assert not ImageCache(rgba, "cpu").clear  # without the flag nothing more is kept

@@ -15,7 +15,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,16 +42,34 @@ def expon_lr(step: int, init: float, final: float, max_steps: int) -> float:
 
 
 class ImageCache:
-    """Training images as uint8 tensors on the device (float copies would take 4x the memory)."""
+    """Training images as uint8 tensors on the device (float copies would take 4x the memory),
+    composited on their camera's background; with ``clear``, also the transparency (1 - alpha)
+    of those with an alpha channel, so :meth:`get` can composite them on another background."""
 
-    def __init__(self, cameras: list[Camera], device):
-        self.images = {}
+    def __init__(self, cameras: list[Camera], device, clear: bool = False):
+        self.images, self.clear, self.backgrounds = {}, {}, {}
         for cam in cameras:
             img = cam.load_image()
-            self.images[cam.name] = torch.from_numpy(np.round(img * 255).astype(np.uint8)).to(device)
+            self.images[cam.name] = _u8(img, device)
+            if clear:
+                # compositing is linear in the background, and so are undistortion and resizing
+                white = replace(cam, background=(1.0, 1.0, 1.0)).load_image()
+                black = replace(cam, background=(0.0, 0.0, 0.0)).load_image()
+                transparency = (white - black)[:, :, :1]
+                if transparency.max() > 0:
+                    self.clear[cam.name] = _u8(transparency, device)
+                    self.backgrounds[cam.name] = torch.tensor(cam.background, device=device)
 
-    def get(self, cam: Camera) -> torch.Tensor:
-        return self.images[cam.name].float() / 255.0
+    def get(self, cam: Camera, background: torch.Tensor | None = None) -> torch.Tensor:
+        """The image; with ``background``, composited on that instead (images without alpha as they are)."""
+        img = self.images[cam.name].float() / 255.0
+        if background is None or cam.name not in self.clear:
+            return img
+        return (img + self.clear[cam.name].float() / 255.0 * (background - self.backgrounds[cam.name])).clamp(0, 1)
+
+
+def _u8(img: np.ndarray, device) -> torch.Tensor:
+    return torch.from_numpy(np.round(img * 255).astype(np.uint8)).to(device)
 
 
 class RGBTrainer:
@@ -92,7 +110,7 @@ class RGBTrainer:
         self.iteration = 0
         self.active_sh = 0
         self.order: list[int] = []
-        self.images = ImageCache(self.train_cams, self.device)
+        self.images = ImageCache(self.train_cams, self.device, clear=cfg.random_background)
         self.test_images = ImageCache(self.test_cams, self.device) if self.test_cams else None
         self._enable_grads()
 
@@ -144,11 +162,12 @@ class RGBTrainer:
         if it % c.sh_interval == 0 and self.active_sh < c.sh_degree:
             self.active_sh += 1
         cam = self._next_camera()
-        gt = self.images.get(cam)
-        if c.random_background:
+        if c.random_background:  # the photo's transparent pixels show the same colour
             bg = torch.rand(3, generator=self.generator).to(self.device)
+            gt = self.images.get(cam, bg)
         else:
             bg = torch.tensor(c.background, device=self.device)
+            gt = self.images.get(cam)
         out = self.render(cam, bg)
         out.means2d.retain_grad()
         l1 = (out.image - gt).abs().mean()
