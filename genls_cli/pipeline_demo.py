@@ -488,7 +488,7 @@ def run_demo(
 
 def summarize(d: DemoRun, stages: list[Stage], overview: Path, total: float) -> dict:
     """``demo.json``: the stages with their commands, the key figures, and where every file is."""
-    out, res, view = d.out, d.results, d.view
+    out, res = d.out, d.results
     files = {
         "overview picture": str(overview),
         "unseen scene": str(d.unseen),
@@ -496,7 +496,8 @@ def summarize(d: DemoRun, stages: list[Stage], overview: Path, total: float) -> 
         "3DGS scene (loads in 3DGS viewers)": str(d.rgb),
         "language field": str(d.lang),
         "query selections (PLY per query)": str(out / "query"),
-        "query heatmaps and masks": str(out / "query" / Path(view).stem),
+        # where genls query says it wrote them (it names a view's folder: Camera.output_name)
+        "query heatmaps and masks": str(Path(res["query"]["2d"]["views"][0]["queries"][0]["heatmap"]).parent),
         "eval table (CSV) and pictures": str(out / "eval"),
         "PCA pictures and coloured PLY": str(out / "pca"),
     }
