@@ -392,10 +392,16 @@ def cuda_interface(kind):
 
 
 @pytest.mark.skipif(torch.version.cuda is None or not nvcc_available(), reason="needs nvcc and a CUDA build of torch")
-def test_cuda_extension_compiles():
+def test_cuda_extension_compiles(monkeypatch):
+    import os
+
+    monkeypatch.delenv("TORCH_CUDA_ARCH_LIST", raising=False)
+    load_cuda_kernels.cache_clear()  # built (or found built) here, under the arch list chosen here
     mod = load_cuda_kernels(required=True)
     for name in KERNEL_FUNCTIONS:
         assert callable(getattr(mod, name)), name
+    # the arch list chosen for this build (without a GPU: 8.0+PTX) does not outlive it
+    assert torch.cuda.is_available() or "TORCH_CUDA_ARCH_LIST" not in os.environ
 
 
 def check_against_references(kind, channels, size, with_background):

@@ -13,6 +13,7 @@ import hashlib
 import os
 import shutil
 import warnings
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 
@@ -141,6 +142,20 @@ def nvcc_available() -> bool:
     return cuda_toolkit_root() is not None
 
 
+@contextmanager
+def _arch_list(arch: str | None):
+    """TORCH_CUDA_ARCH_LIST set to ``arch`` (None: left as it is) for one build only, not for the
+    rest of the process (a later build, of gsplat say, detects its own)."""
+    if arch is None:
+        yield
+        return
+    os.environ["TORCH_CUDA_ARCH_LIST"] = arch
+    try:
+        yield
+    finally:
+        os.environ.pop("TORCH_CUDA_ARCH_LIST", None)
+
+
 @cache
 def load_cuda_kernels(required: bool = False):
     """The compiled CUDA module, or None when nvcc or a CUDA build of torch is missing."""
@@ -154,10 +169,11 @@ def load_cuda_kernels(required: bool = False):
             raise KernelBuildError("no CUDA toolkit found (nvcc and cuda_runtime_api.h; set CUDA_HOME)")
         cpp_extension = _cpp_extension()
         cpp_extension.CUDA_HOME = root  # the include, library and nvcc paths of the build use it
+        arch = None
         if "TORCH_CUDA_ARCH_LIST" not in os.environ and not torch.cuda.is_available():
-            # no GPU to detect: compile for Ampere with PTX that newer GPUs JIT-compile
-            os.environ["TORCH_CUDA_ARCH_LIST"] = "8.0+PTX"
-        return _build("genls_cuda", [CSRC / "cuda_raster.cpp", CSRC / "cuda_raster.cu"], cuda=True)
+            arch = "8.0+PTX"  # no GPU to detect: Ampere, with PTX that newer GPUs JIT-compile
+        with _arch_list(arch):
+            return _build("genls_cuda", [CSRC / "cuda_raster.cpp", CSRC / "cuda_raster.cu"], cuda=True)
     except Exception as e:
         if required:
             raise KernelBuildError(f"building the CUDA kernel failed: {e}") from e
