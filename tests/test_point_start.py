@@ -204,8 +204,10 @@ def test_triangulated_points_lie_on_the_true_surfaces(tmp_path):
     assert len(scene.points) == 0
     train, _ = scene.split(eval=True)
     start = initial_points(scene, train, "auto")
-    assert start.method == "triangulated" and start.describe() == f"triangulated ({len(start.points):,} points)"
-    assert len(start.points) >= 300
+    found = len(start.points) - start.filled
+    assert start.method == "triangulated" and 0 < start.filled < len(start.points)
+    assert start.describe() == f"triangulated ({found:,} points, {start.filled:,} more between them)"
+    assert found >= 300
     dist, _ = cKDTree(surface).query(start.points)
     # a pixel is ~8 mm across on the table, which is 1.4 m long
     assert np.median(dist) < 0.01 and np.mean(dist < 0.05) > 0.9
@@ -214,6 +216,37 @@ def test_triangulated_points_lie_on_the_true_surfaces(tmp_path):
     again = initial_points(scene, train, "triangulate")
     assert again.note == "cached"
     np.testing.assert_array_equal(again.points, start.points)
+
+
+def test_depth_fill_puts_points_on_the_surface_between_the_triangulated_ones(tmp_path, monkeypatch):
+    """On a plane, inverse depth is affine in the image, so the interpolation is exact: every added
+    point lies on the table, inside the points' extent, in the images' colour."""
+    import genls_cli.scenes.depth_fill as fill
+
+    cams = []
+    for i, cam in enumerate(orbit_cameras(n=8, size=(160, 120))):
+        path = tmp_path / f"v{i}.png"
+        cv2.imwrite(str(path), np.full((120, 160, 3), (191, 128, 64), np.uint8))  # BGR: RGB 0.25, 0.5, 0.75
+        K = np.array([[220.0, 0, 80], [0, 220.0, 60], [0, 0, 1]])  # the table fills most of the view
+        cams.append(make_camera(cam.name, path, cam.viewmat, K, (160, 120)))
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-0.6, 0.6, (300, 2)), np.zeros(300)]
+    xyz, rgb = fill.depth_fill(cams, table)
+    assert len(xyz) > 3 * len(table)
+    assert np.abs(xyz[:, 2]).max() < 1e-5 and np.abs(xyz[:, :2]).max() <= 0.6 + 1e-5
+    np.testing.assert_allclose(rgb, np.broadcast_to([64 / 255, 128 / 255, 191 / 255], rgb.shape), atol=1e-6)
+    # a depth edge is not a surface: a small floating square 0.3 above the table, beside it in
+    # every view, leaves the gap between them empty (without the edge rule, 7% of the points fill it)
+    top = np.c_[rng.uniform(-0.15, 0.15, (60, 2)), np.full(60, 0.3)]
+    both, _ = fill.depth_fill(cams, np.concatenate([table, top]))
+    in_gap = lambda p: ((p[:, 2] > 1e-3) & (p[:, 2] < 0.3 - 1e-3)).mean()  # noqa: E731
+    assert in_gap(both) < 0.01
+    monkeypatch.setattr(fill, "MAX_JUMP", math.inf)
+    assert in_gap(fill.depth_fill(cams, np.concatenate([table, top]))[0]) > 0.03
+    monkeypatch.setattr(fill, "MAX_JUMP", 0.15)
+    monkeypatch.setattr(fill, "BUDGET", 100)
+    assert len(fill.depth_fill(cams, table)[0]) == 100
+    assert len(fill.depth_fill(cams[:1], table)[0]) == 0
 
 
 def test_textureless_images_fall_back_to_random_and_say_so(tmp_path):

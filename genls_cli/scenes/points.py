@@ -60,6 +60,7 @@ class Start:
     method: str  # "scene points", "triangulated", "random in region", "random in frusta"
     seconds: float = 0.0
     note: str = ""  # why ``auto`` fell back, or where a result came from ("cached")
+    filled: int = 0  # of the points, those added between triangulated ones (genls_cli.scenes.depth_fill)
 
     @classmethod
     def resumed(cls) -> Start:
@@ -72,6 +73,8 @@ class Start:
         if self.method == RESUMED:
             return RESUMED
         text = f"{self.method} ({len(self.points):,} points)"
+        if self.filled:
+            text = f"{self.method} ({len(self.points) - self.filled:,} points, {self.filled:,} more between them)"
         return f"{text}; {self.note}" if self.note else text
 
 
@@ -114,7 +117,17 @@ def initial_points(
             note = f"triangulation failed: {e}"
         else:
             if len(pts) >= MIN_TRIANGULATED:
-                return Start(pts, cols, "triangulated", time.perf_counter() - t0, "cached" if cached else "")
+                from genls_cli.scenes.depth_fill import depth_fill
+
+                more, more_cols = depth_fill(cams, pts, seed)
+                return Start(
+                    np.concatenate([pts, more]),
+                    np.concatenate([cols, more_cols]),
+                    "triangulated",
+                    time.perf_counter() - t0,
+                    "cached" if cached else "",
+                    len(more),
+                )
             why = f"triangulation found {len(pts)} points, fewer than {MIN_TRIANGULATED}"
             if start == "triangulate":
                 raise GenlsError(f"--start triangulate: {scene.root}: {why}")
@@ -325,7 +338,7 @@ def triangulate(
     return xyz, rgb, False
 
 
-def _view_pairs(cameras: list[Camera], k: int) -> list[tuple[int, int]]:
+def view_pairs(cameras: list[Camera], k: int) -> list[tuple[int, int]]:
     """Each view with its ``k`` nearest views among those facing within 90 degrees of it."""
     centers = np.stack([c.center for c in cameras])
     dirs = np.stack([c.viewmat[2, :3] for c in cameras])  # optical axes in world coordinates
@@ -393,7 +406,7 @@ def _triangulate(
             else:
                 pairs_file = work / "pairs.txt"
                 pairs_file.write_text(
-                    "".join(f"{names[i]} {names[j]}\n" for i, j in _view_pairs(cameras, POSE_NEIGHBOURS))
+                    "".join(f"{names[i]} {names[j]}\n" for i, j in view_pairs(cameras, POSE_NEIGHBOURS))
                 )
                 pairing = pycolmap.ImportedPairingOptions()
                 pairing.match_list_path = str(pairs_file)
