@@ -329,3 +329,18 @@ def make_camera(
         exif_upright=exif_upright,
         _undistort_K=K_use if distortion is not None else None,
     )
+
+
+def view_pairs(cameras: list[Camera], k: int) -> list[tuple[int, int]]:
+    """Each view with its ``k`` nearest views among those facing within 90 degrees of it."""
+    centers = np.stack([c.center for c in cameras])
+    dirs = np.stack([c.viewmat[2, :3] for c in cameras])  # optical axes in world coordinates
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=2)
+    dist[dirs @ dirs.T <= 0] = np.inf
+    np.fill_diagonal(dist, np.inf)
+    pairs = set()
+    for i in range(len(cameras)):
+        for j in np.argsort(dist[i])[:k]:
+            if np.isfinite(dist[i, j]):
+                pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)

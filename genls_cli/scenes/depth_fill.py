@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from genls_cli.scenes.camera import Camera
+from genls_cli.scenes.camera import Camera, view_pairs
 
 GRID_CELLS = 160  # grid pixels along a view's longer side ...
 MIN_STRIDE = 4  # ... at least this many pixels apart
@@ -38,8 +38,6 @@ BUDGET = 20_000  # points added at most
 def depth_fill(cameras: list[Camera], xyz: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Points between ``xyz`` (P, 3) seen from ``cameras``: (M, 3) float32 and their colours
     (M, 3) float32 in [0, 1]; M = 0 when the views agree nowhere (or fewer than 2 views)."""
-    from genls_cli.scenes.points import view_pairs
-
     empty = np.zeros((0, 3), np.float32)
     if len(cameras) < 2 or len(xyz) < 3:
         return empty, empty

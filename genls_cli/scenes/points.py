@@ -35,7 +35,7 @@ import numpy as np
 from genls_cli import choices
 from genls_cli.errors import GenlsError
 from genls_cli.formats.images import write_png
-from genls_cli.scenes.camera import Camera
+from genls_cli.scenes.camera import Camera, view_pairs
 
 STARTS = tuple(s.value for s in choices.Start)
 MIN_TRIANGULATED = 100  # fewer triangulated points than this is no start: fall back to random
@@ -336,21 +336,6 @@ def triangulate(
         except (OSError, GenlsError):
             pass  # an unwritable cache only costs the recomputation
     return xyz, rgb, False
-
-
-def view_pairs(cameras: list[Camera], k: int) -> list[tuple[int, int]]:
-    """Each view with its ``k`` nearest views among those facing within 90 degrees of it."""
-    centers = np.stack([c.center for c in cameras])
-    dirs = np.stack([c.viewmat[2, :3] for c in cameras])  # optical axes in world coordinates
-    dist = np.linalg.norm(centers[:, None] - centers[None], axis=2)
-    dist[dirs @ dirs.T <= 0] = np.inf
-    np.fill_diagonal(dist, np.inf)
-    pairs = set()
-    for i in range(len(cameras)):
-        for j in np.argsort(dist[i])[:k]:
-            if np.isfinite(dist[i, j]):
-                pairs.add((min(i, int(j)), max(i, int(j))))
-    return sorted(pairs)
 
 
 def _triangulate(
