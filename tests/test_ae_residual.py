@@ -154,11 +154,12 @@ def test_the_default_autoencoder_beats_pca_on_real_clip_text(tmp_path):
 def test_patience_waits_for_the_first_epoch_that_beats_the_start(tmp_path):
     """From its PCA start a residual model first beats it after 7-9 epochs of 16 steps on 1000
     LVIS names (README, "Autoencoder fidelity"): an explicit patience of 3 must not end the run
-    as PCA before that (the patience counts from the start point's grace, start_patience)."""
+    as PCA before that (the patience counts from the start point's grace, start_patience). 40
+    epochs, not 20: one suite run (pytest-xdist, AVX2) had no epoch beat the start in 20."""
     train, _ = rc.lvis_split()
     scene = write_feature_scene(tmp_path / "lvis", train, 4)
     r = run_genls(
-        "ae-pretrain", scene, "-o", tmp_path / "ae.safetensors", "--epochs", "20", "--patience", "3", "--json"
+        "ae-pretrain", scene, "-o", tmp_path / "ae.safetensors", "--epochs", "40", "--patience", "3", "--json"
     )
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
