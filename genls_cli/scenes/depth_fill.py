@@ -15,8 +15,11 @@ against 35.6 from the scene's own 6,000 points). The points' depths carry more t
   rarely agrees with another view's;
 * at most BUDGET points (a seeded sample), coloured by the view's pixel.
 
-Measured on that capture: 9,324 points added, a median 0.018 from the true surface (the
-triangulated points: 0.026), and 34.56 dB from the same 2000 iterations.
+Measured (README, "why a triangulated start stays behind" and the row after it): on that capture
+716 + 9,236 points, the added ones a median 0.018 from the true surface (the triangulated ones
+0.026); held-out PSNR after 2000 iterations 33.29 dB against 33.58 without them, and over two
+other triangulations +0.60 and -0.32 dB: about nothing on average there, where look-alike
+matches are the trouble. On the sparser seed-5 capture (183 points) +0.91 and +0.88 dB.
 """
 
 from __future__ import annotations
