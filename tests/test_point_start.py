@@ -206,11 +206,17 @@ def test_triangulated_points_lie_on_the_true_surfaces(tmp_path):
     start = initial_points(scene, train, "auto")
     found = len(start.points) - start.filled
     assert start.method == "triangulated" and 0 < start.filled < len(start.points)
-    assert start.describe() == f"triangulated ({found:,} points, {start.filled:,} more between them)"
+    dropped = f" after dropping {start.dropped:,} outliers" if start.dropped else ""
+    assert start.describe() == f"triangulated ({found:,} points{dropped}, {start.filled:,} more between them)"
     assert found >= 300
-    dist, _ = cKDTree(surface).query(start.points)
+    tree = cKDTree(surface)
+    dist, _ = tree.query(start.points[:found])
     # a pixel is ~8 mm across on the table, which is 1.4 m long
     assert np.median(dist) < 0.01 and np.mean(dist < 0.05) > 0.9
+    # the added points: the table's plane also goes on past its edge, over the black background
+    # (a photo without alpha does not say where a surface ends: 14% of them lie there)
+    dist, _ = tree.query(start.points[found:])
+    assert np.median(dist) < 0.01 and np.mean(dist < 0.05) > 0.75
     # colours are the images' (the textures never reach pure white or black)
     assert 0.05 < float(start.colors.mean()) < 0.95
     again = initial_points(scene, train, "triangulate")
@@ -218,22 +224,30 @@ def test_triangulated_points_lie_on_the_true_surfaces(tmp_path):
     np.testing.assert_array_equal(again.points, start.points)
 
 
+def table_views(root, n=8, alpha=None):
+    """``n`` orbit views of 160 x 120 px in which the table fills most of the image, each photo
+    one colour (RGB 0.25, 0.5, 0.75), with ``alpha`` (0..255) as a fourth channel if given."""
+    cams = []
+    for i, cam in enumerate(orbit_cameras(n=n, size=(160, 120))):
+        path = root / f"v{i}.png"
+        bgr = np.full((120, 160, 3), (191, 128, 64), np.uint8)
+        cv2.imwrite(str(path), bgr if alpha is None else np.dstack([bgr, np.full((120, 160), alpha, np.uint8)]))
+        K = np.array([[220.0, 0, 80], [0, 220.0, 60], [0, 0, 1]])
+        cams.append(make_camera(cam.name, path, cam.viewmat, K, (160, 120)))
+    return cams
+
+
 def test_depth_fill_puts_points_on_the_surface_between_the_triangulated_ones(tmp_path, monkeypatch):
     """On a plane, inverse depth is affine in the image, so the interpolation is exact: every added
-    point lies on the table, inside the points' extent, in the images' colour."""
+    point lies on the table, in the images' colour."""
     import genls_cli.scenes.depth_fill as fill
 
-    cams = []
-    for i, cam in enumerate(orbit_cameras(n=8, size=(160, 120))):
-        path = tmp_path / f"v{i}.png"
-        cv2.imwrite(str(path), np.full((120, 160, 3), (191, 128, 64), np.uint8))  # BGR: RGB 0.25, 0.5, 0.75
-        K = np.array([[220.0, 0, 80], [0, 220.0, 60], [0, 0, 1]])  # the table fills most of the view
-        cams.append(make_camera(cam.name, path, cam.viewmat, K, (160, 120)))
+    cams = table_views(tmp_path)
     rng = np.random.default_rng(0)
     table = np.c_[rng.uniform(-0.6, 0.6, (300, 2)), np.zeros(300)]
     xyz, rgb = fill.depth_fill(cams, table)
     assert len(xyz) > 3 * len(table)
-    assert np.abs(xyz[:, 2]).max() < 1e-5 and np.abs(xyz[:, :2]).max() <= 0.6 + 1e-5
+    assert np.abs(xyz[:, 2]).max() < 1e-5
     np.testing.assert_allclose(rgb, np.broadcast_to([64 / 255, 128 / 255, 191 / 255], rgb.shape), atol=1e-6)
     # a depth edge is not a surface: a small floating square 0.3 above the table, beside it in
     # every view, leaves the gap between them empty (without the edge rule, 7% of the points fill it)
@@ -247,6 +261,64 @@ def test_depth_fill_puts_points_on_the_surface_between_the_triangulated_ones(tmp
     monkeypatch.setattr(fill, "BUDGET", 100)
     assert len(fill.depth_fill(cams, table)[0]) == 100
     assert len(fill.depth_fill(cams[:1], table)[0]) == 0
+
+
+def test_depth_fill_extends_a_plane_beyond_its_points(tmp_path, monkeypatch):
+    """Where a view shows more than its points cover (the far part of a floor that SIFT found no
+    corners on), the plane through the nearest of them goes on: on the demo preset's floor the
+    triangulated points cover 55% of a held-out view, and the fill 73% without the extension
+    (README). Exact on a plane; not across a depth edge; none where the photo is transparent."""
+    import genls_cli.scenes.depth_fill as fill
+
+    cams = table_views(tmp_path)
+    rng = np.random.default_rng(1)
+    centre = np.c_[rng.uniform(-0.25, 0.25, (200, 2)), np.zeros(200)]
+    xyz, _ = fill.depth_fill(cams, centre)
+    assert np.abs(xyz[:, 2]).max() < 1e-5  # on the table plane ...
+    beyond = np.abs(xyz[:, :2]).max(1) > 0.3
+    assert beyond.mean() > 0.5 and np.abs(xyz[:, :2]).max() > 0.6  # ... and well past the points
+    monkeypatch.setattr(fill, "EXTEND_K", 10**9)  # no extension: only between the points
+    assert np.abs(fill.depth_fill(cams, centre)[0][:, :2]).max() <= 0.25 + 1e-5
+    monkeypatch.setattr(fill, "EXTEND_K", 16)
+    # beside a block 0.3 high the nearest points lie on no plane: next to nothing is extended
+    # between the two (5 of 7,001 points here; the interpolation puts 200 there, across the
+    # block's edge where the depths differ by less than MAX_JUMP)
+    block = np.c_[rng.uniform(0.1, 0.25, (100, 2)), np.full(100, 0.3)]
+    both = np.concatenate([centre[(centre[:, :2] < 0.1).any(1)], block])
+    in_gap = lambda p: int(((p[:, 2] > 1e-3) & (p[:, 2] < 0.3 - 1e-3)).sum())  # noqa: E731
+    extended = fill.depth_fill(cams, both)[0]
+    assert len(extended) > 5 * len(both)
+    monkeypatch.setattr(fill, "EXTEND_K", 10**9)
+    assert in_gap(extended) <= in_gap(fill.depth_fill(cams, both)[0]) + 0.002 * len(extended)
+    monkeypatch.setattr(fill, "EXTEND_K", 16)
+    # a transparent photo shows no surface: no point is added from it, or checked against it
+    (tmp_path / "clear").mkdir()
+    assert len(fill.depth_fill(table_views(tmp_path / "clear", alpha=0), centre)[0]) == 0
+    half = table_views(tmp_path / "clear", alpha=128)  # at OPAQUE: kept
+    assert len(fill.depth_fill(half, centre)[0]) == len(fill.depth_fill(cams, centre)[0])
+
+
+def test_drop_outliers_removes_look_alike_matches_and_keeps_the_surfaces(tmp_path):
+    """A look-alike match (a repeating texture) triangulates along one view's ray in front of or
+    behind the surface: a spike among its neighbours in every view that sees it. On the demo
+    preset's floor (seed 4) 211 of 716 triangulated points lie over 0.1 from any surface, and
+    none of them is kept (README)."""
+    from genls_cli.scenes.depth_fill import drop_outliers
+
+    cams = table_views(tmp_path)
+    rng = np.random.default_rng(2)
+    table = np.c_[rng.uniform(-0.6, 0.6, (300, 2)), np.zeros(300)]
+    block = np.c_[rng.uniform(-0.15, 0.15, (80, 2)), np.full(80, 0.3)]
+    # 30 table points moved along camera 0's ray by -15% .. +25% of their depth
+    picked = rng.choice(300, 30, replace=False)
+    eye = cams[0].center
+    shift = rng.choice([-1.0, 1.0], 30) * rng.uniform(0.15, 0.25, 30)
+    shift[shift < 0] *= 0.6
+    wrong = eye + (table[picked] - eye) * (1.0 + shift)[:, None]
+    keep = drop_outliers(cams, np.concatenate([table, block, wrong]))
+    assert not keep[380:].any()
+    assert keep[:300].mean() > 0.95 and keep[300:380].mean() > 0.9
+    assert drop_outliers(cams, table).all()
 
 
 def test_textureless_images_fall_back_to_random_and_say_so(tmp_path):

@@ -15,7 +15,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -49,16 +49,14 @@ class ImageCache:
     def __init__(self, cameras: list[Camera], device, clear: bool = False):
         self.images, self.clear, self.backgrounds = {}, {}, {}
         for cam in cameras:
-            img = cam.load_image()
+            if not clear:
+                self.images[cam.name] = _u8(cam.load_image(), device)
+                continue
+            img, transparency = cam.load_transparency()
             self.images[cam.name] = _u8(img, device)
-            if clear:
-                # compositing is linear in the background, and so are undistortion and resizing
-                white = replace(cam, background=(1.0, 1.0, 1.0)).load_image()
-                black = replace(cam, background=(0.0, 0.0, 0.0)).load_image()
-                transparency = (white - black)[:, :, :1]
-                if transparency.max() > 0:
-                    self.clear[cam.name] = _u8(transparency, device)
-                    self.backgrounds[cam.name] = torch.tensor(cam.background, device=device)
+            if transparency.max() > 0:
+                self.clear[cam.name] = _u8(transparency, device)
+                self.backgrounds[cam.name] = torch.tensor(cam.background, device=device)
 
     def get(self, cam: Camera, background: torch.Tensor | None = None) -> torch.Tensor:
         """The image; with ``background``, composited on that instead (images without alpha as they are)."""

@@ -169,6 +169,20 @@ class Camera:
             img = cv2.resize(img, (self.width, self.height), interpolation=interp)
         return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
 
+    def load_transparency(self) -> tuple[np.ndarray, np.ndarray]:
+        """(image, transparency): the image as :meth:`load_image` gives it, and how much of the
+        background shows through each pixel (1 - alpha), float32 (height, width, 1); zeros for a
+        photo without alpha. Compositing is linear in the background, and so are undistortion
+        and resizing: the image on black plus transparency x background is the image on any
+        background, and the difference of the images on white and on black is the transparency."""
+        from dataclasses import replace
+
+        black = replace(self, background=(0.0, 0.0, 0.0)).load_image()
+        white = replace(self, background=(1.0, 1.0, 1.0)).load_image()
+        clear = np.clip(white - black, 0.0, 1.0)[:, :, :1]
+        image = np.clip(black + clear * np.asarray(self.background, np.float32), 0.0, 1.0)
+        return image.astype(np.float32, copy=False), clear
+
 
 # ---------------------------------------------------------------------------- image files
 

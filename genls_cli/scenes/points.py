@@ -61,6 +61,7 @@ class Start:
     seconds: float = 0.0
     note: str = ""  # why ``auto`` fell back, or where a result came from ("cached")
     filled: int = 0  # of the points, those added between triangulated ones (genls_cli.scenes.depth_fill)
+    dropped: int = 0  # triangulated points left out as outliers (depth_fill.drop_outliers)
 
     @classmethod
     def resumed(cls) -> Start:
@@ -72,9 +73,12 @@ class Start:
         """One line for stderr and fit-rgb's --json: 'triangulated (12,345 points)'."""
         if self.method == RESUMED:
             return RESUMED
-        text = f"{self.method} ({len(self.points):,} points)"
+        found = f"{len(self.points) - self.filled:,} points"
+        if self.dropped:
+            found += f" after dropping {self.dropped:,} outliers"
         if self.filled:
-            text = f"{self.method} ({len(self.points) - self.filled:,} points, {self.filled:,} more between them)"
+            found += f", {self.filled:,} more between them"
+        text = f"{self.method} ({found})"
         return f"{text}; {self.note}" if self.note else text
 
 
@@ -117,8 +121,10 @@ def initial_points(
             note = f"triangulation failed: {e}"
         else:
             if len(pts) >= MIN_TRIANGULATED:
-                from genls_cli.scenes.depth_fill import depth_fill
+                from genls_cli.scenes.depth_fill import depth_fill, drop_outliers
 
+                keep = drop_outliers(cams, pts)
+                pts, cols = pts[keep], cols[keep]
                 more, more_cols = depth_fill(cams, pts, seed)
                 return Start(
                     np.concatenate([pts, more]),
@@ -127,6 +133,7 @@ def initial_points(
                     time.perf_counter() - t0,
                     "cached" if cached else "",
                     len(more),
+                    int((~keep).sum()),
                 )
             why = f"triangulation found {len(pts)} points, fewer than {MIN_TRIANGULATED}"
             if start == "triangulate":
