@@ -26,7 +26,7 @@ against 35.6 from the scene's own 6,000 points).
 
 Measured (README, "outliers dropped, planes extended"): on that capture 431 points kept and
 17,901 added, covering 87% of the held-out views; 34.69 dB after 2000 iterations (33.29 with
-the interpolation alone, 34.04 with the extension but no outliers dropped).
+the interpolation alone, 33.53 with the extension but no outliers dropped).
 """
 
 from __future__ import annotations
