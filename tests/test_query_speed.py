@@ -369,13 +369,14 @@ def test_query_selects_what_exact_decoding_selects_with_tied_levels(tmp_path, mo
 def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
     """The rank-r feature cache is a folder of memory-mapped arrays: one that does not load whole
     (bad manifest, a garbage or truncated array) is built again, never served."""
-    from genls_cli.query.cache import cache_dir, cache_key, get_cache
+    from genls_cli.cache_root import query_cache
+    from genls_cli.query.cache import cache_key, get_cache
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
     field = tiny_field(tmp_path, 300, 4)
     first = get_cache(field)
     expected = np.array(first.coeffs)  # a copy: first's arrays map the files damaged in place below
-    folder = cache_dir() / cache_key(field, field.levels, 128)
+    folder = query_cache() / cache_key(field, field.levels, 128)
     assert not first.stats.get("cached") and get_cache(field).stats.get("cached")
     if damage == "manifest":
         (folder / "manifest.json").write_text("{not json")
@@ -394,13 +395,14 @@ def test_a_damaged_feature_cache_is_rebuilt(tmp_path, monkeypatch, damage):
 def test_a_damaged_stored_grouping_costs_speed_never_correctness(tmp_path, monkeypatch, damage):
     """A stored grouping that does not fit the field is rebuilt; one whose radii were made too
     small has them measured again, so every member still lies within its group's radius."""
-    from genls_cli.query.cache import cache_dir, cache_key, get_plan
+    from genls_cli.cache_root import query_cache
+    from genls_cli.query.cache import cache_key, get_plan
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
     field = tiny_field(tmp_path, 600, 5, latent_dim=8, lang={"s": clustered_latents(20, 30, 1e-4, 6)})
     idx, zl, (u, assign, centres, radii), cached = get_plan(field, "s")
     assert not cached and get_plan(field, "s")[3]
-    path = cache_dir() / f"{cache_key(field, ('s',), 0)}.groups.npz"
+    path = query_cache() / f"{cache_key(field, ('s',), 0)}.groups.npz"
     with np.load(path) as f:
         saved = dict(f)
     if damage == "garbage":
@@ -425,13 +427,14 @@ def test_feature_cache_is_built_in_its_folder_or_in_memory_when_the_disk_is_full
     """The cache's coefficients are written straight into their memory-mapped files and the
     folder appears whole; where the disk has no room (a full disk would kill the process through
     a mapped page) the cache is built in memory, works the same, and nothing is stored."""
+    from genls_cli.cache_root import query_cache
     from genls_cli.formats.atomic import ArrayFolder
-    from genls_cli.query.cache import build_cache, cache_dir, cache_key, get_cache
+    from genls_cli.query.cache import build_cache, cache_key, get_cache
 
     monkeypatch.setenv("GENLS_QUERY_CACHE", str(tmp_path / "cache"))
     field = tiny_field(tmp_path, 400, 7)
     reference = build_cache(field, field.levels)  # in memory
-    folder = cache_dir() / cache_key(field, field.levels, 128)
+    folder = query_cache() / cache_key(field, field.levels, 128)
 
     monkeypatch.setattr(ArrayFolder, "has_room", lambda self, nbytes: False)
     full_disk = get_cache(field)

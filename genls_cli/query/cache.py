@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from genls_cli.cache_root import query_cache
 from genls_cli.models.numpy_decoder import unit
 from genls_cli.query.field import LangField
 from genls_cli.query.relevancy import Queries
@@ -142,13 +143,6 @@ def scores(
 # ---------------------------------------------------------------------------- build, save, load
 
 
-def cache_dir() -> Path:
-    """``$GENLS_QUERY_CACHE``, else ``$GENLS_CACHE/query`` (default ``~/.cache/genls/query``)."""
-    from genls_cli.cache_root import query_cache
-
-    return query_cache()
-
-
 def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
     """Names the PLY by :func:`genls_cli.formats.sidecar.stat_key` (path, inode, size, mtime and
     ctime: content rewritten in place with its old size and mtime still changes ctime)."""
@@ -160,7 +154,7 @@ def cache_key(field: LangField, levels: tuple[str, ...], rank: int) -> str:
 
 def find_cache(field: LangField, levels: tuple[str, ...], rank: int = RANK) -> FeatureCache | None:
     """The field's rank-r feature cache when one is stored and loads, else None."""
-    path = cache_dir() / cache_key(field, levels, rank)
+    path = query_cache() / cache_key(field, levels, rank)
     if path.is_dir():
         try:
             return _load(path, levels)
@@ -175,7 +169,7 @@ def get_plan(field: LangField, level: str, use_cache: bool = True):
     stored as ``<key>.groups.npz`` next to the feature caches."""
     from genls_cli.query.groups import GRID, MAX_RADIUS, MIN_GROUP, plan
 
-    path = cache_dir() / f"{cache_key(field, (level,), 0)}.groups.npz"
+    path = query_cache() / f"{cache_key(field, (level,), 0)}.groups.npz"
     ident = np.array([GRID, MAX_RADIUS, MIN_GROUP, field.num], np.float64)
     stored = _stored_plan(path, ident, field, level) if use_cache and path.is_file() else None
     if stored is not None:
@@ -243,7 +237,7 @@ def get_cache(
     from genls_cli.formats.atomic import ArrayFolder
 
     levels = field.check_levels(levels)
-    path = cache_dir() / cache_key(field, levels, rank)
+    path = query_cache() / cache_key(field, levels, rank)
     if use_cache and path.is_dir():
         try:
             return _load(path, levels)
