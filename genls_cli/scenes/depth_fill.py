@@ -91,7 +91,8 @@ def _depth_deviation(grids: list[_Grid], points: np.ndarray, keep: np.ndarray) -
         counts = np.diff(indptr)
         enough = np.flatnonzero(counts >= 3)
         predicted = _segment_median(inverse[neighbours], indptr[:-1][enough], counts[enough])
-        plane, misfit = _planes(uv, inverse, indptr, neighbours)
+        owner = np.repeat(np.arange(len(idx)), counts)
+        plane, misfit = _plane_fit(uv, uv[neighbours], inverse[neighbours], owner)
         flat = misfit[enough] <= EXTEND_FIT
         predicted[flat] = plane[enough][flat]
         values.append(np.abs(predicted / inverse[enough] - 1.0))
@@ -106,28 +107,27 @@ def _depth_deviation(grids: list[_Grid], points: np.ndarray, keep: np.ndarray) -
     return out
 
 
-def _planes(uv: np.ndarray, inverse: np.ndarray, indptr: np.ndarray, neighbours: np.ndarray):
-    """For each point of a view (image positions ``uv``, inverse depths ``inverse``) with its
-    Delaunay neighbours (``indptr``, ``neighbours``): the least-squares plane through the
-    neighbours' inverse depths evaluated at the point, and their RMS misfit relative to their mean
-    (inf where there are fewer than 3)."""
-    counts = np.diff(indptr)
-    n = len(uv)
-    owner = np.repeat(np.arange(n), counts)
-    d = uv[neighbours] - uv[owner]
+def _plane_fit(centres: np.ndarray, uv: np.ndarray, inverse: np.ndarray, owner: np.ndarray):
+    """Least-squares planes of inverse depth (affine in the image, as on a plane in the world)
+    through groups of points: group g holds the points with ``owner == g`` (image positions
+    ``uv``, inverse depths ``inverse``). Returns each plane's inverse depth at ``centres[g]``,
+    and the group's RMS misfit relative to its mean inverse depth (inf under 3 points, or where
+    the plane is not positive there)."""
+    n = len(centres)
+    counts = np.bincount(owner, minlength=n)
+    d = uv - centres[owner]
     scale = np.sqrt(np.bincount(owner, (d**2).sum(1), n) / np.maximum(counts, 1)) + 1e-12
-    d = d / scale[owner][:, None]  # conditioning: unit RMS distance about each point
+    d = d / scale[owner][:, None]  # conditioning: unit RMS distance about each centre
     a = np.concatenate([d, np.ones((len(d), 1))], 1)  # plane: w = a0 du + a1 dv + a2
-    w = inverse[neighbours]
     normal = np.zeros((n, 3, 3))
     rhs = np.zeros((n, 3))
     for r in range(3):
-        rhs[:, r] = np.bincount(owner, a[:, r] * w, n)
+        rhs[:, r] = np.bincount(owner, a[:, r] * inverse, n)
         for c in range(3):
             normal[:, r, c] = np.bincount(owner, a[:, r] * a[:, c], n)
     coef = np.linalg.solve(normal + 1e-9 * np.eye(3), rhs[:, :, None])[:, :, 0]
-    residual = (a * coef[owner]).sum(1) - w
-    mean = np.bincount(owner, w, n) / np.maximum(counts, 1)
+    residual = (a * coef[owner]).sum(1) - inverse
+    mean = np.bincount(owner, inverse, n) / np.maximum(counts, 1)
     misfit = np.sqrt(np.bincount(owner, residual**2, n) / np.maximum(counts, 1)) / np.maximum(mean, 1e-30)
     misfit[(counts < 3) | ~np.isfinite(coef[:, 2]) | (coef[:, 2] <= 0)] = np.inf
     return coef[:, 2], misfit
@@ -274,13 +274,8 @@ def _extend(uv: np.ndarray, z: np.ndarray, q: np.ndarray) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     _, near = cKDTree(uv).query(q, k=EXTEND_K)
-    a = np.concatenate([uv[near], np.ones(near.shape + (1,))], 2)  # (Q, K, 3)
-    inverse = 1.0 / z[near]  # (Q, K)
-    centre = uv.mean(0)
-    a[:, :, :2] -= centre  # conditioning: pixel coordinates about the points' centre
-    normal = np.einsum("qki,qkj->qij", a, a) + 1e-9 * np.eye(3)
-    plane = np.linalg.solve(normal, np.einsum("qki,qk->qi", a, inverse)[:, :, None])[:, :, 0]
-    misfit = np.sqrt(((np.einsum("qki,qi->qk", a, plane) - inverse) ** 2).mean(1)) / inverse.mean(1)
-    at = np.einsum("qi,qi->q", np.concatenate([q - centre, np.ones((len(q), 1))], 1), plane)
+    near = near.ravel()
+    owner = np.repeat(np.arange(len(q)), EXTEND_K)
+    at, misfit = _plane_fit(q, uv[near], 1.0 / z[near], owner)
     ok = (misfit <= EXTEND_FIT) & (at >= 0.5 / z.max()) & (at <= 2.0 / z.min())
     return np.where(ok, 1.0 / np.where(ok, at, 1.0), np.nan)
