@@ -146,10 +146,33 @@ class Camera:
     def load_image(self) -> np.ndarray:
         """The image as float32 RGB in [0, 1], (height, width, 3): upright as its camera sees it,
         alpha composited on ``background``, undistorted, then resized."""
+        return self._as_seen(to_rgb_float(self._read(), self.background))
+
+    def load_transparency(self) -> tuple[np.ndarray, np.ndarray]:
+        """(image, transparency): the image as :meth:`load_image` gives it, and how much of the
+        background shows through each pixel (1 - alpha), float32 (height, width, 1); zeros for a
+        photo without alpha. Compositing is linear in the background, and so are undistortion
+        and resizing: the image on black plus transparency x background is the image on any
+        background, and the difference of the images on white and on black is the transparency.
+        The file is read once; a photo without alpha is composited and resized once."""
+        raw = self._read()
+        if raw.ndim == 2 or raw.shape[2] in (1, 3):  # no alpha channel
+            image = self._as_seen(to_rgb_float(raw, self.background))
+            return image, np.zeros(image.shape[:2] + (1,), np.float32)
+        black = self._as_seen(to_rgb_float(raw, (0.0, 0.0, 0.0)))
+        white = self._as_seen(to_rgb_float(raw, (1.0, 1.0, 1.0)))
+        clear = np.clip(white - black, 0.0, 1.0)[:, :, :1]
+        image = np.clip(black + clear * np.asarray(self.background, np.float32), 0.0, 1.0)
+        return image.astype(np.float32, copy=False), clear
+
+    def _read(self) -> np.ndarray:
+        """The file's pixels as cv2 decodes them (alpha kept), upright as the camera sees them."""
+        return read_oriented(self.image_path, self.source_size, self.exif_upright)
+
+    def _as_seen(self, img: np.ndarray) -> np.ndarray:
+        """An RGB float image of the file's size undistorted and resized as the camera sees it."""
         import cv2
 
-        img = read_oriented(self.image_path, self.source_size, self.exif_upright)
-        img = to_rgb_float(img, self.background)
         h, w = img.shape[:2]
         if (w, h) != tuple(self.source_size):
             raise GenlsError(
@@ -168,20 +191,6 @@ class Camera:
             interp = cv2.INTER_AREA if self.width < w else cv2.INTER_LINEAR
             img = cv2.resize(img, (self.width, self.height), interpolation=interp)
         return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
-
-    def load_transparency(self) -> tuple[np.ndarray, np.ndarray]:
-        """(image, transparency): the image as :meth:`load_image` gives it, and how much of the
-        background shows through each pixel (1 - alpha), float32 (height, width, 1); zeros for a
-        photo without alpha. Compositing is linear in the background, and so are undistortion
-        and resizing: the image on black plus transparency x background is the image on any
-        background, and the difference of the images on white and on black is the transparency."""
-        from dataclasses import replace
-
-        black = replace(self, background=(0.0, 0.0, 0.0)).load_image()
-        white = replace(self, background=(1.0, 1.0, 1.0)).load_image()
-        clear = np.clip(white - black, 0.0, 1.0)[:, :, :1]
-        image = np.clip(black + clear * np.asarray(self.background, np.float32), 0.0, 1.0)
-        return image.astype(np.float32, copy=False), clear
 
 
 # ---------------------------------------------------------------------------- image files
